@@ -1,0 +1,116 @@
+"""On-disk cache of preprocessed meshes, keyed by a hash of ``(V, F)`` and the settings.
+
+An entry is one ``.npz`` file (loaded with ``allow_pickle=False``, so it can
+never execute code) holding named arrays and a JSON header with the key and a
+SHA-256 checksum of every array. A missing, truncated, corrupted or stale
+entry is detected and rebuilt, never trusted. Entries are written atomically.
+
+The folder is ``$NJF_CACHE_DIR`` or ``~/.cache/njf``; ``cache_dir=False``
+disables caching.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import zipfile
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import scipy.sparse as sp
+
+from .atomic import atomic_path
+
+FORMAT_VERSION = 1
+
+
+def default_cache_dir() -> Path:
+    """``$NJF_CACHE_DIR`` if set, else ``~/.cache/njf``."""
+    return Path(os.environ.get("NJF_CACHE_DIR") or Path.home() / ".cache" / "njf")
+
+
+def cache_key(*parts) -> str:
+    """SHA-256 hex digest of JSON-serializable parts (hashes, settings)."""
+    blob = json.dumps([FORMAT_VERSION, *parts], sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()
+
+
+def _checksum(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(name.encode())
+        h.update(str(a.dtype).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def load_entry(path: Path, key: str) -> dict[str, np.ndarray] | None:
+    """Read a verified entry, or ``None`` if it is missing, unreadable, corrupt or stale."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {name: z[name] for name in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError):
+        return None
+    try:
+        header = json.loads(bytes(arrays.pop("__header__")).decode())
+    except (KeyError, ValueError, UnicodeDecodeError):
+        return None
+    if header.get("key") != key or header.get("checksum") != _checksum(arrays):
+        return None
+    return arrays
+
+
+def save_entry(path: Path, key: str, arrays: dict[str, np.ndarray]) -> None:
+    """Write an entry atomically (a crash leaves the old entry or none)."""
+    header = json.dumps({"key": key, "checksum": _checksum(arrays), "version": FORMAT_VERSION}).encode()
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, __header__=np.frombuffer(header, dtype=np.uint8), **arrays)
+
+
+def cached(key: str, build: Callable[[], dict[str, np.ndarray]], cache_dir: Path | str | None | bool = None,
+           ) -> tuple[dict[str, np.ndarray], bool]:
+    """Return the arrays stored under ``key``, building and storing them if needed.
+
+    Parameters
+    ----------
+    key : str
+        From :func:`cache_key`.
+    build : callable
+        Computes the arrays on a miss.
+    cache_dir : path, None or False
+        ``None`` uses :func:`default_cache_dir`; ``False`` disables the cache.
+
+    Returns
+    -------
+    arrays : dict of str to ndarray
+    hit : bool
+        Whether the arrays came from disk.
+    """
+    if cache_dir is False:
+        return build(), False
+    path = Path(cache_dir if cache_dir is not None else default_cache_dir()) / f"{key}.npz"
+    arrays = load_entry(path, key) if path.exists() else None
+    if arrays is not None:
+        return arrays, True
+    arrays = build()
+    try:
+        save_entry(path, key, arrays)
+    except OSError:
+        pass  # a read-only or full cache folder only costs the next open a recomputation
+    return arrays, False
+
+
+def pack_sparse(prefix: str, A: sp.spmatrix) -> dict[str, np.ndarray]:
+    """CSR arrays of ``A`` under ``prefix.*`` names."""
+    A = sp.csr_matrix(A)
+    return {f"{prefix}.data": A.data, f"{prefix}.indices": A.indices, f"{prefix}.indptr": A.indptr,
+            f"{prefix}.shape": np.asarray(A.shape, dtype=np.int64)}
+
+
+def unpack_sparse(prefix: str, arrays: dict[str, np.ndarray]) -> sp.csr_matrix:
+    """Inverse of :func:`pack_sparse`."""
+    return sp.csr_matrix((arrays[f"{prefix}.data"], arrays[f"{prefix}.indices"], arrays[f"{prefix}.indptr"]),
+                         shape=tuple(arrays[f"{prefix}.shape"]))

@@ -1,0 +1,144 @@
+"""Sparse symmetric positive-definite factorizations behind :class:`njf.PoissonSolver`.
+
+Each backend factorizes once in its constructor and then solves many times:
+``factor.solve(b)`` with ``b`` of shape ``(n,)`` or ``(n, r)`` float64.
+
+* ``"superlu"``: scipy's SuperLU LU with COLAMD ordering (the paper's choice;
+  always available).
+* ``"cholespy"``: cholespy's CHOLMOD-based Cholesky (a regular dependency; the
+  official NJF code ended up using it; also runs on CUDA tensors).
+* ``"cholmod"``: scikit-sparse's CHOLMOD (optional extra ``njf[cholmod]``; needs
+  SuiteSparse from the system).
+"""
+from __future__ import annotations
+
+import weakref
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+
+from .errors import NJFError
+
+BACKENDS = ("superlu", "cholespy", "cholmod")
+
+
+class SuperLUFactor:
+    """LU factorization by scipy's SuperLU (``splu``, COLAMD ordering).
+
+    Parameters
+    ----------
+    A : (n, n) sparse
+        Symmetric positive definite matrix.
+    """
+
+    name = "superlu"
+
+    def __init__(self, A: sp.spmatrix):
+        # COLAMD, not MMD_AT_PLUS_A: the latter's ordering is pathologically slow
+        # on mesh Laplacians (measured 104 s at 40K vertices).
+        self._lu = sla.splu(sp.csc_matrix(A), permc_spec="COLAMD")
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        return self._lu.solve(np.asarray(b, dtype=np.float64))
+
+
+class CholespyFactor:
+    """Cholesky factorization by cholespy (CPU here; CUDA tensors work too).
+
+    Parameters
+    ----------
+    A : (n, n) sparse
+        Symmetric positive definite matrix.
+    """
+
+    name = "cholespy"
+
+    def __init__(self, A: sp.spmatrix):
+        try:
+            import torch
+            from cholespy import CholeskySolverD, MatrixType
+        except ImportError as e:  # pragma: no cover - cholespy is a dependency
+            raise NJFError(f"the 'cholespy' backend needs the cholespy package ({e}); pip install cholespy") from None
+        self._torch = torch
+        A = sp.csr_matrix(A)
+        A.sort_indices()
+        n = A.shape[0]
+        # cholespy copies what it needs; torch tensors avoid its slower numpy path.
+        solver = CholeskySolverD(n, torch.from_numpy(A.indptr.astype(np.int32)),
+                                 torch.from_numpy(A.indices.astype(np.int32)),
+                                 torch.from_numpy(A.data.astype(np.float64)), MatrixType.CSR)
+        # Free the native solver at interpreter exit at the latest (before nanobind's
+        # shutdown check, which otherwise prints a "leaked instances" warning).
+        self._box = [solver]
+        weakref.finalize(self, self._box.clear)
+
+    @property
+    def _solver(self):
+        return self._box[0]
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        torch = self._torch
+        bt = torch.from_numpy(np.ascontiguousarray(b, dtype=np.float64))
+        x = torch.empty_like(bt)
+        self._solver.solve(bt, x)
+        return x.numpy()
+
+
+class CholmodFactor:
+    """Cholesky factorization by scikit-sparse's CHOLMOD (optional).
+
+    Parameters
+    ----------
+    A : (n, n) sparse
+        Symmetric positive definite matrix.
+    """
+
+    name = "cholmod"
+
+    def __init__(self, A: sp.spmatrix):
+        try:
+            from sksparse.cholmod import cholesky
+        except ImportError:
+            raise NJFError("the 'cholmod' backend needs scikit-sparse<0.5 and the system SuiteSparse "
+                           "(apt-get install libsuitesparse-dev; pip install 'njf-viewer[cholmod]')") from None
+        self._factor = cholesky(sp.csc_matrix(A))
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        return self._factor(np.asarray(b, dtype=np.float64))
+
+
+_CLASSES = {"superlu": SuperLUFactor, "cholespy": CholespyFactor, "cholmod": CholmodFactor}
+
+
+def available_backends() -> list[str]:
+    """Backends whose packages import here, in order of preference for ``"auto"``."""
+    out = []
+    for name, mod in (("cholespy", "cholespy"), ("cholmod", "sksparse.cholmod"), ("superlu", "scipy")):
+        try:
+            __import__(mod)
+        except ImportError:
+            continue
+        out.append(name)
+    return out
+
+
+def factorize(A: sp.spmatrix, backend: str = "auto"):
+    """Factorize ``A`` with the named backend.
+
+    Parameters
+    ----------
+    A : (n, n) sparse
+        Symmetric positive definite.
+    backend : {"auto", "superlu", "cholespy", "cholmod"}
+        ``"auto"`` takes the first of :func:`available_backends` (cholespy).
+
+    Returns
+    -------
+    factor : object with ``name`` and ``solve(b)``
+    """
+    if backend == "auto":
+        backend = available_backends()[0]
+    if backend not in _CLASSES:
+        raise NJFError(f"unknown solver backend {backend!r}; valid backends are auto, {', '.join(BACKENDS)}")
+    return _CLASSES[backend](A)

@@ -1,0 +1,161 @@
+"""Centroid features ``c_i`` (position, normal, wave-kernel signature) and surface samples.
+
+The wave-kernel signature (WKS, Aubry et al. 2011) is computed from the
+lowest eigenpairs of the generalized problem ``L φ = λ M φ`` (cotangent
+Laplacian, lumped masses), computed once per mesh. Masses are normalized to
+unit total area so the signature's magnitude does not depend on the mesh's
+scale (its log-energy window already adapts to the spectrum).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+
+from .errors import NJFError
+from .operators import MeshOperators
+
+
+@dataclass(frozen=True)
+class FeatureOptions:
+    """Settings of the centroid features (recorded in model files).
+
+    Attributes
+    ----------
+    wks_dim : int
+        Number of WKS energies (the paper uses 50; 0 disables WKS).
+    n_eigen : int
+        Laplacian eigenpairs used by the WKS (excluding the constant ones).
+    wks_variance : float
+        Width of each energy band, in units of the energy step (Aubry et al. use 6-7).
+    """
+
+    wks_dim: int = 50
+    n_eigen: int = 64
+    wks_variance: float = 6.0
+
+    @property
+    def dim(self) -> int:
+        """Length of one centroid feature vector: 3 (position) + 3 (normal) + ``wks_dim``."""
+        return 6 + self.wks_dim
+
+
+def laplacian_eigenpairs(ops: MeshOperators, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Lowest non-constant eigenpairs of ``L φ = λ M φ`` on the unit-area-normalized mesh.
+
+    Parameters
+    ----------
+    ops : MeshOperators
+    k : int
+        Number of eigenpairs wanted (fewer if the mesh has fewer vertices).
+
+    Returns
+    -------
+    evals : (k',) float64, ascending, all > 0
+    evecs : (n, k') float64, M-orthonormal (for unit total area)
+    """
+    n = ops.n_vertices
+    c = ops.n_components
+    want = min(k + c, n - 1)
+    if want <= c:
+        raise NJFError(f"mesh with {n} vertices is too small for {k} Laplacian eigenpairs")
+    M = sp.diags(ops.masses / ops.masses.sum())
+    v0 = np.random.default_rng(0).standard_normal(n)  # deterministic start; not the constant nullspace
+    if n < 400:
+        lam, phi = _dense_eigh(ops.laplacian, M)
+        lam, phi = lam[:want], phi[:, :want]
+    else:
+        # Shift-invert about a small negative shift keeps L - σM positive definite.
+        lam, phi = sla.eigsh(ops.laplacian.tocsc(), k=want, M=M.tocsc(), sigma=-1e-3, which="LM", v0=v0)
+    order = np.argsort(lam)
+    lam, phi = lam[order], phi[:, order]
+    keep = lam > 1e-8 * max(lam[-1], 1.0)
+    return lam[keep][:k], phi[:, keep][:, :k]
+
+
+def _dense_eigh(L: sp.spmatrix, M: sp.spmatrix):
+    import scipy.linalg
+
+    return scipy.linalg.eigh(L.toarray(), M.toarray())
+
+
+def wave_kernel_signature(evals: np.ndarray, evecs: np.ndarray, dim: int, variance: float = 6.0) -> np.ndarray:
+    """Wave-kernel signature at the vertices.
+
+    Parameters
+    ----------
+    evals : (k,) float, positive ascending
+    evecs : (n, k) float
+    dim : int
+        Number of log-energies.
+    variance : float
+        Band width in energy steps.
+
+    Returns
+    -------
+    wks : (n, dim) float64
+    """
+    log_l = np.log(evals)
+    e_min, e_max = log_l[0], log_l[-1]
+    sigma = variance * (e_max - e_min) / dim
+    energies = np.linspace(e_min + 2 * sigma, e_max - 2 * sigma, dim)
+    coefs = np.exp(-((energies[:, None] - log_l[None, :]) ** 2) / (2 * sigma**2))  # (dim, k)
+    return (evecs**2) @ coefs.T / coefs.sum(axis=1)[None, :]
+
+
+def vertex_wks(ops: MeshOperators, options: FeatureOptions) -> np.ndarray:
+    """WKS at the vertices ``(n, wks_dim)`` (empty second axis when disabled)."""
+    if options.wks_dim == 0:
+        return np.zeros((ops.n_vertices, 0))
+    evals, evecs = laplacian_eigenpairs(ops, options.n_eigen)
+    return wave_kernel_signature(evals, evecs, options.wks_dim, options.wks_variance)
+
+
+def centroid_features(ops: MeshOperators, wks: np.ndarray) -> np.ndarray:
+    """Per-triangle input of the MLP: ``[centroid, normal, mean vertex WKS]``.
+
+    Parameters
+    ----------
+    ops : MeshOperators
+    wks : (n, w) float
+        Vertex WKS from :func:`vertex_wks`.
+
+    Returns
+    -------
+    C : (m, 6 + w) float32
+    """
+    F = ops.F
+    centroid = ops.V[F].mean(axis=1)
+    face_wks = wks[F].mean(axis=1)
+    return np.concatenate([centroid, ops.normals, face_wks], axis=1).astype(np.float32)
+
+
+def sample_surface(ops: MeshOperators, wks: np.ndarray, count: int = 1024,
+                   rng: np.random.Generator | None = None) -> np.ndarray:
+    """Uniform area-weighted samples for the PointNet encoder.
+
+    Parameters
+    ----------
+    ops : MeshOperators
+    wks : (n, w) float
+    count : int
+        Number of points (1024 in the paper).
+    rng : numpy Generator, optional
+        Defaults to a fixed seed, so the code of a mesh is reproducible.
+
+    Returns
+    -------
+    points : (count, 6 + w) float32
+        Position, face normal, barycentrically interpolated WKS.
+    """
+    rng = rng if rng is not None else np.random.default_rng(0)
+    p = ops.areas / ops.areas.sum()
+    faces = rng.choice(ops.n_faces, size=count, p=p)
+    r1, r2 = np.sqrt(rng.random(count)), rng.random(count)
+    bary = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)  # (count, 3)
+    tri = ops.F[faces]
+    pos = np.einsum("sj,sjc->sc", bary, ops.V[tri])
+    w = np.einsum("sj,sjc->sc", bary, wks[tri])
+    return np.concatenate([pos, ops.normals[faces], w], axis=1).astype(np.float32)

@@ -1,0 +1,63 @@
+"""Training losses of eq. (7)-(9)."""
+from __future__ import annotations
+
+import torch
+
+
+def center(X: torch.Tensor, masses: torch.Tensor, components: torch.Tensor | None = None,
+           n_components: int = 1) -> torch.Tensor:
+    """Shift each component of ``X`` so its lumped-mass centroid is the origin.
+
+    Parameters
+    ----------
+    X : (B, n, d) tensor
+    masses : (n,) tensor
+    components : (n,) int64 tensor, optional
+        Component label per vertex; ``None`` means one component.
+    n_components : int
+
+    Returns
+    -------
+    (B, n, d) tensor
+    """
+    w = masses[None, :, None]
+    if components is None or n_components == 1:
+        return X - (w * X).sum(1, keepdim=True) / masses.sum()
+    B, n, d = X.shape
+    idx = components[None, :, None].expand(B, n, d)
+    sums = torch.zeros(B, n_components, d, dtype=X.dtype, device=X.device).scatter_add_(1, idx, w * X)
+    tot = torch.zeros(n_components, dtype=X.dtype, device=X.device).scatter_add_(0, components, masses)
+    return X - (sums / tot[None, :, None]).gather(1, idx)
+
+
+def vertex_loss(X: torch.Tensor, X_gt: torch.Tensor, masses: torch.Tensor, components=None,
+                n_components: int = 1) -> torch.Tensor:
+    """Eq. (7): ``Σ_j |V_j| ‖Φ_j − Ψ_j‖²`` after centering both, averaged over the batch.
+
+    Parameters
+    ----------
+    X, X_gt : (B, n, d) tensors
+    masses : (n,) tensor
+        Lumped vertex masses of the source mesh.
+    """
+    diff = center(X, masses, components, n_components) - center(X_gt, masses, components, n_components)
+    return (masses[None, :] * (diff**2).sum(-1)).sum(-1).mean()
+
+
+def jacobian_loss(R: torch.Tensor, J_gt: torch.Tensor, areas: torch.Tensor) -> torch.Tensor:
+    """Eq. (8): ``Σ_j |t_j| ‖R_j − J_j‖_F²``, averaged over the batch.
+
+    Parameters
+    ----------
+    R, J_gt : (B, m, d, 2) tensors, in the same frames
+    areas : (m,) tensor
+    """
+    return (areas[None, :] * ((R - J_gt) ** 2).sum((-1, -2))).sum(-1).mean()
+
+
+def total_loss(X, X_gt, R, J_gt, masses, areas, components=None, n_components: int = 1,
+               vertex_weight: float = 10.0) -> tuple[torch.Tensor, dict[str, float]]:
+    """Eq. (9): ``10 · l_vertex + l_jacobian``; also returns both parts as floats."""
+    lv = vertex_loss(X, X_gt, masses, components, n_components)
+    lj = jacobian_loss(R, J_gt, areas)
+    return vertex_weight * lv + lj, {"vertex": float(lv), "jacobian": float(lj)}

@@ -1,0 +1,66 @@
+"""Typed option records that reject unknown keys, naming the valid ones.
+
+The pattern follows polyscope-py's keyword checking: a misspelt option is an
+error, never silently ignored.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping, TypeVar
+
+from .errors import OptionsError
+
+T = TypeVar("T")
+
+
+def check_keys(given: Mapping[str, Any] | set | list, valid, what: str) -> None:
+    """Raise :class:`OptionsError` if ``given`` holds a key not in ``valid``.
+
+    Parameters
+    ----------
+    given : mapping or iterable of str
+        Keys supplied by the user.
+    valid : iterable of str
+        Accepted keys.
+    what : str
+        Name of the option group for the message.
+    """
+    valid = sorted(valid)
+    unknown = sorted(set(given) - set(valid))
+    if unknown:
+        raise OptionsError(
+            f"{what}: unknown option(s) {', '.join(map(repr, unknown))}; "
+            f"valid options are {', '.join(valid)}"
+        )
+
+
+def options_from_dict(cls: type[T], values: Mapping[str, Any] | None, what: str | None = None) -> T:
+    """Build the dataclass ``cls`` from ``values``, rejecting unknown keys.
+
+    Values are converted to the type of the field's default where that is a
+    plain scalar (``int``, ``float``, ``bool``, ``str``), so JSON/TOML input
+    with ``1`` for a float field works while ``"abc"`` for an int fails.
+    """
+    values = dict(values or {})
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    check_keys(values, fields, what or cls.__name__)
+    out = {}
+    for name, val in values.items():
+        default = fields[name].default
+        if isinstance(default, bool):
+            if not isinstance(val, bool):
+                raise OptionsError(f"{what or cls.__name__}: option {name!r} must be true or false, got {val!r}")
+        elif isinstance(default, (int, float)) and not isinstance(default, bool):
+            try:
+                conv = type(default)(val)
+            except (TypeError, ValueError):
+                raise OptionsError(
+                    f"{what or cls.__name__}: option {name!r} must be a {type(default).__name__}, got {val!r}"
+                ) from None
+            if isinstance(default, int) and conv != val:
+                raise OptionsError(f"{what or cls.__name__}: option {name!r} must be an integer, got {val!r}")
+            val = conv
+        elif isinstance(default, str) and not isinstance(val, str):
+            raise OptionsError(f"{what or cls.__name__}: option {name!r} must be a string, got {val!r}")
+        out[name] = val
+    return cls(**out)

@@ -1,0 +1,170 @@
+"""The cached, differentiable Poisson solve of eq. (4): jacobians -> vertex positions.
+
+``PoissonSolver`` factorizes the mesh's own cotangent Laplacian once and then
+turns any number of jacobian fields into maps. It generalizes the paper's
+single pinned vertex (``Φ_0 = 0``) to one pinned vertex per connected
+component, so meshes with several components solve correctly (the official
+code pins only vertex 0 and fails there). Deliberate deviation: the returned
+map is *centered* per component (lumped-mass-weighted mean zero), so the result
+does not depend on which vertex was pinned; the paper's losses center anyway.
+"""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import NJFError
+from .factorization import factorize
+from .operators import MeshOperators, jacobians
+
+
+class PoissonSolver:
+    """Factorize once, solve many times (like potpourri3d's solvers).
+
+    Parameters
+    ----------
+    V : (n, 3) float array
+    F : (m, 3) int array
+        A validated mesh (no zero-area faces, no unreferenced vertices).
+    backend : {"auto", "superlu", "cholespy", "cholmod"}
+        Factorization backend; ``"auto"`` prefers cholespy.
+    operators : MeshOperators, optional
+        Precomputed (e.g. cached) operators of ``(V, F)``.
+
+    Examples
+    --------
+    >>> solver = PoissonSolver(V, F)
+    >>> J = solver.jacobians(X)          # (m, 3, 2), in the triangle frames
+    >>> X2 = solver.solve(J)             # == X up to a translation per component
+    """
+
+    def __init__(self, V: np.ndarray, F: np.ndarray, backend: str = "auto",
+                 operators: MeshOperators | None = None):
+        ops = operators if operators is not None else MeshOperators.build(V, F)
+        self.ops = ops
+        n, m = ops.n_vertices, ops.n_faces
+        keep = np.ones(n, dtype=bool)
+        keep[ops.pinned] = False
+        self._free = np.flatnonzero(keep)
+        L = ops.laplacian
+        Lff = L[self._free][:, self._free]
+        self._factor = factorize(Lff, backend)
+        self.backend = self._factor.name
+        # Right-hand-side operators ∇^T A for frame (k=2) and extrinsic (k=3) input.
+        self._rhs = {k: (g.T @ sp.diags(np.repeat(ops.areas, k))).tocsr() for k, g in ((2, ops.grad2), (3, ops.grad3))}
+        self._rhs_t = {k: K.T.tocsr() for k, K in self._rhs.items()}
+        # Per-component centering: means = W @ X, X -= means[labels].
+        comp_mass = np.bincount(ops.components, weights=ops.masses, minlength=ops.n_components)
+        self._W = sp.csr_matrix((ops.masses / comp_mass[ops.components], (ops.components, np.arange(n))),
+                                shape=(ops.n_components, n))
+        self._S = sp.csr_matrix((np.ones(n), (ops.components, np.arange(n))), shape=(ops.n_components, n))
+        self.n_vertices, self.n_faces = n, m
+
+    # ------------------------------------------------------------------ numpy core
+    def _solve_rhs(self, b: np.ndarray) -> np.ndarray:
+        """Solve ``L x = b`` with one pinned vertex per component, then center. ``b``: (n, r)."""
+        x = np.zeros_like(b)
+        x[self._free] = self._factor.solve(b[self._free]).reshape(len(self._free), -1)
+        return x - (self._W @ x)[self.ops.components]
+
+    def _forward(self, J: np.ndarray) -> np.ndarray:
+        """(B, m, d, k) jacobians -> (B, n, d) centered positions."""
+        B, m, d, k = J.shape
+        M = np.ascontiguousarray(J.transpose(1, 3, 0, 2)).reshape(m * k, B * d)
+        X = self._solve_rhs(self._rhs[k] @ M)
+        return X.reshape(self.n_vertices, B, d).transpose(1, 0, 2)
+
+    def _adjoint(self, g: np.ndarray, k: int) -> np.ndarray:
+        """Transpose of :meth:`_forward`: (B, n, d) -> (B, m, d, k)."""
+        B, n, d = g.shape
+        G = np.ascontiguousarray(g.transpose(1, 0, 2)).reshape(n, B * d)
+        # Centering C = I - W^T S is a projection; its transpose is I - S^T W.
+        G = G - self._W.T @ (self._S @ G)
+        Y = np.zeros_like(G)
+        Y[self._free] = self._factor.solve(G[self._free]).reshape(len(self._free), -1)
+        M = self._rhs_t[k] @ Y  # (m*k, B*d)
+        return M.reshape(self.n_faces, k, B, d).transpose(2, 0, 3, 1)
+
+    # ------------------------------------------------------------------ public API
+    def solve(self, J):
+        """Vertex positions whose jacobians best match ``J`` (eq. 3-4).
+
+        Parameters
+        ----------
+        J : array or torch.Tensor, shape (m, d, k) or (B, m, d, k)
+            ``k = 2``: matrices in the triangle frames (the paper's ``R_i``);
+            ``k = 3``: extrinsic ``d x 3`` matrices (restricted implicitly, since
+            ``∇^T A`` only sees their action on the tangent plane).
+
+        Returns
+        -------
+        X : same type, shape (n, d) or (B, n, d)
+            Centered per component. A torch input is differentiable: the
+            backward pass reuses the factorization (``L`` is symmetric).
+        """
+        batched = J.ndim == 4
+        if J.ndim not in (3, 4) or J.shape[-1] not in (2, 3) or J.shape[-3] != self.n_faces:
+            raise NJFError(f"solve: jacobians must have shape (m, d, 2|3) or (B, m, d, 2|3) with m={self.n_faces}, "
+                           f"got {tuple(J.shape)}")
+        if _is_torch(J):
+            out = _poisson_function().apply(J if batched else J[None], self)
+        else:
+            out = self._forward(np.asarray(J, dtype=np.float64) if batched else np.asarray(J, dtype=np.float64)[None])
+        return out if batched else out[0]
+
+    def solve_stacked(self, M: np.ndarray, k: int) -> np.ndarray:
+        """Solve from jacobians already stacked as the right-hand side wants them.
+
+        Parameters
+        ----------
+        M : (m*k, d) array
+            Row ``i*k + j`` is column ``j`` of ``J_i`` (``k = 3``: extrinsic, ``k = 2``: in the frame).
+            The live predictor produces this layout directly, without copies.
+        k : {2, 3}
+
+        Returns
+        -------
+        X : (n, d) float64, centered per component
+        """
+        return self._solve_rhs(self._rhs[k] @ M)
+
+    def jacobians(self, X, frame: bool = True):
+        """Per-triangle jacobians of a map ``X``.
+
+        Parameters
+        ----------
+        X : (n, d) or (B, n, d) array, d = 3 (deformation) or 2 (UV map)
+        frame : bool
+            ``True``: in the triangle frames, ``(m, d, 2)``; ``False``: extrinsic ``(m, d, 3)``.
+        """
+        return jacobians(self.ops.grad2 if frame else self.ops.grad3, X, 2 if frame else 3)
+
+
+def _is_torch(x) -> bool:
+    return type(x).__module__.startswith("torch")
+
+
+@functools.cache
+def _poisson_function():
+    """The torch autograd function, built on first use so that importing njf stays light."""
+    import torch
+    from torch.autograd.function import once_differentiable
+
+    class PoissonFunction(torch.autograd.Function):
+        """Differentiable ``J (B, m, d, k) -> X (B, n, d)``; backward = one more solve."""
+
+        @staticmethod
+        def forward(ctx, J, solver):
+            ctx.solver, ctx.k = solver, J.shape[-1]
+            out = solver._forward(J.detach().to("cpu", torch.float64).numpy())
+            return torch.from_numpy(out).to(device=J.device, dtype=J.dtype)
+
+        @staticmethod
+        @once_differentiable
+        def backward(ctx, g):
+            gJ = ctx.solver._adjoint(g.detach().to("cpu", torch.float64).numpy(), ctx.k)
+            return torch.from_numpy(np.ascontiguousarray(gJ)).to(device=g.device, dtype=g.dtype), None
+
+    return PoissonFunction

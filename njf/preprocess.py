@@ -1,0 +1,113 @@
+"""Algorithm 2 as one call: operators, features and factorization, cached on disk."""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .cache import cache_key, cached
+from .features import FeatureOptions, centroid_features, vertex_wks
+from .operators import MeshOperators
+from .poisson import PoissonSolver
+
+
+def mesh_hash(V: np.ndarray, F: np.ndarray) -> str:
+    """SHA-256 hex digest of the exact vertex (float64) and face (int64) arrays."""
+    h = hashlib.sha256()
+    for a in (np.ascontiguousarray(V, dtype=np.float64), np.ascontiguousarray(F, dtype=np.int64)):
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+@dataclass
+class PreparedMesh:
+    """A mesh ready for inference and training.
+
+    Attributes
+    ----------
+    ops : MeshOperators
+    wks : (n, wks_dim) float64
+        Vertex wave-kernel signature.
+    features : (m, 6 + wks_dim) float32
+        Centroid features ``c_i``.
+    solver : PoissonSolver
+    options : FeatureOptions
+    hash : str
+        :func:`mesh_hash` of ``(V, F)``.
+    cache_hit : bool
+        Whether operators and WKS came from the on-disk cache.
+    timings : dict of str to float
+        Seconds spent in each preprocessing stage.
+    """
+
+    ops: MeshOperators
+    wks: np.ndarray
+    features: np.ndarray
+    solver: PoissonSolver
+    options: FeatureOptions
+    hash: str
+    cache_hit: bool
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def V(self) -> np.ndarray:
+        return self.ops.V
+
+    @property
+    def F(self) -> np.ndarray:
+        return self.ops.F
+
+
+def prepare(V: np.ndarray, F: np.ndarray, options: FeatureOptions | None = None, backend: str = "auto",
+            cache_dir=None, progress=None) -> PreparedMesh:
+    """Preprocess a validated mesh (Algorithm 2).
+
+    Parameters
+    ----------
+    V : (n, 3) float array
+    F : (m, 3) int array
+        Validated (see :func:`njf.mesh.load_checked`).
+    options : FeatureOptions, optional
+    backend : str
+        Poisson factorization backend (see :class:`njf.PoissonSolver`).
+    cache_dir : path, None or False
+        See :func:`njf.cache.cached`.
+    progress : callable(str), optional
+        Called with the name of each stage as it starts (the viewer shows it).
+
+    Returns
+    -------
+    PreparedMesh
+    """
+    options = options or FeatureOptions()
+    say = progress or (lambda stage: None)
+    h = mesh_hash(V, F)
+    timings = {}
+
+    def build():
+        t = time.perf_counter()
+        say("operators")
+        ops = MeshOperators.build(V, F)
+        timings["operators"] = time.perf_counter() - t
+        t = time.perf_counter()
+        say("wave-kernel signature")
+        wks = vertex_wks(ops, options)
+        timings["wks"] = time.perf_counter() - t
+        return {**ops.to_arrays(), "wks": wks}
+
+    t = time.perf_counter()
+    arrays, hit = cached(cache_key("prepared", h, dataclasses.asdict(options)), build, cache_dir)
+    if hit:
+        timings["cache_read"] = time.perf_counter() - t
+    ops = MeshOperators.from_arrays(V, F, arrays)
+    wks = arrays["wks"]
+    t = time.perf_counter()
+    say("factorization")
+    solver = PoissonSolver(V, F, backend=backend, operators=ops)
+    timings["factorization"] = time.perf_counter() - t
+    return PreparedMesh(ops=ops, wks=wks, features=centroid_features(ops, wks), solver=solver, options=options,
+                        hash=h, cache_hit=hit, timings=timings)

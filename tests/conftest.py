@@ -1,0 +1,47 @@
+"""Shared fixtures: real meshes from ../shared/meshes (skipped when absent) and small synthetic ones."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import igl
+import numpy as np
+import pytest
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+
+
+def shared_mesh(rel: str):
+    """(V, F) of a file under ../shared/meshes, or skip the test."""
+    path = SHARED / rel
+    if not path.exists():
+        pytest.skip(f"{path} not available")
+    V, F = igl.read_triangle_mesh(str(path))
+    return np.ascontiguousarray(V, dtype=np.float64), np.ascontiguousarray(F, dtype=np.int64)
+
+
+DEFORM = ["deform/libigl-tutorial-data/decimated-knight.off", "deform/common-3d-test-models/spot.obj",
+          "deform/libigl-tutorial-data/fertility.off", "deform/odedstein-meshes/armadillo.obj"]
+
+
+def two_components():
+    """Knight and spot side by side: a real two-component mesh."""
+    V1, F1 = shared_mesh(DEFORM[0])
+    V2, F2 = shared_mesh(DEFORM[1])
+    V2 = V2 + np.array([3.0, 0.0, 0.0])
+    return np.vstack([V1, V2]), np.vstack([F1, F2 + len(V1)])
+
+
+@pytest.fixture(autouse=True)
+def _isolated_cache(tmp_path, monkeypatch):
+    """Every test gets its own on-disk cache folder."""
+    monkeypatch.setenv("NJF_CACHE_DIR", str(tmp_path / "njf-cache"))
+
+
+@pytest.fixture
+def knight():
+    return shared_mesh(DEFORM[0])
+
+
+def slow_enabled() -> bool:
+    return os.environ.get("NJF_SLOW") == "1"

@@ -1,0 +1,155 @@
+"""The Poisson solver: round trips, multi-component meshes, frame invariance, gradients, backends."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from njf.errors import NJFError
+from njf.factorization import available_backends, factorize
+from njf.losses import jacobian_loss
+from njf.operators import MeshOperators, intrinsic_gradient
+from njf.poisson import PoissonSolver
+from tests.conftest import DEFORM, SHARED, shared_mesh, two_components
+
+
+def centered_per_component(X, ops):
+    tot = np.bincount(ops.components, weights=ops.masses)
+    mean = np.stack([np.bincount(ops.components, weights=ops.masses * X[:, c]) for c in range(X.shape[1])], 1)
+    return X - (mean / tot[:, None])[ops.components]
+
+
+def smooth_map(V):
+    return V + 0.2 * np.sin(2.0 * V[:, [1, 2, 0]]) * (V.max() - V.min())
+
+
+MESHES = DEFORM + ["two-components", "bad/trimesh/soup.stl"]
+
+
+def load(rel):
+    if rel == "two-components":
+        return two_components()
+    return shared_mesh(rel)
+
+
+@pytest.mark.parametrize("rel", MESHES)
+def test_solve_of_own_jacobians_returns_the_map(rel):
+    V, F = load(rel)
+    solver = PoissonSolver(V, F)
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((3, 3))
+    offsets = rng.standard_normal((solver.ops.n_components, 3)) * 10
+    for X in (V @ A.T + offsets[solver.ops.components], smooth_map(V)):
+        Xc = centered_per_component(X, solver.ops)
+        for frame in (True, False):
+            Y = solver.solve(solver.jacobians(X, frame=frame))
+            assert np.abs(Y - Xc).max() <= 1e-8 * np.abs(Xc).max()
+
+
+def test_multi_component_mesh_solves_each_component():
+    V, F = two_components()
+    solver = PoissonSolver(V, F)
+    assert solver.ops.n_components == 2
+    # A different rigid motion per component is still recovered (up to translation per component).
+    R = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    X = V.copy()
+    second = solver.ops.components == 1
+    X[second] = V[second] @ R.T
+    Y = solver.solve(solver.jacobians(X))
+    np.testing.assert_allclose(Y, centered_per_component(X, solver.ops), atol=1e-9)
+
+
+def test_uv_map_round_trip():
+    V, F = shared_mesh("param/geometry-central/cat_head.obj")
+    solver = PoissonSolver(V, F)
+    UV = V[:, :2] * np.array([2.0, 0.5]) + 0.1 * np.sin(V[:, :2])
+    J = solver.jacobians(UV)
+    assert J.shape == (len(F), 2, 2)
+    np.testing.assert_allclose(solver.solve(J), centered_per_component(UV, solver.ops), atol=1e-10)
+
+
+def test_batched_solve_equals_single_solves(knight):
+    V, F = knight
+    solver = PoissonSolver(V, F)
+    J = np.random.default_rng(0).standard_normal((4, len(F), 3, 2))
+    out = solver.solve(J)
+    assert out.shape == (4, len(V), 3)
+    for b in range(4):
+        np.testing.assert_allclose(out[b], solver.solve(J[b]), atol=1e-12)
+
+
+def test_frame_invariance(knight):
+    """Appendix A: rotating every B_i in its plane changes neither the solve nor the jacobian loss."""
+    V, F = knight
+    ops = MeshOperators.build(V, F)
+    rng = np.random.default_rng(3)
+    theta = rng.uniform(0, 2 * np.pi, len(F))
+    Rot = np.stack([np.stack([np.cos(theta), -np.sin(theta)], 1), np.stack([np.sin(theta), np.cos(theta)], 1)], 1)
+    frames2 = ops.frames @ Rot
+    ops2 = dataclasses.replace(ops, frames=frames2, grad2=intrinsic_gradient(ops.grad3, frames2))
+    s1, s2 = PoissonSolver(V, F, operators=ops), PoissonSolver(V, F, operators=ops2)
+    P = rng.standard_normal((len(F), 3, 3))  # an arbitrary, non-integrable extrinsic field
+    R1, R2 = P @ ops.frames, P @ frames2     # its restriction in either frame
+    np.testing.assert_allclose(s1.solve(R1), s2.solve(R2), atol=1e-10)
+    X = smooth_map(V)
+    J1, J2 = s1.jacobians(X), s2.jacobians(X)
+    np.testing.assert_allclose(J2, J1 @ Rot, atol=1e-10)
+    areas = torch.as_tensor(ops.areas)
+    l1 = jacobian_loss(torch.as_tensor(R1)[None], torch.as_tensor(J1)[None], areas)
+    l2 = jacobian_loss(torch.as_tensor(R2)[None], torch.as_tensor(J2)[None], areas)
+    assert abs(float(l1) - float(l2)) <= 1e-10 * float(l1)
+
+
+def test_gradcheck_poisson_layer(knight):
+    V, F = knight
+    solver = PoissonSolver(V, F)
+    J = torch.randn(2, len(F), 3, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(solver.solve, (J,), eps=1e-6, atol=1e-6, fast_mode=True)
+    J3 = torch.randn(len(F), 3, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(solver.solve, (J3,), eps=1e-6, atol=1e-6, fast_mode=True)
+
+
+def test_gradcheck_multi_component():
+    V, F = shared_mesh("bad/trimesh/soup.stl")
+    solver = PoissonSolver(V, F)
+    J = torch.randn(1, len(F), 3, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(solver.solve, (J,), eps=1e-6, atol=1e-6)
+
+
+def test_backward_reuses_the_factorization(knight, monkeypatch):
+    V, F = knight
+    solver = PoissonSolver(V, F)
+    calls = []
+    monkeypatch.setattr("njf.factorization.CholespyFactor.__init__",
+                        lambda *a, **k: calls.append(1) or pytest.fail("refactorized"))
+    monkeypatch.setattr("njf.factorization.SuperLUFactor.__init__",
+                        lambda *a, **k: calls.append(1) or pytest.fail("refactorized"))
+    J = torch.randn(3, len(F), 3, 2, dtype=torch.float64, requires_grad=True)
+    solver.solve(J).square().sum().backward()
+    assert J.grad is not None and not calls
+
+
+@pytest.mark.parametrize("rel", DEFORM[1:])
+def test_backends_agree(rel):
+    V, F = shared_mesh(rel)
+    ops = MeshOperators.build(V, F)
+    backends = available_backends()
+    assert "superlu" in backends and "cholespy" in backends
+    J = np.random.default_rng(0).standard_normal((len(F), 3, 2))
+    ref = PoissonSolver(V, F, backend="superlu", operators=ops).solve(J)
+    for be in backends:
+        out = PoissonSolver(V, F, backend=be, operators=ops).solve(J)
+        assert np.abs(out - ref).max() <= 1e-8 * np.abs(ref).max(), be
+
+
+def test_auto_backend_is_cholesky(knight):
+    assert PoissonSolver(*knight).backend == "cholespy"
+
+
+def test_bad_arguments_are_clear(knight):
+    V, F = knight
+    solver = PoissonSolver(V, F)
+    with pytest.raises(NJFError, match="m=1000"):
+        solver.solve(np.zeros((10, 3, 2)))
+    with pytest.raises(NJFError, match="valid backends"):
+        factorize(solver.ops.laplacian, "umfpack")
