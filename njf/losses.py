@@ -60,4 +60,4 @@ def total_loss(X, X_gt, R, J_gt, masses, areas, components=None, n_components: i
     """Eq. (9): ``10 · l_vertex + l_jacobian``; also returns both parts as floats."""
     lv = vertex_loss(X, X_gt, masses, components, n_components)
     lj = jacobian_loss(R, J_gt, areas)
-    return vertex_weight * lv + lj, {"vertex": float(lv), "jacobian": float(lj)}
+    return vertex_weight * lv + lj, {"vertex": lv.detach().item(), "jacobian": lj.detach().item()}

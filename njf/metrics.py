@@ -10,9 +10,12 @@ Definitions (the paper leaves some choices open; these are ours, stated once):
 * **L2-J** = 10 · area-weighted mean over triangles of ``‖R_i − J_i‖_F``.
 * **L2-N** = area-weighted mean angle in degrees between predicted and ground-truth face normals.
 * **distortion** = ``max(σ1, 1/σ2)`` of each triangle's jacobian (σ1 ≥ σ2).
-* **inverted**: 2D maps, ``det J_i < 0`` in the oriented frame; 3D maps, the
-  deformed face normal points against the reference's (the source by default;
-  pass the ground truth for deformations that turn triangles by > 90°).
+* **inverted**: 2D maps, ``det J_i < 0`` in the oriented frame. 3D maps: a
+  triangle whose normal agrees with its edge neighbours' on the source but
+  opposes them after the map (it folded over). A surface turned or mirrored
+  as a whole is locally a rotation of every triangle, so comparing with the
+  source's normals directly would count rotations as flips; the neighbour
+  test is invariant to rotations (and reflections) of the whole map.
 """
 from __future__ import annotations
 
@@ -64,9 +67,39 @@ def inverted_2d(J: np.ndarray) -> np.ndarray:
     return np.linalg.det(J) < 0
 
 
-def inverted_3d(F: np.ndarray, X: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """Boolean ``(m,)``: faces of ``X (n, 3)`` whose normal opposes that of ``reference (n, 3)``."""
-    return np.einsum("ij,ij->i", face_normals(X, F), face_normals(reference, F)) < 0
+def _agrees_with_neighbours(F: np.ndarray, X: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """Sign test ``n_i · Σ_neighbours N_j > 0`` per face (``N_j``: area-weighted normals)."""
+    N = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
+    around = np.zeros_like(N)
+    np.add.at(around, pairs[:, 0], N[pairs[:, 1]])
+    return np.einsum("ij,ij->i", N, around) > 0
+
+
+def edge_neighbour_pairs(F: np.ndarray) -> np.ndarray:
+    """Ordered pairs ``(i, j)`` ``(p, 2)`` of distinct faces sharing an undirected edge."""
+    m = len(F)
+    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    face = np.tile(np.arange(m), 3)
+    order = np.lexsort((e[:, 1], e[:, 0]))
+    e, face = e[order], face[order]
+    same = (e[1:] == e[:-1]).all(axis=1)
+    a, b = face[:-1][same], face[1:][same]  # consecutive faces on one edge (chains cover non-manifold fans)
+    return np.concatenate([np.stack([a, b], 1), np.stack([b, a], 1)])
+
+
+def inverted_3d(F: np.ndarray, X: np.ndarray, source: np.ndarray) -> np.ndarray:
+    """Boolean ``(m,)``: faces that agree with their neighbours on ``source`` but fold over in ``X``.
+
+    Parameters
+    ----------
+    F : (m, 3) int
+    X : (n, 3) float
+        The deformed vertices.
+    source : (n, 3) float
+        The rest shape.
+    """
+    pairs = edge_neighbour_pairs(F)
+    return _agrees_with_neighbours(F, source, pairs) & ~_agrees_with_neighbours(F, X, pairs)
 
 
 def distortion_stats(J: np.ndarray, threshold: float = 10.0, inverted: np.ndarray | None = None) -> dict:

@@ -1,0 +1,130 @@
+"""Losses of eq. (7)-(9), metrics of Tables 1-2, and the centroid features."""
+import numpy as np
+import pytest
+import torch
+
+from njf import metrics
+from njf.features import FeatureOptions, centroid_features, sample_surface, vertex_wks
+from njf.losses import center, jacobian_loss, total_loss, vertex_loss
+from njf.operators import MeshOperators
+from njf.poisson import PoissonSolver
+from tests.conftest import shared_mesh, two_components
+
+
+def rotation(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def test_vertex_loss_ignores_translation_and_matches_definition(knight):
+    V, F = knight
+    ops = MeshOperators.build(V, F)
+    m = torch.as_tensor(ops.masses)
+    X = torch.as_tensor(V)[None]
+    assert float(vertex_loss(X, X + torch.tensor([1.0, -2.0, 3.0]), m)) < 1e-20
+    Y = X * 1.1
+    Xc, Yc = V - ops.masses @ V / ops.masses.sum(), 1.1 * (V - ops.masses @ V / ops.masses.sum())
+    expected = (ops.masses * ((Xc - Yc) ** 2).sum(1)).sum()
+    assert float(vertex_loss(X, Y, m)) == pytest.approx(expected, rel=1e-12)
+
+
+def test_center_per_component_matches_solver_centering():
+    V, F = two_components()
+    s = PoissonSolver(V, F)
+    X = torch.as_tensor(V)[None]
+    c = center(X, torch.as_tensor(s.ops.masses), torch.as_tensor(s.ops.components), s.ops.n_components)
+    np.testing.assert_allclose(c[0].numpy(), s.solve(s.jacobians(V)), atol=1e-9)
+
+
+def test_total_loss_is_ten_vertex_plus_jacobian(knight):
+    V, F = knight
+    s = PoissonSolver(*knight)
+    rng = np.random.default_rng(0)
+    R = torch.as_tensor(rng.standard_normal((1, len(F), 3, 2)))
+    J = torch.as_tensor(s.jacobians(V))[None]
+    X = torch.as_tensor(s.solve(R.numpy()))
+    m, a = torch.as_tensor(s.ops.masses), torch.as_tensor(s.ops.areas)
+    loss, parts = total_loss(X, torch.as_tensor(V)[None], R, J, m, a)
+    assert float(loss) == pytest.approx(10 * parts["vertex"] + parts["jacobian"])
+    expected_j = (s.ops.areas * ((R.numpy()[0] - J.numpy()[0]) ** 2).sum((1, 2))).sum()
+    assert float(jacobian_loss(R, J, a)) == pytest.approx(expected_j)
+
+
+def test_l2_metrics_analytic(knight):
+    V, F = knight
+    ops = MeshOperators.build(V, F)
+    assert metrics.l2_v(V + 5.0, V, ops.masses) == pytest.approx(0.0, abs=1e-12)
+    # Scaling about the centroid by 1.01 moves each vertex by 1% of its radius.
+    c = ops.masses @ V / ops.masses.sum()
+    r = np.linalg.norm(V - c, axis=1)
+    expected = 100 * (0.01 * r).mean() / r.max()
+    assert metrics.l2_v(c + 1.01 * (V - c), V, ops.masses) == pytest.approx(expected, rel=1e-9)
+    # L2-J: a constant jacobian error E gives 10·‖E‖_F.
+    J = np.random.default_rng(0).standard_normal((len(F), 3, 2))
+    E = np.array([[0.1, 0], [0, 0.2], [0, 0]])
+    assert metrics.l2_j(J + E, J, ops.areas) == pytest.approx(10 * np.linalg.norm(E))
+    # L2-N: a rotation by θ about a turns normal n by arccos(cos θ + (1 - cos θ)(n·a)²).
+    a, th = np.array([1.0, 2, 3]) / np.sqrt(14), np.pi / 6
+    turn = np.degrees(np.arccos(np.cos(th) + (1 - np.cos(th)) * (ops.normals @ a) ** 2))
+    expected = (ops.areas * turn).sum() / ops.areas.sum()
+    assert metrics.l2_n(F, V @ rotation(a, th).T, V, ops.areas) == pytest.approx(expected, rel=1e-6)
+    # about the z axis, normals in the xy plane turn by the full angle
+    assert 0 < expected < 30
+
+
+def test_distortion_and_inversions():
+    J = np.array([np.diag([2.0, 0.5]), np.diag([1.0, 0.05]), np.diag([1.0, -1.0]), np.eye(2)])
+    np.testing.assert_allclose(metrics.distortion(J), [2.0, 20.0, 1.0, 1.0])
+    np.testing.assert_array_equal(metrics.inverted_2d(J), [False, False, True, False])
+    stats = metrics.distortion_stats(J)
+    assert stats == {"distortion_gt": 1, "flips": 1, "distortion_max": 20.0}
+
+
+def test_inverted_3d_against_source(knight):
+    V, F = knight
+    ops = MeshOperators.build(V, F)
+    assert not metrics.inverted_3d(F, V, V).any()
+    # A rotation or a mirror image of the whole surface folds no triangle.
+    assert not metrics.inverted_3d(F, V @ rotation([1, 2, 3], 2.5).T, V).any()
+    assert not metrics.inverted_3d(F, V * np.array([1, 1, -1.0]), V).any()
+    # Pushing one vertex far through the surface folds its fan over.
+    vn = np.zeros_like(V)
+    np.add.at(vn, F.ravel(), np.repeat(ops.normals * ops.areas[:, None], 3, axis=0))
+    v = 100
+    X = V.copy()
+    X[v] -= 0.3 * np.ptp(V, axis=0).max() * vn[v] / np.linalg.norm(vn[v])
+    flipped = np.flatnonzero(metrics.inverted_3d(F, X, V))
+    fan = np.flatnonzero((F == v).any(1))
+    assert len(flipped) > 0 and set(flipped) <= set(fan) | set(np.flatnonzero(np.isin(F, F[fan]).any(1)))
+
+
+def test_wks_invariant_to_rigid_motion_and_scale(knight):
+    V, F = knight
+    opts = FeatureOptions(wks_dim=20, n_eigen=30)
+    w1 = vertex_wks(MeshOperators.build(V, F), opts)
+    V2 = 3.0 * V @ rotation([0.3, 1, 0.2], 1.1).T + 7.0
+    w2 = vertex_wks(MeshOperators.build(V2, F), opts)
+    assert w1.shape == (len(V), 20) and (w1 > 0).all()
+    assert np.abs(w1 - w2).max() <= 1e-6 * np.abs(w1).max()
+
+
+def test_wks_on_multi_component_mesh_skips_constant_modes():
+    V, F = two_components()
+    w = vertex_wks(MeshOperators.build(V, F), FeatureOptions(wks_dim=10, n_eigen=20))
+    assert np.isfinite(w).all() and w.shape == (len(V), 10)
+
+
+def test_centroid_features_and_samples(knight):
+    V, F = knight
+    ops = MeshOperators.build(V, F)
+    wks = vertex_wks(ops, FeatureOptions(wks_dim=12, n_eigen=20))
+    C = centroid_features(ops, wks)
+    assert C.shape == (len(F), 18) and C.dtype == np.float32
+    np.testing.assert_allclose(C[:, :3], V[F].mean(1), rtol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(C[:, 3:6], axis=1), 1.0, rtol=1e-6)
+    S = sample_surface(ops, wks, 1024)
+    assert S.shape == (1024, 18)
+    np.testing.assert_array_equal(S, sample_surface(ops, wks, 1024))  # reproducible
+    lo, hi = V.min(0) - 1e-9, V.max(0) + 1e-9
+    assert ((S[:, :3] >= lo) & (S[:, :3] <= hi)).all()

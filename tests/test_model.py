@@ -1,0 +1,132 @@
+"""The MLP, PointNet, NJF module and the live predictor."""
+import numpy as np
+import pytest
+import torch
+
+from njf.errors import NJFError
+from njf.features import FeatureOptions
+from njf.inference import InferenceOptions, Predictor
+from njf.model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder, restrict
+from njf.preprocess import prepare
+from tests.conftest import shared_mesh
+
+FEATS = FeatureOptions(wks_dim=16, n_eigen=24)
+
+
+@pytest.fixture(scope="module")
+def spot():
+    V, F = shared_mesh("deform/common-3d-test-models/spot.obj")
+    return prepare(V, F, FEATS, cache_dir=False)
+
+
+def random_net(feature_dim, z_dim, seed=0, scale=0.05):
+    torch.manual_seed(seed)
+    net = JacobianMLP(feature_dim, z_dim)
+    for p in net.parameters():
+        p.data.normal_(0, scale)
+    return net
+
+
+def centered(X, m):
+    return X - (m @ X) / m.sum()
+
+
+def test_untrained_model_predicts_the_identity(spot):
+    """Zero-initialized last layer: P_i = I, so R_i = B_i and the solve returns the rest shape."""
+    model = NJF(JacobianMLP(spot.features.shape[1], 6)).double()
+    X, R = model(spot, torch.zeros(2, 6, dtype=torch.float64))
+    np.testing.assert_allclose(R[0].detach().numpy(), spot.ops.frames, atol=1e-12)
+    np.testing.assert_allclose(X[1].detach().numpy(), centered(spot.V, spot.ops.masses), atol=1e-9)
+
+
+def test_split_first_layer_equals_concatenated_input(spot):
+    net = random_net(spot.features.shape[1], 5).double()
+    z = torch.randn(3, 5, dtype=torch.float64)
+    c = torch.as_tensor(spot.features[:500], dtype=torch.float64)
+    P = net(z, c)
+    h = net.first(torch.cat([z[:, None].expand(-1, 500, -1), c[None].expand(3, -1, -1)], -1)).reshape(-1, 128)
+    for norm, lin in zip(net.norms, [*net.hidden_layers, net.last]):
+        h = lin(torch.relu(norm(h)))
+    np.testing.assert_allclose(P.detach().numpy(), (h.reshape(3, 500, 3, 3) + torch.eye(3)).detach().numpy(),
+                               atol=1e-12)
+
+
+def test_mlp_is_per_triangle(spot):
+    """The prediction of a triangle does not depend on the other triangles (triangulation agnosticism)."""
+    net = random_net(spot.features.shape[1], 4)
+    z = torch.randn(1, 4)
+    c = torch.as_tensor(spot.features)
+    full = net(z, c)
+    perm = torch.randperm(len(c))[:300]
+    np.testing.assert_allclose(net(z, c[perm]).detach().numpy(), full[:, perm].detach().numpy(), atol=1e-6)
+
+
+def test_restriction(spot):
+    P = torch.randn(2, spot.ops.n_faces, 3, 3, dtype=torch.float64)
+    B = torch.as_tensor(spot.ops.frames)
+    R = restrict(P, B)
+    np.testing.assert_allclose(R[1, 7].numpy(), P[1, 7].numpy() @ spot.ops.frames[7])
+
+
+@pytest.mark.parametrize("opts,tol", [(InferenceOptions(), 1e-6), (InferenceOptions(chunk=777), 1e-6),
+                                      (InferenceOptions(dtype="bfloat16"), 5e-3)])
+def test_predictor_matches_the_model(spot, opts, tol):
+    """The live path (split layer, folded identity, skipped restriction, chunks) = NJF.forward."""
+    net = random_net(spot.features.shape[1], 18)
+    z = torch.randn(18)
+    X, _ = NJF(net).double()(spot, z[None].double())
+    pred = Predictor(net.float(), spot, opts)
+    Y = pred.predict(z.numpy())
+    diag = np.linalg.norm(spot.V.max(0) - spot.V.min(0))
+    assert np.abs(Y - X[0].detach().numpy()).max() <= tol * diag
+    assert set(pred.timings) == {"mlp", "solve", "total"}
+    with pytest.raises(NJFError, match="length 18"):
+        pred.predict(np.zeros(5))
+
+
+def test_pointnet_is_permutation_invariant():
+    torch.manual_seed(0)
+    enc = PointNetEncoder(22, code_dim=32).eval()
+    pts = torch.randn(2, 1024, 22)
+    z = enc(pts)
+    assert z.shape == (2, 32)
+    np.testing.assert_allclose(enc(pts[:, torch.randperm(1024)]).detach().numpy(), z.detach().numpy(), atol=1e-5)
+
+
+def test_njf_with_encoder_end_to_end(spot):
+    from njf.features import sample_surface
+    enc = PointNetEncoder(spot.features.shape[1], code_dim=16)
+    model = NJF(JacobianMLP(spot.features.shape[1], 16), enc).double()
+    pts = torch.as_tensor(sample_surface(spot.ops, spot.wks, 1024), dtype=torch.float64)[None]
+    X, R = model(spot, pts)
+    assert X.shape == (1, spot.ops.n_vertices, 3) and R.shape == (1, spot.ops.n_faces, 3, 2)
+
+
+def test_global_mlp_refuses_other_triangulations(spot):
+    g = GlobalMLP(4, spot.ops.n_faces)
+    assert g(torch.zeros(2, 4), torch.zeros(spot.ops.n_faces, 1)).shape == (2, spot.ops.n_faces, 3, 3)
+    with pytest.raises(NJFError, match="trained on a mesh with"):
+        g(torch.zeros(1, 4), torch.zeros(10, 1))
+
+
+def test_training_steps_reduce_the_loss(spot):
+    """A few Adam steps on one target reduce eq. (9) (the whole differentiable pipeline learns)."""
+    from njf.losses import total_loss
+    V = spot.V
+    target = V * np.array([1.3, 0.8, 1.0])
+    J_gt = torch.as_tensor(spot.solver.jacobians(target))[None]
+    X_gt = torch.as_tensor(target)[None]
+    torch.manual_seed(0)
+    model = NJF(JacobianMLP(spot.features.shape[1], 2)).double()
+    opt = torch.optim.Adam(model.parameters(), 1e-3)
+    z = torch.ones(1, 2, dtype=torch.float64)
+    m, a = torch.as_tensor(spot.ops.masses), torch.as_tensor(spot.ops.areas)
+    losses = []
+    for _ in range(30):
+        X, R = model(spot, z)
+        loss, _ = total_loss(X, X_gt, R, J_gt, m, a)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.2 * losses[0]
