@@ -18,12 +18,14 @@ change predictions by a measured amount (see the tests and the benchmark).
 """
 from __future__ import annotations
 
+import contextlib
+import copy
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as Fn
+from torch import nn
 
 from .errors import NJFError
 from .model import JacobianMLP
@@ -52,11 +54,33 @@ class InferenceOptions:
 _TRANSPOSE9 = np.array([3 * d + j for j in range(3) for d in range(3)])
 
 
-def _chunk_layers(h, weights, biases, norms, groups: int):
-    """Hidden and last layers of one chunk: (GroupNorm -> ReLU -> Linear) per layer."""
-    for (g, b), W, c in zip(norms, weights, biases):
-        h = torch.addmm(c, Fn.group_norm(h, groups, g, b).relu(), W)
-    return h
+class _ChunkNet(nn.Module):
+    """Layers 2..5 of a :class:`JacobianMLP` for one chunk, last layer permuted, identity in its bias."""
+
+    def __init__(self, net: JacobianMLP, dtype: torch.dtype):
+        super().__init__()
+        self.norms = copy.deepcopy(net.norms)
+        self.linears = nn.ModuleList(copy.deepcopy([*net.hidden_layers, net.last]))
+        perm = torch.as_tensor(_TRANSPOSE9)
+        last = self.linears[-1]
+        with torch.no_grad():
+            last.weight.copy_(last.weight[perm])
+            last.bias.copy_(last.bias[perm] + torch.eye(3, dtype=last.bias.dtype).flatten())
+        self.to(dtype).eval().requires_grad_(False)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        for norm, lin in zip(self.norms, self.linears):
+            h = lin(torch.relu(norm(h)))
+        return h
+
+
+def _freezing():
+    """Inductor's weight freezing for the compilation that the first call triggers."""
+    try:
+        import torch._inductor.config as inductor_config
+    except ImportError:  # pragma: no cover - torch without Inductor
+        return contextlib.nullcontext()
+    return inductor_config.patch(freezing=True)
 
 
 class Predictor:
@@ -92,16 +116,11 @@ class Predictor:
             H0 = torch.zeros(self._m_pad, net.hidden, dtype=dt)
             H0[:m] = (feats @ Wc.T).to(dt)
             self._H0, self._Wz, self._b = H0, Wz, b
-            layers = [*net.hidden_layers, net.last]
-            self._weights = [l.weight.detach().T.contiguous().to(dt) for l in layers]
-            self._biases = [l.bias.detach().to(dt) for l in layers]
-            perm = torch.as_tensor(_TRANSPOSE9)
-            self._weights[-1] = self._weights[-1][:, perm].contiguous()
-            last_bias = net.last.bias.detach().float()[perm] + torch.eye(3).flatten()
-            self._biases[-1] = last_bias.to(dt)
-            self._norms = [(n.weight.detach().to(dt), n.bias.detach().to(dt)) for n in net.norms]
+        chunk_net = _ChunkNet(net, dt)
+        # Freezing lets Inductor constant-fold and prepack the weights (oneDNN) for this one shape.
+        self._run = torch.compile(chunk_net, dynamic=False) if opts.compile else chunk_net
+        self._compile_context = _freezing if opts.compile else contextlib.nullcontext
         self._out = torch.empty(self._m_pad, 9, dtype=torch.float32)
-        self._run = torch.compile(_chunk_layers, dynamic=False) if opts.compile else _chunk_layers
         self._dt = dt
         self.timings: dict[str, float] = {}
 
@@ -117,9 +136,9 @@ class Predictor:
         with torch.no_grad():
             zb = (self._Wz @ z + self._b).to(self._dt)
             c = self._chunk
-            for s in range(0, self._m_pad, c):
-                self._out[s:s + c] = self._run(self._H0[s:s + c] + zb, self._weights, self._biases, self._norms,
-                                               self.net.groups)
+            with self._compile_context():
+                for s in range(0, self._m_pad, c):
+                    self._out[s:s + c] = self._run(self._H0[s:s + c] + zb)
         return self._out[: self._m].numpy().reshape(self._m, 3, 3)
 
     def predict(self, z) -> np.ndarray:

@@ -69,7 +69,8 @@ def test_restriction(spot):
 
 
 @pytest.mark.parametrize("opts,tol", [(InferenceOptions(), 1e-6), (InferenceOptions(chunk=777), 1e-6),
-                                      (InferenceOptions(dtype="bfloat16"), 5e-3)])
+                                      (InferenceOptions(dtype="bfloat16"), 5e-3),
+                                      (InferenceOptions(compile=True, chunk=2048), 1e-5)])
 def test_predictor_matches_the_model(spot, opts, tol):
     """The live path (split layer, folded identity, skipped restriction, chunks) = NJF.forward."""
     net = random_net(spot.features.shape[1], 18)
@@ -128,5 +129,5 @@ def test_training_steps_reduce_the_loss(spot):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(loss.item())
     assert losses[-1] < 0.2 * losses[0]

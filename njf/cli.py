@@ -1,0 +1,109 @@
+"""The command line: ``python main.py <command>`` (also installed as ``njf``).
+
+Every failure the user can cause (a bad mesh, a wrong model file, a bad
+option) ends as one line on stderr and exit status 2, never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from .errors import NJFError
+
+
+def _cmd_check(args) -> int:
+    from .mesh import load_checked
+
+    V, F, report, repair = load_checked(args.mesh, repair=args.repair)
+    print(report.summary())
+    if repair is not None and repair.changed:
+        print(f"{args.mesh}: {repair.message()}")
+    if args.out:
+        from .shapes import save_mesh
+
+        save_mesh(args.out, V, F)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_prepare(args) -> int:
+    from .features import FeatureOptions
+    from .mesh import load_checked
+    from .preprocess import prepare
+
+    V, F, report, repair = load_checked(args.mesh, repair=args.repair)
+    if repair is not None and repair.changed:
+        print(f"{args.mesh}: {repair.message()}")
+    t = time.perf_counter()
+    mesh = prepare(V, F, FeatureOptions(wks_dim=args.wks_dim, n_eigen=args.n_eigen), backend=args.backend,
+                   progress=lambda stage: print(f"  {stage}...", flush=True))
+    stages = ", ".join(f"{k} {1000 * v:.0f} ms" for k, v in mesh.timings.items())
+    print(f"{args.mesh}: {len(V)} vertices, {len(F)} faces, {mesh.ops.n_components} component(s); "
+          f"{'cache hit' if mesh.cache_hit else 'computed and cached'} ({stages}; "
+          f"total {1000 * (time.perf_counter() - t):.0f} ms, backend {mesh.solver.backend})")
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from . import bench
+    from .runtime import set_threads
+
+    set_threads(args.threads)
+    sizes = tuple(args.sizes) if args.sizes else (bench.SIZES[:3] if args.quick else bench.SIZES)
+    bench.run(sizes, wks=not args.no_wks, compile_modes=args.compile, repeat=args.repeat, json_path=args.json)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="main.py", description="NJF Viewer: Neural Jacobian Fields, fast, with a viewer.")
+    sub = p.add_subparsers(dest="command", metavar="command")
+
+    c = sub.add_parser("check", help="validate a mesh file and report every problem with counts")
+    c.add_argument("mesh")
+    c.add_argument("--repair", action="store_true",
+                   help="drop unreferenced vertices and degenerate/duplicate faces, and report what changed")
+    c.add_argument("--out", help="write the (repaired) mesh here")
+    c.set_defaults(func=_cmd_check)
+
+    r = sub.add_parser("prepare", help="preprocess a mesh (operators, WKS, factorization) into the on-disk cache")
+    r.add_argument("mesh")
+    r.add_argument("--repair", action="store_true")
+    r.add_argument("--wks-dim", type=int, default=50)
+    r.add_argument("--n-eigen", type=int, default=64)
+    r.add_argument("--backend", default="auto", choices=["auto", "superlu", "cholespy", "cholmod"])
+    r.set_defaults(func=_cmd_prepare)
+
+    b = sub.add_parser("bench", help="time factorization, solves, MLP and whole frames vs libigl ARAP")
+    b.add_argument("--sizes", type=int, nargs="+", help="target triangle counts (default 5K 20K 100K 400K)")
+    b.add_argument("--quick", action="store_true", help="skip the 400K-triangle mesh")
+    b.add_argument("--compile", action="store_true", help="also time torch.compile'd MLP variants")
+    b.add_argument("--no-wks", action="store_true", help="skip the WKS eigen-solve (timing only)")
+    b.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
+    b.add_argument("--repeat", type=int, default=10)
+    b.add_argument("--json", help="also write the records as JSON here")
+    b.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    try:
+        return args.func(args)
+    except NJFError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except MemoryError:
+        print("error: out of memory", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,47 @@
+"""Process-level settings for the live path (threads, allocator)."""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+
+# glibc mallopt parameters (malloc.h).
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+
+
+def tune_malloc() -> bool:
+    """Keep glibc from mmapping and unmapping the MLP's large temporaries every frame.
+
+    glibc serves allocations above its mmap threshold with fresh ``mmap`` calls and
+    returns them on free, so a frame loop pays page faults for every buffer
+    (measured here: 1.7-2.5x slower MLP). Raising the thresholds keeps them on the
+    heap. The same as ``MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=1073741824``.
+
+    Returns
+    -------
+    bool
+        Whether glibc's ``mallopt`` was found and accepted the settings.
+    """
+    name = ctypes.util.find_library("c")
+    if not name:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    # mallopt takes C ints: 1 GiB is the largest round trim threshold that fits.
+    return bool(mallopt(_M_MMAP_THRESHOLD, 32 << 20) and mallopt(_M_TRIM_THRESHOLD, 1 << 30)
+                and mallopt(_M_TOP_PAD, 256 << 20))
+
+
+def set_threads(n: int | None) -> int:
+    """Set torch's intra-op threads (``None`` or 0 keeps the default); returns the count in force.
+
+    Two threads give up to 2x on a quiet machine but are several times slower than one when
+    another process holds a core, so the viewer exposes this as a setting.
+    """
+    import torch
+
+    if n:
+        torch.set_num_threads(int(n))
+    return torch.get_num_threads()
