@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import time
 from dataclasses import dataclass, field
 
@@ -10,17 +9,9 @@ import numpy as np
 
 from .cache import cache_key, cached
 from .features import FeatureOptions, centroid_features, vertex_wks
+from .mesh import mesh_hash
 from .operators import MeshOperators
 from .poisson import PoissonSolver
-
-
-def mesh_hash(V: np.ndarray, F: np.ndarray) -> str:
-    """SHA-256 hex digest of the exact vertex (float64) and face (int64) arrays."""
-    h = hashlib.sha256()
-    for a in (np.ascontiguousarray(V, dtype=np.float64), np.ascontiguousarray(F, dtype=np.int64)):
-        h.update(str(a.shape).encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
 
 
 @dataclass
@@ -37,7 +28,7 @@ class PreparedMesh:
     solver : PoissonSolver
     options : FeatureOptions
     hash : str
-        :func:`mesh_hash` of ``(V, F)``.
+        :func:`njf.mesh.mesh_hash` of ``(V, F)``.
     cache_hit : bool
         Whether operators and WKS came from the on-disk cache.
     timings : dict of str to float

@@ -153,3 +153,22 @@ def test_bad_arguments_are_clear(knight):
         solver.solve(np.zeros((10, 3, 2)))
     with pytest.raises(NJFError, match="valid backends"):
         factorize(solver.ops.laplacian, "umfpack")
+
+
+BAD = sorted(p.relative_to(SHARED).as_posix() for p in (SHARED / "bad").rglob("*") if p.is_file()) if SHARED.exists() else []
+
+
+@pytest.mark.parametrize("rel", BAD)
+def test_every_bad_mesh_solves_after_reported_repair_or_is_refused(rel):
+    """Through the whole path: load, validate, explicit repair, factorize, round-trip a linear map."""
+    from njf.errors import MeshError
+    from njf.mesh import load_checked
+    try:
+        V, F, report, repair = load_checked(SHARED / rel, repair=True)
+    except MeshError as e:
+        assert rel.split("/")[-1] in str(e) and "\n" not in str(e)
+        return
+    solver = PoissonSolver(V, F)
+    X = V @ np.diag([1.0, 2.0, 0.5])
+    Y = solver.solve(solver.jacobians(X))
+    assert np.abs(Y - centered_per_component(X, solver.ops)).max() <= 1e-8 * np.abs(X).max()
