@@ -117,6 +117,12 @@ class Predictor:
             H0[:m] = (feats @ Wc.T).to(dt)
             self._H0, self._Wz, self._b = H0, Wz, b
         chunk_net = _ChunkNet(net, dt)
+        if opts.compile:
+            # Dynamo guards on the module instance: every Predictor (a new mesh, a new model) is a new
+            # graph, and past the default limit of 8 it would silently fall back to eager.
+            import torch._dynamo
+
+            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
         # Freezing lets Inductor constant-fold and prepack the weights (oneDNN) for this one shape.
         self._run = torch.compile(chunk_net, dynamic=False) if opts.compile else chunk_net
         self._compile_context = _freezing if opts.compile else contextlib.nullcontext
