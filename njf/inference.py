@@ -68,7 +68,9 @@ class _ChunkNet(nn.Module):
             last.bias.copy_(last.bias[perm] + torch.eye(3, dtype=last.bias.dtype).flatten())
         self.to(dtype).eval().requires_grad_(False)
 
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
+    def forward(self, h0: torch.Tensor, zb: torch.Tensor) -> torch.Tensor:
+        """``(c, hidden)`` feature half of layer 1 plus its ``z`` half ``(hidden,)`` -> ``(c, 9)``."""
+        h = h0 + zb
         for norm, lin in zip(self.norms, self.linears):
             h = lin(torch.relu(norm(h)))
         return h
@@ -120,9 +122,9 @@ class Predictor:
         if opts.compile:
             # Dynamo guards on the module instance: every Predictor (a new mesh, a new model) is a new
             # graph, and past the default limit of 8 it would silently fall back to eager.
-            import torch._dynamo
+            import torch._dynamo as dynamo
 
-            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 256)
+            dynamo.config.recompile_limit = max(dynamo.config.recompile_limit, 256)
         # Freezing lets Inductor constant-fold and prepack the weights (oneDNN) for this one shape.
         self._run = torch.compile(chunk_net, dynamic=False) if opts.compile else chunk_net
         self._compile_context = _freezing if opts.compile else contextlib.nullcontext
@@ -144,7 +146,7 @@ class Predictor:
             c = self._chunk
             with self._compile_context():
                 for s in range(0, self._m_pad, c):
-                    self._out[s:s + c] = self._run(self._H0[s:s + c] + zb)
+                    self._out[s:s + c] = self._run(self._H0[s:s + c], zb)
         return self._out[: self._m].numpy().reshape(self._m, 3, 3)
 
     def predict(self, z) -> np.ndarray:

@@ -59,6 +59,7 @@ class PoissonSolver:
         comp_mass = np.bincount(ops.components, weights=ops.masses, minlength=ops.n_components)
         self._W = sp.csr_matrix((ops.masses / comp_mass[ops.components], (ops.components, np.arange(n))),
                                 shape=(ops.n_components, n))
+        self._weights = ops.masses / ops.masses.sum()
         self._S = sp.csr_matrix((np.ones(n), (ops.components, np.arange(n))), shape=(ops.n_components, n))
         self.n_vertices, self.n_faces = n, m
 
@@ -67,6 +68,9 @@ class PoissonSolver:
         """Solve ``L x = b`` with one pinned vertex per component, then center. ``b``: (n, r)."""
         x = np.zeros_like(b)
         x[self._free] = self._factor.solve(b[self._free]).reshape(len(self._free), -1)
+        if self.ops.n_components == 1:
+            x -= self._weights @ x  # one component: a dense mass-weighted mean
+            return x
         return x - (self._W @ x)[self.ops.components]
 
     def _forward(self, J: np.ndarray) -> np.ndarray:
