@@ -51,7 +51,7 @@ def _cmd_bench(args) -> int:
 
     set_threads(args.threads)
     sizes = tuple(args.sizes) if args.sizes else (bench.SIZES[:3] if args.quick else bench.SIZES)
-    bench.run(sizes, wks=not args.no_wks, compile_modes=args.compile, repeat=args.repeat, json_path=args.json)
+    bench.run(sizes, wks=not args.no_wks, compile_modes=not args.no_compile, repeat=args.repeat, json_path=args.json)
     return 0
 
 
@@ -77,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="time factorization, solves, MLP and whole frames vs libigl ARAP")
     b.add_argument("--sizes", type=int, nargs="+", help="target triangle counts (default 5K 20K 100K 400K)")
     b.add_argument("--quick", action="store_true", help="skip the 400K-triangle mesh")
-    b.add_argument("--compile", action="store_true", help="also time torch.compile'd MLP variants")
+    b.add_argument("--no-compile", action="store_true", help="skip the torch.compile'd MLP variants")
     b.add_argument("--no-wks", action="store_true", help="skip the WKS eigen-solve (timing only)")
     b.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
     b.add_argument("--repeat", type=int, default=10)

@@ -131,6 +131,28 @@ class Predictor:
         self._out = torch.empty(self._m_pad, 9, dtype=torch.float32)
         self._dt = dt
         self.timings: dict[str, float] = {}
+        self.compile_error: str | None = None
+        if opts.compile:
+            self._warm_up(chunk_net)
+
+    def _warm_up(self, eager: nn.Module) -> None:
+        """Compile now (not on the first live frame); fall back to eager if compilation fails.
+
+        torch.compile needs a working C++ compiler at run time; without one the
+        predictor still works, at eager speed, and says why in ``compile_error``.
+        """
+        try:
+            with torch.no_grad(), self._compile_context():
+                self._run(self._H0[: self._chunk], self._b.to(self._dt))
+        except Exception as e:  # noqa: BLE001 - any backend failure means "no compilation"
+            self.compile_error = " ".join(str(e).split())[:300] or type(e).__name__
+            self._run, self._compile_context = eager, contextlib.nullcontext
+
+    @classmethod
+    def fastest_options(cls) -> InferenceOptions:
+        """bf16 + compilation where this CPU has native bf16 (AVX512-BF16/AMX), else fp32 + compilation."""
+        bf16 = bool(getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)())
+        return InferenceOptions(dtype="bfloat16" if bf16 else "float32", compile=True)
 
     @property
     def z_dim(self) -> int:

@@ -131,3 +131,18 @@ def test_training_steps_reduce_the_loss(spot):
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.2 * losses[0]
+
+
+def test_compile_failure_falls_back_to_eager(spot, monkeypatch):
+    net = random_net(spot.features.shape[1], 3)
+
+    def broken(*a, **k):
+        def fail(*a, **k):
+            raise RuntimeError("no C++ compiler")
+        return fail
+
+    monkeypatch.setattr(torch, "compile", broken)
+    pred = Predictor(net, spot, InferenceOptions(compile=True))
+    assert pred.compile_error == "no C++ compiler"
+    ref = Predictor(net, spot, InferenceOptions())
+    np.testing.assert_array_equal(pred.predict(np.ones(3)), ref.predict(np.ones(3)))
