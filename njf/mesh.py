@@ -360,22 +360,41 @@ def validate_mesh(V, F, name: str = "mesh", non_triangle_faces: int = 0) -> Mesh
         When ``V`` or ``F`` do not have the shape or dtype of a triangle mesh.
     """
     V, F = _as_mesh_arrays(V, F, name)
-    n = len(V)
-    in_range = _in_range(F, n)
-    Fr = F[in_range]
-    zero = _zero_area(V, Fr)
-    proper = Fr[~_repeated(Fr)]
-    used = np.zeros(n, dtype=bool)
+    Fr = F[_in_range(F, len(V))]
+    return MeshReport(name=name, n_vertices=len(V), n_faces=len(F), non_triangle_faces=int(non_triangle_faces),
+                      **_element_counts(V, F, Fr), **_topology(Fr[~_repeated(Fr)], len(V)))
+
+
+def _element_counts(V: np.ndarray, F: np.ndarray, Fr: np.ndarray) -> dict[str, int]:
+    """The per-element counts of :class:`MeshReport` (no topology); ``Fr`` are the in-range faces."""
+    used = np.zeros(len(V), dtype=bool)
     used[Fr.ravel()] = True
-    return MeshReport(
-        name=name, n_vertices=n, n_faces=len(F), non_triangle_faces=int(non_triangle_faces),
+    return dict(
         nonfinite_vertices=int(np.count_nonzero(~np.isfinite(V).all(axis=1))),
-        out_of_range_faces=int(np.count_nonzero(~in_range)),
-        zero_area_faces=int(np.count_nonzero(zero)),
+        out_of_range_faces=len(F) - len(Fr),
+        zero_area_faces=int(np.count_nonzero(_zero_area(V, Fr))),
         duplicate_faces=int(np.count_nonzero(_later_copies(np.sort(Fr, axis=1)))),
-        unreferenced_vertices=int(n - np.count_nonzero(used)),
-        **_topology(proper, n),
+        unreferenced_vertices=int(len(V) - np.count_nonzero(used)),
     )
+
+
+def check_solvable(V, F, name: str = "mesh") -> None:
+    """Raise :class:`MeshError` if a Poisson solve on ``(V, F)`` would be singular or undefined.
+
+    The cheap part of :func:`validate_mesh` (no topology): empty, non-finite,
+    out-of-range, zero-area or duplicate faces, unreferenced vertices. Called
+    before anything is factorized, so arrays that bypassed :func:`load_checked`
+    get the same one-line message instead of NaNs or a failed factorization.
+    """
+    V, F = _as_mesh_arrays(V, F, name)
+    Fr = F[_in_range(F, len(V))]
+    counts = _element_counts(V, F, Fr)
+    report = MeshReport(name=name, n_vertices=len(V), n_faces=len(F), non_triangle_faces=0, **counts,
+                        nonmanifold_edges=0, nonmanifold_vertices=0, inconsistent_orientation=0, components=0,
+                        boundary_loops=0)
+    if report.blocking:
+        raise MeshError(f"{name}: {', '.join(report.blocking)}; cannot build a Poisson system "
+                        "(repair the mesh first: njf.mesh.repair_mesh or `main.py check --repair`)")
 
 
 def repair_mesh(V, F) -> tuple[np.ndarray, np.ndarray, RepairReport]:

@@ -22,6 +22,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from .mesh import check_solvable
+
 
 def face_frames(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Oriented orthonormal tangent frames of the triangles.
@@ -172,9 +174,11 @@ class MeshOperators:
         ----------
         V : (n, 3) float array
         F : (m, 3) int array
-            Must be free of zero-area faces and unreferenced vertices
-            (see :func:`njf.mesh.load_checked`).
+            Must be free of zero-area and duplicate faces and unreferenced
+            vertices (see :func:`njf.mesh.load_checked`); checked here
+            (:func:`njf.mesh.check_solvable`), raising :class:`njf.MeshError`.
         """
+        check_solvable(V, F)
         V = np.ascontiguousarray(V, dtype=np.float64)
         F = np.ascontiguousarray(F, dtype=np.int64)
         frames = face_frames(V, F)

@@ -73,3 +73,18 @@ def test_operators_roundtrip_through_arrays(knight):
     assert abs(back.laplacian - ops.laplacian).max() == 0
     assert abs(back.grad2 - ops.grad2).max() == 0
     np.testing.assert_array_equal(back.pinned, ops.pinned)
+
+
+def test_unsolvable_arrays_are_refused_with_counts(knight):
+    from njf.errors import MeshError
+    V, F = knight
+    with pytest.raises(MeshError, match="1 unreferenced vertex"):
+        MeshOperators.build(np.vstack([V, [[9.0, 9, 9]]]), F)
+    with pytest.raises(MeshError, match="2 duplicate faces"):
+        MeshOperators.build(V, np.vstack([F, F[:2]]))
+    Vn = V.copy()
+    Vn[3] = np.nan
+    with pytest.raises(MeshError, match="non-finite"):
+        MeshOperators.build(Vn, F)
+    with pytest.raises(MeshError, match="zero-area"):
+        MeshOperators.build(V, np.vstack([F, [[0, 0, 1]]]))
