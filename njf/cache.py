@@ -22,7 +22,7 @@ import scipy.sparse as sp
 
 from .atomic import atomic_path
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: pinned vertex is the highest index of each component
 
 
 def default_cache_dir() -> Path:

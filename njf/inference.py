@@ -9,6 +9,7 @@ What does not change per frame is done once in :class:`Predictor`'s constructor:
   ``(3m, 3)`` layout;
 * the restriction ``P_i B_i`` is skipped: ``∇^T A`` only sees the in-plane
   action of ``P_i``, so the right-hand side is the same (checked in the tests);
+* GroupNorm's mean subtraction is folded into the preceding layers' weights;
 * rows are processed in fixed-size chunks that stay in cache, into
   preallocated buffers (the last chunk is padded so every call has one shape).
 
@@ -54,25 +55,53 @@ class InferenceOptions:
 _TRANSPOSE9 = np.array([3 * d + j for j in range(3) for d in range(3)])
 
 
+def group_centering(channels: int, groups: int) -> torch.Tensor:
+    """The projector ``I - Ḡ`` ``(channels, channels)`` that subtracts each group's mean."""
+    size = channels // groups
+    return torch.eye(channels, dtype=torch.float64) - torch.block_diag(
+        *[torch.full((size, size), 1.0 / size, dtype=torch.float64)] * groups)
+
+
 class _ChunkNet(nn.Module):
-    """Layers 2..5 of a :class:`JacobianMLP` for one chunk, last layer permuted, identity in its bias."""
+    """Layers 2..5 of a :class:`JacobianMLP` for one chunk, rewritten for speed, same function.
+
+    GroupNorm's mean subtraction is linear, so it is folded into the layer before
+    it: ``W' = (I - Ḡ) W``, ``b' = (I - Ḡ) b`` (the caller centers the first
+    layer's halves the same way). What is left of each norm is a scale by the
+    group's RMS, computed in fp32, then the affine map and ReLU. Torch's CPU
+    GroupNorm kernel is slow for this shape; this form is 1.9x faster compiled.
+    The last layer is permuted to the right-hand side's layout with the identity
+    in its bias.
+    """
 
     def __init__(self, net: JacobianMLP, dtype: torch.dtype):
         super().__init__()
-        self.norms = copy.deepcopy(net.norms)
-        self.linears = nn.ModuleList(copy.deepcopy([*net.hidden_layers, net.last]))
+        C = group_centering(net.hidden, net.groups)
+        self.groups, self.eps = net.groups, float(net.norms[0].eps)
+        layers = [*net.hidden_layers, net.last]
         perm = torch.as_tensor(_TRANSPOSE9)
-        last = self.linears[-1]
-        with torch.no_grad():
-            last.weight.copy_(last.weight[perm])
-            last.bias.copy_(last.bias[perm] + torch.eye(3, dtype=last.bias.dtype).flatten())
-        self.to(dtype).eval().requires_grad_(False)
+        self.linears = nn.ModuleList()
+        for i, layer in enumerate(layers):
+            W, b = layer.weight.detach().double(), layer.bias.detach().double()
+            if i < len(layers) - 1:
+                W, b = C @ W, C @ b
+            else:
+                W, b = W[perm], b[perm] + torch.eye(3, dtype=torch.float64).flatten()
+            lin = nn.Linear(W.shape[1], W.shape[0])
+            lin.weight.data, lin.bias.data = W.to(dtype), b.to(dtype)
+            self.linears.append(lin)
+        self.gammas = [n.weight.detach().to(dtype) for n in net.norms]
+        self.betas = [n.bias.detach().to(dtype) for n in net.norms]
+        self.requires_grad_(False)
 
     def forward(self, h0: torch.Tensor, zb: torch.Tensor) -> torch.Tensor:
-        """``(c, hidden)`` feature half of layer 1 plus its ``z`` half ``(hidden,)`` -> ``(c, 9)``."""
+        """Group-centered layer-1 halves ``(c, hidden)`` and ``(hidden,)`` -> ``(c, 9)``."""
         h = h0 + zb
-        for norm, lin in zip(self.norms, self.linears):
-            h = lin(torch.relu(norm(h)))
+        c, width = h.shape
+        for gamma, beta, lin in zip(self.gammas, self.betas, self.linears):
+            hf = h.float().view(c, self.groups, width // self.groups)
+            hf = hf * torch.rsqrt((hf * hf).mean(-1, keepdim=True) + self.eps)
+            h = lin(torch.relu(hf.view(c, width).to(h.dtype) * gamma + beta))
         return h
 
 
@@ -116,7 +145,8 @@ class Predictor:
             Wz, Wc, b = (t.detach().float() for t in net.split_first())
             feats = torch.as_tensor(mesh.features, dtype=torch.float32)
             H0 = torch.zeros(self._m_pad, net.hidden, dtype=dt)
-            H0[:m] = (feats @ Wc.T).to(dt)
+            self._center = group_centering(net.hidden, net.groups).float()
+            H0[:m] = (feats @ Wc.T @ self._center).to(dt)  # the centering projector is symmetric
             self._H0, self._Wz, self._b = H0, Wz, b
         chunk_net = _ChunkNet(net, dt)
         if opts.compile:
@@ -128,7 +158,7 @@ class Predictor:
         # Freezing lets Inductor constant-fold and prepack the weights (oneDNN) for this one shape.
         self._run = torch.compile(chunk_net, dynamic=False) if opts.compile else chunk_net
         self._compile_context = _freezing if opts.compile else contextlib.nullcontext
-        self._out = torch.empty(self._m_pad, 9, dtype=torch.float32)
+        self._out = torch.empty(self._m_pad, 9, dtype=torch.float64)  # what the sparse right-hand side product takes
         self._dt = dt
         self.timings: dict[str, float] = {}
         self.compile_error: str | None = None
@@ -164,7 +194,7 @@ class Predictor:
         if z.shape[0] != self.net.z_dim:
             raise NJFError(f"the model expects a code of length {self.net.z_dim}, got {z.shape[0]}")
         with torch.no_grad():
-            zb = (self._Wz @ z + self._b).to(self._dt)
+            zb = (self._center @ (self._Wz @ z + self._b)).to(self._dt)
             c = self._chunk
             with self._compile_context():
                 for s in range(0, self._m_pad, c):

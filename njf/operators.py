@@ -150,7 +150,8 @@ class MeshOperators:
     components : (n,) int64
         Component label of each vertex.
     pinned : (n_components,) int64
-        The vertex pinned in each component (its lowest index).
+        The vertex pinned in each component (its highest index, so that on a
+        one-component mesh the free vertices are a prefix and need no gather).
     """
 
     V: np.ndarray
@@ -189,8 +190,8 @@ class MeshOperators:
         L = (grad2.T @ A2 @ grad2).tocsr()
         L = 0.5 * (L + L.T)  # exact symmetry for the Cholesky backends
         count, labels = vertex_components(F, V.shape[0])
-        pinned = np.full(count, V.shape[0], dtype=np.int64)
-        np.minimum.at(pinned, labels, np.arange(V.shape[0]))
+        pinned = np.full(count, -1, dtype=np.int64)
+        np.maximum.at(pinned, labels, np.arange(V.shape[0]))
         return cls(V=V, F=F, frames=frames, normals=frames_normal(frames), areas=areas,
                    masses=vertex_masses(V, F), grad2=grad2, grad3=grad3, laplacian=L.tocsr(),
                    n_components=count, components=labels, pinned=pinned)

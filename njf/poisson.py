@@ -47,7 +47,9 @@ class PoissonSolver:
         n, m = ops.n_vertices, ops.n_faces
         keep = np.ones(n, dtype=bool)
         keep[ops.pinned] = False
-        self._free = np.flatnonzero(keep)
+        # One component pinned at its last vertex: the free vertices are a prefix (a view, no gather).
+        self._free = slice(0, n - 1) if ops.n_components == 1 else np.flatnonzero(keep)
+        self._n_free = n - ops.n_components
         L = ops.laplacian
         Lff = L[self._free][:, self._free]
         self._factor = factorize(Lff, backend)
@@ -67,7 +69,7 @@ class PoissonSolver:
     def _solve_rhs(self, b: np.ndarray) -> np.ndarray:
         """Solve ``L x = b`` with one pinned vertex per component, then center. ``b``: (n, r)."""
         x = np.zeros_like(b)
-        x[self._free] = self._factor.solve(b[self._free]).reshape(len(self._free), -1)
+        x[self._free] = self._factor.solve(b[self._free]).reshape(self._n_free, -1)
         if self.ops.n_components == 1:
             x -= self._weights @ x  # one component: a dense mass-weighted mean
             return x
@@ -87,7 +89,7 @@ class PoissonSolver:
         # Centering C = I - W^T S is a projection; its transpose is I - S^T W.
         G = G - self._W.T @ (self._S @ G)
         Y = np.zeros_like(G)
-        Y[self._free] = self._factor.solve(G[self._free]).reshape(len(self._free), -1)
+        Y[self._free] = self._factor.solve(G[self._free]).reshape(self._n_free, -1)
         M = self._rhs_t[k] @ Y  # (m*k, B*d)
         return M.reshape(self.n_faces, k, B, d).transpose(2, 0, 3, 1)
 

@@ -52,7 +52,7 @@ def test_components_and_pins():
     assert ops.n_components == 2
     n1 = F[:1000].max() + 1
     assert (ops.components[:n1] == 0).all() and (ops.components[n1:] == 1).all()
-    np.testing.assert_array_equal(ops.pinned, [0, n1])
+    np.testing.assert_array_equal(ops.pinned, [n1 - 1, len(V) - 1])
     count, labels = vertex_components(np.array([[0, 1, 2], [3, 4, 5], [2, 6, 7]]), 8)
     assert count == 2 and labels.tolist() == [0, 0, 0, 1, 1, 1, 0, 0]
 
