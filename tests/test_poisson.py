@@ -172,3 +172,16 @@ def test_every_bad_mesh_solves_after_reported_repair_or_is_refused(rel):
     X = V @ np.diag([1.0, 2.0, 0.5])
     Y = solver.solve(solver.jacobians(X))
     assert np.abs(Y - centered_per_component(X, solver.ops)).max() <= 1e-8 * np.abs(X).max()
+
+
+def test_rigid_motion_of_the_source_changes_nothing(knight):
+    """Frames are built from the geometry, so they move with it: jacobians of a map and its solve are invariant."""
+    V, F = knight
+    c, s_ = np.cos(0.7), np.sin(0.7)
+    Q = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]]) @ np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]])
+    s1, s2 = PoissonSolver(V, F), PoissonSolver(V @ Q.T + 3.0, F)
+    np.testing.assert_allclose(s2.ops.frames, Q[None] @ s1.ops.frames, atol=1e-12)
+    X = smooth_map(V)
+    np.testing.assert_allclose(s2.jacobians(X), s1.jacobians(X), atol=1e-9)
+    R = np.random.default_rng(0).standard_normal((len(F), 3, 2))
+    np.testing.assert_allclose(s2.solve(R), s1.solve(R), atol=1e-9)
