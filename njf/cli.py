@@ -83,6 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeat", type=int, default=10)
     b.add_argument("--json", help="also write the records as JSON here")
     b.set_defaults(func=_cmd_bench)
+
+    from .datagen import add_parser as add_generate
+
+    add_generate(sub)
     return p
 
 

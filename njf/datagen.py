@@ -1,0 +1,831 @@
+"""Ground-truth deformations for training NJF: ``python main.py generate {arap,pose}``.
+
+Both generators write a data set folder in the format of :mod:`njf.dataset`.
+
+``arap``
+    Named handle regions (for the critter by default the four feet, the head
+    and the tail, :func:`njf.shapes.critter_handle_regions`) are each
+    translated rigidly by a random vector drawn uniformly from the ball of
+    radius ``max_displacement`` times the mesh's bounding-box diagonal
+    (default 0.25); ARAP solves for the rest. ``z`` is the handles' target
+    centroids (rest centroid plus displacement) concatenated in handle order.
+``pose``
+    The critter's joint angles (:data:`POSE_PARAMETERS`), each drawn
+    uniformly from its range. Forward kinematics over
+    :data:`njf.shapes.CRITTER_SKELETON` (:func:`bone_transforms`) gives every
+    bone a rigid transform, each bone's core (:func:`bone_cores`) moves
+    rigidly with its bone, and ARAP solves for the rest, starting from every
+    vertex moved with its nearest bone. ``z`` is the angles in radians.
+
+ARAP and its convergence
+------------------------
+libigl's local-global ARAP with the *spokes* energy and cotangent weights
+``w_ij`` (``igl.cotmatrix``)::
+
+    E(U) = sum_i sum_{j in N(i)} w_ij |(u_i - u_j) - R_i (v_i - v_j)|^2
+
+where ``R_i`` is the best-fit rotation of vertex ``i``'s spokes for ``U``
+(``igl.fit_rotations``, libigl's own local step). :class:`ArapSolver` runs one
+libigl iteration per call and evaluates ``E_k`` after iteration ``k`` (``E_0``:
+the initial guess with the constraints imposed). It stops at the first ``k``
+with ``|E_{k-1} - E_k| / max(E_{k-1}, floor) < tolerance`` (default 1e-6),
+``floor = 1e-6 * sum_ij |w_ij| |v_i - v_j|^2`` (the energy of collapsing the
+mesh to a point). The floor keeps near-rigid targets (zero energy) from
+chasing noise: libigl's local step fits rotations in single precision, so
+its iterates jitter by about 1e-14 of that scale in energy and 3e-6 of the
+bounding-box diagonal in position (zero displacement reproduces the rest
+shape to that accuracy). Constrained vertices equal their targets exactly. A sample still above the tolerance after
+``max_iterations``, with non-finite positions, or with inverted triangles
+(:func:`njf.metrics.inverted_3d`) is dropped and its reason recorded.
+
+Shards and resume
+-----------------
+``--shard i/n`` is 1-based: shard ``i`` computes the samples ``k`` with
+``k % n == i - 1``. Sample ``k`` draws only from ``np.random.default_rng([seed, k])``
+and the solve is deterministic, so any split into shards and any resume give
+the same files (byte for byte: see :func:`njf.dataset.write_sample`). A rerun
+skips samples with a valid ``.npz`` or ``.dropped.json`` file, recomputes
+corrupt ones and removes its shard's stale temporary files. Every shard
+writes ``dataset.json`` and ``source.obj`` with the same content and refuses
+a folder holding a different data set.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping
+
+import igl
+import numpy as np
+import scipy.sparse as sp
+
+from . import dataset as ds
+from .errors import MeshError, OptionsError
+from .mesh import load_checked, mesh_hash
+from .metrics import inverted_3d
+from .options import options_from_dict
+
+# --------------------------------------------------------------------------
+# Pose parameters: plain data
+# --------------------------------------------------------------------------
+
+_X, _Y, _Z, _NEG_Z = (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0)
+_LEGS = ("fl", "fr", "bl", "br")
+
+#: The critter's pose parameters in ``z`` order (the viewer's sliders).
+#: ``bone`` turns about its head joint by ``angle`` around ``axis``, given in
+#: world coordinates of the rest pose (+x forward, +y up, +z the critter's
+#: right); several parameters of one bone compose in this order (the first
+#: outermost). Ranges are in degrees; every default is 0, the rest pose.
+#: Positive angles: yaw turns counter-clockwise seen from above, pitch lifts
+#: the nose, roll lowers the right side, ``tail_pitch`` and ``tail_tip_pitch``
+#: lift the tail, ``hip_swing_*`` swings the foot forward and ``knee_bend_*``
+#: folds the leg (front feet go back, hind feet forward).
+POSE_PARAMETERS: tuple[dict, ...] = (
+    {"name": "root_yaw", "bone": "spine", "axis": _Y, "min_deg": -30.0, "max_deg": 30.0},
+    {"name": "root_pitch", "bone": "spine", "axis": _Z, "min_deg": -15.0, "max_deg": 15.0},
+    {"name": "root_roll", "bone": "spine", "axis": _X, "min_deg": -15.0, "max_deg": 15.0},
+    {"name": "neck_pitch", "bone": "neck", "axis": _Z, "min_deg": -30.0, "max_deg": 30.0},
+    {"name": "neck_yaw", "bone": "neck", "axis": _Y, "min_deg": -30.0, "max_deg": 30.0},
+    {"name": "head_pitch", "bone": "head", "axis": _Z, "min_deg": -30.0, "max_deg": 30.0},
+    {"name": "head_yaw", "bone": "head", "axis": _Y, "min_deg": -40.0, "max_deg": 40.0},
+    {"name": "tail_pitch", "bone": "tail_base", "axis": _NEG_Z, "min_deg": -30.0, "max_deg": 30.0},
+    {"name": "tail_yaw", "bone": "tail_base", "axis": _Y, "min_deg": -40.0, "max_deg": 40.0},
+    {"name": "tail_tip_pitch", "bone": "tail_tip", "axis": _NEG_Z, "min_deg": -30.0, "max_deg": 30.0},
+    *({"name": f"hip_swing_{leg}", "bone": f"upper_leg_{leg}", "axis": _Z, "min_deg": -30.0, "max_deg": 30.0}
+      for leg in _LEGS),
+    *({"name": f"knee_bend_{leg}", "bone": f"lower_leg_{leg}", "axis": _NEG_Z if leg[0] == "f" else _Z,
+       "min_deg": 0.0, "max_deg": 60.0} for leg in _LEGS),
+)
+
+#: Relative floor of the convergence test's denominator (see the module docstring).
+ENERGY_FLOOR = 1e-6
+_SOURCE_RTOL = 1e-7  # an existing source.obj may differ from the requested mesh by its 8 written decimals
+_SOURCE_ATOL = 1e-8
+
+
+# --------------------------------------------------------------------------
+# Options
+# --------------------------------------------------------------------------
+
+def _require(ok: bool, what: str, message: str) -> None:
+    """Raise :class:`OptionsError` ``"what: message"`` unless ``ok``."""
+    if not ok:
+        raise OptionsError(f"{what}: {message}")
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """ARAP convergence settings of both generators.
+
+    Attributes
+    ----------
+    max_iterations : int
+        Iteration cap; a sample not converged by then is dropped.
+    tolerance : float
+        Stop when the relative energy change of one iteration is below this.
+    """
+
+    max_iterations: int = 5000
+    tolerance: float = 1e-6
+
+    def __post_init__(self):
+        what = type(self).__name__
+        _require(isinstance(self.max_iterations, int) and self.max_iterations >= 1, what,
+                 f"max_iterations must be a positive integer, got {self.max_iterations!r}")
+        _require(0.0 < self.tolerance < 1.0, what, f"tolerance must be in (0, 1), got {self.tolerance!r}")
+
+
+@dataclass(frozen=True)
+class ArapOptions(SolverOptions):
+    """Options of the ``arap`` generator.
+
+    Attributes
+    ----------
+    max_displacement : float
+        Each handle moves by a vector drawn uniformly from the ball of this
+        radius times the bounding-box diagonal.
+    """
+
+    max_displacement: float = 0.25
+
+    def __post_init__(self):
+        super().__post_init__()
+        _require(0.0 <= self.max_displacement < np.inf, "ArapOptions",
+                 f"max_displacement must be finite and >= 0, got {self.max_displacement!r}")
+
+
+@dataclass(frozen=True)
+class PoseOptions(SolverOptions):
+    """Options of the ``pose`` generator (see :func:`bone_cores`).
+
+    Attributes
+    ----------
+    core_radius : float
+        Largest distance of a core vertex from its bone segment (mesh units).
+    core_gap : float
+        A core vertex is at least this much closer to its bone than to any other.
+    """
+
+    core_radius: float = 0.1
+    core_gap: float = 0.02
+
+    def __post_init__(self):
+        super().__post_init__()
+        _require(0.0 < self.core_radius < np.inf, "PoseOptions",
+                 f"core_radius must be finite and > 0, got {self.core_radius!r}")
+        _require(0.0 <= self.core_gap < np.inf, "PoseOptions",
+                 f"core_gap must be finite and >= 0, got {self.core_gap!r}")
+
+
+_OPTIONS = {"arap": ArapOptions, "pose": PoseOptions}
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"i/n"`` (1-based, ``1 <= i <= n``) -> ``(i - 1, n)``; :class:`OptionsError` otherwise."""
+    match = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text))
+    if not match or not 1 <= int(match[1]) <= int(match[2]):
+        raise OptionsError(f"--shard: expected i/n with 1 <= i <= n (e.g. 3/8), got {text!r}")
+    return int(match[1]) - 1, int(match[2])
+
+
+# --------------------------------------------------------------------------
+# ARAP to convergence
+# --------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Solution:
+    """Result of :meth:`ArapSolver.solve`.
+
+    Attributes
+    ----------
+    X : (n, 3) float64
+        Deformed vertices.
+    iterations : int
+    rel_change : float
+        Relative energy change of the last iteration (NaN if the energy became non-finite).
+    energy : float
+        ARAP energy of ``X``.
+    converged : bool
+    """
+
+    X: np.ndarray
+    iterations: int
+    rel_change: float
+    energy: float
+    converged: bool
+
+
+def _check_constrained(F: np.ndarray, n: int, b: np.ndarray) -> None:
+    """Raise :class:`MeshError` if some connected component has no constrained vertex (singular ARAP)."""
+    from .operators import vertex_components
+
+    count, labels = vertex_components(F, n)
+    free = count - len(np.unique(labels[b]))
+    if free:
+        raise MeshError(f"ARAP: {free} of {count} mesh components have no constrained vertex; "
+                        "give every component a handle")
+
+
+class ArapSolver:
+    """libigl ARAP (spokes energy, cotangent weights) with fixed constrained vertices, run to convergence.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Rest shape.
+    F : (m, 3) int64
+    b : (k,) int64
+        Constrained vertices, distinct; every mesh component needs one.
+    options : SolverOptions
+    """
+
+    def __init__(self, V: np.ndarray, F: np.ndarray, b: np.ndarray, options: SolverOptions):
+        n = len(V)
+        _check_constrained(F, n, b)
+        self.b, self.options = b, options
+        self._data = igl.ARAPData()
+        self._data.energy = igl.ARAP_ENERGY_TYPE_SPOKES
+        self._data.max_iter = 1
+        igl.arap_precomputation(V, F, 3, b.astype(np.int32), self._data)
+        L = igl.cotmatrix(V, F).tocoo()
+        off = L.row != L.col
+        self._i, self._j, self._w = L.row[off], L.col[off], L.data[off]  # directed spokes i -> j
+        self._rest = V[self._i] - V[self._j]  # (e, 3)
+        e = len(self._i)
+        # Row a * n + i of (scatter @ spokes) is row a of vertex i's covariance sum_j w_ij rest_ij spoke_ij^T,
+        # the stacking igl.fit_rotations reads.
+        self._scatter = sp.csr_matrix(((self._w * self._rest.T).ravel(),
+                                       ((np.arange(3)[:, None] * n + self._i).ravel(), np.tile(np.arange(e), 3))),
+                                      shape=(3 * n, e))
+        self._floor = ENERGY_FLOOR * float(np.abs(self._w) @ np.sum(self._rest**2, axis=1))
+
+    def energy(self, U: np.ndarray) -> float:
+        """Spokes ARAP energy of ``U`` (n, 3) with per-vertex best-fit rotations."""
+        spokes = U[self._i] - U[self._j]
+        n = U.shape[0]
+        R = igl.fit_rotations(self._scatter @ spokes).reshape(3, n, 3).transpose(1, 0, 2)  # (n, 3, 3)
+        residual = spokes - np.einsum("eab,eb->ea", R[self._i], self._rest)
+        return float(self._w @ np.sum(residual * residual, axis=1))
+
+    def solve(self, bc: np.ndarray, U0: np.ndarray) -> Solution:
+        """Iterate ARAP from ``U0`` (n, 3) with ``U[b] = bc`` (k, 3) until converged or capped."""
+        U = np.array(U0, dtype=np.float64)
+        U[self.b] = bc
+        energy, rel = self.energy(U), np.nan
+        for k in range(1, self.options.max_iterations + 1):
+            U = igl.arap_solve(bc, self._data, U)
+            previous, energy = energy, self.energy(U)
+            if not np.isfinite(energy):
+                return Solution(U, k, np.nan, energy, False)
+            rel = abs(previous - energy) / max(previous, self._floor)
+            if rel < self.options.tolerance:
+                return Solution(U, k, rel, energy, True)
+        return Solution(U, self.options.max_iterations, rel, energy, False)
+
+
+# --------------------------------------------------------------------------
+# Handle problems
+# --------------------------------------------------------------------------
+
+def check_regions(regions, n: int, what: str) -> dict[str, np.ndarray]:
+    """Validate handle regions: a non-empty mapping of names to disjoint, non-empty vertex index lists.
+
+    Parameters
+    ----------
+    regions : mapping of str to sequence of int
+    n : int
+        Number of mesh vertices.
+    what : str
+        Where the regions came from, for messages.
+
+    Returns
+    -------
+    dict of str to (k,) int64 ndarray
+        In the given order.
+    """
+    if not isinstance(regions, dict) or not regions:
+        raise OptionsError(f"{what}: expected a non-empty mapping of handle names to vertex index lists")
+    out = {}
+    for name, idx in regions.items():
+        ok = (isinstance(idx, (list, tuple, np.ndarray)) and len(idx) > 0
+              and all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) for i in idx))
+        if not ok:
+            raise OptionsError(f"{what}: handle {name!r} must be a non-empty list of vertex indices")
+        idx = np.asarray(idx, dtype=np.int64)
+        if idx.min() < 0 or idx.max() >= n:
+            raise OptionsError(f"{what}: handle {name!r} has vertex indices outside 0..{n - 1}")
+        out[str(name)] = idx
+    every = np.concatenate(list(out.values()))
+    if len(np.unique(every)) != len(every):
+        raise OptionsError(f"{what}: a vertex is listed twice (handle regions must be disjoint)")
+    return out
+
+
+def parse_handles(text: str, n: int) -> dict[str, np.ndarray]:
+    """``--handles``: a JSON file, or an inline JSON object, mapping handle names to vertex index lists."""
+    inline = text.lstrip().startswith("{")
+    what = "--handles" if inline else f"--handles {text}"
+    try:
+        regions = json.loads(text if inline else Path(text).read_bytes())
+    except FileNotFoundError:
+        raise OptionsError(f"{what}: no such file") from None
+    except (OSError, ValueError) as err:
+        raise OptionsError(f"{what}: not readable JSON ({' '.join(str(err).split())})") from None
+    return check_regions(regions, n, what)
+
+
+def bbox_diagonal(V: np.ndarray) -> float:
+    """Length of the bounding-box diagonal of ``V`` (n, 3)."""
+    return float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+
+
+class HandleProblem:
+    """The ``arap`` generator: handle regions translated rigidly, ``z`` their target centroids.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    regions : dict of str to (k_h,) int64
+        Disjoint handle regions, in ``z`` order (see :func:`check_regions`).
+    max_displacement : float
+        Ball radius of the displacements, as a fraction of the bounding-box diagonal.
+
+    Attributes
+    ----------
+    kind : str
+        ``"arap"``.
+    b : (k,) int64
+        Constrained vertices: the regions concatenated.
+    rest : (h, 3) float64
+        Region centroids.
+    """
+
+    kind = "arap"
+
+    def __init__(self, V: np.ndarray, regions: dict[str, np.ndarray], max_displacement: float):
+        self._V, self._regions = V, regions
+        self._sizes = [len(r) for r in regions.values()]
+        self.b = np.concatenate(list(regions.values()))
+        self.rest = np.array([V[r].mean(axis=0) for r in regions.values()])
+        self._radius = max_displacement * bbox_diagonal(V)
+
+    @property
+    def z_spec(self) -> dict:
+        """The ``"z"`` entry of ``dataset.json``."""
+        return {"kind": "handles", "handles": [{"name": name, "rest": c.tolist(), "region": r.tolist()}
+                                               for (name, r), c in zip(self._regions.items(), self.rest)]}
+
+    def sample_z(self, rng: np.random.Generator) -> np.ndarray:
+        """(3h,) targets: each centroid plus a vector uniform in the ball of radius ``max_displacement * diag``."""
+        direction = rng.normal(size=self.rest.shape)
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        length = self._radius * rng.random(len(self.rest)) ** (1.0 / 3.0)
+        return (self.rest + length[:, None] * direction).ravel()
+
+    def constraints(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Targets ``bc`` (k, 3) of :attr:`b` for ``z`` (3h,), and the initial guess (the rest shape)."""
+        shift = np.asarray(z, dtype=np.float64).reshape(-1, 3) - self.rest
+        return self._V[self.b] + np.repeat(shift, self._sizes, axis=0), self._V
+
+
+# --------------------------------------------------------------------------
+# Pose problems
+# --------------------------------------------------------------------------
+
+@functools.cache
+def _skeleton() -> tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]:
+    """Names, heads (B, 3), tails (B, 3) and parent indices (B,) (-1: root) of the critter's bones."""
+    from .shapes import CRITTER_SKELETON
+
+    names = tuple(bone["name"] for bone in CRITTER_SKELETON)
+    heads = np.array([bone["head"] for bone in CRITTER_SKELETON], dtype=np.float64)
+    tails = np.array([bone["tail"] for bone in CRITTER_SKELETON], dtype=np.float64)
+    parents = np.array([-1 if bone["parent"] is None else names.index(bone["parent"]) for bone in CRITTER_SKELETON])
+    return names, heads, tails, parents
+
+
+def _rotations(axes: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Rodrigues: rotations (p, 3, 3) by ``angles`` (p,) about unit ``axes`` (p, 3)."""
+    K = np.zeros((len(axes), 3, 3))
+    K[:, [2, 0, 1], [1, 2, 0]] = axes
+    K[:, [1, 2, 0], [2, 0, 1]] = -axes
+    s, c = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
+    return np.eye(3) + s * K + (1.0 - c) * (K @ K)
+
+
+def bone_transforms(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Forward kinematics of the critter: each bone's rigid transform ``x -> R x + t``.
+
+    Parameters
+    ----------
+    pose : (p,) float
+        Angles in radians, in :data:`POSE_PARAMETERS` order.
+
+    Returns
+    -------
+    R : (B, 3, 3) float64
+    t : (B, 3) float64
+        For the bones of :data:`njf.shapes.CRITTER_SKELETON`, in its order.
+    """
+    names, heads, _, parents = _skeleton()
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (len(POSE_PARAMETERS),):
+        raise OptionsError(f"bone_transforms: pose has shape {pose.shape}, expected ({len(POSE_PARAMETERS)},)")
+    local = np.tile(np.eye(3), (len(names), 1, 1))
+    turns = _rotations(np.array([p["axis"] for p in POSE_PARAMETERS]), pose)
+    for param, turn in zip(POSE_PARAMETERS, turns):
+        bone = names.index(param["bone"])
+        local[bone] = local[bone] @ turn
+    R, t = np.empty_like(local), np.empty((len(names), 3))
+    for b, parent in enumerate(parents):
+        Rp, tp = (R[parent], t[parent]) if parent >= 0 else (np.eye(3), np.zeros(3))
+        R[b] = Rp @ local[b]
+        t[b] = Rp @ (heads[b] - local[b] @ heads[b]) + tp
+    return R, t
+
+
+def _segment_distances(P: np.ndarray, heads: np.ndarray, tails: np.ndarray) -> np.ndarray:
+    """(n, B) distances of points ``P`` (n, 3) to the segments ``heads[b]``--``tails[b]`` (B, 3)."""
+    d = tails - heads
+    s = np.clip(np.einsum("nbk,bk->nb", P[:, None] - heads, d) / np.sum(d * d, axis=1), 0.0, 1.0)
+    return np.linalg.norm(P[:, None] - heads - s[..., None] * d, axis=2)
+
+
+def bone_cores(V: np.ndarray, radius: float, gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Assign vertices to the critter's bones; the cores move rigidly with their bone.
+
+    A vertex's bone is the one whose segment is nearest. It is in that bone's
+    core when the distance is at most ``radius`` and every other bone is at
+    least ``gap`` farther, which leaves a free band around each joint for
+    ARAP to bend.
+
+    Parameters
+    ----------
+    V : (n, 3) float
+        A critter mesh (:func:`njf.shapes.critter`, any resolution).
+    radius, gap : float
+
+    Returns
+    -------
+    nearest : (n,) int64
+        Bone index of each vertex (:data:`njf.shapes.CRITTER_SKELETON` order).
+    core : (n,) bool
+
+    Raises
+    ------
+    MeshError
+        If some bone has no core vertex.
+    """
+    names, heads, tails, _ = _skeleton()
+    dist = _segment_distances(np.asarray(V, dtype=np.float64), heads, tails)
+    two = np.partition(dist, 1, axis=1)[:, :2]
+    nearest = np.argmin(dist, axis=1)
+    core = (two[:, 0] <= radius) & (two[:, 1] - two[:, 0] >= gap)
+    empty = [names[b] for b in range(len(names)) if not np.any(core & (nearest == b))]
+    if empty:
+        raise MeshError(f"pose: no core vertex (within {radius} and {gap} clear of other bones) for bone(s) "
+                        f"{', '.join(empty)}; is this the critter mesh?")
+    return nearest, core
+
+
+class PoseProblem:
+    """The ``pose`` generator: bone cores moved by forward kinematics, ``z`` the joint angles.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        A critter mesh.
+    core_radius, core_gap : float
+        See :func:`bone_cores`.
+
+    Attributes
+    ----------
+    kind : str
+        ``"pose"``.
+    b : (k,) int64
+        Core vertices, sorted.
+    """
+
+    kind = "pose"
+
+    def __init__(self, V: np.ndarray, core_radius: float, core_gap: float):
+        self._V = V
+        self._nearest, core = bone_cores(V, core_radius, core_gap)
+        self.b = np.flatnonzero(core)
+        self._lo = np.radians([p["min_deg"] for p in POSE_PARAMETERS])
+        self._hi = np.radians([p["max_deg"] for p in POSE_PARAMETERS])
+
+    @property
+    def z_spec(self) -> dict:
+        """The ``"z"`` entry of ``dataset.json``."""
+        return {"kind": "pose", "parameters": [{"name": p["name"], "min": lo, "max": hi, "default": 0.0}
+                                               for p, lo, hi in zip(POSE_PARAMETERS, self._lo, self._hi)]}
+
+    def sample_z(self, rng: np.random.Generator) -> np.ndarray:
+        """(p,) angles, each uniform in its range."""
+        return rng.uniform(self._lo, self._hi)
+
+    def constraints(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Targets ``bc`` (k, 3) of :attr:`b` for pose ``z``, and the initial guess: every vertex with its bone."""
+        R, t = bone_transforms(z)
+        U0 = np.einsum("nab,nb->na", R[self._nearest], self._V) + t[self._nearest]
+        return U0[self.b], U0
+
+
+# --------------------------------------------------------------------------
+# The data set folder
+# --------------------------------------------------------------------------
+
+def _input_mesh(mesh: str | None, resolution: str | None) -> tuple[np.ndarray, np.ndarray, str]:
+    """The requested mesh and a label for ``params``: a file, or the procedural critter."""
+    if mesh is not None:
+        if resolution is not None:
+            raise OptionsError("generate: give --mesh or --resolution, not both")
+        V, F, _, _ = load_checked(mesh)
+        return V, F, Path(mesh).name
+    from .shapes import critter
+
+    resolution = resolution or "coarse"
+    return (*critter(resolution), f"critter:{resolution}")
+
+
+def _write_source(out: Path, V0: np.ndarray, F0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Write ``source.obj`` (kept once ``dataset.json`` claims the folder); return the mesh read back.
+
+    Generating from the read-back arrays makes every sample consistent with
+    what :meth:`njf.dataset.Dataset.source` returns, bit for bit. Before
+    ``dataset.json`` exists the file is provisional (a failed start may have
+    left it) and is rewritten; writers of one mesh write identical files.
+    """
+    from .shapes import save_mesh
+
+    path = out / ds.SOURCE_FILE
+    if not (path.exists() and (out / ds.SPEC_FILE).exists()):
+        save_mesh(path, V0, F0)
+    V, F, _, _ = load_checked(path)
+    tol = _SOURCE_ATOL + _SOURCE_RTOL * bbox_diagonal(V0)
+    if not (np.array_equal(F, F0) and V.shape == V0.shape and np.abs(V - V0).max() <= tol):
+        raise ds.DatasetError(f"{path}: holds a different mesh than the one requested; use another --out folder")
+    return V, F
+
+
+def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two JSON objects."""
+    out = []
+    for key in dict.fromkeys([*old, *new]):
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(prefix + key)
+    return out
+
+
+def _write_spec(out: Path, spec: dict) -> None:
+    """Write ``dataset.json`` unless present, then check that the folder holds exactly ``spec``.
+
+    The check runs after writing too, so of two shards started at once with
+    different settings, one fails instead of both mixing samples.
+    """
+    path = out / ds.SPEC_FILE
+    if not path.exists():
+        ds.write_json(path, spec)
+    differ = _differences(ds.read_spec(path), json.loads(json.dumps(spec)))
+    if differ:
+        raise ds.DatasetError(f"{path}: holds a data set with a different {', '.join(differ)}; "
+                              "use another --out folder or the same settings")
+
+
+def _remove_stale_temporaries(samples: Path, shard: tuple[int, int]) -> None:
+    """Delete temporary files of interrupted writes of this shard's samples."""
+    pattern = re.compile(r"\.(\d{6,})\..*\.tmp")
+    for name in os.listdir(samples):
+        match = pattern.fullmatch(name)
+        if match and int(match[1]) % shard[1] == shard[0]:
+            (samples / name).unlink(missing_ok=True)
+
+
+def _finished(out: Path, k: int, z_dim: int, n: int) -> bool:
+    """True if sample ``k`` has a valid result or drop record; removes an invalid one."""
+    for path, check in ((ds.sample_path(out, k), lambda p: ds.read_sample(p, z_dim, n)),
+                        (ds.dropped_path(out, k), ds.read_dropped)):
+        if path.exists():
+            try:
+                check(path)
+                return True
+            except ds.DatasetError:
+                path.unlink(missing_ok=True)
+    return False
+
+
+def _drop_reason(solution: Solution, F: np.ndarray, V: np.ndarray, tolerance: float) -> str | None:
+    """Why a solution is unusable, or None."""
+    if not np.isfinite(solution.X).all() or not np.isfinite(solution.energy):
+        return f"non-finite positions after {solution.iterations} iterations"
+    if not solution.converged:
+        return (f"not converged: relative energy change {solution.rel_change:.3g} after "
+                f"{solution.iterations} iterations (tolerance {tolerance:g})")
+    flipped = int(inverted_3d(F, solution.X, V).sum())
+    return f"{flipped} inverted triangle(s)" if flipped else None
+
+
+def _compute_sample(out: Path, k: int, seed: int, problem, solver: ArapSolver, V: np.ndarray,
+                    F: np.ndarray) -> dict:
+    """Draw, solve and write sample ``k``; returns its record for the run summary."""
+    start = time.perf_counter()
+    z = problem.sample_z(np.random.default_rng([seed, k]))
+    solution = solver.solve(*problem.constraints(z))
+    reason = _drop_reason(solution, F, V, solver.options.tolerance)
+    if reason:
+        ds.write_dropped(ds.dropped_path(out, k), reason)
+    else:
+        ds.write_sample(ds.sample_path(out, k), z, solution.X, solution.iterations, solution.rel_change,
+                        solution.energy)
+    return {"index": k, "iterations": solution.iterations, "rel_change": solution.rel_change,
+            "seconds": time.perf_counter() - start, "dropped": reason}
+
+
+def _problem(kind: str, V: np.ndarray, handles: str | None, mesh: str | None, options):
+    """The :class:`HandleProblem` or :class:`PoseProblem` to generate."""
+    if kind == "pose":
+        return PoseProblem(V, options.core_radius, options.core_gap)
+    if handles is not None:
+        return HandleProblem(V, parse_handles(handles, len(V)), options.max_displacement)
+    from .shapes import critter_handle_regions
+
+    try:
+        regions = critter_handle_regions(V)
+    except MeshError as err:
+        raise MeshError(f"{mesh}: give --handles (default handles exist only for the critter): {err}") from None
+    return HandleProblem(V, regions, options.max_displacement)
+
+
+def _options(kind: str, options) -> SolverOptions:
+    """The generator's options from an options record, a mapping or None (defaults)."""
+    if kind not in _OPTIONS:
+        raise OptionsError(f"generate: unknown generator {kind!r}; valid generators are {', '.join(_OPTIONS)}")
+    cls = _OPTIONS[kind]
+    if isinstance(options, cls):
+        return options
+    if options is not None and not isinstance(options, Mapping):
+        raise OptionsError(f"generate {kind}: options must be a {cls.__name__} or a mapping, "
+                           f"got {type(options).__name__}")
+    return options_from_dict(cls, options, f"generate {kind}")
+
+
+def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard: str = "1/1",
+             mesh: str | None = None, handles: str | None = None, resolution: str | None = None,
+             options=None, progress: bool = True) -> dict:
+    """Generate (or resume) one shard of a data set; see the module docstring.
+
+    Parameters
+    ----------
+    kind : {"arap", "pose"}
+    out : path-like
+        Data set folder (created if needed).
+    count : int
+        Total samples of the data set, indices ``0 .. count - 1``.
+    seed : int
+        Non-negative; sample ``k`` uses ``np.random.default_rng([seed, k])``.
+    shard : str
+        ``"i/n"``, 1-based.
+    mesh : str, optional
+        Mesh file; default the procedural critter.
+    handles : str, optional
+        ``arap`` only: JSON file or inline JSON ``{name: [vertex, ...]}``;
+        default the critter's :func:`njf.shapes.critter_handle_regions`.
+    resolution : str, optional
+        Critter resolution (default ``"coarse"``); not with ``mesh``.
+    options : ArapOptions, PoseOptions or mapping, optional
+        Generator options; a mapping is checked by :func:`njf.options.options_from_dict`.
+    progress : bool
+        Show a tqdm progress bar.
+
+    Returns
+    -------
+    dict
+        ``shard`` ("i/n"), ``skipped`` (samples already done), ``computed``:
+        per new sample ``{index, iterations, rel_change, seconds, dropped}``
+        (``dropped``: the reason or None) and ``seconds`` in all.
+
+    Raises
+    ------
+    NJFError
+        Bad options or handles, unusable mesh, or a folder holding another data set.
+    """
+    from tqdm import tqdm
+
+    options = _options(kind, options)
+    for name, value, low in (("count", count, 1), ("seed", seed, 0)):
+        _require(isinstance(value, (int, np.integer)) and value >= low, "generate",
+                 f"{name} must be an integer >= {low}, got {value!r}")
+    part = parse_shard(shard)
+    if kind == "pose" and handles is not None:
+        raise OptionsError("generate pose: --handles applies to arap only")
+    start = time.perf_counter()
+    V0, F0, label = _input_mesh(mesh, resolution)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ds.DatasetError(f"{out}: exists and is not a folder")
+    (out / ds.SAMPLES_DIR).mkdir(parents=True, exist_ok=True)
+    V, F = _write_source(out, V0, F0)
+    problem = _problem(kind, V, handles, mesh, options)
+    _write_spec(out, {"format": ds.FORMAT, "version": ds.VERSION, "kind": kind, "source": ds.SOURCE_FILE,
+                      "mesh_hash": mesh_hash(V, F), "z": problem.z_spec,
+                      "params": {"mesh": label, **dataclasses.asdict(options)}, "seed": int(seed),
+                      "count": int(count)})
+    solver = ArapSolver(V, F, problem.b, options)
+    _remove_stale_temporaries(out / ds.SAMPLES_DIR, part)
+    mine = range(part[0], count, part[1])
+    z_dim = ds.z_dim(problem.z_spec)
+    todo = [k for k in mine if not _finished(out, k, z_dim, len(V))]
+    computed = []
+    with tqdm(total=len(mine), initial=len(mine) - len(todo), unit="sample", disable=not progress,
+              desc=f"generate {kind} {part[0] + 1}/{part[1]}") as bar:
+        for k in todo:
+            computed.append(_compute_sample(out, k, seed, problem, solver, V, F))
+            if computed[-1]["dropped"] and progress:
+                bar.write(f"sample {k} dropped: {computed[-1]['dropped']}")
+            bar.set_postfix(iterations=computed[-1]["iterations"],
+                            dropped=sum(r["dropped"] is not None for r in computed))
+            bar.update()
+    ds.write_json(out / ds.MANIFEST_FILE, ds.Dataset(out).manifest())
+    return {"shard": f"{part[0] + 1}/{part[1]}", "skipped": len(mine) - len(todo), "computed": computed,
+            "seconds": time.perf_counter() - start}
+
+
+# --------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------
+
+_OPTION_HELP = {
+    "max_iterations": "ARAP iteration cap; unconverged samples are dropped",
+    "tolerance": "stop when one iteration changes the ARAP energy by less than this, relatively",
+    "max_displacement": "handle displacement radius, as a fraction of the bounding-box diagonal",
+    "core_radius": "largest distance of a bone's rigid core from the bone (mesh units)",
+    "core_gap": "a core vertex is this much closer to its bone than to any other (mesh units)",
+}
+
+
+def _summary_line(out: str, summary: dict) -> str:
+    """One line for the terminal: what was computed, dropped and skipped, iterations and time."""
+    done = summary["computed"]
+    head = (f"{out}: shard {summary['shard']}: {len(done)} computed "
+            f"({sum(r['dropped'] is not None for r in done)} dropped), {summary['skipped']} already done")
+    if not done:
+        return head
+    iterations = np.array([r["iterations"] for r in done])
+    seconds = np.array([r["seconds"] for r in done])
+    return (f"{head}; iterations median {np.median(iterations):.0f} (min {iterations.min()}, "
+            f"max {iterations.max()}); {seconds.mean():.2f} s per sample, {summary['seconds']:.1f} s in all")
+
+
+def _cmd_generate(args) -> int:
+    """Run :func:`generate` from parsed arguments and print the summary line."""
+    fields = [f.name for f in dataclasses.fields(_OPTIONS[args.generator])]
+    options = {name: getattr(args, name) for name in fields if getattr(args, name) is not None}
+    summary = generate(args.generator, args.out, args.count, seed=args.seed, shard=args.shard, mesh=args.mesh,
+                       handles=getattr(args, "handles", None), resolution=args.resolution, options=options,
+                       progress=not args.quiet)
+    print(_summary_line(args.out, summary))
+    return 0
+
+
+def add_parser(subparsers) -> None:
+    """Register ``generate {arap,pose}`` on an ``argparse`` sub-parser collection.
+
+    Parameters
+    ----------
+    subparsers : argparse._SubParsersAction
+        From ``parser.add_subparsers()``; the commands set ``func`` to a
+        function of the parsed arguments that returns the exit status and
+        raises :class:`NJFError` for user errors.
+    """
+    g = subparsers.add_parser("generate", help="generate ground-truth ARAP or critter-pose deformations for training")
+    kinds = g.add_subparsers(dest="generator", metavar="generator", required=True)
+    helps = {"arap": "random handle displacements solved by ARAP (z: handle targets)",
+             "pose": "random critter poses: bones by forward kinematics, the rest by ARAP (z: joint angles)"}
+    for kind, cls in _OPTIONS.items():
+        p = kinds.add_parser(kind, help=helps[kind], description=helps[kind])
+        p.add_argument("--out", required=True, help="data set folder (created; rerun to resume)")
+        p.add_argument("--count", type=int, default=100, help="samples in the whole data set (default 100)")
+        p.add_argument("--seed", type=int, default=0, help="sample k draws from default_rng([seed, k]) (default 0)")
+        p.add_argument("--shard", default="1/1", help="i/n, 1-based: compute samples k with k %% n == i-1")
+        p.add_argument("--resolution", help="critter resolution: coarse, medium, fine or huge (default coarse)")
+        p.add_argument("--mesh", help="mesh file instead of the procedural critter")
+        if kind == "arap":
+            p.add_argument("--handles", help="JSON file or inline JSON {name: [vertex, ...]} "
+                                             "(default: the critter's feet, head and tail)")
+        for f in dataclasses.fields(cls):
+            p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=None,
+                           help=f"{_OPTION_HELP[f.name]} (default {f.default:g})")
+        p.add_argument("--quiet", action="store_true", help="no progress bar")
+        p.set_defaults(func=_cmd_generate, generator=kind)
+

@@ -1,0 +1,384 @@
+"""Ground-truth deformation data sets on disk: the format, its reader and its sample writers.
+
+:mod:`njf.datagen` writes these folders (``python main.py generate {arap,pose}``)
+and the training code reads them through :class:`Dataset`.
+
+Layout
+------
+``DIR/dataset.json``
+    ``{"format": "njf-dataset", "version": 1, "kind": "arap" | "pose",
+    "source": "source.obj", "mesh_hash": njf.mesh.mesh_hash(V, F), "z": Z,
+    "params": {generator options}, "seed": int, "count": int}``, where ``Z`` is
+    ``{"kind": "handles", "handles": [{"name", "rest": [x, y, z], "region": [int, ...]}, ...]}``
+    (``z`` is the handles' target positions, concatenated in handle order:
+    ``3 * len(handles)`` numbers) or ``{"kind": "pose", "parameters": [{"name",
+    "min", "max", "default"}, ...]}`` (``z`` is the joint angles in radians).
+``DIR/source.obj``
+    The source mesh; ``mesh_hash`` is the hash of the arrays read back from it.
+``DIR/samples/000123.npz``
+    One finished sample ``k = 123``: ``z`` (z_dim,) float64, ``X`` (n, 3) float64
+    target vertex positions, ``iterations`` () int64, ``rel_change`` () float64
+    and ``energy`` () float64 of the ARAP solve.
+``DIR/samples/000123.dropped.json``
+    ``{"reason": "..."}`` for a sample the generator dropped.
+``DIR/manifest.json``
+    A snapshot of :meth:`Dataset.manifest` written at the end of each generator
+    run (shards running concurrently each write their own snapshot; the reader
+    always recomputes it).
+
+Every file is written atomically (:mod:`njf.atomic`). Temporary files are
+hidden (``.000123.npz.*.tmp``) and never match the sample names.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_path, write_bytes_atomic
+from .errors import NJFError, OptionsError
+
+FORMAT = "njf-dataset"
+VERSION = 1
+KINDS = ("arap", "pose")
+SPEC_FILE = "dataset.json"
+SOURCE_FILE = "source.obj"
+MANIFEST_FILE = "manifest.json"
+SAMPLES_DIR = "samples"
+
+#: Arrays of a sample file, with their dtype kind and number of dimensions.
+SAMPLE_ARRAYS = {"z": ("f", 1), "X": ("f", 2), "iterations": ("i", 0), "rel_change": ("f", 0), "energy": ("f", 0)}
+_SCALARS = ("iterations", "rel_change", "energy")
+_SAMPLE_NAME = re.compile(r"(\d{6,})\.npz")
+_DROPPED_NAME = re.compile(r"(\d{6,})\.dropped\.json")
+_ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed, so equal samples are equal files
+
+
+class DatasetError(NJFError):
+    """A data set folder or one of its files is missing, corrupt or of the wrong kind."""
+
+
+def sample_path(root: str | os.PathLike, k: int) -> Path:
+    """``root/samples/{k:06d}.npz``."""
+    return Path(root) / SAMPLES_DIR / f"{k:06d}.npz"
+
+
+def dropped_path(root: str | os.PathLike, k: int) -> Path:
+    """``root/samples/{k:06d}.dropped.json``."""
+    return Path(root) / SAMPLES_DIR / f"{k:06d}.dropped.json"
+
+
+def _json_text(obj) -> bytes:
+    """Canonical JSON bytes (indented, keys in insertion order, trailing newline)."""
+    return (json.dumps(obj, indent=1) + "\n").encode()
+
+
+def write_json(path: str | os.PathLike, obj) -> None:
+    """Write ``obj`` as JSON, atomically."""
+    write_bytes_atomic(path, _json_text(obj))
+
+
+def read_json(path: str | os.PathLike, what: str):
+    """Parse a JSON file, raising :class:`DatasetError` naming it when missing or corrupt."""
+    try:
+        return json.loads(Path(path).read_bytes())
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: no such file ({what})") from None
+    except (OSError, ValueError) as err:
+        raise DatasetError(f"{path}: unreadable {what} ({' '.join(str(err).split())})") from None
+
+
+# --------------------------------------------------------------------------
+# Samples
+
+
+def write_sample(path: str | os.PathLike, z: np.ndarray, X: np.ndarray, iterations: int, rel_change: float,
+                 energy: float) -> None:
+    """Write one finished sample atomically, as an uncompressed ``.npz`` that ``np.load`` reads.
+
+    The archive is what ``np.savez`` writes except for a fixed member date,
+    so equal samples give byte-identical files on every machine and shard.
+
+    Parameters
+    ----------
+    path : path-like
+    z : (z_dim,) float
+    X : (n, 3) float
+        Target vertex positions.
+    iterations : int
+        ARAP iterations run.
+    rel_change : float
+        Relative energy change of the last iteration.
+    energy : float
+        ARAP energy of ``X``.
+    """
+    arrays = {"z": np.asarray(z, np.float64), "X": np.asarray(X, np.float64), "iterations": np.int64(iterations),
+              "rel_change": np.float64(rel_change), "energy": np.float64(energy)}
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as archive:
+        for name, array in arrays.items():
+            with archive.open(zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE), "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(array), allow_pickle=False)
+
+
+def _check_array(path: Path, name: str, array: np.ndarray) -> None:
+    """Raise unless ``array`` has the dtype kind and dimension :data:`SAMPLE_ARRAYS` gives ``name``."""
+    kind, ndim = SAMPLE_ARRAYS[name]
+    if array.dtype.kind != kind or array.ndim != ndim:
+        raise DatasetError(f"{path}: {name!r} has dtype {array.dtype} and shape {array.shape}, "
+                           f"expected {'float' if kind == 'f' else 'integer'} with {ndim} dimension(s)")
+
+
+def _load_npz(path: Path, names) -> dict[str, np.ndarray]:
+    """The named members of a sample file, each checked; :class:`DatasetError` if unreadable."""
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            missing = [name for name in names if name not in archive.files]
+            if missing:
+                raise DatasetError(f"{path}: corrupt sample (missing {', '.join(missing)})")
+            out = {name: archive[name] for name in names}
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: no such sample") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        raise DatasetError(f"{path}: corrupt or truncated sample ({' '.join(str(err).split())})") from None
+    for name, array in out.items():
+        _check_array(path, name, array)
+    return out
+
+
+def read_sample(path: str | os.PathLike, z_dim: int, n_vertices: int | None = None) -> dict[str, np.ndarray]:
+    """Load and check one sample file.
+
+    Parameters
+    ----------
+    path : path-like
+    z_dim : int
+        Expected length of ``z``.
+    n_vertices : int, optional
+        Expected number of rows of ``X``.
+
+    Returns
+    -------
+    dict
+        ``z`` (z_dim,) float64, ``X`` (n, 3) float64, ``iterations`` () int64,
+        ``rel_change`` () float64, ``energy`` () float64.
+
+    Raises
+    ------
+    DatasetError
+        Missing, truncated or corrupt file, wrong shapes or non-finite values.
+    """
+    path = Path(path)
+    out = _load_npz(path, SAMPLE_ARRAYS)
+    n = out["X"].shape[0] if n_vertices is None else n_vertices
+    if out["z"].shape != (z_dim,) or out["X"].shape != (n, 3):
+        raise DatasetError(f"{path}: z has shape {out['z'].shape} and X {out['X'].shape}, "
+                           f"expected ({z_dim},) and ({n}, 3)")
+    if not all(np.isfinite(a).all() for a in out.values()):
+        raise DatasetError(f"{path}: corrupt sample (non-finite values)")
+    return out
+
+
+def write_dropped(path: str | os.PathLike, reason: str) -> None:
+    """Record a dropped sample: ``{"reason": reason}``, atomically."""
+    write_json(path, {"reason": reason})
+
+
+def read_dropped(path: str | os.PathLike) -> str:
+    """The reason recorded in a ``.dropped.json`` file; :class:`DatasetError` if unreadable."""
+    record = read_json(path, "dropped-sample record")
+    if not isinstance(record, dict) or not isinstance(record.get("reason"), str):
+        raise DatasetError(f"{path}: corrupt dropped-sample record (expected {{\"reason\": str}})")
+    return record["reason"]
+
+
+# --------------------------------------------------------------------------
+# dataset.json
+
+
+def z_dim(z_spec: dict) -> int:
+    """Length of ``z`` described by a ``"z"`` entry of ``dataset.json``."""
+    return 3 * len(z_spec["handles"]) if z_spec["kind"] == "handles" else len(z_spec["parameters"])
+
+
+def _check_z_spec(path: Path, z) -> None:
+    """Raise :class:`DatasetError` unless ``z`` is a valid ``"z"`` entry."""
+    entries = {"handles": ("handles", ("name", "rest", "region")),
+               "pose": ("parameters", ("name", "min", "max", "default"))}
+    if not isinstance(z, dict) or z.get("kind") not in entries:
+        raise DatasetError(f"{path}: corrupt 'z' entry (expected kind 'handles' or 'pose')")
+    key, fields = entries[z["kind"]]
+    items = z.get(key)
+    if not isinstance(items, list) or not items or not all(isinstance(i, dict) and set(fields) <= set(i)
+                                                          for i in items):
+        raise DatasetError(f"{path}: corrupt 'z' entry ({key!r} must be a non-empty list of {{{', '.join(fields)}}})")
+
+
+def read_spec(path: str | os.PathLike) -> dict:
+    """Load and check ``dataset.json``.
+
+    Raises
+    ------
+    DatasetError
+        Missing or corrupt file, another format or version, unknown kind,
+        missing or mistyped entries.
+    """
+    path = Path(path)
+    spec = read_json(path, "not an NJF data set folder")
+    if not isinstance(spec, dict) or spec.get("format") != FORMAT:
+        got = spec.get("format") if isinstance(spec, dict) else type(spec).__name__
+        raise DatasetError(f"{path}: not an NJF data set (format {got!r}, expected {FORMAT!r})")
+    if spec.get("version") != VERSION:
+        raise DatasetError(f"{path}: unsupported data set version {spec.get('version')!r} (this reader: {VERSION})")
+    if spec.get("kind") not in KINDS:
+        raise DatasetError(f"{path}: unknown data set kind {spec.get('kind')!r} (expected {' or '.join(KINDS)})")
+    types = {"source": str, "mesh_hash": str, "params": dict, "seed": int, "count": int}
+    bad = [key for key, t in types.items() if not isinstance(spec.get(key), t) or isinstance(spec.get(key), bool)]
+    if bad:
+        raise DatasetError(f"{path}: corrupt data set description (missing or mistyped {', '.join(bad)})")
+    _check_z_spec(path, spec.get("z"))
+    return spec
+
+
+# --------------------------------------------------------------------------
+# Reader
+
+
+class Dataset:
+    """Read-only view of a data set folder written by :mod:`njf.datagen`.
+
+    Parameters
+    ----------
+    path : path-like
+        The folder holding ``dataset.json``.
+    kind : {"arap", "pose"}, optional
+        Refuse a data set of another kind.
+
+    Attributes
+    ----------
+    path : Path
+    spec : dict
+        The parsed ``dataset.json``.
+    kind : str
+    z_spec : dict
+        Its ``"z"`` entry.
+    z_dim : int
+    count : int
+        Samples the generator was asked for (indices ``0 .. count - 1``).
+
+    Raises
+    ------
+    DatasetError
+        See :func:`read_spec`, or the kind differs from ``kind``.
+    """
+
+    def __init__(self, path: str | os.PathLike, kind: str | None = None):
+        self.path = Path(path)
+        self.spec = read_spec(self.path / SPEC_FILE)
+        self.kind = self.spec["kind"]
+        if kind is not None and kind != self.kind:
+            raise DatasetError(f"{self.path / SPEC_FILE}: a {self.kind!r} data set, expected {kind!r}")
+        self.z_spec = self.spec["z"]
+        self.z_dim = z_dim(self.z_spec)
+        self.count = self.spec["count"]
+        self._n_vertices: int | None = None
+
+    def source(self) -> tuple[np.ndarray, np.ndarray]:
+        """The source mesh ``V`` (n, 3) float64, ``F`` (m, 3) int64, checked against ``mesh_hash``."""
+        from .mesh import load_checked, mesh_hash
+
+        path = self.path / self.spec["source"]
+        V, F, _, _ = load_checked(path)
+        if mesh_hash(V, F) != self.spec["mesh_hash"]:
+            raise DatasetError(f"{path}: does not match the mesh_hash of {self.path / SPEC_FILE}")
+        self._n_vertices = len(V)
+        return V, F
+
+    def _listed(self, pattern: re.Pattern) -> np.ndarray:
+        """Sorted indices ``k < count`` of the sample-folder files whose name matches ``pattern``."""
+        try:
+            names = os.listdir(self.path / SAMPLES_DIR)
+        except FileNotFoundError:
+            names = []
+        found = (int(m[1]) for m in map(pattern.fullmatch, names) if m)
+        return np.array(sorted(k for k in found if k < self.count), dtype=np.int64)
+
+    def indices(self) -> np.ndarray:
+        """(k,) int64: indices of the finished samples (those with a ``.npz`` file), sorted."""
+        return self._listed(_SAMPLE_NAME)
+
+    def sample(self, k: int) -> dict[str, np.ndarray]:
+        """Sample ``k`` (see :func:`read_sample`); :class:`DatasetError` names a missing or corrupt file.
+
+        ``X`` is checked against the source's vertex count once :meth:`source` has been called.
+        """
+        return read_sample(sample_path(self.path, k), self.z_dim, self._n_vertices)
+
+    def manifest(self) -> dict:
+        """Counts and solver records of every sample, read from the sample files.
+
+        Only the scalar members of each sample are read (fast); a file whose
+        archive or scalars cannot be read counts as corrupt.
+
+        Returns
+        -------
+        dict
+            ``kind, mesh_hash, params, seed, count``; ``n_ok, n_dropped,
+            n_missing, n_corrupt``; ``samples``: ``[{index, iterations,
+            rel_change, energy}]``; ``dropped``: ``[{index, reason}]``;
+            ``corrupt``: ``[{index, error}]``; ``missing``: ``[index]``; and,
+            with at least one sample, ``iterations``: ``{min, median, max}``
+            and ``rel_change_max``.
+        """
+        samples, corrupt, dropped = [], [], []
+        for k in map(int, self.indices()):
+            try:
+                record = _load_npz(sample_path(self.path, k), _SCALARS)
+            except DatasetError as err:
+                corrupt.append({"index": k, "error": str(err)})
+                continue
+            samples.append({"index": k, **{name: record[name].item() for name in _SCALARS}})
+        for k in map(int, self._listed(_DROPPED_NAME)):
+            try:
+                dropped.append({"index": k, "reason": read_dropped(dropped_path(self.path, k))})
+            except DatasetError as err:
+                corrupt.append({"index": k, "error": str(err)})
+        done = {r["index"] for r in samples + dropped + corrupt}
+        missing = [k for k in range(self.count) if k not in done]
+        out = {key: self.spec[key] for key in ("kind", "mesh_hash", "params", "seed", "count")}
+        out |= {"n_ok": len(samples), "n_dropped": len(dropped), "n_missing": len(missing), "n_corrupt": len(corrupt)}
+        if samples:
+            iterations = np.array([r["iterations"] for r in samples])
+            out["iterations"] = {"min": int(iterations.min()), "median": float(np.median(iterations)),
+                                 "max": int(iterations.max())}
+            out["rel_change_max"] = max(r["rel_change"] for r in samples)
+        return out | {"samples": samples, "dropped": dropped, "corrupt": corrupt, "missing": missing}
+
+    def split(self, val_fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Deterministic train/validation split of the finished samples.
+
+        A fixed permutation of all ``count`` indices (``np.random.default_rng(seed)``)
+        puts its first ``round(val_fraction * count)`` in validation, so a
+        sample's side depends only on ``count`` and ``seed``, never on which
+        other samples are finished or dropped.
+
+        Parameters
+        ----------
+        val_fraction : float
+            In ``[0, 1]``.
+        seed : int
+
+        Returns
+        -------
+        train, val : (k,) int64
+            Sorted indices of finished samples.
+        """
+        if not 0.0 <= val_fraction <= 1.0:
+            raise OptionsError(f"Dataset.split: val_fraction must be in [0, 1], got {val_fraction!r}")
+        val_set = np.random.default_rng(seed).permutation(self.count)[:round(val_fraction * self.count)]
+        ok = self.indices()
+        is_val = np.isin(ok, val_set)
+        return ok[~is_val], ok[is_val]

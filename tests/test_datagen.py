@@ -1,0 +1,433 @@
+"""Tests of the ground-truth generators (njf/datagen.py) and the data set reader (njf/dataset.py)."""
+import argparse
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from njf import datagen
+from njf.dataset import Dataset, DatasetError, dropped_path, read_sample, sample_path, write_sample
+from njf.errors import MeshError, NJFError, OptionsError
+from njf.mesh import load_checked
+from njf.shapes import critter, save_mesh
+
+FAST = {"tolerance": 1e-4}  # for tests about files, not about convergence
+
+
+# ---------------------------------------------------------------- fixtures
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A small critter (about 2K triangles: smaller ones lose the thin tail tip) saved as OBJ."""
+    path = tmp_path_factory.mktemp("mesh") / "critter.obj"
+    save_mesh(path, *critter(target_faces=2000))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def arap_set(tiny, tmp_path_factory):
+    """An ARAP data set of 4 samples at the default tolerance (read only: copy before changing it)."""
+    out = tmp_path_factory.mktemp("arap") / "set"
+    summary = datagen.generate("arap", out, 4, seed=3, mesh=tiny, progress=False)
+    return out, summary
+
+
+@pytest.fixture(scope="module")
+def source(arap_set):
+    """(V, F) of the data sets' source (as read back from source.obj)."""
+    V, F, _, _ = load_checked(arap_set[0] / "source.obj")
+    return V, F
+
+
+def files(root):
+    """``{relative path: bytes}`` of a data set's sample files, dataset.json and source.obj."""
+    paths = [*(root / "samples").iterdir(), root / "dataset.json", root / "source.obj"]
+    return {str(p.relative_to(root)): p.read_bytes() for p in paths}
+
+
+def handle_solver(V, F, regions, **options):
+    problem = datagen.HandleProblem(V, regions, datagen.ArapOptions(**options).max_displacement)
+    return problem, datagen.ArapSolver(V, F, problem.b, datagen.ArapOptions(**options))
+
+
+# ---------------------------------------------------------------- ARAP samples
+
+def test_arap_samples_are_valid_exact_and_converged(arap_set, source):
+    out, summary = arap_set
+    V, F = source
+    data = Dataset(out, kind="arap")
+    assert [h["name"] for h in data.z_spec["handles"]] == ["foot_fl", "foot_fr", "foot_bl", "foot_br", "head", "tail"]
+    assert data.z_dim == 18 and summary["skipped"] == 0 and len(summary["computed"]) == 4
+    regions = {h["name"]: np.array(h["region"]) for h in data.z_spec["handles"]}
+    rest = np.array([h["rest"] for h in data.z_spec["handles"]])
+    problem, solver = handle_solver(V, F, regions)
+    one_step = datagen.ArapSolver(V, F, problem.b, datagen.ArapOptions(max_iterations=1))
+    diag = datagen.bbox_diagonal(V)
+    assert len(data.indices()) >= 1
+    for k in data.indices():
+        s = data.sample(k)
+        z = s["z"].reshape(-1, 3)
+        assert np.all(np.linalg.norm(z - rest, axis=1) <= 0.25 * diag + 1e-12)
+        for h, (name, idx) in enumerate(regions.items()):  # each handle translated rigidly, exactly
+            assert np.array_equal(s["X"][idx], V[idx] + (z[h] - rest[h]))
+        assert s["rel_change"] < 1e-6 and s["iterations"] >= 1
+        assert solver.energy(s["X"]) == pytest.approx(float(s["energy"]), rel=1e-12)
+        one_more = one_step.solve(problem.constraints(s["z"])[0], s["X"])
+        assert one_more.rel_change < 1e-6 and one_more.converged
+        assert not datagen.inverted_3d(F, s["X"], V).any()
+
+
+def test_unconverged_solutions_are_far_from_converged_ones(source):
+    """Why convergence matters: a capped solve differs visibly from the converged one."""
+    V, F = source
+    from njf.shapes import critter_handle_regions
+
+    problem, solver = handle_solver(V, F, critter_handle_regions(V))
+    bc, U0 = problem.constraints(problem.sample_z(np.random.default_rng([3, 0])))
+    full = solver.solve(bc, U0)
+    capped = datagen.ArapSolver(V, F, problem.b, datagen.ArapOptions(max_iterations=5)).solve(bc, U0)
+    assert full.converged and not capped.converged and capped.energy > full.energy
+    assert np.abs(full.X - capped.X).max() > 1e-3 * datagen.bbox_diagonal(V)
+
+
+def test_zero_displacement_gives_the_rest_shape(tiny, tmp_path, source):
+    datagen.generate("arap", tmp_path, 2, mesh=tiny, options={"max_displacement": 0.0}, progress=False)
+    data = Dataset(tmp_path)
+    V, _ = data.source()
+    assert list(data.indices()) == [0, 1]
+    for k in data.indices():
+        s = data.sample(k)
+        assert np.allclose(s["X"], V, rtol=0, atol=1e-5 * datagen.bbox_diagonal(V))  # libigl: float32 rotations
+
+
+def test_same_seed_gives_identical_files_other_seed_other_samples(arap_set, tiny, tmp_path):
+    out, _ = arap_set
+    datagen.generate("arap", tmp_path / "again", 4, seed=3, mesh=tiny, progress=False)
+    assert files(tmp_path / "again") == files(out)
+    datagen.generate("arap", tmp_path / "other", 2, seed=4, mesh=tiny, options=FAST, progress=False)
+    other, same = files(tmp_path / "other"), files(out)
+    assert all(other[name] != same.get(name) for name in other if name.startswith("samples"))
+
+
+def test_shards_give_exactly_the_files_of_an_unsharded_run(tiny, tmp_path):
+    run = dict(count=5, seed=1, mesh=tiny, options=FAST, progress=False)
+    whole = datagen.generate("arap", tmp_path / "whole", **run)
+    first = datagen.generate("arap", tmp_path / "split", shard="1/2", **run)
+    second = datagen.generate("arap", tmp_path / "split", shard="2/2", **run)
+    assert [r["index"] for r in first["computed"]] == [0, 2, 4]
+    assert [r["index"] for r in second["computed"]] == [1, 3]
+    assert len(whole["computed"]) == 5
+    assert files(tmp_path / "split") == files(tmp_path / "whole")
+
+
+def test_resume_recomputes_only_missing_corrupt_and_interrupted_samples(tiny, tmp_path):
+    run = dict(count=4, seed=2, mesh=tiny, options=FAST, progress=False)
+    datagen.generate("arap", tmp_path, **run)
+    before = files(tmp_path)
+    done = {p.name: p for p in (tmp_path / "samples").iterdir()}
+    assert len(done) == 4  # one file per sample: .npz or .dropped.json
+    names = sorted(done)
+    done[names[1]].unlink()
+    done[names[2]].write_bytes(done[names[2]].read_bytes()[:100])  # truncated
+    stale = tmp_path / "samples" / f".{names[3]}.abc123.tmp"
+    stale.write_bytes(b"half")
+    mtimes = {name: done[name].stat().st_mtime_ns for name in (names[0], names[3])}
+    summary = datagen.generate("arap", tmp_path, **run)
+    assert sorted(r["index"] for r in summary["computed"]) == [1, 2] and summary["skipped"] == 2
+    assert not stale.exists()
+    assert files(tmp_path) == before
+    assert {name: done[name].stat().st_mtime_ns for name in mtimes} == mtimes
+
+
+def test_unconverged_samples_are_dropped_and_not_retried(tiny, tmp_path):
+    run = dict(count=3, mesh=tiny, options={"max_iterations": 2}, progress=False)
+    summary = datagen.generate("arap", tmp_path, **run)
+    assert all(r["dropped"].startswith("not converged") for r in summary["computed"])
+    data = Dataset(tmp_path)
+    assert len(data.indices()) == 0
+    reasons = json.loads(dropped_path(tmp_path, 1).read_text())
+    assert reasons["reason"].startswith("not converged") and "after 2 iterations" in reasons["reason"]
+    manifest = data.manifest()
+    assert (manifest["n_ok"], manifest["n_dropped"], manifest["n_missing"]) == (0, 3, 0)
+    assert json.loads((tmp_path / "manifest.json").read_text())["n_dropped"] == 3
+    again = datagen.generate("arap", tmp_path, **run)
+    assert again["computed"] == [] and again["skipped"] == 3
+
+
+def test_folded_samples_are_dropped(tiny, tmp_path):
+    summary = datagen.generate("arap", tmp_path, 3, mesh=tiny, options={"max_displacement": 0.8, **FAST},
+                               progress=False)
+    reasons = [r["dropped"] for r in summary["computed"] if r["dropped"]]
+    assert reasons and all(r.endswith("inverted triangle(s)") for r in reasons)
+
+
+def test_custom_handles_inline_and_file(tiny, tmp_path, source):
+    V, _ = source
+    far = int(np.argmax(V[:, 0]))
+    near = [int(i) for i in np.argsort(np.linalg.norm(V - V[far], axis=1))[:5]]
+    back = [int(i) for i in np.argsort(V[:, 0])[:5]]
+    handles = {"front": near, "back": back}
+    (tmp_path / "h.json").write_text(json.dumps(handles))
+    for spec, out in ((json.dumps(handles), "inline"), (str(tmp_path / "h.json"), "file")):
+        datagen.generate("arap", tmp_path / out, 1, mesh=tiny, handles=spec, options=FAST, progress=False)
+        z_spec = Dataset(tmp_path / out).z_spec
+        assert [h["name"] for h in z_spec["handles"]] == ["front", "back"] and z_spec["handles"][0]["region"] == near
+    assert files(tmp_path / "inline") == files(tmp_path / "file")
+
+
+@pytest.mark.parametrize("handles, message", [
+    ('{"a": [0, 1], "b": [1, 2]}', "disjoint"),
+    ('{"a": [0, 99999]}', "outside"),
+    ('{"a": []}', "non-empty list"),
+    ('{"a": [true]}', "non-empty list"),
+    ('{"a": [0,', "not readable JSON"),
+    ("[1, 2]", "no such file"),
+    ("missing.json", "no such file"),
+])
+def test_bad_handles_are_one_line_errors(tiny, tmp_path, handles, message):
+    with pytest.raises(OptionsError, match=message) as err:
+        datagen.generate("arap", tmp_path, 1, mesh=tiny, handles=handles, progress=False)
+    assert "\n" not in str(err.value)
+
+
+def test_default_handles_need_the_critter(tmp_path):
+    from njf.shapes import sphere
+
+    save_mesh(tmp_path / "ball.obj", *sphere(2))
+    with pytest.raises(MeshError, match="give --handles"):
+        datagen.generate("arap", tmp_path / "out", 1, mesh=str(tmp_path / "ball.obj"), progress=False)
+
+
+def test_every_component_needs_a_handle(tmp_path):
+    from njf.shapes import two_spheres
+
+    V, F = two_spheres(1)
+    save_mesh(tmp_path / "two.obj", V, F)
+    with pytest.raises(MeshError, match="1 of 2 mesh components"):
+        datagen.generate("arap", tmp_path / "out", 1, mesh=str(tmp_path / "two.obj"), handles='{"a": [0]}',
+                         progress=False)
+
+
+# ---------------------------------------------------------------- folder conflicts and options
+
+def test_a_folder_refuses_other_settings(arap_set, tiny, tmp_path):
+    out = tmp_path / "set"
+    shutil.copytree(arap_set[0], out)
+    with pytest.raises(DatasetError, match=r"different seed;"):
+        datagen.generate("arap", out, 4, seed=4, mesh=tiny, progress=False)
+    with pytest.raises(DatasetError, match=r"different params\.tolerance;"):
+        datagen.generate("arap", out, 4, seed=3, mesh=tiny, options=FAST, progress=False)
+    with pytest.raises(DatasetError, match="different mesh"):
+        datagen.generate("arap", out, 4, seed=3, resolution="coarse", progress=False)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"shard": "0/2"}, "--shard"), ({"shard": "3/2"}, "--shard"), ({"shard": "1-2"}, "--shard"),
+    ({"count": 0}, "count"), ({"seed": -1}, "seed"),
+    ({"options": {"max_iteration": 5}}, "unknown option"), ({"options": {"tolerance": 0.0}}, "tolerance"),
+    ({"options": {"max_displacement": -1.0}}, "max_displacement"), ({"resolution": "coarse"}, "not both"),
+])
+def test_bad_options_are_one_line_errors(tiny, tmp_path, kwargs, message):
+    with pytest.raises(OptionsError, match=message):
+        datagen.generate("arap", tmp_path, **{"count": 1, "mesh": tiny, "progress": False, **kwargs})
+
+
+def test_shard_parsing():
+    assert datagen.parse_shard("3/8") == (2, 8) and datagen.parse_shard("1/1") == (0, 1)
+
+
+# ---------------------------------------------------------------- pose
+
+def test_bone_transforms_keep_joints_connected():
+    names, heads, _, parents = datagen._skeleton()
+    pose = np.random.default_rng(0).uniform(-1, 1, len(datagen.POSE_PARAMETERS))
+    R, t = datagen.bone_transforms(pose)
+    assert np.allclose(np.einsum("bij,bkj->bik", R, R), np.eye(3)) and np.allclose(np.linalg.det(R), 1.0)
+    for b, p in enumerate(parents):
+        if p >= 0:  # a bone's head joint moves with its parent
+            assert np.allclose(R[b] @ heads[b] + t[b], R[p] @ heads[b] + t[p])
+    R0, t0 = datagen.bone_transforms(np.zeros(len(datagen.POSE_PARAMETERS)))
+    assert np.array_equal(R0, np.tile(np.eye(3), (len(names), 1, 1))) and not t0.any()
+
+
+@pytest.mark.parametrize("name, bone, coordinate, sign", [
+    ("root_pitch", "head", 1, 1), ("root_yaw", "head", 2, -1), ("neck_pitch", "head", 1, 1),
+    ("tail_pitch", "tail_tip", 1, 1), ("hip_swing_fl", "lower_leg_fl", 0, 1),
+    ("knee_bend_fl", "lower_leg_fl", 0, -1), ("knee_bend_br", "lower_leg_br", 0, 1),
+])
+def test_pose_parameter_signs_are_as_documented(name, bone, coordinate, sign):
+    """A positive angle moves the tail end of ``bone`` (snout, tail tip, ankle) the documented way."""
+    names, _, tails, _ = datagen._skeleton()
+    pose = np.zeros(len(datagen.POSE_PARAMETERS))
+    pose[[p["name"] for p in datagen.POSE_PARAMETERS].index(name)] = 0.3
+    R, t = datagen.bone_transforms(pose)
+    b = names.index(bone)
+    assert sign * ((R[b] @ tails[b] + t[b])[coordinate] - tails[b][coordinate]) > 0.01
+
+
+def test_pose_parameters_are_plain_data():
+    names = [p["name"] for p in datagen.POSE_PARAMETERS]
+    assert len(set(names)) == len(names)
+    bones = {b for b in datagen._skeleton()[0]}
+    for p in datagen.POSE_PARAMETERS:
+        assert p["bone"] in bones and p["min_deg"] <= 0.0 <= p["max_deg"]
+        assert np.linalg.norm(p["axis"]) == 1.0
+
+
+def pose_problem(V, F):
+    options = datagen.PoseOptions()
+    problem = datagen.PoseProblem(V, options.core_radius, options.core_gap)
+    return problem, datagen.ArapSolver(V, F, problem.b, options)
+
+
+def test_zero_pose_gives_the_rest_shape(source):
+    V, F = source
+    problem, solver = pose_problem(V, F)
+    solution = solver.solve(*problem.constraints(np.zeros(len(datagen.POSE_PARAMETERS))))
+    assert solution.converged and np.allclose(solution.X, V, rtol=0, atol=1e-5 * datagen.bbox_diagonal(V))
+
+
+def test_a_root_rotation_moves_the_whole_mesh_rigidly(source):
+    V, F = source
+    problem, solver = pose_problem(V, F)
+    pose = np.zeros(len(datagen.POSE_PARAMETERS))
+    pose[[p["name"] for p in datagen.POSE_PARAMETERS].index("root_yaw")] = 0.4
+    solution = solver.solve(*problem.constraints(pose))
+    R, t = datagen.bone_transforms(pose)
+    rigid = V @ R[0].T + t[0]
+    assert solution.converged and np.allclose(solution.X, rigid, rtol=0, atol=1e-5 * datagen.bbox_diagonal(V))
+
+
+def test_pose_generator_writes_valid_samples(tiny, tmp_path, source):
+    V, F = source
+    summary = datagen.generate("pose", tmp_path, 3, seed=5, mesh=tiny, progress=False)
+    data = Dataset(tmp_path, kind="pose")
+    params = data.z_spec["parameters"]
+    assert [p["name"] for p in params] == [p["name"] for p in datagen.POSE_PARAMETERS]
+    assert all(p["default"] == 0.0 for p in params)
+    lo, hi = np.array([p["min"] for p in params]), np.array([p["max"] for p in params])
+    problem, _ = pose_problem(V, F)
+    assert len(data.indices()) >= 2 and all(r["iterations"] < 500 for r in summary["computed"])
+    for k in data.indices():
+        s = data.sample(k)
+        assert np.all((lo <= s["z"]) & (s["z"] <= hi)) and s["rel_change"] < 1e-6
+        bc, _ = problem.constraints(s["z"])
+        assert np.array_equal(s["X"][problem.b], bc)
+
+
+def test_pose_needs_the_critter(tmp_path):
+    from njf.shapes import sphere
+
+    save_mesh(tmp_path / "ball.obj", *sphere(2))
+    with pytest.raises(MeshError, match="is this the critter"):
+        datagen.generate("pose", tmp_path / "out", 1, mesh=str(tmp_path / "ball.obj"), progress=False)
+    with pytest.raises(OptionsError, match="arap only"):
+        datagen.generate("pose", tmp_path / "out", 1, handles='{"a": [0]}', progress=False)
+
+
+# ---------------------------------------------------------------- reader
+
+def test_reader_api(arap_set):
+    out, _ = arap_set
+    data = Dataset(out)
+    V, F = data.source()
+    assert V.shape[1] == 3 and F.dtype == np.int64
+    manifest = data.manifest()
+    assert manifest["n_ok"] + manifest["n_dropped"] == 4 and manifest["n_missing"] == manifest["n_corrupt"] == 0
+    assert [r["index"] for r in manifest["samples"]] == list(data.indices())
+    assert all(set(r) == {"index", "iterations", "rel_change", "energy"} for r in manifest["samples"])
+    train, val = data.split(0.5, seed=1)
+    assert np.array_equal(np.sort(np.concatenate([train, val])), data.indices())
+    assert not set(train) & set(val)
+    assert all(np.array_equal(a, b) for a, b in zip(data.split(0.5, seed=1), (train, val)))
+    s = data.sample(int(data.indices()[0]))
+    assert s["z"].dtype == s["X"].dtype == np.float64 and s["iterations"].dtype == np.int64
+
+
+def test_split_does_not_depend_on_which_samples_exist(arap_set, tmp_path):
+    out = tmp_path / "set"
+    shutil.copytree(arap_set[0], out)
+    _, val = Dataset(out).split(0.5, seed=0)
+    for k in Dataset(out).indices()[:1]:
+        sample_path(out, int(k)).unlink()
+    _, val_fewer = Dataset(out).split(0.5, seed=0)
+    assert set(val_fewer) <= set(val)
+    with pytest.raises(OptionsError):
+        Dataset(out).split(1.5)
+
+
+def test_reader_errors_name_the_file(arap_set, tmp_path):
+    out = tmp_path / "set"
+    shutil.copytree(arap_set[0], out)
+    spec_path = out / "dataset.json"
+    spec = json.loads(spec_path.read_text())
+    with pytest.raises(DatasetError, match="expected 'pose'"):
+        Dataset(out, kind="pose")
+    with pytest.raises(DatasetError, match=r"missing\.json|no such file"):
+        Dataset(tmp_path / "nothing")
+    cases = [(b"{not json", "unreadable"), (json.dumps({**spec, "format": "zip"}).encode(), "not an NJF data set"),
+             (json.dumps({**spec, "version": 7}).encode(), "version 7"),
+             (json.dumps({**spec, "kind": "uv"}).encode(), "unknown data set kind"),
+             (json.dumps({**spec, "seed": "x"}).encode(), "seed"),
+             (json.dumps({**spec, "z": {"kind": "handles", "handles": []}}).encode(), "'z'")]
+    for text, message in cases:
+        spec_path.write_bytes(text)
+        with pytest.raises(DatasetError, match=message) as err:
+            Dataset(out)
+        assert str(spec_path) in str(err.value)
+    spec_path.write_text(json.dumps(spec))
+    data = Dataset(out)
+    k = int(data.indices()[0])
+    path = sample_path(out, k)
+    path.write_bytes(path.read_bytes()[:-40])
+    with pytest.raises(DatasetError, match="corrupt or truncated") as err:
+        data.sample(k)
+    assert str(path) in str(err.value)
+    with pytest.raises(DatasetError, match="no such sample"):
+        data.sample(999)
+    assert data.manifest()["n_corrupt"] == 1
+    V, F = data.source()
+    save_mesh(out / "source.obj", V * 2.0, F)
+    with pytest.raises(DatasetError, match="does not match the mesh_hash"):
+        data.source()
+
+
+def test_sample_files_are_checked(tmp_path):
+    path = tmp_path / "000000.npz"
+    write_sample(path, np.zeros(3), np.zeros((4, 3)), 5, 1e-7, 0.5)
+    assert read_sample(path, 3, 4)["iterations"] == 5
+    with pytest.raises(DatasetError, match="expected"):
+        read_sample(path, 6)
+    np.savez(path, z=np.zeros(3), X=np.zeros((4, 3)))
+    with pytest.raises(DatasetError, match="missing iterations"):
+        read_sample(path, 3)
+    np.savez(path, z=np.full(3, np.nan), X=np.zeros((4, 3)), iterations=np.int64(1), rel_change=0.0, energy=0.0)
+    with pytest.raises(DatasetError, match="non-finite"):
+        read_sample(path, 3)
+    path.write_bytes(b"\x93NUMPY garbage")
+    with pytest.raises(DatasetError, match="corrupt"):
+        read_sample(path, 3)
+
+
+# ---------------------------------------------------------------- command line
+
+def parser():
+    p = argparse.ArgumentParser(prog="main.py")
+    datagen.add_parser(p.add_subparsers(dest="command"))
+    return p
+
+
+def test_command_line(tiny, tmp_path, capsys):
+    args = parser().parse_args(["generate", "arap", "--out", str(tmp_path), "--count", "2", "--seed", "1",
+                                "--shard", "1/1", "--mesh", tiny, "--max-displacement", "0.1",
+                                "--max-iterations", "500", "--tolerance", "1e-4", "--quiet"])
+    assert args.func(args) == 0
+    assert "2 computed" in capsys.readouterr().out
+    assert Dataset(tmp_path).spec["params"] == {"mesh": "critter.obj", "max_iterations": 500, "tolerance": 1e-4,
+                                                 "max_displacement": 0.1}
+    args = parser().parse_args(["generate", "pose", "--out", str(tmp_path / "p"), "--shard", "9/2", "--quiet"])
+    with pytest.raises(NJFError, match="--shard"):
+        args.func(args)
+    with pytest.raises(SystemExit):
+        parser().parse_args(["generate", "pose", "--out", "x", "--handles", "{}"])
