@@ -85,8 +85,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_cmd_bench)
 
     from .datagen import add_parser as add_generate
+    from .evaluate import add_parser as add_evaluate
+    from .train import add_parser as add_train
 
     add_generate(sub)
+    add_train(sub)
+    add_evaluate(sub)
     return p
 
 

@@ -1,0 +1,537 @@
+"""``eval`` and ``predict``: Table 1-2 numbers of a trained model, and maps from named handles or pose values.
+
+Per-sample numbers (definitions in :mod:`njf.metrics`), averaged over the samples:
+
+* ``L2-V``, ``L2-N``: of the predicted vertex positions against the ground truth;
+* ``L2-J``: the jacobians of the predicted *map* (``solver.jacobians(X_pred)``, what
+  the user sees after the Poisson solve) against those of the ground truth. Table 2
+  reports L2-J for methods that predict no jacobians at all, so it is a property
+  of the map, not of the network's raw ``R_i``;
+* ``flips``: 3D fold-overs, :func:`njf.metrics.inverted_3d` against the source;
+  ``flips_pct`` = 100 · flips / triangles;
+* ``distortion_gt10``: triangles of the predicted map with ``max(σ1, 1/σ2) > 10``.
+
+The same numbers for "no deformation" (predicting the rest shape) are reported
+beside them as a reference. Inference speed (``hz``) is measured on the live
+path, :class:`njf.inference.Predictor`, one code at a time after one warm-up call
+(the global-MLP baseline, which the live path does not take, runs ``NJF.forward``).
+
+Another triangulation of the training surface (``eval --mesh``, §4.5): each of
+its vertices is projected to the closest point of the training source (libigl
+``point_mesh_squared_distance``); its ground-truth position is the barycentric
+interpolation, at that point, of the source's ground-truth positions, and its
+handle region is that of the closest point's nearest corner (handle regions
+follow the same rule in ``predict``). Ground-truth jacobians are then those of
+the transferred map on the other mesh. A mesh whose vertices lie more than
+:data:`MAX_TRANSFER_DISTANCE` of the source's bounding-box diagonal away is refused.
+
+The network only predicts a map up to one translation per component (the solve
+centers it). ``predict`` places the result so that the handle regions best
+match their targets (least squares; a region moves with its handle, rigidly,
+as in the handle-driven datasets), or, without handles, so that each
+component's mass centroid stays where the source's is.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checkpoint import load_model
+from .errors import ModelFileError, NJFError
+from .features import FeatureOptions
+from .inference import Predictor
+from .metrics import distortion_stats, inverted_3d, l2_j, l2_n, l2_v
+from .model import NJF, JacobianMLP
+from .options import check_keys, options_from_dict
+from .preprocess import PreparedMesh, prepare
+
+DISTORTION_THRESHOLD = 10.0
+MAX_TRANSFER_DISTANCE = 0.05  # of the source's bounding-box diagonal
+SPLITS = ("all", "val", "train")
+AVERAGED = ("L2-V", "L2-J", "L2-N", "flips", "flips_pct", "distortion_gt10")
+_SUMMARY_NAMES = {"flips": "flips_avg", "distortion_gt10": "distortion_gt10_avg"}
+
+
+# ---------------------------------------------------------------------------
+# Metrics of one map
+
+
+def map_metrics(mesh: PreparedMesh, X: np.ndarray, X_gt: np.ndarray, J_gt: np.ndarray, full: bool = True) -> dict:
+    """The numbers of one predicted map (see the module docstring).
+
+    Parameters
+    ----------
+    mesh : PreparedMesh
+        The mesh ``X`` lives on.
+    X, X_gt : (n, 3) float arrays
+        Predicted and ground-truth vertex positions (any translation).
+    J_gt : (m, 3, 2) float array
+        Ground-truth jacobians in the triangle frames.
+    full : bool
+        ``False``: only ``L2-V`` and ``L2-J`` (what training validates with).
+
+    Returns
+    -------
+    dict of str to float
+        ``L2-V``, ``L2-J`` and, when ``full``, ``L2-N``, ``flips``, ``flips_pct``, ``distortion_gt10``.
+    """
+    ops = mesh.ops
+    J = mesh.solver.jacobians(X)
+    labels = ops.components if ops.n_components > 1 else None
+    out = {"L2-V": l2_v(X, X_gt, ops.masses, labels), "L2-J": l2_j(J, J_gt, ops.areas)}
+    if full:
+        stats = distortion_stats(J, DISTORTION_THRESHOLD, inverted=inverted_3d(ops.F, X, ops.V))
+        out |= {"L2-N": l2_n(ops.F, X, X_gt, ops.areas), "flips": stats["flips"],
+                "flips_pct": 100.0 * stats["flips"] / ops.n_faces, "distortion_gt10": stats["distortion_gt"]}
+    return out
+
+
+def summarize(per_sample: list[dict]) -> dict:
+    """Means of :data:`AVERAGED` over samples, named as ``eval --json`` prints them (``flips_avg``, ...)."""
+    return {_SUMMARY_NAMES.get(k, k): float(np.mean([s[k] for s in per_sample])) for k in AVERAGED}
+
+
+# ---------------------------------------------------------------------------
+# Moving data between triangulations of one surface
+
+
+@dataclass(frozen=True)
+class SurfaceTransfer:
+    """Closest points of query points on a source surface, to carry per-vertex data across triangulations.
+
+    Attributes
+    ----------
+    corners : (k, 3) int64
+        Source vertices of the triangle holding each closest point.
+    bary : (k, 3) float64
+        Barycentric coordinates of the closest point in that triangle.
+    distance : (k,) float64
+        Distance of each query point to the source surface.
+    """
+
+    corners: np.ndarray
+    bary: np.ndarray
+    distance: np.ndarray
+
+    @classmethod
+    def build(cls, V_src: np.ndarray, F_src: np.ndarray, P: np.ndarray) -> "SurfaceTransfer":
+        """Project points ``P (k, 3)`` onto the mesh ``(V_src (n, 3), F_src (m, 3))``."""
+        import igl
+
+        V_src = np.ascontiguousarray(V_src, dtype=np.float64)
+        F_src = np.ascontiguousarray(F_src, dtype=np.int64)
+        sq, face, C = igl.point_mesh_squared_distance(np.ascontiguousarray(P, dtype=np.float64), V_src, F_src)
+        tri = F_src[face]
+        bary = igl.barycentric_coordinates(C, *(np.ascontiguousarray(V_src[tri[:, j]]) for j in range(3)))
+        return cls(corners=tri, bary=bary, distance=np.sqrt(sq))
+
+    def values(self, X: np.ndarray) -> np.ndarray:
+        """Interpolate source per-vertex values ``(n_src, d)`` at the query points -> ``(k, d)``."""
+        return np.einsum("kj,kjd->kd", self.bary, np.asarray(X, dtype=np.float64)[self.corners])
+
+    def regions(self, regions: dict[str, np.ndarray], n_src: int) -> dict[str, np.ndarray]:
+        """Vertex regions of the source -> of the query points (the label of each closest point's nearest corner)."""
+        label = np.full(n_src, -1, dtype=np.int64)
+        for i, idx in enumerate(regions.values()):
+            label[idx] = i
+        nearest = label[self.corners[np.arange(len(self.corners)), np.argmax(self.bary, axis=1)]]
+        return {name: np.flatnonzero(nearest == i) for i, name in enumerate(regions)}
+
+
+def transfer_to(V_src: np.ndarray, F_src: np.ndarray, V: np.ndarray, name: str) -> SurfaceTransfer:
+    """:meth:`SurfaceTransfer.build` of the vertices ``V`` of mesh ``name``, refusing another surface."""
+    transfer = SurfaceTransfer.build(V_src, F_src, V)
+    diag = float(np.linalg.norm(V_src.max(0) - V_src.min(0)))
+    worst = float(transfer.distance.max()) / diag
+    if worst > MAX_TRANSFER_DISTANCE:
+        raise NJFError(f"{name}: not a triangulation of the training surface (a vertex lies {100 * worst:.1f}% of "
+                       f"the source's diagonal away, more than {100 * MAX_TRANSFER_DISTANCE:.0f}%)")
+    return transfer
+
+
+# ---------------------------------------------------------------------------
+# A model applied to one mesh
+
+
+class _ForwardPredictor:
+    """``NJF.forward`` without gradients, for nets the live :class:`Predictor` does not take (global MLP)."""
+
+    def __init__(self, model: NJF, mesh: PreparedMesh):
+        self.model, self.mesh = model, mesh
+        self.timings: dict[str, float] = {}
+
+    def predict(self, z) -> np.ndarray:
+        """Vertex positions ``(n, 3)`` float64 for one code ``z (z_dim,)``."""
+        t = time.perf_counter()
+        with torch.no_grad():
+            X, _ = self.model(self.mesh, torch.as_tensor(np.asarray(z, dtype=np.float32))[None])
+        self.timings = {"total": time.perf_counter() - t}
+        return X[0].double().numpy()
+
+
+def prepare_for(description: dict, V: np.ndarray, F: np.ndarray) -> PreparedMesh:
+    """``(V, F)`` prepared (:func:`njf.prepare`) with the feature settings of a model's description."""
+    return prepare(V, F, options_from_dict(FeatureOptions, description["features"], "model features"))
+
+
+def live_predictor(model: NJF, description: dict, mesh: PreparedMesh, name: str):
+    """The fastest predictor of ``model`` on ``mesh``: :class:`Predictor`, or ``NJF.forward`` for the global MLP.
+
+    Parameters
+    ----------
+    model, description
+        From :func:`njf.checkpoint.load_model`.
+    mesh : PreparedMesh
+        From :func:`prepare_for`.
+    name : str
+        The mesh's name for messages.
+
+    Returns
+    -------
+    Predictor or _ForwardPredictor
+        ``predict(z) -> (n, 3)`` float64, centered per component; stage seconds in ``timings``.
+
+    Raises
+    ------
+    ModelFileError
+        A global-MLP baseline asked to run on a triangulation other than its own.
+    """
+    if description["arch"] == "global-mlp" and mesh.hash != description.get("mesh_hash"):
+        raise ModelFileError(f"{name}: the global-MLP baseline applies only to the one triangulation it was "
+                             f"trained on ({description['n_faces']} faces), not to another mesh "
+                             f"({mesh.ops.n_faces} faces)")
+    return Predictor(model.net, mesh) if isinstance(model.net, JacobianMLP) else _ForwardPredictor(model, mesh)
+
+
+def handle_regions(description: dict, extras: dict, mesh: PreparedMesh, name: str) -> dict[str, np.ndarray]:
+    """The model's handle regions (``extra.region.<name>``) on ``mesh``, transferred by closest point if needed.
+
+    Returns
+    -------
+    dict of str to (k,) int64
+        Vertex indices of ``mesh`` per handle name; empty for models without handle regions.
+    """
+    regions = {k[len("region."):]: v for k, v in extras.items() if k.startswith("region.")}
+    if not regions or mesh.hash == description.get("mesh_hash"):
+        return regions
+    V_src = extras["source_vertices"]
+    return transfer_to(V_src, extras["source_faces"], mesh.V, name).regions(regions, len(V_src))
+
+
+# ---------------------------------------------------------------------------
+# Evaluation
+
+
+def dataset_identity(dataset) -> dict:
+    """The ``dataset.json`` fields that tell datasets apart (recorded by training, checked by ``--split``)."""
+    return {k: dataset.spec[k] for k in ("kind", "mesh_hash", "params", "seed", "count")}
+
+
+def split_indices(dataset, description: dict, split: str) -> list[int]:
+    """Sample indices of ``split`` ("all", or the model's own "val"/"train" split of this dataset)."""
+    if split not in SPLITS:
+        raise NJFError(f"unknown split {split!r}; valid splits are {', '.join(SPLITS)}")
+    if split == "all":
+        return [int(k) for k in dataset.indices()]
+    training = description.get("training") or {}
+    if training.get("dataset") != dataset_identity(dataset):
+        raise NJFError(f"--split {split}: this model was not trained on this dataset; use --split all")
+    train, val = dataset.split(training["options"]["val"], training["options"]["seed"])
+    return [int(k) for k in (val if split == "val" else train)]
+
+
+def evaluate_model(mesh: PreparedMesh, predictor, dataset, indices, transfer: SurfaceTransfer | None = None,
+                   progress: bool = False) -> dict:
+    """Evaluate a model's predictor on a mesh (see :func:`live_predictor`) on dataset samples.
+
+    Parameters
+    ----------
+    mesh : PreparedMesh
+    predictor : Predictor or _ForwardPredictor
+    dataset : njf.dataset.Dataset
+    indices : sequence of int
+        Samples to evaluate (at least one).
+    transfer : SurfaceTransfer, optional
+        From the dataset's source to ``mesh`` when that is another triangulation.
+    progress : bool
+        Show a progress bar.
+
+    Returns
+    -------
+    dict
+        The averages (``L2-V``, ``L2-J``, ``L2-N``, ``flips_avg``, ``flips_pct``,
+        ``distortion_gt10_avg``), ``hz`` and ``ms_per_frame`` of the predictor,
+        ``samples``, ``vertices``, ``faces``, ``no_deformation`` (the same
+        averages for the rest shape) and ``per_sample`` (index and numbers).
+    """
+    from tqdm import tqdm
+
+    if len(indices) == 0:
+        raise NJFError("nothing to evaluate: the split holds no samples")
+    per_sample, reference, seconds = [], [], 0.0
+    for i, k in enumerate(tqdm(indices, desc="evaluating", disable=not progress, leave=False)):
+        sample = dataset.sample(k)
+        X_gt = sample["X"] if transfer is None else transfer.values(sample["X"])
+        J_gt = mesh.solver.jacobians(X_gt)
+        if i == 0:
+            predictor.predict(sample["z"])  # warm-up: first-call allocations stay out of the timing
+        t = time.perf_counter()
+        X = predictor.predict(sample["z"])
+        seconds += time.perf_counter() - t
+        per_sample.append({"index": int(k), **map_metrics(mesh, X, X_gt, J_gt)})
+        reference.append(map_metrics(mesh, mesh.V, X_gt, J_gt))
+    return {**summarize(per_sample), "hz": len(indices) / seconds, "ms_per_frame": 1000.0 * seconds / len(indices),
+            "samples": len(indices), "vertices": mesh.ops.n_vertices, "faces": mesh.ops.n_faces,
+            "no_deformation": summarize(reference), "per_sample": per_sample}
+
+
+def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: bool = False) -> dict:
+    """``eval``: load a model and a dataset, optionally another triangulation, and evaluate.
+
+    Parameters
+    ----------
+    model_path : path-like
+    data : path-like
+        Dataset folder (see :mod:`njf.dataset`).
+    mesh_path : path-like, optional
+        Another triangulation of the dataset's source surface (ground truth is transferred).
+    split : {"all", "val", "train"}
+    progress : bool
+
+    Returns
+    -------
+    dict
+        See :func:`evaluate_model`; also ``model``, ``data``, ``mesh`` and ``split``.
+    """
+    from .dataset import Dataset
+
+    model, desc, _ = load_model(model_path)
+    dataset = Dataset(data)
+    indices = split_indices(dataset, desc, split)
+    V, F, transfer = other_mesh(dataset, mesh_path)
+    mesh = prepare_for(desc, V, F)
+    predictor = live_predictor(model, desc, mesh, str(mesh_path or Path(data) / "source"))
+    result = evaluate_model(mesh, predictor, dataset, indices, transfer, progress)
+    return {"model": str(model_path), "data": str(data), "mesh": None if mesh_path is None else str(mesh_path),
+            "split": split, **result}
+
+
+def other_mesh(dataset, mesh_path=None) -> tuple[np.ndarray, np.ndarray, SurfaceTransfer | None]:
+    """``(V, F, transfer)`` of the mesh to evaluate on: the dataset's source, or ``mesh_path`` with its transfer."""
+    from .mesh import load_checked
+
+    V_src, F_src = dataset.source()
+    if mesh_path is None:
+        return V_src, F_src, None
+    V, F, _, _ = load_checked(mesh_path)
+    return V, F, transfer_to(V_src, F_src, V, str(mesh_path))
+
+
+# ---------------------------------------------------------------------------
+# Codes from names, placement, predict
+
+
+def _numbers(value, count: int, what: str) -> np.ndarray:
+    """``value`` (a number, or a list of ``count`` numbers) as a float64 array, or a one-line error."""
+    items = value if isinstance(value, list) else [value]
+    if (len(items) != count or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in items)
+            or not np.isfinite(np.asarray(items, dtype=np.float64)).all()):
+        raise NJFError(f"{what} must be {'a number' if count == 1 else f'a list of {count} numbers'}, got {value!r}")
+    return np.asarray(items, dtype=np.float64)
+
+
+def code_from(z_spec: dict, z_dim: int, z=None, handles: dict | None = None, pose: dict | None = None) -> np.ndarray:
+    """The code ``(z_dim,)`` float64 from a raw list, named handle targets or named pose values.
+
+    Parameters
+    ----------
+    z_spec : dict
+        The model's z description (``handles``, ``pose`` or ``raw``).
+    z_dim : int
+    z : list of float, optional
+        The raw code.
+    handles : dict of str to [x, y, z], optional
+        Target positions; handles not named stay at rest.
+    pose : dict of str to float, optional
+        Parameter values; parameters not named keep their default.
+
+    Raises
+    ------
+    NJFError
+        More than one input, an input of the wrong kind for this model, an unknown name
+        (the message lists the valid ones), or a malformed value.
+    """
+    given = [flag for flag, v in (("--z", z), ("--handles", handles), ("--pose", pose)) if v is not None]
+    if len(given) > 1:
+        raise NJFError(f"give one of --z, --handles, --pose, not {' and '.join(given)}")
+    kind = z_spec.get("kind", "raw")
+    if z is not None:
+        return _numbers(z, z_dim, "--z")
+    if (handles is not None and kind != "handles") or (pose is not None and kind != "pose"):
+        use = {"handles": "--handles or --z", "pose": "--pose or --z"}.get(kind, "--z")
+        raise NJFError(f"{given[0]}: this model's code is {kind!r}; use {use}")
+    if kind == "handles":
+        names = [h["name"] for h in z_spec["handles"]]
+        targets = {h["name"]: np.asarray(h["rest"], dtype=np.float64) for h in z_spec["handles"]}
+        if handles is not None:
+            if not isinstance(handles, dict):
+                raise NJFError(f"--handles must be a JSON object mapping handle names to [x, y, z], got {handles!r}")
+            check_keys(handles, names, "--handles")
+            targets |= {name: _numbers(v, 3, f"--handles {name!r}") for name, v in handles.items()}
+        return np.concatenate([targets[name] for name in names])
+    if kind == "pose":
+        names = [p["name"] for p in z_spec["parameters"]]
+        values = {p["name"]: float(p["default"]) for p in z_spec["parameters"]}
+        if pose is not None:
+            if not isinstance(pose, dict):
+                raise NJFError(f"--pose must be a JSON object mapping parameter names to numbers, got {pose!r}")
+            check_keys(pose, names, "--pose")
+            values |= {name: float(_numbers(v, 1, f"--pose {name!r}")[0]) for name, v in pose.items()}
+        return np.array([values[name] for name in names])
+    raise NJFError("this model takes a raw code: give --z")
+
+
+def place(X: np.ndarray, mesh: PreparedMesh, z_spec: dict, z: np.ndarray, regions: dict) -> np.ndarray:
+    """Translate a prediction (centered per component) into the source's world frame.
+
+    Per component, the translation is the mass-weighted least-squares fit of the
+    component's handle-region vertices onto their rest positions moved by their
+    handle's offset (``target - rest``); a component without handle vertices
+    keeps the source's mass centroid.
+
+    Parameters
+    ----------
+    X : (n, 3) float array
+    mesh : PreparedMesh
+    z_spec : dict
+    z : (z_dim,) float array
+        The code ``X`` was predicted from (handle targets, for handle codes).
+    regions : dict of str to (k,) int
+        Handle regions on ``mesh``.
+
+    Returns
+    -------
+    (n, 3) float64
+    """
+    ops = mesh.ops
+    goal = ops.V.copy()
+    use = np.ones(ops.n_vertices, dtype=bool)
+    if z_spec.get("kind") == "handles" and regions:
+        rest = {h["name"]: np.asarray(h["rest"], dtype=np.float64) for h in z_spec["handles"]}
+        target = dict(zip(rest, np.asarray(z, dtype=np.float64).reshape(-1, 3)))
+        in_region = np.zeros(ops.n_vertices, dtype=bool)
+        for name, idx in regions.items():
+            goal[idx] += target[name] - rest[name]
+            in_region[idx] = True
+        has_handles = np.bincount(ops.components[in_region], minlength=ops.n_components) > 0
+        use = in_region | ~has_handles[ops.components]
+    w = ops.masses * use
+    shift = np.stack([np.bincount(ops.components, weights=w * (goal - X)[:, c], minlength=ops.n_components)
+                      for c in range(3)], axis=1) / np.bincount(ops.components, weights=w)[:, None]
+    return X + shift[ops.components]
+
+
+def predict(model_path, mesh_path, out, z=None, handles: dict | None = None, pose: dict | None = None) -> np.ndarray:
+    """``predict``: apply a model to a mesh for one code and write the result atomically.
+
+    Parameters
+    ----------
+    model_path, mesh_path, out : path-like
+        ``out`` is an ``.obj`` or ``.ply`` file.
+    z, handles, pose
+        See :func:`code_from` (none of them: the rest/default code).
+
+    Returns
+    -------
+    (n, 3) float64
+        The written vertex positions.
+    """
+    from .mesh import load_checked
+    from .shapes import save_mesh
+
+    model, desc, extras = load_model(model_path)
+    V, F, _, _ = load_checked(mesh_path)
+    mesh = prepare_for(desc, V, F)
+    predictor = live_predictor(model, desc, mesh, str(mesh_path))
+    z_spec = desc.get("z") or {"kind": "raw"}
+    code = code_from(z_spec, desc["z_dim"], z, handles, pose)
+    X = place(predictor.predict(code), mesh, z_spec, code, handle_regions(desc, extras, mesh, str(mesh_path)))
+    save_mesh(out, X, F)
+    return X
+
+
+# ---------------------------------------------------------------------------
+# Command line
+
+
+def _json_arg(text: str | None, flag: str):
+    """Parse a JSON command-line value given inline or as a file name."""
+    if text is None:
+        return None
+    try:
+        is_file = Path(text).is_file()
+    except OSError:  # e.g. an inline value too long to be a file name
+        is_file = False
+    source = Path(text).read_text() if is_file else text
+    try:
+        return json.loads(source)
+    except json.JSONDecodeError as e:
+        raise NJFError(f"{flag}: neither a JSON file nor valid JSON ({e.msg} at character {e.pos})") from None
+
+
+def _table(results: dict) -> str:
+    """The human-readable form of :func:`evaluate`'s result."""
+    keys = ("L2-V", "L2-J", "L2-N", "flips_avg", "flips_pct", "distortion_gt10_avg")
+    rows = [" " * 16 + "".join(f"{k:>21s}" for k in keys)]
+    for label, numbers in (("model", results), ("no deformation", results["no_deformation"])):
+        rows.append(f"{label:16s}" + "".join(f"{numbers[k]:21.4g}" for k in keys))
+    return "\n".join([f"{results['samples']} sample(s) ({results['split']}) on {results['mesh'] or 'the source'}: "
+                      f"{results['vertices']} vertices, {results['faces']} faces", *rows,
+                      f"live inference: {results['hz']:.1f} Hz ({results['ms_per_frame']:.2f} ms per frame)"])
+
+
+def _cmd_eval(args) -> int:
+    from .runtime import set_threads
+
+    set_threads(args.threads)
+    results = evaluate(args.model, args.data, args.mesh, args.split, progress=not args.json)
+    print(json.dumps(results) if args.json else _table(results))
+    return 0
+
+
+def _cmd_predict(args) -> int:
+    t = time.perf_counter()
+    X = predict(args.model, args.mesh, args.out, _json_arg(args.z, "--z"), _json_arg(args.handles, "--handles"),
+                _json_arg(args.pose, "--pose"))
+    print(f"wrote {args.out} ({len(X)} vertices, {1000 * (time.perf_counter() - t):.0f} ms)")
+    return 0
+
+
+def add_parser(subparsers) -> None:
+    """Register the ``eval`` and ``predict`` commands on an ``argparse`` subparsers object."""
+    e = subparsers.add_parser("eval", help="L2-V/J/N, fold-overs, distortion and live Hz of a model on a dataset",
+                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    e.add_argument("--model", required=True, help="model file from train")
+    e.add_argument("--data", required=True, help="dataset folder")
+    e.add_argument("--mesh", help="another triangulation of the source surface (ground truth is transferred)")
+    e.add_argument("--split", default="all", choices=SPLITS,
+                   help="samples: all, or the model's own validation/training split of this dataset")
+    e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.add_argument("--threads", type=int, default=0,
+                   help="torch CPU threads (0: torch's choice; 1 is faster while another process holds a core)")
+    e.set_defaults(func=_cmd_eval)
+
+    p = subparsers.add_parser("predict", help="apply a model to a mesh for one code and write the mesh")
+    p.add_argument("--model", required=True, help="model file from train")
+    p.add_argument("--mesh", required=True, help="mesh to deform (the training source or another triangulation)")
+    p.add_argument("--z", help="raw code: JSON list (inline or a file)")
+    p.add_argument("--handles", help='JSON object (inline or a file) {"name": [x, y, z]}; unnamed handles stay at rest')
+    p.add_argument("--pose", help='JSON object (inline or a file) {"name": value}; unnamed parameters keep default')
+    p.add_argument("--out", required=True, help="output .obj or .ply, written atomically")
+    p.set_defaults(func=_cmd_predict)

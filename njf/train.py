@@ -1,0 +1,762 @@
+"""``train``: fit an NJF (or the global-MLP baseline of §4.4) to a dataset of maps of one source mesh (§3.3, §3.5).
+
+The loop
+--------
+The source mesh is prepared once (:func:`njf.prepare`: features and one
+factorization, which the Poisson layer's backward pass reuses). Ground-truth
+jacobians ``solver.jacobians(X)`` are computed once per sample. Each step takes
+a batch of targets of that mesh and minimizes eq. (9), ``10 l_vertex + l_jacobian``
+(:func:`njf.losses.total_loss`), with Adam at 1e-3. When the validation loss
+plateaus (no relative improvement of 1e-4 for ``patience`` epochs) the rate
+drops tenfold, to at least 1e-4; a plateau at the minimum rate ends training,
+as §3.5 describes. The model with the lowest validation loss (training loss
+when there is no validation split) is written after every improvement; at the
+end it is evaluated (:func:`njf.evaluate.evaluate_model`) and written again with
+those metrics.
+
+The code ``z``
+--------------
+``z`` is the sample's code as stored: handle target positions (3 numbers per
+handle) or pose parameter values. It is standardized per entry with the mean and
+standard deviation over the training split (entries that never vary are only
+centered); the standardization is folded into the first layer when the model is
+written, so a model file takes the raw code (``description["z_standardization"]``
+records the mean and std with ``"folded": true``; nothing needs reapplying).
+
+Files
+-----
+``MODEL``: :func:`njf.checkpoint.save_model` with ``z`` (the dataset's z spec,
+handle regions moved to ``extra.region.<name>`` vertex indices),
+``mesh_hash``, ``features``, ``training`` (options, dataset identity, world size,
+history: epoch, seconds, lr, train loss, validation loss, L2-V and L2-J) and
+``metrics``, plus ``extra.source_vertices`` and ``extra.source_faces`` (to move
+handle regions to other triangulations). ``MODEL.train-state``: written
+atomically after every epoch, a safetensors file holding the current weights,
+Adam's state (``optim.<param>.<key>``) and the torch RNG state, with JSON
+metadata for the epoch, history, plateau state, best epoch, options and the
+standardization. Nothing is ever unpickled. ``--resume`` continues from it; the
+shuffling order is a function of ``(seed, epoch)``, so an interrupted and
+resumed run ends with the same weights as an uninterrupted one (bitwise on CPU).
+
+Several processes
+-----------------
+Under ``torchrun`` (``WORLD_SIZE`` > 1) every process initializes
+``torch.distributed`` (gloo on CPU, NCCL on CUDA, device ``cuda:LOCAL_RANK``), wraps
+the model in ``DistributedDataParallel`` and takes every ``WORLD_SIZE``-th sample
+of each epoch's order (padded like ``DistributedSampler``); ``--batch`` is the
+global batch, split evenly. Validation sums are all-reduced, so every process
+takes the same decisions; only rank 0 writes files and shows progress.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .atomic import atomic_path
+from .checkpoint import describe, load_model, save_model
+from .errors import NJFError, OptionsError
+from .evaluate import dataset_identity, evaluate_model, live_predictor, map_metrics, other_mesh, prepare_for
+from .features import FeatureOptions
+from .losses import total_loss
+from .model import GROUPS, NJF, GlobalMLP, JacobianMLP
+from .options import options_from_dict
+from .preprocess import PreparedMesh, prepare
+
+ARCHS = ("njf", "global-mlp")
+DEVICES = ("cpu", "cuda", "auto")
+STATE_FORMAT = "njf-train-state"
+STATE_VERSION = 1
+#: Options a resumed run may change; the others must stay those of the interrupted run.
+RESUMABLE = ("epochs", "time_limit", "device")
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    """Training settings (recorded in the model file).
+
+    Attributes
+    ----------
+    epochs : int
+        Most epochs in all (a resumed run counts the earlier ones).
+    batch : int
+        Targets per optimizer step, over all processes.
+    lr, min_lr : float
+        Initial and smallest learning rate.
+    patience : int
+        Epochs without improvement that make a plateau.
+    val : float
+        Fraction of the samples held out for validation.
+    seed : int
+        Seeds the initial weights, the split and every epoch's order.
+    device : {"cpu", "cuda", "auto"}
+    arch : {"njf", "global-mlp"}
+    hidden, layers : int
+        Width of the hidden layers and number of linear layers of the network.
+    wks_dim, n_eigen : int
+        Centroid-feature settings (:class:`njf.features.FeatureOptions`).
+    time_limit : float
+        Minutes this run may take (0: no limit); it stops before an epoch that would end past it.
+    """
+
+    epochs: int = 100
+    batch: int = 32
+    lr: float = 1e-3
+    min_lr: float = 1e-4
+    patience: int = 10
+    val: float = 0.1
+    seed: int = 0
+    device: str = "cpu"
+    arch: str = "njf"
+    hidden: int = 128
+    layers: int = 5
+    wks_dim: int = 50
+    n_eigen: int = 64
+    time_limit: float = 0.0
+
+    def __post_init__(self):
+        for name, ok, want in (("arch", self.arch in ARCHS, f"one of {', '.join(ARCHS)}"),
+                               ("device", self.device in DEVICES, f"one of {', '.join(DEVICES)}"),
+                               ("epochs", self.epochs >= 1, "at least 1"), ("batch", self.batch >= 1, "at least 1"),
+                               ("lr", self.lr > 0, "positive"), ("min_lr", 0 < self.min_lr <= self.lr, "in (0, lr]"),
+                               ("patience", self.patience >= 0, "at least 0"), ("val", 0 <= self.val < 1, "in [0, 1)"),
+                               ("hidden", self.hidden >= GROUPS and self.hidden % GROUPS == 0,
+                                f"a positive multiple of {GROUPS}"),
+                               ("layers", self.layers >= 2, "at least 2"),
+                               ("time_limit", self.time_limit >= 0, "at least 0")):
+            if not ok:
+                raise OptionsError(f"train: option {name!r} must be {want}, got {getattr(self, name)!r}")
+
+    @property
+    def features(self) -> FeatureOptions:
+        return FeatureOptions(wks_dim=self.wks_dim, n_eigen=self.n_eigen)
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns.
+
+    Attributes
+    ----------
+    model : NJF
+        The best model, taking raw codes (as written to ``path``).
+    description : dict
+        Its description (with ``training`` and ``metrics``).
+    path : Path
+    stopped : str
+        Why training ended: ``"epochs"``, ``"plateau"`` or ``"time limit"``.
+    """
+
+    model: NJF
+    description: dict
+    path: Path
+    stopped: str
+
+    @property
+    def history(self) -> list[dict]:
+        return self.description["training"]["history"]
+
+
+# ---------------------------------------------------------------------------
+# Pieces of the loop
+
+
+@dataclass(frozen=True)
+class Standardization:
+    """Per-entry affine map of the code, ``(z - mean) / std``.
+
+    Attributes
+    ----------
+    mean, std : (z_dim,) float64
+    """
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, Z: np.ndarray) -> "Standardization":
+        """From training codes ``Z (N, z_dim)``; an entry that never varies gets ``std = 1``."""
+        mean, std = Z.mean(axis=0), Z.std(axis=0)
+        return cls(mean, np.where(std > 1e-9 * (1.0 + np.abs(mean)), std, 1.0))
+
+    def __call__(self, Z: np.ndarray) -> np.ndarray:
+        return (Z - self.mean) / self.std
+
+    def to_json(self) -> dict:
+        return {"mean": self.mean.tolist(), "std": self.std.tolist()}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "Standardization":
+        return cls(np.asarray(d["mean"], dtype=np.float64), np.asarray(d["std"], dtype=np.float64))
+
+    def fold(self, model: NJF) -> NJF:
+        """A copy of ``model`` taking raw codes: the first layer's ``W_z / std`` and ``b - W_z mean / std``."""
+        out = copy.deepcopy(model)
+        first = out.net.first if isinstance(out.net, JacobianMLP) else out.net.body[0]
+        z_dim = len(self.mean)
+        mean, std = (torch.as_tensor(a, device=first.weight.device) for a in (self.mean, self.std))
+        with torch.no_grad():
+            Wz = first.weight[:, :z_dim].double() / std
+            bias = first.bias.double() - Wz @ mean
+            first.weight[:, :z_dim] = Wz.to(first.weight.dtype)
+            first.bias.copy_(bias.to(first.bias.dtype))
+        return out
+
+
+@dataclass
+class Plateau:
+    """``ReduceLROnPlateau`` (mode min, relative threshold) that also ends training at the minimum rate.
+
+    Attributes
+    ----------
+    lr, min_lr : float
+    patience : int
+    factor, threshold : float
+    best : float or None
+        Best value seen (``None`` before the first).
+    bad_epochs : int
+    done : bool
+        A plateau was reached at ``min_lr``.
+    """
+
+    lr: float
+    min_lr: float
+    patience: int
+    factor: float = 0.1
+    threshold: float = 1e-4
+    best: float | None = None
+    bad_epochs: int = 0
+    done: bool = False
+
+    def step(self, value: float) -> None:
+        """Record one epoch's validation value."""
+        if self.best is None or value < self.best * (1.0 - self.threshold):
+            self.best, self.bad_epochs = value, 0
+            return
+        self.bad_epochs += 1
+        if self.bad_epochs <= self.patience:
+            return
+        if math.isclose(self.lr, self.min_lr) or self.lr < self.min_lr:
+            self.done = True
+        else:
+            self.lr, self.bad_epochs = max(self.lr * self.factor, self.min_lr), 0
+
+
+@dataclass(frozen=True)
+class Processes:
+    """This process's place among the training processes.
+
+    Attributes
+    ----------
+    rank, world : int
+    device : torch.device
+    """
+
+    rank: int
+    world: int
+    device: torch.device
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def sum(self, values: list[float]) -> list[float]:
+        """Element-wise sums over all processes."""
+        if self.world == 1:
+            return list(values)
+        t = torch.tensor(values, dtype=torch.float64, device=self.device)
+        torch.distributed.all_reduce(t)
+        return t.tolist()
+
+
+def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+    """``"cpu"``, ``"cuda"`` (refused without CUDA) or ``"auto"`` (CUDA when available)."""
+    cuda = torch.cuda.is_available()
+    if name == "cuda" and not cuda:
+        raise NJFError("--device cuda: no CUDA device is available (use --device cpu or auto)")
+    if name == "cpu" or not cuda:
+        return torch.device("cpu")
+    return torch.device("cuda", local_rank)
+
+
+@contextlib.contextmanager
+def processes(device: str):
+    """Yield :class:`Processes`; under ``torchrun`` (``WORLD_SIZE`` > 1) set up and tear down ``torch.distributed``."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    dev = resolve_device(device, int(os.environ.get("LOCAL_RANK", "0")))
+    if world == 1:
+        yield Processes(0, 1, dev)
+        return
+    import torch.distributed as dist
+
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+    try:
+        yield Processes(dist.get_rank(), dist.get_world_size(), dev)
+    finally:
+        dist.destroy_process_group()
+
+
+def epoch_order(count: int, seed: int, epoch: int) -> np.ndarray:
+    """The shuffled order ``(count,)`` of the training samples in ``epoch`` (a function of seed and epoch only)."""
+    return np.random.default_rng([seed, epoch]).permutation(count)
+
+
+def shard(order: np.ndarray, rank: int, world: int) -> np.ndarray:
+    """Entries ``rank, rank + world, ...`` of ``order``, padded from its start to equal lengths (DistributedSampler)."""
+    pad = -len(order) % world
+    return np.concatenate([order, order[:pad]])[rank::world]
+
+
+@dataclass
+class Samples:
+    """Standardized codes, targets and target jacobians, as tensors on the training device.
+
+    Attributes
+    ----------
+    z : (N, z_dim) tensor
+    X : (N, n, 3) tensor
+    J : (N, m, 3, 2) tensor
+        Ground-truth jacobians in the triangle frames.
+    """
+
+    z: torch.Tensor
+    X: torch.Tensor
+    J: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.z)
+
+
+def read_samples(dataset, indices, mesh: PreparedMesh, progress: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Codes ``(N, z_dim)``, targets ``(N, n, 3)`` and their jacobians ``(N, m, 3, 2)`` (float64) of some samples.
+
+    The dataset reader checks each sample's shapes against its z spec and source mesh.
+    """
+    from tqdm import tqdm
+
+    samples = [dataset.sample(k) for k in tqdm(indices, desc="reading samples", disable=not progress, leave=False)]
+    X = np.stack([s["X"] for s in samples])
+    return np.stack([s["z"] for s in samples]), X, mesh.solver.jacobians(X)
+
+
+def build_model(arch: str, feature_dim: int, z_dim: int, n_faces: int, hidden: int, layers: int) -> NJF:
+    """An untrained :class:`NJF` around a :class:`JacobianMLP` (``"njf"``) or :class:`GlobalMLP`."""
+    net = (JacobianMLP(feature_dim, z_dim, hidden, layers) if arch == "njf" else
+           GlobalMLP(z_dim, n_faces, hidden, layers))
+    return NJF(net)
+
+
+class _Loss:
+    """Eq. (9) on one prepared mesh (its masses, areas and components as tensors on the device)."""
+
+    def __init__(self, mesh: PreparedMesh, device: torch.device):
+        ops = mesh.ops
+        self.masses = torch.as_tensor(ops.masses, dtype=torch.float32, device=device)
+        self.areas = torch.as_tensor(ops.areas, dtype=torch.float32, device=device)
+        self.components = torch.as_tensor(ops.components, device=device) if ops.n_components > 1 else None
+        self.n_components = ops.n_components
+
+    def __call__(self, model, mesh, z, X_gt, J_gt):
+        """``(loss, parts, X)`` of one batch; ``parts`` holds the float vertex and jacobian terms."""
+        X, R = model(mesh, z)
+        loss, parts = total_loss(X, X_gt, R, J_gt, self.masses, self.areas, self.components, self.n_components)
+        return loss, parts, X
+
+
+def validate(model: NJF, mesh: PreparedMesh, loss_fn: _Loss, data: Samples, procs: Processes, batch: int) -> dict:
+    """Validation loss, L2-V and L2-J averaged over ``data`` (every process takes its share; sums are reduced).
+
+    """
+    mine = np.arange(procs.rank, len(data), procs.world)
+    sums = [0.0, 0.0, 0.0, 0.0]  # loss, L2-V, L2-J, count
+    with torch.no_grad():
+        for s in range(0, len(mine), batch):
+            b = torch.as_tensor(mine[s:s + batch], device=procs.device)
+            loss, _, X = loss_fn(model, mesh, data.z[b], data.X[b], data.J[b])
+            sums[0] += loss.item() * len(b)
+            for x, x_gt, j_gt in zip(X.double().cpu().numpy(), data.X[b].double().cpu().numpy(),
+                                     data.J[b].double().cpu().numpy()):
+                m = map_metrics(mesh, x, x_gt, j_gt, full=False)
+                sums[1] += m["L2-V"]
+                sums[2] += m["L2-J"]
+            sums[3] += len(b)
+    loss, l2v, l2j, count = procs.sum(sums)
+    return {"loss": loss / count, "L2-V": l2v / count, "L2-J": l2j / count}
+
+
+# ---------------------------------------------------------------------------
+# The training state file
+
+
+def state_path(model_path) -> Path:
+    """The training-state file next to a model file: ``MODEL.train-state``."""
+    return Path(str(model_path) + ".train-state")
+
+
+def save_state(path, model: NJF, optimizer: torch.optim.Optimizer, info: dict) -> None:
+    """Write the training state atomically (safetensors: weights, Adam state, RNG; JSON metadata: ``info``)."""
+    from safetensors.torch import save_file
+
+    opt = optimizer.state_dict()
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    for pid, entry in opt["state"].items():
+        tensors |= {f"optim.{pid}.{k}": torch.as_tensor(v).detach().cpu().contiguous() for k, v in entry.items()}
+    tensors["rng.torch"] = torch.get_rng_state()
+    meta = {"format": STATE_FORMAT, "format_version": str(STATE_VERSION),
+            "state": json.dumps({**info, "param_groups": opt["param_groups"]})}
+    with atomic_path(path, suffix=".safetensors") as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
+
+
+def read_state(path) -> tuple[dict, dict[str, torch.Tensor]]:
+    """``(info, tensors)`` of a training-state file.
+
+    Raises
+    ------
+    NJFError
+        Missing, not a training state, or unreadable.
+    """
+    from safetensors import SafetensorError, safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise NJFError(f"{path}: no training state to resume from (train without --resume first)")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+        if meta.get("format") != STATE_FORMAT or meta.get("format_version") != str(STATE_VERSION):
+            raise ValueError(f"format {meta.get('format')!r} version {meta.get('format_version')!r}")
+        return json.loads(meta["state"]), tensors
+    except (SafetensorError, OSError, ValueError, KeyError) as e:
+        raise NJFError(f"{path}: not a readable training state ({str(e).splitlines()[0]})") from None
+
+
+def restore_state(info: dict, tensors: dict, model: NJF, optimizer: torch.optim.Optimizer) -> None:
+    """Load weights, Adam state and the torch RNG state from :func:`read_state`'s output."""
+    model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
+    state: dict[int, dict] = {}
+    for name, v in tensors.items():
+        if name.startswith("optim."):
+            _, pid, key = name.split(".", 2)
+            state.setdefault(int(pid), {})[key] = v
+    optimizer.load_state_dict({"state": state, "param_groups": info["param_groups"]})
+    torch.set_rng_state(tensors["rng.torch"])
+
+
+def resumed_options(stored: dict, given) -> TrainOptions:
+    """The interrupted run's options with the changes :data:`RESUMABLE` allows.
+
+    Parameters
+    ----------
+    stored : dict
+        Options recorded in the training state.
+    given : TrainOptions, mapping or None
+        Options asked for now (a mapping names only the ones the user set).
+
+    Raises
+    ------
+    OptionsError
+        Asking to change an option that must stay the same.
+    """
+    given = dataclasses.asdict(given) if isinstance(given, TrainOptions) else dict(given or {})
+    fixed = {k: v for k, v in given.items() if k not in RESUMABLE and k in stored and stored[k] != v}
+    if fixed:
+        raise OptionsError("--resume: " + ", ".join(f"{k} is {stored[k]!r} in the interrupted run, not {v!r}"
+                                                    for k, v in fixed.items()))
+    return options_from_dict(TrainOptions, {**stored, **given}, "train")
+
+
+# ---------------------------------------------------------------------------
+# train()
+
+
+def _model_files(mesh: PreparedMesh, z_spec: dict) -> tuple[dict, dict[str, np.ndarray]]:
+    """The z spec as written to model files (handle regions moved out) and the extra arrays."""
+    extras = {"source_vertices": mesh.V, "source_faces": mesh.F}
+    if z_spec["kind"] == "handles":
+        extras |= {f"region.{h['name']}": np.asarray(h["region"], dtype=np.int64) for h in z_spec["handles"]}
+        z_spec = {**z_spec, "handles": [{k: v for k, v in h.items() if k != "region"} for h in z_spec["handles"]]}
+    return z_spec, extras
+
+
+class _Run:
+    """One training run in one process: data and model set up (or restored), then :meth:`epochs` and :meth:`finish`.
+
+    ``info`` and ``tensors`` are a training state (:func:`read_state`) to continue from, or empty.
+    """
+
+    def __init__(self, data, out: Path, opts: TrainOptions, procs: Processes, info: dict, tensors: dict,
+                 progress: bool):
+        from .dataset import Dataset
+
+        self.out, self.opts, self.procs, self.say = out, opts, procs, progress and procs.main
+        self.t_start = time.perf_counter()
+        self.dataset = Dataset(data)
+        identity = dataset_identity(self.dataset)
+        if info and info["dataset"] != identity:
+            raise NJFError(f"--resume: {data} is not the dataset the interrupted run trained on")
+        if opts.batch % procs.world:
+            raise NJFError(f"--batch {opts.batch} must be a multiple of the {procs.world} training processes")
+        self.mesh = prepare(*self.dataset.source(), opts.features)
+        self.train_idx, self.val_idx = self.dataset.split(opts.val, opts.seed)
+        if len(self.train_idx) == 0:
+            raise NJFError(f"{data}: no training samples (the dataset holds {len(self.dataset.indices())})")
+        counts = {"train": len(self.train_idx), "val": len(self.val_idx)}
+        if info and info["samples"] != counts:
+            raise NJFError(f"--resume: {data} now holds {counts['train']} + {counts['val']} finished samples, the "
+                           f"interrupted run had {info['samples']['train']} + {info['samples']['val']}")
+        raw = {name: read_samples(self.dataset, idx, self.mesh, self.say)
+               for name, idx in (("train", self.train_idx), ("val", self.val_idx)) if len(idx)}
+        self.norm = (Standardization.from_json(info["z_standardization"]) if info else
+                     Standardization.fit(raw["train"][0]))
+        f32 = dict(dtype=torch.float32, device=procs.device)
+        self.sets = {name: Samples(torch.as_tensor(self.norm(Z), **f32), torch.as_tensor(X, **f32),
+                                   torch.as_tensor(J, **f32)) for name, (Z, X, J) in raw.items()}
+        torch.manual_seed(opts.seed)
+        self.model = build_model(opts.arch, self.mesh.features.shape[1], self.sets["train"].z.shape[1],
+                                 self.mesh.ops.n_faces, opts.hidden, opts.layers).to(procs.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=opts.lr)
+        self.plateau = Plateau(opts.lr, opts.min_lr, opts.patience)
+        self.history, self.best, self.start = [], None, 0
+        self.loss = _Loss(self.mesh, procs.device)
+        self.z_spec, self.extras = _model_files(self.mesh, self.dataset.z_spec)
+        self.training = {"data": str(data), "dataset": identity, "options": dataclasses.asdict(opts),
+                         "world_size": procs.world, "device": str(procs.device),
+                         "samples": counts}
+        if info:
+            restore_state(info, tensors, self.model, self.optimizer)
+            self.plateau = Plateau(**info["plateau"])
+            self.history, self.best, self.start = info["history"], info["best"], info["epoch"]
+
+    def description(self, model: NJF, metrics: dict) -> dict:
+        """The model file's description of ``model`` (the best so far) with ``metrics``."""
+        return describe(model, self.opts.features, self.z_spec, mesh_hash=self.mesh.hash,
+                        z_standardization={**self.norm.to_json(), "folded": True},
+                        training={**self.training, "history": self.history, "best_epoch": self.best["epoch"]},
+                        metrics=metrics)
+
+    def _train_epoch(self, net, epoch: int) -> dict:
+        """One pass over the training samples; the mean loss and its two terms over all processes."""
+        from tqdm import tqdm
+
+        data, procs = self.sets["train"], self.procs
+        mine = shard(epoch_order(len(data), self.opts.seed, epoch), procs.rank, procs.world)
+        step = self.opts.batch // procs.world
+        sums = np.zeros(4)  # loss, vertex, jacobian, count
+        self.model.train()
+        with tqdm(total=len(mine) * procs.world, desc=f"epoch {epoch + 1}/{self.opts.epochs}", disable=not self.say,
+                  leave=False) as bar:
+            for s in range(0, len(mine), step):
+                b = torch.as_tensor(mine[s:s + step], device=procs.device)
+                loss, parts, _ = self.loss(net, self.mesh, data.z[b], data.X[b], data.J[b])
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.optimizer.step()
+                sums += len(b) * np.array([loss.item(), parts["vertex"], parts["jacobian"], 1.0])
+                bar.update(len(b) * procs.world)
+                bar.set_postfix(loss=f"{loss.item():.4g}", vertex=f"{parts['vertex']:.3g}",
+                                jacobian=f"{parts['jacobian']:.3g}")
+        loss, vertex, jacobian, count = procs.sum(sums.tolist())
+        return {"loss": loss / count, "vertex": vertex / count, "jacobian": jacobian / count}
+
+    def _stop_reason(self, next_seconds: float) -> str | None:
+        """``"plateau"``, ``"time limit"`` (an epoch of ``next_seconds`` would end past it) or None."""
+        if self.plateau.done:
+            return "plateau"
+        elapsed = time.perf_counter() - self.t_start
+        if self.opts.time_limit and elapsed + next_seconds > 60.0 * self.opts.time_limit:
+            return "time limit"
+        return None
+
+    def epochs(self) -> str:
+        """Train until the epoch count, a plateau at the minimum rate or the time limit; returns which."""
+        from tqdm import tqdm
+
+        procs = self.procs
+        net = self.model
+        if procs.world > 1:
+            net = torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[procs.device] if procs.device.type == "cuda" else None)
+        last_seconds = 0.0
+        for epoch in range(self.start, self.opts.epochs):
+            stop = self._stop_reason(last_seconds)
+            if stop and self.best is None:
+                raise NJFError(f"--time-limit {self.opts.time_limit:g} min: no time left for one epoch after "
+                               f"{time.perf_counter() - self.t_start:.0f} s of set-up")
+            if stop:
+                return stop
+            t0 = time.perf_counter()
+            tr = self._train_epoch(net, epoch)
+            self.model.eval()
+            va = (validate(self.model, self.mesh, self.loss, self.sets["val"], procs, self.opts.batch)
+                  if "val" in self.sets else None)
+            value = (va or tr)["loss"]
+            if not math.isfinite(value):
+                raise NJFError(f"training diverged (loss {value} in epoch {epoch + 1}); try a lower --lr")
+            lr = self.plateau.lr
+            self.plateau.step(value)
+            for group in self.optimizer.param_groups:
+                group["lr"] = self.plateau.lr
+            last_seconds = time.perf_counter() - t0
+            self.history.append({"epoch": epoch + 1, "seconds": last_seconds, "lr": lr,
+                                 "train_loss": tr["loss"], "train_vertex": tr["vertex"],
+                                 "train_jacobian": tr["jacobian"],
+                                 **{f"val_{k}": (va or {}).get(k) for k in ("loss", "L2-V", "L2-J")}})
+            improved = self.best is None or value < self.best["value"]
+            if improved:
+                self.best = {"epoch": epoch + 1, "value": value}
+            if procs.main:
+                self._write(improved, va)
+            if self.say:
+                v = f"val loss {va['loss']:.4g}, L2-V {va['L2-V']:.3f}, L2-J {va['L2-J']:.3f}" if va else "no val"
+                tqdm.write(f"epoch {epoch + 1}: {last_seconds:.1f} s, lr {lr:.0e}, "
+                           f"train loss {tr['loss']:.4g}, {v}{' (best)' if improved else ''}")
+        return self._stop_reason(0.0) or "epochs"
+
+    def _write(self, improved: bool, va: dict | None) -> None:
+        """Write the best model (when it improved) and then the training state, each atomically."""
+        if improved:
+            best = self.norm.fold(self.model).cpu()
+            save_model(self.out, best, self.description(best, {"epoch": self.best["epoch"], **(va or {})}),
+                       self.extras)
+        save_state(state_path(self.out), self.model, self.optimizer,
+                   {"epoch": self.history[-1]["epoch"], "options": self.training["options"],
+                    "dataset": self.training["dataset"], "samples": self.training["samples"],
+                    "history": self.history, "best": self.best,
+                    "plateau": dataclasses.asdict(self.plateau), "z_standardization": self.norm.to_json()})
+
+    def finish(self, apply_mesh=None) -> tuple[NJF, dict]:
+        """Evaluate the best model in full (and on ``apply_mesh``); write it again with those metrics."""
+        model, _, _ = load_model(self.out)
+        description = self.description(model, {})
+        split, indices = ("val", self.val_idx) if len(self.val_idx) else ("train", self.train_idx)
+        predictor = live_predictor(model, description, self.mesh, "source")
+        metrics = {"split": split, "epoch": self.best["epoch"],
+                   **_without_samples(evaluate_model(self.mesh, predictor, self.dataset, indices))}
+        if apply_mesh is not None:
+            V, F, transfer = other_mesh(self.dataset, apply_mesh)
+            mesh = prepare_for(description, V, F)
+            predictor = live_predictor(model, description, mesh, str(apply_mesh))
+            metrics["apply_mesh"] = {"mesh": str(apply_mesh), **_without_samples(
+                evaluate_model(mesh, predictor, self.dataset, indices, transfer))}
+        description = self.description(model, metrics)
+        save_model(self.out, model, description, self.extras)
+        return model, description
+
+
+def train(data, out, options: TrainOptions | dict | None = None, resume: bool = False, apply_mesh=None,
+          progress: bool = True) -> TrainResult | None:
+    """Train a model on a dataset and write the best one to ``out``.
+
+    Parameters
+    ----------
+    data : path-like
+        Dataset folder (:class:`njf.dataset.Dataset`).
+    out : path-like
+        Model file to write; the training state goes to :func:`state_path` ``(out)``.
+    options : TrainOptions or dict, optional
+        With ``resume``, a dict names only the options to change (see :data:`RESUMABLE`).
+    resume : bool
+        Continue the run whose state is next to ``out``.
+    apply_mesh : path-like, optional
+        Another triangulation of the source surface: the final model is also evaluated
+        on it (as ``eval --mesh``) into ``metrics["apply_mesh"]``. Refused up front for
+        the global-MLP baseline.
+    progress : bool
+        Show progress bars and one line per epoch (rank 0 only).
+
+    Returns
+    -------
+    TrainResult, or None in processes other than rank 0
+    """
+    out = Path(out)
+    info, tensors = read_state(state_path(out)) if resume else ({}, {})
+    opts = (resumed_options(info["options"], options) if resume else
+            options if isinstance(options, TrainOptions) else options_from_dict(TrainOptions, options, "train"))
+    if opts.arch == "global-mlp" and apply_mesh is not None:
+        raise NJFError("--apply-mesh: the global-MLP baseline cannot be applied to another triangulation")
+    with processes(opts.device) as procs:
+        run = _Run(data, out, opts, procs, info, tensors, progress)
+        stopped = run.epochs()
+        if not procs.main:
+            return None
+        model, description = run.finish(apply_mesh)
+        return TrainResult(model, description, out, stopped)
+
+
+def _without_samples(result: dict) -> dict:
+    return {k: v for k, v in result.items() if k != "per_sample"}
+
+
+# ---------------------------------------------------------------------------
+# Command line
+
+_OPTION_NAMES = {f.name for f in dataclasses.fields(TrainOptions)}
+
+
+def _cmd_train(args) -> int:
+    from .runtime import set_threads
+
+    set_threads(args.threads)
+    given = {k: v for k, v in vars(args).items() if k in _OPTION_NAMES}
+    result = train(args.data, args.out, given, resume=args.resume, apply_mesh=args.apply_mesh)
+    if result is None:  # not rank 0
+        return 0
+    h, m = result.history, result.description["metrics"]
+    per_epoch = np.mean([e["seconds"] for e in h]) if h else 0.0
+    print(f"wrote {result.path}: best epoch {m['epoch']} of {len(h)} (stopped: {result.stopped}; "
+          f"{per_epoch:.2f} s per epoch); {m['split']} L2-V {m['L2-V']:.3f}, L2-J {m['L2-J']:.3f}, "
+          f"L2-N {m['L2-N']:.2f}, flips {m['flips_avg']:.1f}, live {m['hz']:.0f} Hz")
+    return 0
+
+
+#: Help of each option's flag (``--name-with-dashes``; its type and default come from :class:`TrainOptions`).
+_FLAG_HELP = {
+    "epochs": "most epochs, a resumed run's earlier ones included",
+    "batch": "targets per optimizer step, over all processes",
+    "lr": "initial Adam learning rate",
+    "min_lr": "rate after the first plateau; a plateau at this rate ends training",
+    "patience": "epochs without improvement that make a plateau",
+    "val": "fraction of the samples held out for validation",
+    "seed": "seed of the initial weights, the split and every epoch's order",
+    "device": f"{', '.join(DEVICES)} (auto: CUDA when available)",
+    "arch": "njf (the per-triangle MLP) or global-mlp (the fixed-triangulation baseline of section 4.4)",
+    "hidden": "width of the hidden layers",
+    "layers": "number of linear layers",
+    "wks_dim": "wave-kernel signature size of the centroid features",
+    "n_eigen": "Laplacian eigenpairs for the wave-kernel signature",
+    "time_limit": "minutes this run may take, 0 for no limit; it stops before an epoch that would end past it",
+}
+
+
+def add_parser(subparsers) -> None:
+    """Register the ``train`` command on an ``argparse`` subparsers object."""
+    p = subparsers.add_parser("train", help="train a model on a dataset (resumable; torchrun for several GPUs)")
+    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--out", required=True, help="model file to write (the best model)")
+    defaults = TrainOptions()
+    for name, text in _FLAG_HELP.items():
+        default = getattr(defaults, name)
+        # SUPPRESS: an option not given stays out of the namespace, so --resume can tell what was asked for.
+        p.add_argument("--" + name.replace("_", "-"), type=type(default), default=argparse.SUPPRESS,
+                       help=f"{text} (default {default:g})" if isinstance(default, float) else
+                       f"{text} (default {default})")
+    p.add_argument("--resume", action="store_true", help="continue the run whose state is in MODEL.train-state")
+    p.add_argument("--apply-mesh", metavar="FILE",
+                   help="also evaluate the final model on this other triangulation of the source surface")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
+    p.set_defaults(func=_cmd_train)

@@ -1,0 +1,495 @@
+"""Training, resuming, evaluation and prediction on tiny synthetic datasets of a sphere.
+
+The datasets are written here in the dataset format (``dataset.json``, ``source.obj``,
+``samples/NNNNNN.npz``): targets are smooth analytic deformations of the sphere
+parameterized by ``z``, so the map from ``z`` to jacobians is easy to learn.
+"""
+import argparse
+import contextlib
+import dataclasses
+import io
+import json
+import multiprocessing
+import os
+import socket
+
+import numpy as np
+import pytest
+import torch
+
+from njf.checkpoint import load_model, read_description
+from njf.dataset import Dataset, sample_path, write_json, write_sample
+from njf.errors import ModelFileError, NJFError, OptionsError
+from njf.features import FeatureOptions
+from njf.evaluate import (SurfaceTransfer, add_parser as add_eval_parsers, code_from, evaluate,
+                          handle_regions, place, predict, prepare_for)
+from njf.inference import Predictor
+from njf.mesh import load_mesh, mesh_hash
+from njf.metrics import inverted_3d
+from njf.preprocess import prepare
+from njf.shapes import save_mesh, sphere, two_spheres
+from njf.train import (Plateau, Standardization, TrainOptions, add_parser as add_train_parser,
+                       build_model, read_state, resumed_options, shard, state_path, train)
+
+FAST = dict(wks_dim=8, n_eigen=16, hidden=32, layers=4, batch=4, epochs=3, val=0.25)
+HANDLES = ("left", "right")
+POSE = [{"name": "bend", "min": -0.6, "max": 0.6, "default": 0.0},
+        {"name": "twist", "min": -0.8, "max": 0.8, "default": 0.1}]
+
+
+# ---------------------------------------------------------------------------
+# Synthetic datasets
+
+
+def _right_weight(V):
+    """Smooth 0..1 blend along x, exactly 0 / 1 on the two handle regions (|x| > 0.3)."""
+    t = np.clip((V[:, 0] + 0.3) / 0.6, 0.0, 1.0)
+    return t * t * (3 - 2 * t)
+
+
+def handle_target(V, z, rests):
+    """Each handle region moves rigidly by its offset; the rest blends smoothly."""
+    d = np.asarray(z).reshape(2, 3) - rests
+    w = _right_weight(V)[:, None]
+    return V + (1 - w) * d[0] + w * d[1]
+
+
+def pose_target(V, z):
+    """Bend (y += bend x^2) and twist about the x axis by ``twist * x``."""
+    bend, twist = z
+    a = twist * V[:, 0]
+    c, s = np.cos(a), np.sin(a)
+    y, w = V[:, 1] + bend * V[:, 0] ** 2, V[:, 2]
+    return np.stack([V[:, 0], c * y - s * w, s * y + c * w], axis=1)
+
+
+def write_dataset(path, kind, count, seed=0, subdivisions=2):
+    """A dataset folder of ``count`` samples on an icosphere; returns its path."""
+    (path / "samples").mkdir(parents=True)
+    save_mesh(path / "source.obj", *sphere(subdivisions))
+    V, F = load_mesh(path / "source.obj")
+    rng = np.random.default_rng(seed)
+    if kind == "handles":
+        regions = [np.flatnonzero(V[:, 0] < -0.3), np.flatnonzero(V[:, 0] > 0.3)]
+        rests = np.array([V[r].mean(0) for r in regions])
+        spec = {"kind": "handles", "handles": [{"name": n, "rest": r.tolist(), "region": g.tolist()}
+                                               for n, r, g in zip(HANDLES, rests, regions)]}
+        codes = [(rests + rng.uniform(-0.15, 0.15, (2, 3))).reshape(-1) for _ in range(count)]
+        targets = [handle_target(V, z, rests) for z in codes]
+    else:
+        spec = {"kind": "pose", "parameters": POSE}
+        codes = [np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.8, 0.8)]) for _ in range(count)]
+        targets = [pose_target(V, z) for z in codes]
+    for k, (z, X) in enumerate(zip(codes, targets)):
+        write_sample(sample_path(path, k), z, X, iterations=0, rel_change=0.0, energy=0.0)
+    write_json(path / "dataset.json", {"format": "njf-dataset", "version": 1, "source": "source.obj",
+                                       "kind": "arap" if kind == "handles" else "pose", "mesh_hash": mesh_hash(V, F),
+                                       "z": spec, "params": {}, "seed": seed, "count": count})
+    return path
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    """Module-wide folder with its own NJF cache (module fixtures run before the per-test cache fixture)."""
+    root = tmp_path_factory.mktemp("train")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("NJF_CACHE_DIR", str(root / "cache"))
+        yield root
+
+
+@pytest.fixture(scope="module")
+def handles_data(work):
+    return write_dataset(work / "handles", "handles", 24)
+
+
+@pytest.fixture(scope="module")
+def pose_data(work):
+    return write_dataset(work / "pose", "pose", 12, seed=1)
+
+
+@pytest.fixture(scope="module")
+def other_sphere(work):
+    """Another triangulation of the same sphere (4x the triangles)."""
+    path = work / "sphere3.obj"
+    save_mesh(path, *sphere(3))
+    return path
+
+
+@pytest.fixture(scope="module")
+def trained(work, handles_data):
+    """A small NJF trained on the handle dataset."""
+    return train(handles_data, work / "handles.safetensors", {**FAST, "epochs": 20, "lr": 3e-3}, progress=False)
+
+
+def run_cli(add, argv):
+    """Run one of our commands through a parser like njf.cli's; returns stdout."""
+    parser = argparse.ArgumentParser()
+    add(parser.add_subparsers())
+    args = parser.parse_args(argv)
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert args.func(args) == 0
+    return buf.getvalue()
+
+
+def state_tensors(path):
+    return read_state(state_path(path))[1]
+
+
+# ---------------------------------------------------------------------------
+# Training
+
+
+def test_training_reduces_the_loss_and_records_everything(trained, handles_data):
+    h = trained.history
+    assert len(h) == 20 and trained.stopped == "epochs"
+    assert h[-1]["train_loss"] < 0.5 * h[0]["train_loss"]
+    assert h[-1]["val_loss"] < h[0]["val_loss"]
+    desc = read_description(trained.path)
+    assert desc == json.loads(json.dumps(trained.description))
+    assert desc["mesh_hash"] == json.loads((handles_data / "dataset.json").read_text())["mesh_hash"]
+    assert [x["name"] for x in desc["z"]["handles"]] == list(HANDLES)
+    assert "region" not in desc["z"]["handles"][0]
+    assert desc["features"] == {"wks_dim": 8, "n_eigen": 16, "wks_variance": 6.0}
+    assert desc["z_standardization"]["folded"] is True
+    assert set(h[0]) >= {"epoch", "seconds", "train_loss", "val_L2-V", "val_L2-J"}
+    m = desc["metrics"]
+    assert m["split"] == "val" and m["L2-V"] < 0.6 * m["no_deformation"]["L2-V"]
+    assert desc["training"]["samples"] == {"train": 18, "val": 6}
+
+
+def test_saved_model_reloads_to_identical_predictions(trained):
+    model, desc, extras = load_model(trained.path)
+    mesh = prepare_for(desc, extras["source_vertices"], extras["source_faces"])
+    z = torch.as_tensor(np.array(desc["z"]["handles"][0]["rest"] + [0.1, 0.2, 0.0]), dtype=torch.float32)[None]
+    with torch.no_grad():
+        assert torch.equal(model(mesh, z)[0], trained.model(mesh, z)[0])
+    np.testing.assert_array_equal(Predictor(model.net, mesh).predict(z[0]),
+                                  Predictor(trained.model.net, mesh).predict(z[0]))
+    assert set(extras) == {"source_vertices", "source_faces", "region.left", "region.right"}
+
+
+@pytest.mark.parametrize("arch", ["njf", "global-mlp"])
+def test_standardization_is_folded_into_the_first_layer(arch):
+    """A folded model fed raw codes equals the training-time net fed standardized codes."""
+    V, F = sphere(1)
+    mesh = prepare(V, F, FeatureOptions(wks_dim=0), cache_dir=False)
+    torch.manual_seed(0)
+    model = build_model(arch, mesh.features.shape[1], 4, len(F), 16, 3)
+    for p in model.parameters():
+        p.data.normal_(0, 0.3)
+    Z = np.random.default_rng(0).normal([1.0, -2.0, 0.5, 3.0], [0.1, 2.0, 0.01, 0.0], size=(8, 4))
+    norm = Standardization.fit(Z)
+    assert norm.std[3] == 1.0  # an entry that never varies is only centered
+    with torch.no_grad():
+        a = norm.fold(model)(mesh, torch.as_tensor(Z, dtype=torch.float32))[0]
+        b = model(mesh, torch.as_tensor(norm(Z), dtype=torch.float32))[0]
+    np.testing.assert_allclose(a.numpy(), b.numpy(), atol=1e-5)
+
+
+def test_two_runs_give_identical_weights(work, pose_data):
+    opts = {**FAST, "epochs": 2}
+    a = train(pose_data, work / "a.safetensors", opts, progress=False)
+    b = train(pose_data, work / "b.safetensors", opts, progress=False)
+    for k, v in a.model.state_dict().items():
+        assert torch.equal(v, b.model.state_dict()[k]), k
+
+
+def _without_seconds(history):
+    return [{k: v for k, v in epoch.items() if k != "seconds"} for epoch in history]
+
+
+def test_resume_after_an_interruption_gives_the_same_weights(work, pose_data):
+    opts = {**FAST, "epochs": 4, "patience": 0, "lr": 2e-3}  # patience 0: the rate drops on every stall
+    full = train(pose_data, work / "full.safetensors", opts, progress=False)
+    train(pose_data, work / "cut.safetensors", {**opts, "epochs": 2}, progress=False)
+    resumed = train(pose_data, work / "cut.safetensors", {"epochs": 4}, resume=True, progress=False)
+    assert [h["epoch"] for h in resumed.history] == [1, 2, 3, 4]
+    a, b = state_tensors(full.path), state_tensors(resumed.path)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    for k, v in full.model.state_dict().items():
+        assert torch.equal(v, resumed.model.state_dict()[k]), k
+    assert _without_seconds(full.history) == _without_seconds(resumed.history)
+
+
+def test_resume_refuses_other_settings_and_missing_state(work, pose_data):
+    stored = dataclasses.asdict(TrainOptions())
+    with pytest.raises(OptionsError, match="lr is 0.001 in the interrupted run, not 0.01"):
+        resumed_options(stored, {"lr": 0.01, "epochs": 9})
+    assert resumed_options(stored, {"epochs": 9, "time_limit": 5.0}).epochs == 9
+    with pytest.raises(NJFError, match="no training state"):
+        train(pose_data, work / "never.safetensors", {}, resume=True, progress=False)
+
+
+def test_train_command_and_resume(work, pose_data):
+    model = work / "cli.safetensors"
+    flags = ["--wks-dim", "8", "--n-eigen", "16", "--hidden", "32", "--layers", "4", "--batch", "4"]
+    out = run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(model), "--epochs", "2", *flags])
+    lines = out.splitlines()
+    assert lines[0].startswith("epoch 1: ") and lines[-1].startswith(f"wrote {model}: best epoch")
+    run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(model), "--resume", "--epochs", "3"])
+    assert [h["epoch"] for h in read_description(model)["training"]["history"]] == [1, 2, 3]
+    with pytest.raises(OptionsError, match="hidden is 32 in the interrupted run, not 128"):
+        run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(model), "--resume",
+                                   "--hidden", "128"])
+    with pytest.raises(NJFError, match="no time left for one epoch"):
+        run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(work / "late.safetensors"),
+                                   "--time-limit", "1e-9", *flags])
+
+
+def test_plateau_drops_the_rate_once_then_stops():
+    p = Plateau(1e-3, 1e-4, patience=1)
+    for v in (1.0, 0.5, 0.5, 0.5):
+        p.step(v)
+    assert p.lr == pytest.approx(1e-4) and not p.done
+    p.step(0.5)
+    assert not p.done
+    p.step(0.5)
+    assert p.done
+
+
+def test_options_are_typed():
+    with pytest.raises(OptionsError, match="unknown option.*'epoch'"):
+        train("nowhere", "x.safetensors", {"epoch": 3})
+    with pytest.raises(OptionsError, match="'arch' must be one of njf, global-mlp"):
+        TrainOptions(arch="gcn")
+
+
+def test_global_mlp_trains_and_refuses_another_triangulation(work, handles_data, other_sphere):
+    res = train(handles_data, work / "global.safetensors", {**FAST, "arch": "global-mlp", "lr": 3e-3},
+                progress=False)
+    assert res.description["arch"] == "global-mlp"
+    assert res.history[-1]["train_loss"] < res.history[0]["train_loss"]
+    assert res.description["metrics"]["hz"] > 0
+    with pytest.raises(ModelFileError, match="global-MLP baseline applies only to the one triangulation"):
+        evaluate(res.path, handles_data, other_sphere)
+    with pytest.raises(ModelFileError, match="global-MLP baseline"):
+        predict(res.path, other_sphere, work / "no.obj")
+    with pytest.raises(NJFError, match="cannot be applied to another triangulation"):
+        train(handles_data, work / "global2.safetensors", {**FAST, "arch": "global-mlp"}, apply_mesh=other_sphere)
+
+
+def _worker(rank, port, data, out, opts, cache):
+    os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port), NJF_CACHE_DIR=cache)
+    torch.set_num_threads(1)
+    train(data, out, opts, progress=False)
+
+
+def test_two_process_gloo_training_equals_one_process(work, pose_data):
+    """torchrun-style DDP on CPU: each process takes half of every global batch, so the run follows the
+    one-process run (to rounding, which Adam amplifies on near-zero gradients)."""
+    opts = {**FAST, "epochs": 1, "val": 0.0}
+    single = train(pose_data, work / "single.safetensors", opts, progress=False)  # 12 samples, batches of 4
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_worker, args=(r, port, pose_data, work / "ddp.safetensors", opts,
+                                               os.environ["NJF_CACHE_DIR"])) for r in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+        assert p.exitcode == 0
+    ddp, desc, _ = load_model(work / "ddp.safetensors")
+    assert desc["training"]["world_size"] == 2
+    assert desc["training"]["history"][0]["train_loss"] == pytest.approx(single.history[0]["train_loss"], rel=1e-3)
+    for k, v in single.model.state_dict().items():
+        assert ddp.state_dict()[k].shape == v.shape, k
+
+
+def test_shards_split_every_global_batch():
+    """Batch k of each of the W processes together are the one-process batch k (W * B/W samples)."""
+    order = np.random.default_rng(0).permutation(24)
+    world, per = 3, 2
+    shards = [shard(order, r, world) for r in range(world)]
+    for k in range(0, 8, per):
+        together = np.concatenate([sh[k:k + per] for sh in shards])
+        assert sorted(together) == sorted(order[k * world:(k + per) * world])
+    assert [len(shard(np.arange(5), r, 2)) for r in range(2)] == [3, 3]  # padded like DistributedSampler
+
+
+# ---------------------------------------------------------------------------
+# Evaluation
+
+
+def _area_normals(X, F):
+    return np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
+
+
+def _frame_jacobians(V, F, X):
+    """Jacobians (m, 3, 2) from their definition: deformed edges = J · (edges in an orthonormal face frame)."""
+    e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
+    b1 = e1 / np.linalg.norm(e1, axis=1, keepdims=True)
+    n = _area_normals(V, F)
+    b2 = np.cross(n / np.linalg.norm(n, axis=1, keepdims=True), b1)
+    E = np.stack([np.stack([(e * b1).sum(1), (e * b2).sum(1)], 1) for e in (e1, e2)], axis=2)  # (m, 2, 2)
+    D = np.stack([X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]]], axis=2)  # (m, 3, 2)
+    return D @ np.linalg.inv(E)
+
+
+def _definitions(V, F, X, X_gt):
+    """Table 1-2 numbers of one map straight from their definitions (njf.metrics's docstring)."""
+    area = 0.5 * np.linalg.norm(_area_normals(V, F), axis=1)
+    masses = np.zeros(len(V))  # lumped: a third of each adjacent triangle's area
+    np.add.at(masses, F.reshape(-1), np.repeat(area / 3, 3))
+    A, B = (Y - masses @ Y / masses.sum() for Y in (X, X_gt))
+    J, J_gt = _frame_jacobians(V, F, X), _frame_jacobians(V, F, X_gt)
+    n, n_gt = (N / np.linalg.norm(N, axis=1, keepdims=True) for N in (_area_normals(X, F), _area_normals(X_gt, F)))
+    s = np.linalg.svd(J, compute_uv=False)
+    return {"L2-V": 100 * np.linalg.norm(A - B, axis=1).mean() / np.linalg.norm(B, axis=1).max(),
+            "L2-J": 10 * (area * np.linalg.norm((J - J_gt).reshape(len(F), -1), axis=1)).sum() / area.sum(),
+            "L2-N": np.degrees((area * np.arccos(np.clip((n * n_gt).sum(1), -1, 1))).sum() / area.sum()),
+            "distortion_gt10": int((np.maximum(s[:, 0], 1 / s[:, 1]) > 10).sum())}
+
+
+def test_eval_numbers_equal_the_definitions(trained, handles_data):
+    res = evaluate(trained.path, handles_data, split="val")
+    assert res["samples"] == 6
+    for key in ("L2-V", "L2-J", "L2-N"):
+        assert res[key] == pytest.approx(np.mean([p[key] for p in res["per_sample"]]))
+    model, desc, _ = load_model(trained.path)
+    ds = Dataset(handles_data)
+    V, F = ds.source()
+    got = res["per_sample"][0]
+    sample = ds.sample(got["index"])
+    mesh = prepare_for(desc, V, F)
+    with torch.no_grad():
+        X = model(mesh, torch.as_tensor(sample["z"], dtype=torch.float32)[None])[0][0].double().numpy()
+    want = _definitions(V, F, X, sample["X"])
+    for key in ("L2-V", "L2-J", "L2-N"):  # the live path and the model agree to float32 rounding
+        assert got[key] == pytest.approx(want[key], rel=1e-4, abs=1e-5), key
+    assert got["distortion_gt10"] == want["distortion_gt10"]
+    assert got["flips"] == inverted_3d(F, X, V).sum()
+    assert got["flips_pct"] == pytest.approx(100 * got["flips"] / len(F))
+    rest = [_definitions(V, F, V, ds.sample(p["index"])["X"]) for p in res["per_sample"]]
+    for key in ("L2-V", "L2-J", "L2-N"):
+        assert res["no_deformation"][key] == pytest.approx(np.mean([r[key] for r in rest]), rel=1e-9), key
+
+
+def test_eval_json_has_the_required_keys(trained, handles_data):
+    out = json.loads(run_cli(add_eval_parsers, ["eval", "--model", str(trained.path), "--data",
+                                                str(handles_data), "--json"]))
+    assert set(out) >= {"L2-V", "L2-J", "L2-N", "flips_avg", "flips_pct", "distortion_gt10_avg", "hz"}
+    assert set(out["no_deformation"]) >= {"L2-V", "L2-J", "L2-N", "flips_avg"}
+    assert out["samples"] == 24 and out["hz"] > 0
+    text = run_cli(add_eval_parsers, ["eval", "--model", str(trained.path), "--data", str(handles_data)])
+    assert "no deformation" in text and "Hz" in text
+
+
+def test_eval_on_another_triangulation(trained, handles_data, other_sphere):
+    res = evaluate(trained.path, handles_data, other_sphere)
+    assert res["faces"] == 1280 and res["L2-V"] < res["no_deformation"]["L2-V"]
+    V, F = sphere(2)
+    far = other_sphere.parent / "far.obj"
+    save_mesh(far, V * 1.5, F)
+    with pytest.raises(NJFError, match="not a triangulation of the training surface"):
+        evaluate(trained.path, handles_data, far)
+
+
+def test_surface_transfer_interpolates_and_moves_regions():
+    V, F = sphere(2)
+    W, _ = sphere(3)
+    t = SurfaceTransfer.build(V, F, W)
+    np.testing.assert_allclose(t.values(V), W, atol=0.02)  # the closest points on the coarse sphere
+    np.testing.assert_allclose(t.values(2 * V + 1), 2 * t.values(V) + 1, atol=1e-12)  # affine data exactly
+    moved = t.regions({"cap": np.flatnonzero(V[:, 0] > 0.3)}, len(V))["cap"]
+    assert (W[moved, 0] > 0.25).all() and len(moved) > 4 * (V[:, 0] > 0.3).sum() * 0.7
+
+
+# ---------------------------------------------------------------------------
+# Prediction
+
+
+def test_codes_from_named_handles_and_pose():
+    spec = {"kind": "handles", "handles": [{"name": "left", "rest": [0, 0, 0]}, {"name": "right", "rest": [1, 0, 0]}]}
+    np.testing.assert_array_equal(code_from(spec, 6), [0, 0, 0, 1, 0, 0])
+    np.testing.assert_array_equal(code_from(spec, 6, handles={"right": [1, 2, 3]}), [0, 0, 0, 1, 2, 3])
+    with pytest.raises(NJFError, match=r"--handles: unknown option\(s\) 'nose'; valid options are left, right"):
+        code_from(spec, 6, handles={"nose": [0, 0, 0]})
+    with pytest.raises(NJFError, match="must be a list of 3 numbers"):
+        code_from(spec, 6, handles={"left": [0, 0]})
+    with pytest.raises(NJFError, match="use --handles or --z"):
+        code_from(spec, 6, pose={"bend": 1})
+    with pytest.raises(NJFError, match="--z must be a list of 6 numbers"):
+        code_from(spec, 6, z=[1, 2])
+    with pytest.raises(NJFError, match="give one of"):
+        code_from(spec, 6, z=[0] * 6, handles={})
+    pose = {"kind": "pose", "parameters": POSE}
+    np.testing.assert_array_equal(code_from(pose, 2, pose={"bend": 0.3}), [0.3, 0.1])
+    with pytest.raises(NJFError, match="valid options are bend, twist"):
+        code_from(pose, 2, pose={"bent": 0.3})
+    with pytest.raises(NJFError, match="must be a number"):
+        code_from(pose, 2, pose={"bend": "a lot"})
+
+
+def test_predict_handles_places_regions_on_their_targets(trained, work, handles_data):
+    desc = read_description(trained.path)
+    rest = {h["name"]: np.array(h["rest"]) for h in desc["z"]["handles"]}
+    target = (rest["right"] + [0.1, 0.05, 0.0]).tolist()
+    arg = work / "handles.json"
+    arg.write_text(json.dumps({"right": target}))
+    out = work / "pred.obj"
+    run_cli(add_eval_parsers, ["predict", "--model", str(trained.path), "--mesh", str(handles_data / "source.obj"),
+                               "--handles", str(arg), "--out", str(out)])
+    X, F = load_mesh(out)
+    V, F0 = load_mesh(handles_data / "source.obj")
+    np.testing.assert_array_equal(F, F0)
+    _, _, extras = load_model(trained.path)
+    right, left = extras["region.right"], extras["region.left"]
+    moved = (X[right] - V[right]).mean(0)
+    assert np.linalg.norm(moved - (np.array(target) - rest["right"])) < 0.04
+    assert np.linalg.norm((X[left] - V[left]).mean(0)) < 0.04
+    with pytest.raises(NJFError, match="valid options are left, right"):
+        predict(trained.path, handles_data / "source.obj", out, handles={"head": [0, 0, 0]})
+    with pytest.raises(NJFError, match="neither a JSON file nor valid JSON"):
+        run_cli(add_eval_parsers, ["predict", "--model", str(trained.path), "--mesh",
+                                   str(handles_data / "source.obj"), "--handles", "{right:", "--out", str(out)])
+
+
+def test_predict_on_another_triangulation_transfers_regions(trained, other_sphere, work):
+    model, desc, extras = load_model(trained.path)
+    V, F = load_mesh(other_sphere)
+    mesh = prepare_for(desc, V, F)
+    regions = handle_regions(desc, extras, mesh, "sphere3")
+    assert (V[regions["right"], 0] > 0.28).all() and (V[regions["left"], 0] < -0.28).all()
+    assert len(regions["right"]) > 2 * len(extras["region.right"])
+    X = predict(trained.path, other_sphere, work / "pred3.obj", z=np.concatenate(
+        [np.array(h["rest"]) for h in desc["z"]["handles"]]).tolist())
+    assert np.abs(X - V).mean() < 0.03  # handles at rest: about the rest shape, in place
+
+
+@pytest.mark.parametrize("kind", ["handles", "pose"])
+def test_place_fits_handle_regions_or_keeps_the_centroid(kind):
+    """A translated sphere, centered as the solve returns it, goes back to where its handles say."""
+    V, F = two_spheres(1)  # two components: placement is per component
+    mesh = prepare(V, F, FeatureOptions(wks_dim=0), cache_dir=False)
+    d = np.array([0.1, -0.2, 0.3])
+    centered = (V + d) - np.array([mesh.ops.masses @ (V + d)]) / mesh.ops.masses.sum()
+    if kind == "pose":
+        np.testing.assert_allclose(place(centered, mesh, {"kind": "pose"}, np.zeros(2), {}), V, atol=1e-12)
+        return
+    regions = {"a": np.flatnonzero(V[:, 0] < -0.5), "b": np.flatnonzero(V[:, 0] > 0.5)}
+    rests = [V[r].mean(0) for r in regions.values()]
+    spec = {"kind": "handles", "handles": [{"name": n, "rest": r.tolist()} for n, r in zip(regions, rests)]}
+    X = place(centered, mesh, spec, np.concatenate([r + d for r in rests]), regions)
+    np.testing.assert_allclose(X, V + d, atol=1e-12)
+
+
+def test_pose_model_predicts_from_named_parameters(work, pose_data):
+    res = train(pose_data, work / "pose.safetensors", {**FAST, "epochs": 1}, progress=False)
+    assert res.description["z"]["kind"] == "pose"
+    out = work / "pose.obj"
+    common = ["predict", "--model", str(res.path), "--mesh", str(pose_data / "source.obj"), "--out", str(out)]
+    run_cli(add_eval_parsers, [*common, "--pose", '{"bend": 0.5}'])
+    X = predict(res.path, pose_data / "source.obj", out, pose={"bend": 0.5})
+    np.testing.assert_allclose(load_mesh(out)[0], X, atol=1e-6)
+    run_cli(add_eval_parsers, [*common, "--z", "[0.5, 0.1]"])  # the same code, raw
+    np.testing.assert_allclose(load_mesh(out)[0], X, atol=1e-6)
+    with pytest.raises(NJFError, match="valid options are bend, twist"):
+        predict(res.path, pose_data / "source.obj", out, pose={"roll": 0.5})
+    with pytest.raises(NJFError, match="use --pose or --z"):
+        predict(res.path, pose_data / "source.obj", out, handles={"left": [0, 0, 0]})
