@@ -1,6 +1,6 @@
-"""Ground-truth deformations for training NJF: ``python main.py generate {arap,pose}``.
+"""Ground truth for training NJF: ``python main.py generate {arap,pose,uv}``.
 
-Both generators write a data set folder in the format of :mod:`njf.dataset`.
+Every generator writes a data set folder in the format of :mod:`njf.dataset`.
 
 ``arap``
     Named handle regions (for the critter by default the four feet, the head
@@ -16,6 +16,19 @@ Both generators write a data set folder in the format of :mod:`njf.dataset`.
     bone a rigid transform, each bone's core (:func:`bone_cores`) moves
     rigidly with its bone, and ARAP solves for the rest, starting from every
     vertex moved with its nearest bone. ``z`` is the angles in radians.
+``uv``
+    UV parameterizations of disk patches (§4.1, :mod:`njf.uvdata`). Sample
+    ``k`` picks a source mesh uniformly, a seed triangle with probability
+    proportional to its area and a radius uniformly between ``min_radius``
+    and ``max_radius`` times the source's bounding-box diagonal, grows a disk
+    patch, aligns it to the plane, parameterizes it with SLIM to
+    convergence, aligns the map to the patch and samples the PointNet input
+    (``points``, drawn from the same generator). The sources are the
+    ``--mesh`` files, or else the procedural critter at ``target_faces`` and
+    ``4 * target_faces`` triangles and the three :func:`njf.shapes.patch`
+    kinds at ``target_faces``. Seeds giving no disk of ``min_faces``
+    triangles, and SLIM solves that do not converge or invert triangles, are
+    dropped with their reason.
 
 ARAP and its convergence
 ------------------------
@@ -46,8 +59,10 @@ and the solve is deterministic, so any split into shards and any resume give
 the same files (byte for byte: see :func:`njf.dataset.write_sample`). A rerun
 skips samples with a valid ``.npz`` or ``.dropped.json`` file, recomputes
 corrupt ones and removes its shard's stale temporary files. Every shard
-writes ``dataset.json`` and ``source.obj`` with the same content and refuses
-a folder holding a different data set.
+writes ``dataset.json`` (and, for ``arap`` and ``pose``, ``source.obj``) with
+the same content and refuses a folder holding a different data set. All
+generators share this loop (:func:`_run`); each supplies a job
+(:class:`_ArapJob`, :class:`_UvJob`) that draws and solves one sample.
 """
 from __future__ import annotations
 
@@ -59,14 +74,16 @@ import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping
+from typing import Mapping, Protocol, Sequence
 
 import igl
 import numpy as np
 import scipy.sparse as sp
 
 from . import dataset as ds
+from . import uvdata
 from .errors import MeshError, OptionsError
+from .features import FeatureOptions
 from .mesh import load_checked, mesh_hash
 from .metrics import inverted_3d
 from .options import options_from_dict
@@ -122,7 +139,7 @@ def _require(ok: bool, what: str, message: str) -> None:
 
 @dataclass(frozen=True)
 class SolverOptions:
-    """ARAP convergence settings of both generators.
+    """Convergence settings of every generator (ARAP; SLIM for ``uv``).
 
     Attributes
     ----------
@@ -184,7 +201,44 @@ class PoseOptions(SolverOptions):
                  f"core_gap must be finite and >= 0, got {self.core_gap!r}")
 
 
-_OPTIONS = {"arap": ArapOptions, "pose": PoseOptions}
+@dataclass(frozen=True)
+class UvOptions(SolverOptions):
+    """Options of the ``uv`` generator (see the module docstring and :mod:`njf.uvdata`).
+
+    Attributes
+    ----------
+    max_iterations, tolerance
+        SLIM's iteration cap and convergence tolerance.
+    min_radius, max_radius : float
+        Patch radii are uniform in this range, as fractions of the source's
+        bounding-box diagonal.
+    target_faces : int
+        Triangles of the procedural sources (ignored with ``--mesh``), 1,000 to 250,000.
+    min_faces : int
+        Smaller patches are dropped.
+    points : int
+        PointNet input points per sample (1024 in the paper).
+    """
+
+    max_iterations: int = 1000
+    tolerance: float = 1e-6
+    min_radius: float = 0.1
+    max_radius: float = 0.3
+    target_faces: int = 2000
+    min_faces: int = 50
+    points: int = 1024
+
+    def __post_init__(self):
+        super().__post_init__()
+        _require(0.0 < self.min_radius <= self.max_radius < np.inf, "UvOptions",
+                 f"need 0 < min_radius <= max_radius, got {self.min_radius!r} and {self.max_radius!r}")
+        for name, low, high in (("target_faces", 1000, 250_000), ("min_faces", 1, np.inf), ("points", 1, np.inf)):
+            value = getattr(self, name)
+            _require(isinstance(value, int) and low <= value <= high, "UvOptions",
+                     f"{name} must be an integer in [{low}, {high}], got {value!r}")
+
+
+_OPTIONS = {"arap": ArapOptions, "pose": PoseOptions, "uv": UvOptions}
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -603,6 +657,13 @@ def _write_spec(out: Path, spec: dict) -> None:
                               "use another --out folder or the same settings")
 
 
+def _make_folder(out: Path) -> None:
+    """Create ``out/samples`` if needed; :class:`njf.dataset.DatasetError` if ``out`` is a file."""
+    if out.exists() and not out.is_dir():
+        raise ds.DatasetError(f"{out}: exists and is not a folder")
+    (out / ds.SAMPLES_DIR).mkdir(parents=True, exist_ok=True)
+
+
 def _remove_stale_temporaries(samples: Path, shard: tuple[int, int]) -> None:
     """Delete temporary files of interrupted writes of this shard's samples."""
     pattern = re.compile(r"\.(\d{6,})\..*\.tmp")
@@ -612,17 +673,41 @@ def _remove_stale_temporaries(samples: Path, shard: tuple[int, int]) -> None:
             (samples / name).unlink(missing_ok=True)
 
 
-def _finished(out: Path, k: int, z_dim: int, n: int) -> bool:
-    """True if sample ``k`` has a valid result or drop record; removes an invalid one."""
-    for path, check in ((ds.sample_path(out, k), lambda p: ds.read_sample(p, z_dim, n)),
-                        (ds.dropped_path(out, k), ds.read_dropped)):
-        if path.exists():
-            try:
-                check(path)
-                return True
-            except ds.DatasetError:
-                path.unlink(missing_ok=True)
-    return False
+@dataclass(frozen=True, eq=False)
+class _Outcome:
+    """One drawn and solved sample, before it is written.
+
+    Attributes
+    ----------
+    arrays : dict or None
+        What the job's ``write`` stores; None when dropped.
+    dropped : str or None
+        Why the sample was dropped.
+    iterations : int
+        Solver iterations (0 if no solve ran).
+    rel_change : float
+        Relative energy change of the last iteration (NaN if no solve ran).
+    """
+
+    arrays: dict | None
+    dropped: str | None
+    iterations: int
+    rel_change: float
+
+
+class _Job(Protocol):
+    """What :func:`_run` needs of a generator: its ``dataset.json``, and how to make, write and check samples."""
+
+    spec: dict
+
+    def draw(self, rng: np.random.Generator) -> _Outcome:
+        """Draw sample parameters from ``rng`` (its only randomness) and solve."""
+
+    def write(self, path: Path, arrays: dict) -> None:
+        """Write a finished sample's arrays atomically."""
+
+    def check(self, path: Path) -> None:
+        """Raise :class:`njf.dataset.DatasetError` unless ``path`` is a valid sample file."""
 
 
 def _drop_reason(solution: Solution, F: np.ndarray, V: np.ndarray, tolerance: float) -> str | None:
@@ -636,20 +721,26 @@ def _drop_reason(solution: Solution, F: np.ndarray, V: np.ndarray, tolerance: fl
     return f"{flipped} inverted triangle(s)" if flipped else None
 
 
-def _compute_sample(out: Path, k: int, seed: int, problem, solver: ArapSolver, V: np.ndarray,
-                    F: np.ndarray) -> dict:
-    """Draw, solve and write sample ``k``; returns its record for the run summary."""
-    start = time.perf_counter()
-    z = problem.sample_z(np.random.default_rng([seed, k]))
-    solution = solver.solve(*problem.constraints(z))
-    reason = _drop_reason(solution, F, V, solver.options.tolerance)
-    if reason:
-        ds.write_dropped(ds.dropped_path(out, k), reason)
-    else:
-        ds.write_sample(ds.sample_path(out, k), z, solution.X, solution.iterations, solution.rel_change,
-                        solution.energy)
-    return {"index": k, "iterations": solution.iterations, "rel_change": solution.rel_change,
-            "seconds": time.perf_counter() - start, "dropped": reason}
+class _ArapJob:
+    """``arap`` and ``pose``: an ARAP solve of a drawn ``z`` on the source mesh."""
+
+    def __init__(self, spec: dict, problem, solver: ArapSolver, V: np.ndarray, F: np.ndarray):
+        self.spec, self._problem, self._solver, self._V, self._F = spec, problem, solver, V, F
+        self._z_dim = ds.z_dim(spec["z"])
+
+    def draw(self, rng: np.random.Generator) -> _Outcome:
+        z = self._problem.sample_z(rng)
+        solution = self._solver.solve(*self._problem.constraints(z))
+        reason = _drop_reason(solution, self._F, self._V, self._solver.options.tolerance)
+        arrays = None if reason else {"z": z, "X": solution.X, "iterations": solution.iterations,
+                                      "rel_change": solution.rel_change, "energy": solution.energy}
+        return _Outcome(arrays, reason, solution.iterations, solution.rel_change)
+
+    def write(self, path: Path, arrays: dict) -> None:
+        ds.write_sample(path, **arrays)
+
+    def check(self, path: Path) -> None:
+        ds.read_sample(path, self._z_dim, len(self._V))
 
 
 def _problem(kind: str, V: np.ndarray, handles: str | None, mesh: str | None, options):
@@ -667,6 +758,130 @@ def _problem(kind: str, V: np.ndarray, handles: str | None, mesh: str | None, op
     return HandleProblem(V, regions, options.max_displacement)
 
 
+def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, handles: str | None,
+              resolution: str | None, options: SolverOptions) -> _ArapJob:
+    """Write ``source.obj`` and set up the ARAP solves of an ``arap`` or ``pose`` data set."""
+    V0, F0, label = _input_mesh(mesh, resolution)
+    _make_folder(out)
+    V, F = _write_source(out, V0, F0)
+    problem = _problem(kind, V, handles, mesh, options)
+    spec = {"format": ds.FORMAT, "version": ds.VERSION, "kind": kind, "source": ds.SOURCE_FILE,
+            "mesh_hash": mesh_hash(V, F), "z": problem.z_spec,
+            "params": {"mesh": label, **dataclasses.asdict(options)}, "seed": int(seed), "count": int(count)}
+    return _ArapJob(spec, problem, ArapSolver(V, F, problem.b, options), V, F)
+
+
+def uv_sources(meshes: Sequence[str], target_faces: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The ``uv`` generator's source meshes as ``(label, V, F)``: the files, or else the procedural set.
+
+    Parameters
+    ----------
+    meshes : sequence of str
+        Mesh files (:func:`njf.mesh.load_checked`), labelled by file name.
+    target_faces : int
+        Triangles of the procedural sources: critters ``"critter:N"`` at
+        ``target_faces`` and ``4 * target_faces``, and each
+        :data:`njf.shapes.PATCH_KINDS` as ``"patch:KIND:N"``.
+    """
+    if meshes:
+        return [(Path(path).name, *load_checked(path)[:2]) for path in meshes]
+    from .shapes import PATCH_KINDS, critter, patch
+
+    return [*((f"critter:{n}", *critter(target_faces=n)) for n in (target_faces, 4 * target_faces)),
+            *((f"patch:{kind}:{target_faces}", *patch(kind, target_faces)) for kind in PATCH_KINDS)]
+
+
+class _UvJob:
+    """``uv``: a disk patch of a drawn source, seed and radius, with its SLIM map (:func:`njf.uvdata.uv_sample`)."""
+
+    def __init__(self, seed: int, count: int, meshes: Sequence[str], options: UvOptions):
+        sources = uv_sources(meshes, options.target_faces)
+        self._labels = [label for label, _, _ in sources]
+        self._growers = [uvdata.PatchGrower(V, F, options.min_faces) for _, V, F in sources]
+        self._options, self._features = options, FeatureOptions()
+        self.spec = {"format": ds.FORMAT, "version": ds.VERSION, "kind": "uv",
+                     "sources": [{"label": label, "hash": mesh_hash(V, F), "vertices": len(V), "faces": len(F)}
+                                 for label, V, F in sources],
+                     "z": {"kind": "pointnet", "points": options.points,
+                           "features": dataclasses.asdict(self._features)},
+                     "params": dataclasses.asdict(options), "seed": int(seed), "count": int(count)}
+        self._point_shape = ds.point_shape(self.spec["z"])
+
+    def draw(self, rng: np.random.Generator) -> _Outcome:
+        source = int(rng.integers(len(self._growers)))
+        grower = self._growers[source]
+        seed_face = int(rng.choice(len(grower.areas), p=grower.areas / grower.areas.sum()))
+        radius = float(rng.uniform(self._options.min_radius, self._options.max_radius) * grower.diagonal)
+        try:
+            arrays = uvdata.uv_sample(grower, self._labels[source], seed_face, radius, rng, self._options,
+                                      self._features)
+        except (uvdata.PatchError, uvdata.SlimError) as err:
+            return _Outcome(None, str(err), 0, np.nan)
+        return _Outcome(arrays, None, arrays["iterations"], arrays["rel_change"])
+
+    def write(self, path: Path, arrays: dict) -> None:
+        ds.write_uv_sample(path, arrays)
+
+    def check(self, path: Path) -> None:
+        ds.read_uv_sample(path, self._point_shape)
+
+
+def _finished(out: Path, k: int, job: _Job) -> bool:
+    """True if sample ``k`` has a valid result or drop record; removes an invalid one."""
+    for path, check in ((ds.sample_path(out, k), job.check), (ds.dropped_path(out, k), ds.read_dropped)):
+        if path.exists():
+            try:
+                check(path)
+                return True
+            except ds.DatasetError:
+                path.unlink(missing_ok=True)
+    return False
+
+
+def _compute_sample(out: Path, k: int, seed: int, job: _Job) -> dict:
+    """Draw, solve and write sample ``k``; returns its record for the run summary."""
+    start = time.perf_counter()
+    outcome = job.draw(np.random.default_rng([seed, k]))
+    if outcome.dropped:
+        ds.write_dropped(ds.dropped_path(out, k), outcome.dropped)
+    else:
+        job.write(ds.sample_path(out, k), outcome.arrays)
+    return {"index": k, "iterations": outcome.iterations, "rel_change": outcome.rel_change,
+            "seconds": time.perf_counter() - start, "dropped": outcome.dropped}
+
+
+def _run(out: Path, part: tuple[int, int], job: _Job, progress: bool) -> list[dict]:
+    """The loop every generator shares: claim the folder, compute this shard's missing samples, write the manifest.
+
+    The data set's kind, ``count`` and ``seed`` are those of ``job.spec``.
+
+    Returns
+    -------
+    list of dict
+        The records of the samples computed (see :func:`generate`); their
+        number and the shard's size give the skipped ones.
+    """
+    from tqdm import tqdm
+
+    _make_folder(out)
+    _write_spec(out, job.spec)
+    _remove_stale_temporaries(out / ds.SAMPLES_DIR, part)
+    mine = range(part[0], job.spec["count"], part[1])
+    todo = [k for k in mine if not _finished(out, k, job)]
+    computed = []
+    with tqdm(total=len(mine), initial=len(mine) - len(todo), unit="sample", disable=not progress,
+              desc=f"generate {job.spec['kind']} {part[0] + 1}/{part[1]}") as bar:
+        for k in todo:
+            computed.append(_compute_sample(out, k, job.spec["seed"], job))
+            if computed[-1]["dropped"] and progress:
+                bar.write(f"sample {k} dropped: {computed[-1]['dropped']}")
+            bar.set_postfix(iterations=computed[-1]["iterations"],
+                            dropped=sum(r["dropped"] is not None for r in computed))
+            bar.update()
+    ds.write_json(out / ds.MANIFEST_FILE, ds.Dataset(out).manifest())
+    return computed
+
+
 def _options(kind: str, options) -> SolverOptions:
     """The generator's options from an options record, a mapping or None (defaults)."""
     if kind not in _OPTIONS:
@@ -680,14 +895,21 @@ def _options(kind: str, options) -> SolverOptions:
     return options_from_dict(cls, options, f"generate {kind}")
 
 
+def _mesh_list(mesh) -> list[str]:
+    """``mesh`` (None, one path or a sequence of paths) as a list of paths."""
+    if mesh is None:
+        return []
+    return [os.fspath(mesh)] if isinstance(mesh, (str, os.PathLike)) else [os.fspath(m) for m in mesh]
+
+
 def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard: str = "1/1",
-             mesh: str | None = None, handles: str | None = None, resolution: str | None = None,
+             mesh: str | Sequence[str] | None = None, handles: str | None = None, resolution: str | None = None,
              options=None, progress: bool = True) -> dict:
     """Generate (or resume) one shard of a data set; see the module docstring.
 
     Parameters
     ----------
-    kind : {"arap", "pose"}
+    kind : {"arap", "pose", "uv"}
     out : path-like
         Data set folder (created if needed).
     count : int
@@ -696,14 +918,16 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
         Non-negative; sample ``k`` uses ``np.random.default_rng([seed, k])``.
     shard : str
         ``"i/n"``, 1-based.
-    mesh : str, optional
-        Mesh file; default the procedural critter.
+    mesh : str or sequence of str, optional
+        ``arap``, ``pose``: one mesh file; default the procedural critter.
+        ``uv``: mesh files to grow patches on; default the procedural sources
+        (:func:`uv_sources`).
     handles : str, optional
         ``arap`` only: JSON file or inline JSON ``{name: [vertex, ...]}``;
         default the critter's :func:`njf.shapes.critter_handle_regions`.
     resolution : str, optional
-        Critter resolution (default ``"coarse"``); not with ``mesh``.
-    options : ArapOptions, PoseOptions or mapping, optional
+        ``arap``, ``pose``: critter resolution (default ``"coarse"``); not with ``mesh``.
+    options : ArapOptions, PoseOptions, UvOptions or mapping, optional
         Generator options; a mapping is checked by :func:`njf.options.options_from_dict`.
     progress : bool
         Show a tqdm progress bar.
@@ -713,51 +937,33 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
     dict
         ``shard`` ("i/n"), ``skipped`` (samples already done), ``computed``:
         per new sample ``{index, iterations, rel_change, seconds, dropped}``
-        (``dropped``: the reason or None) and ``seconds`` in all.
+        (``dropped``: the reason or None; ``uv`` patches that gave no disk
+        have 0 iterations) and ``seconds`` in all.
 
     Raises
     ------
     NJFError
         Bad options or handles, unusable mesh, or a folder holding another data set.
     """
-    from tqdm import tqdm
-
     options = _options(kind, options)
     for name, value, low in (("count", count, 1), ("seed", seed, 0)):
         _require(isinstance(value, (int, np.integer)) and value >= low, "generate",
                  f"{name} must be an integer >= {low}, got {value!r}")
     part = parse_shard(shard)
+    meshes = _mesh_list(mesh)
+    if kind == "uv" and (handles is not None or resolution is not None):
+        raise OptionsError("generate uv: --handles and --resolution apply to arap and pose only")
+    if kind != "uv" and len(meshes) > 1:
+        raise OptionsError(f"generate {kind}: give one --mesh, got {len(meshes)}")
     if kind == "pose" and handles is not None:
         raise OptionsError("generate pose: --handles applies to arap only")
     start = time.perf_counter()
-    V0, F0, label = _input_mesh(mesh, resolution)
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ds.DatasetError(f"{out}: exists and is not a folder")
-    (out / ds.SAMPLES_DIR).mkdir(parents=True, exist_ok=True)
-    V, F = _write_source(out, V0, F0)
-    problem = _problem(kind, V, handles, mesh, options)
-    _write_spec(out, {"format": ds.FORMAT, "version": ds.VERSION, "kind": kind, "source": ds.SOURCE_FILE,
-                      "mesh_hash": mesh_hash(V, F), "z": problem.z_spec,
-                      "params": {"mesh": label, **dataclasses.asdict(options)}, "seed": int(seed),
-                      "count": int(count)})
-    solver = ArapSolver(V, F, problem.b, options)
-    _remove_stale_temporaries(out / ds.SAMPLES_DIR, part)
-    mine = range(part[0], count, part[1])
-    z_dim = ds.z_dim(problem.z_spec)
-    todo = [k for k in mine if not _finished(out, k, z_dim, len(V))]
-    computed = []
-    with tqdm(total=len(mine), initial=len(mine) - len(todo), unit="sample", disable=not progress,
-              desc=f"generate {kind} {part[0] + 1}/{part[1]}") as bar:
-        for k in todo:
-            computed.append(_compute_sample(out, k, seed, problem, solver, V, F))
-            if computed[-1]["dropped"] and progress:
-                bar.write(f"sample {k} dropped: {computed[-1]['dropped']}")
-            bar.set_postfix(iterations=computed[-1]["iterations"],
-                            dropped=sum(r["dropped"] is not None for r in computed))
-            bar.update()
-    ds.write_json(out / ds.MANIFEST_FILE, ds.Dataset(out).manifest())
-    return {"shard": f"{part[0] + 1}/{part[1]}", "skipped": len(mine) - len(todo), "computed": computed,
+    job = (_UvJob(seed, count, meshes, options) if kind == "uv" else
+           _arap_job(kind, out, seed, count, next(iter(meshes), None), handles, resolution, options))
+    computed = _run(out, part, job, progress)
+    n_mine = len(range(part[0], count, part[1]))
+    return {"shard": f"{part[0] + 1}/{part[1]}", "skipped": n_mine - len(computed), "computed": computed,
             "seconds": time.perf_counter() - start}
 
 
@@ -771,6 +977,15 @@ _OPTION_HELP = {
     "max_displacement": "handle displacement radius, as a fraction of the bounding-box diagonal",
     "core_radius": "largest distance of a bone's rigid core from the bone (mesh units)",
     "core_gap": "a core vertex is this much closer to its bone than to any other (mesh units)",
+    "min_radius": "smallest patch radius, as a fraction of the source's bounding-box diagonal",
+    "max_radius": "largest patch radius, as a fraction of the source's bounding-box diagonal",
+    "target_faces": "triangles of the procedural sources (critters at 1x and 4x, patches); ignored with --mesh",
+    "min_faces": "patches with fewer triangles are dropped",
+    "points": "PointNet input points sampled on each patch",
+}
+_UV_OPTION_HELP = {
+    "max_iterations": "SLIM iteration cap; unconverged samples are dropped",
+    "tolerance": "stop when one SLIM iteration changes the symmetric Dirichlet energy by less than this, relatively",
 }
 
 
@@ -781,10 +996,11 @@ def _summary_line(out: str, summary: dict) -> str:
             f"({sum(r['dropped'] is not None for r in done)} dropped), {summary['skipped']} already done")
     if not done:
         return head
-    iterations = np.array([r["iterations"] for r in done])
+    kept = np.array([r["iterations"] for r in done if r["dropped"] is None])
     seconds = np.array([r["seconds"] for r in done])
-    return (f"{head}; iterations median {np.median(iterations):.0f} (min {iterations.min()}, "
-            f"max {iterations.max()}); {seconds.mean():.2f} s per sample, {summary['seconds']:.1f} s in all")
+    iterations = (f"; iterations median {np.median(kept):.0f} (min {kept.min()}, max {kept.max()})"
+                  if len(kept) else "")
+    return f"{head}{iterations}; {seconds.mean():.2f} s per sample, {summary['seconds']:.1f} s in all"
 
 
 def _cmd_generate(args) -> int:
@@ -792,14 +1008,14 @@ def _cmd_generate(args) -> int:
     fields = [f.name for f in dataclasses.fields(_OPTIONS[args.generator])]
     options = {name: getattr(args, name) for name in fields if getattr(args, name) is not None}
     summary = generate(args.generator, args.out, args.count, seed=args.seed, shard=args.shard, mesh=args.mesh,
-                       handles=getattr(args, "handles", None), resolution=args.resolution, options=options,
-                       progress=not args.quiet)
+                       handles=getattr(args, "handles", None), resolution=getattr(args, "resolution", None),
+                       options=options, progress=not args.quiet)
     print(_summary_line(args.out, summary))
     return 0
 
 
 def add_parser(subparsers) -> None:
-    """Register ``generate {arap,pose}`` on an ``argparse`` sub-parser collection.
+    """Register ``generate {arap,pose,uv}`` on an ``argparse`` sub-parser collection.
 
     Parameters
     ----------
@@ -808,24 +1024,31 @@ def add_parser(subparsers) -> None:
         function of the parsed arguments that returns the exit status and
         raises :class:`NJFError` for user errors.
     """
-    g = subparsers.add_parser("generate", help="generate ground-truth ARAP or critter-pose deformations for training")
+    g = subparsers.add_parser("generate", help="generate ground truth for training: ARAP deformations, "
+                                               "critter poses or SLIM UV maps of patches")
     kinds = g.add_subparsers(dest="generator", metavar="generator", required=True)
     helps = {"arap": "random handle displacements solved by ARAP (z: handle targets)",
-             "pose": "random critter poses: bones by forward kinematics, the rest by ARAP (z: joint angles)"}
+             "pose": "random critter poses: bones by forward kinematics, the rest by ARAP (z: joint angles)",
+             "uv": "disk patches grown on source meshes, parameterized by SLIM (z: PointNet points of the patch)"}
     for kind, cls in _OPTIONS.items():
         p = kinds.add_parser(kind, help=helps[kind], description=helps[kind])
         p.add_argument("--out", required=True, help="data set folder (created; rerun to resume)")
         p.add_argument("--count", type=int, default=100, help="samples in the whole data set (default 100)")
         p.add_argument("--seed", type=int, default=0, help="sample k draws from default_rng([seed, k]) (default 0)")
         p.add_argument("--shard", default="1/1", help="i/n, 1-based: compute samples k with k %% n == i-1")
-        p.add_argument("--resolution", help="critter resolution: coarse, medium, fine or huge (default coarse)")
-        p.add_argument("--mesh", help="mesh file instead of the procedural critter")
+        if kind == "uv":
+            p.add_argument("--mesh", action="append", help="mesh file to grow patches on; repeat for several "
+                                                           "(default: procedural critters and patches)")
+        else:
+            p.add_argument("--resolution", help="critter resolution: coarse, medium, fine or huge (default coarse)")
+            p.add_argument("--mesh", help="mesh file instead of the procedural critter")
         if kind == "arap":
             p.add_argument("--handles", help="JSON file or inline JSON {name: [vertex, ...]} "
                                              "(default: the critter's feet, head and tail)")
+        helps_of = {**_OPTION_HELP, **(_UV_OPTION_HELP if kind == "uv" else {})}
         for f in dataclasses.fields(cls):
             p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=None,
-                           help=f"{_OPTION_HELP[f.name]} (default {f.default:g})")
+                           help=f"{helps_of[f.name]} (default {f.default:g})")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
         p.set_defaults(func=_cmd_generate, generator=kind)
 

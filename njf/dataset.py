@@ -1,10 +1,12 @@
-"""Ground-truth deformation data sets on disk: the format, its reader and its sample writers.
+"""Ground-truth data sets on disk: the format, its reader and its sample writers.
 
-:mod:`njf.datagen` writes these folders (``python main.py generate {arap,pose}``)
-and the training code reads them through :class:`Dataset`.
+:mod:`njf.datagen` writes these folders (``python main.py generate {arap,pose,uv}``)
+and the training code reads them through :class:`Dataset`. ``arap`` and
+``pose`` sets deform one source mesh; in a ``uv`` set every sample is its own
+mesh (a disk patch) with its UV map.
 
-Layout
-------
+Layout of ``arap`` and ``pose`` sets
+------------------------------------
 ``DIR/dataset.json``
     ``{"format": "njf-dataset", "version": 1, "kind": "arap" | "pose",
     "source": "source.obj", "mesh_hash": njf.mesh.mesh_hash(V, F), "z": Z,
@@ -21,6 +23,33 @@ Layout
     and ``energy`` () float64 of the ARAP solve.
 ``DIR/samples/000123.dropped.json``
     ``{"reason": "..."}`` for a sample the generator dropped.
+
+Layout of ``uv`` sets
+---------------------
+``DIR/dataset.json``
+    ``{"format", "version", "kind": "uv", "sources": [{"label", "hash",
+    "vertices", "faces"}, ...], "z": {"kind": "pointnet", "points": P,
+    "features": {njf.features.FeatureOptions fields}}, "params", "seed",
+    "count"}``: the source meshes patches were grown on (``hash``:
+    :func:`njf.mesh.mesh_hash`), and the PointNet input of each sample:
+    ``P`` points of ``6 + wks_dim`` numbers. There is no ``source.obj``.
+``DIR/samples/000123.npz``
+    The members of :data:`UV_SAMPLE_ARRAYS`: ``V`` (n, 3) float64, the patch
+    moved onto the ``xy`` plane (:func:`njf.uvdata.align_to_plane`); ``F``
+    (m, 3) int64, a disk; ``UV`` (n, 2) float64, its SLIM map rigidly aligned
+    to ``V[:, :2]``; ``points`` (P, 6 + wks_dim) float32, the PointNet input
+    (:func:`njf.features.sample_surface` of the patch); the SLIM record
+    ``iterations``, ``rel_change``, ``energy`` and ``energy_init`` (symmetric
+    Dirichlet energy of the result and of its start); the Table 1 numbers of
+    the map, ``distortion_max``, ``distortion_gt`` (triangles with distortion
+    above 10) and ``flips`` (always 0: maps with flips are dropped); and
+    where the patch came from: ``source`` (a label of ``sources``),
+    ``seed_face`` and ``radius`` (mesh units).
+``DIR/samples/000123.dropped.json``
+    As above: a seed that gave no disk patch, or a failed SLIM solve.
+
+All kinds
+---------
 ``DIR/manifest.json``
     A snapshot of :meth:`Dataset.manifest` written at the end of each generator
     run (shards running concurrently each write their own snapshot; the reader
@@ -44,15 +73,21 @@ from .errors import NJFError, OptionsError
 
 FORMAT = "njf-dataset"
 VERSION = 1
-KINDS = ("arap", "pose")
+KINDS = ("arap", "pose", "uv")
 SPEC_FILE = "dataset.json"
 SOURCE_FILE = "source.obj"
 MANIFEST_FILE = "manifest.json"
 SAMPLES_DIR = "samples"
 
-#: Arrays of a sample file, with their dtype kind and number of dimensions.
+#: Arrays of an ``arap`` or ``pose`` sample file, with their dtype kind and number of dimensions.
 SAMPLE_ARRAYS = {"z": ("f", 1), "X": ("f", 2), "iterations": ("i", 0), "rel_change": ("f", 0), "energy": ("f", 0)}
-_SCALARS = ("iterations", "rel_change", "energy")
+#: Arrays of a ``uv`` sample file (see the module docstring).
+UV_SAMPLE_ARRAYS = {"V": ("f", 2), "F": ("i", 2), "UV": ("f", 2), "points": ("f", 2), "iterations": ("i", 0),
+                    "rel_change": ("f", 0), "energy": ("f", 0), "energy_init": ("f", 0),
+                    "distortion_max": ("f", 0), "distortion_gt": ("i", 0), "flips": ("i", 0), "source": ("U", 0),
+                    "seed_face": ("i", 0), "radius": ("f", 0)}
+_SCHEMAS = {"arap": SAMPLE_ARRAYS, "pose": SAMPLE_ARRAYS, "uv": UV_SAMPLE_ARRAYS}
+_DTYPES = {"f": np.float64, "i": np.int64, "U": np.str_}
 _SAMPLE_NAME = re.compile(r"(\d{6,})\.npz")
 _DROPPED_NAME = re.compile(r"(\d{6,})\.dropped\.json")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed, so equal samples are equal files
@@ -116,24 +151,46 @@ def write_sample(path: str | os.PathLike, z: np.ndarray, X: np.ndarray, iteratio
     energy : float
         ARAP energy of ``X``.
     """
-    arrays = {"z": np.asarray(z, np.float64), "X": np.asarray(X, np.float64), "iterations": np.int64(iterations),
-              "rel_change": np.float64(rel_change), "energy": np.float64(energy)}
+    _write_npz(path, {"z": np.asarray(z, np.float64), "X": np.asarray(X, np.float64),
+                      "iterations": np.int64(iterations), "rel_change": np.float64(rel_change),
+                      "energy": np.float64(energy)})
+
+
+def write_uv_sample(path: str | os.PathLike, arrays: dict) -> None:
+    """Write one finished ``uv`` sample atomically (byte-reproducible, as :func:`write_sample`).
+
+    Parameters
+    ----------
+    path : path-like
+    arrays : dict
+        Exactly the members of :data:`UV_SAMPLE_ARRAYS` (see the module
+        docstring); stored as float64, int64 and str, except ``points`` (float32).
+    """
+    if set(arrays) != set(UV_SAMPLE_ARRAYS):
+        raise DatasetError(f"{path}: a uv sample needs exactly the arrays {', '.join(UV_SAMPLE_ARRAYS)}")
+    _write_npz(path, {name: np.asarray(arrays[name], np.float32 if name == "points" else _DTYPES[kind])
+                      for name, (kind, _) in UV_SAMPLE_ARRAYS.items()})
+
+
+def _write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
+    """Write ``arrays`` in order as an uncompressed ``.npz`` with a fixed member date, atomically."""
     with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as archive:
         for name, array in arrays.items():
             with archive.open(zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE), "w", force_zip64=True) as fh:
                 np.lib.format.write_array(fh, np.asanyarray(array), allow_pickle=False)
 
 
-def _check_array(path: Path, name: str, array: np.ndarray) -> None:
-    """Raise unless ``array`` has the dtype kind and dimension :data:`SAMPLE_ARRAYS` gives ``name``."""
-    kind, ndim = SAMPLE_ARRAYS[name]
+def _check_array(path: Path, name: str, array: np.ndarray, schema: dict) -> None:
+    """Raise unless ``array`` has the dtype kind and dimension ``schema`` gives ``name``."""
+    kind, ndim = schema[name]
     if array.dtype.kind != kind or array.ndim != ndim:
+        expected = {"f": "float", "i": "integer", "U": "str"}[kind]
         raise DatasetError(f"{path}: {name!r} has dtype {array.dtype} and shape {array.shape}, "
-                           f"expected {'float' if kind == 'f' else 'integer'} with {ndim} dimension(s)")
+                           f"expected {expected} with {ndim} dimension(s)")
 
 
-def _load_npz(path: Path, names) -> dict[str, np.ndarray]:
-    """The named members of a sample file, each checked; :class:`DatasetError` if unreadable."""
+def _load_npz(path: Path, names, schema: dict = SAMPLE_ARRAYS) -> dict[str, np.ndarray]:
+    """The named members of a sample file, each checked against ``schema``; :class:`DatasetError` if unreadable."""
     try:
         with np.load(path, allow_pickle=False) as archive:
             missing = [name for name in names if name not in archive.files]
@@ -145,7 +202,7 @@ def _load_npz(path: Path, names) -> dict[str, np.ndarray]:
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
         raise DatasetError(f"{path}: corrupt or truncated sample ({' '.join(str(err).split())})") from None
     for name, array in out.items():
-        _check_array(path, name, array)
+        _check_array(path, name, array, schema)
     return out
 
 
@@ -182,6 +239,41 @@ def read_sample(path: str | os.PathLike, z_dim: int, n_vertices: int | None = No
     return out
 
 
+def read_uv_sample(path: str | os.PathLike, point_shape: tuple[int, int]) -> dict[str, np.ndarray]:
+    """Load and check one ``uv`` sample file.
+
+    Parameters
+    ----------
+    path : path-like
+    point_shape : (int, int)
+        Expected shape of ``points``.
+
+    Returns
+    -------
+    dict
+        The members of :data:`UV_SAMPLE_ARRAYS` (see the module docstring).
+
+    Raises
+    ------
+    DatasetError
+        Missing, truncated or corrupt file, wrong shapes, face indices out of
+        range or non-finite values.
+    """
+    path = Path(path)
+    out = _load_npz(path, UV_SAMPLE_ARRAYS, UV_SAMPLE_ARRAYS)
+    n = len(out["V"])
+    shapes = {"V": (n, 3), "F": (len(out["F"]), 3), "UV": (n, 2), "points": tuple(point_shape)}
+    bad = [f"{name} {out[name].shape}" for name, shape in shapes.items() if out[name].shape != shape]
+    if bad:
+        raise DatasetError(f"{path}: wrong shapes ({', '.join(bad)}; expected V (n, 3), F (m, 3), UV (n, 2), "
+                           f"points {tuple(point_shape)})")
+    if len(out["F"]) == 0 or out["F"].min() < 0 or out["F"].max() >= n:
+        raise DatasetError(f"{path}: corrupt sample (no faces, or face indices outside 0..{n - 1})")
+    if not all(np.isfinite(a).all() for a in out.values() if a.dtype.kind == "f"):
+        raise DatasetError(f"{path}: corrupt sample (non-finite values)")
+    return out
+
+
 def write_dropped(path: str | os.PathLike, reason: str) -> None:
     """Record a dropped sample: ``{"reason": reason}``, atomically."""
     write_json(path, {"reason": reason})
@@ -199,17 +291,45 @@ def read_dropped(path: str | os.PathLike) -> str:
 # dataset.json
 
 
-def z_dim(z_spec: dict) -> int:
-    """Length of ``z`` described by a ``"z"`` entry of ``dataset.json``."""
+def z_dim(z_spec: dict) -> int | None:
+    """Length of ``z`` of a ``"z"`` entry of ``dataset.json``; None for ``pointnet`` (see :func:`point_shape`)."""
+    if z_spec["kind"] == "pointnet":
+        return None
     return 3 * len(z_spec["handles"]) if z_spec["kind"] == "handles" else len(z_spec["parameters"])
 
 
-def _check_z_spec(path: Path, z) -> None:
-    """Raise :class:`DatasetError` unless ``z`` is a valid ``"z"`` entry."""
+def point_shape(z_spec: dict) -> tuple[int, int]:
+    """Shape ``(points, 6 + wks_dim)`` of a sample's PointNet input, for a ``pointnet`` ``"z"`` entry."""
+    from .features import FeatureOptions
+
+    return z_spec["points"], FeatureOptions(**z_spec["features"]).dim
+
+
+def _check_pointnet_spec(path: Path, z: dict) -> None:
+    """Raise :class:`DatasetError` unless ``z`` is a valid ``pointnet`` entry."""
+    from .features import FeatureOptions
+    from .options import options_from_dict
+
+    points = z.get("points")
+    positive = isinstance(points, int) and not isinstance(points, bool) and points >= 1
+    if not positive or not isinstance(z.get("features"), dict):
+        raise DatasetError(f"{path}: corrupt 'z' entry (pointnet needs a positive 'points' and a 'features' object)")
+    try:
+        options_from_dict(FeatureOptions, z["features"], "features")
+    except OptionsError as err:
+        raise DatasetError(f"{path}: corrupt 'z' entry ({err})") from None
+
+
+def _check_z_spec(path: Path, z, kind: str) -> None:
+    """Raise :class:`DatasetError` unless ``z`` is a valid ``"z"`` entry for a data set of ``kind``."""
     entries = {"handles": ("handles", ("name", "rest", "region")),
                "pose": ("parameters", ("name", "min", "max", "default"))}
-    if not isinstance(z, dict) or z.get("kind") not in entries:
-        raise DatasetError(f"{path}: corrupt 'z' entry (expected kind 'handles' or 'pose')")
+    expected = ("pointnet",) if kind == "uv" else tuple(entries)
+    if not isinstance(z, dict) or z.get("kind") not in expected:
+        raise DatasetError(f"{path}: corrupt 'z' entry (expected kind {' or '.join(map(repr, expected))})")
+    if kind == "uv":
+        _check_pointnet_spec(path, z)
+        return
     key, fields = entries[z["kind"]]
     items = z.get(key)
     if not isinstance(items, list) or not items or not all(isinstance(i, dict) and set(fields) <= set(i)
@@ -235,12 +355,37 @@ def read_spec(path: str | os.PathLike) -> dict:
         raise DatasetError(f"{path}: unsupported data set version {spec.get('version')!r} (this reader: {VERSION})")
     if spec.get("kind") not in KINDS:
         raise DatasetError(f"{path}: unknown data set kind {spec.get('kind')!r} (expected {' or '.join(KINDS)})")
-    types = {"source": str, "mesh_hash": str, "params": dict, "seed": int, "count": int}
+    own = {"sources": list} if spec["kind"] == "uv" else {"source": str, "mesh_hash": str}
+    types = {**own, "params": dict, "seed": int, "count": int}
     bad = [key for key, t in types.items() if not isinstance(spec.get(key), t) or isinstance(spec.get(key), bool)]
+    if spec["kind"] == "uv" and "sources" not in bad and not all(
+            isinstance(s, dict) and isinstance(s.get("label"), str) and isinstance(s.get("hash"), str)
+            for s in spec["sources"]):
+        bad.append("sources (a list of {label, hash})")
     if bad:
         raise DatasetError(f"{path}: corrupt data set description (missing or mistyped {', '.join(bad)})")
-    _check_z_spec(path, spec.get("z"))
+    _check_z_spec(path, spec.get("z"), spec["kind"])
     return spec
+
+
+def table1(distortion_gt, flips) -> dict:
+    """Table 1 of the paper over a set of UV maps.
+
+    Parameters
+    ----------
+    distortion_gt, flips : sequence of int
+        Per map: triangles with distortion above 10, and inverted triangles
+        (:func:`njf.metrics.distortion_stats`).
+
+    Returns
+    -------
+    dict
+        ``avg_d10``, ``med_d10`` (mean and median of ``distortion_gt``),
+        ``avg_flips`` and ``flipped_percent`` (maps with at least one flip).
+    """
+    d, i = np.asarray(distortion_gt, dtype=np.float64), np.asarray(flips, dtype=np.float64)
+    return {"avg_d10": float(d.mean()), "med_d10": float(np.median(d)), "avg_flips": float(i.mean()),
+            "flipped_percent": float(100.0 * np.mean(i > 0))}
 
 
 # --------------------------------------------------------------------------
@@ -254,7 +399,7 @@ class Dataset:
     ----------
     path : path-like
         The folder holding ``dataset.json``.
-    kind : {"arap", "pose"}, optional
+    kind : {"arap", "pose", "uv"}, optional
         Refuse a data set of another kind.
 
     Attributes
@@ -265,7 +410,11 @@ class Dataset:
     kind : str
     z_spec : dict
         Its ``"z"`` entry.
-    z_dim : int
+    z_dim : int or None
+        Length of ``z``; None for ``uv`` sets, whose code is the PointNet
+        encoding of each sample's ``points``.
+    point_shape : (int, int) or None
+        ``uv`` sets: shape of each sample's ``points``; None otherwise.
     count : int
         Samples the generator was asked for (indices ``0 .. count - 1``).
 
@@ -283,13 +432,25 @@ class Dataset:
             raise DatasetError(f"{self.path / SPEC_FILE}: a {self.kind!r} data set, expected {kind!r}")
         self.z_spec = self.spec["z"]
         self.z_dim = z_dim(self.z_spec)
+        self.point_shape = point_shape(self.z_spec) if self.kind == "uv" else None
         self.count = self.spec["count"]
         self._n_vertices: int | None = None
 
     def source(self) -> tuple[np.ndarray, np.ndarray]:
-        """The source mesh ``V`` (n, 3) float64, ``F`` (m, 3) int64, checked against ``mesh_hash``."""
+        """The source mesh ``V`` (n, 3) float64, ``F`` (m, 3) int64, checked against ``mesh_hash``.
+
+        Raises
+        ------
+        DatasetError
+            For a ``uv`` set, which has no single source: each sample holds
+            its own patch ``V``, ``F`` (the meshes the patches were grown on
+            are listed, with their hashes, in ``spec["sources"]``).
+        """
         from .mesh import load_checked, mesh_hash
 
+        if self.kind == "uv":
+            raise DatasetError(f"{self.path / SPEC_FILE}: a 'uv' data set has no single source mesh; "
+                               "every sample holds its own patch V, F")
         path = self.path / self.spec["source"]
         V, F, _, _ = load_checked(path)
         if mesh_hash(V, F) != self.spec["mesh_hash"]:
@@ -311,10 +472,15 @@ class Dataset:
         return self._listed(_SAMPLE_NAME)
 
     def sample(self, k: int) -> dict[str, np.ndarray]:
-        """Sample ``k`` (see :func:`read_sample`); :class:`DatasetError` names a missing or corrupt file.
+        """Sample ``k``; :class:`DatasetError` names a missing or corrupt file.
 
-        ``X`` is checked against the source's vertex count once :meth:`source` has been called.
+        ``arap`` and ``pose``: see :func:`read_sample`; ``X`` is checked
+        against the source's vertex count once :meth:`source` has been
+        called. ``uv``: see :func:`read_uv_sample` (``V, F, UV, points`` and
+        the scalars of :data:`UV_SAMPLE_ARRAYS`).
         """
+        if self.kind == "uv":
+            return read_uv_sample(sample_path(self.path, k), self.point_shape)
         return read_sample(sample_path(self.path, k), self.z_dim, self._n_vertices)
 
     def manifest(self) -> dict:
@@ -326,21 +492,26 @@ class Dataset:
         Returns
         -------
         dict
-            ``kind, mesh_hash, params, seed, count``; ``n_ok, n_dropped,
-            n_missing, n_corrupt``; ``samples``: ``[{index, iterations,
-            rel_change, energy}]``; ``dropped``: ``[{index, reason}]``;
-            ``corrupt``: ``[{index, error}]``; ``missing``: ``[index]``; and,
-            with at least one sample, ``iterations``: ``{min, median, max}``
-            and ``rel_change_max``.
+            ``kind, mesh_hash, params, seed, count`` (``uv``: ``sources``
+            instead of ``mesh_hash``); ``n_ok, n_dropped, n_missing,
+            n_corrupt``; ``samples``: ``[{index, iterations, rel_change,
+            energy}]`` (``uv``: every scalar of :data:`UV_SAMPLE_ARRAYS`);
+            ``dropped``: ``[{index, reason}]``; ``corrupt``: ``[{index,
+            error}]``; ``missing``: ``[index]``; and, with at least one
+            sample, ``iterations``: ``{min, median, max}`` and
+            ``rel_change_max``, and for ``uv`` ``table1``: the paper's Table 1
+            numbers of the ground truth over the samples (:func:`table1`).
         """
+        schema = _SCHEMAS[self.kind]
+        scalars = [name for name, (_, ndim) in schema.items() if ndim == 0]
         samples, corrupt, dropped = [], [], []
         for k in map(int, self.indices()):
             try:
-                record = _load_npz(sample_path(self.path, k), _SCALARS)
+                record = _load_npz(sample_path(self.path, k), scalars, schema)
             except DatasetError as err:
                 corrupt.append({"index": k, "error": str(err)})
                 continue
-            samples.append({"index": k, **{name: record[name].item() for name in _SCALARS}})
+            samples.append({"index": k, **{name: record[name].item() for name in scalars}})
         for k in map(int, self._listed(_DROPPED_NAME)):
             try:
                 dropped.append({"index": k, "reason": read_dropped(dropped_path(self.path, k))})
@@ -348,13 +519,16 @@ class Dataset:
                 corrupt.append({"index": k, "error": str(err)})
         done = {r["index"] for r in samples + dropped + corrupt}
         missing = [k for k in range(self.count) if k not in done]
-        out = {key: self.spec[key] for key in ("kind", "mesh_hash", "params", "seed", "count")}
+        identity = "sources" if self.kind == "uv" else "mesh_hash"
+        out = {key: self.spec[key] for key in ("kind", identity, "params", "seed", "count")}
         out |= {"n_ok": len(samples), "n_dropped": len(dropped), "n_missing": len(missing), "n_corrupt": len(corrupt)}
         if samples:
             iterations = np.array([r["iterations"] for r in samples])
             out["iterations"] = {"min": int(iterations.min()), "median": float(np.median(iterations)),
                                  "max": int(iterations.max())}
             out["rel_change_max"] = max(r["rel_change"] for r in samples)
+            if self.kind == "uv":
+                out["table1"] = table1([r["distortion_gt"] for r in samples], [r["flips"] for r in samples])
         return out | {"samples": samples, "dropped": dropped, "corrupt": corrupt, "missing": missing}
 
     def split(self, val_fraction: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

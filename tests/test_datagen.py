@@ -368,7 +368,7 @@ def test_reader_errors_name_the_file(arap_set, tmp_path):
         Dataset(tmp_path / "nothing")
     cases = [(b"{not json", "unreadable"), (json.dumps({**spec, "format": "zip"}).encode(), "not an NJF data set"),
              (json.dumps({**spec, "version": 7}).encode(), "version 7"),
-             (json.dumps({**spec, "kind": "uv"}).encode(), "unknown data set kind"),
+             (json.dumps({**spec, "kind": "morph"}).encode(), "unknown data set kind"),
              (json.dumps({**spec, "seed": "x"}).encode(), "seed"),
              (json.dumps({**spec, "z": {"kind": "handles", "handles": []}}).encode(), "'z'")]
     for text, message in cases:
