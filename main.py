@@ -1,8 +1,9 @@
 #!/usr/bin/env python
-"""NJF Viewer's one entry point: ``python main.py --help`` lists the commands."""
+"""NJF Viewer's one entry point: ``python main.py`` opens the viewer; ``python main.py --help`` lists the commands."""
 import sys
 
+from app.cli import add_parser, run_default
 from njf.cli import main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(extra=(add_parser,), default=run_default))

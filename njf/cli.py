@@ -1,4 +1,4 @@
-"""The command line: ``python main.py <command>`` (also installed as ``njf``).
+"""The library's commands; ``main.py`` adds the viewer's (``view``, and a bare ``python main.py``).
 
 Every failure the user can cause (a bad mesh, a wrong model file, a bad
 option) ends as one line on stderr and exit status 2, never a traceback.
@@ -55,7 +55,8 @@ def _cmd_bench(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(extra=()) -> argparse.ArgumentParser:
+    """The command line; ``extra`` holds ``add_parser(subparsers)`` functions of other layers (the viewer)."""
     p = argparse.ArgumentParser(prog="main.py", description="NJF Viewer: Neural Jacobian Fields, fast, with a viewer.")
     sub = p.add_subparsers(dest="command", metavar="command")
 
@@ -91,17 +92,20 @@ def build_parser() -> argparse.ArgumentParser:
     add_generate(sub)
     add_train(sub)
     add_evaluate(sub)
+    for add in extra:
+        add(sub)
     return p
 
 
-def main(argv=None) -> int:
-    parser = build_parser()
+def main(argv=None, extra=(), default=None) -> int:
+    """Run one command; with none, run ``default()`` (the viewer, from ``main.py``) or print the help."""
+    parser = build_parser(extra)
     args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
+    if not getattr(args, "func", None) and default is None:
         parser.print_help()
         return 0
     try:
-        return args.func(args)
+        return args.func(args) if getattr(args, "func", None) else default()
     except NJFError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -24,7 +24,7 @@ import numpy as np
 from .operators import face_normals
 
 
-def _centered(X: np.ndarray, masses: np.ndarray, components: np.ndarray | None) -> np.ndarray:
+def centered(X: np.ndarray, masses: np.ndarray, components: np.ndarray | None) -> np.ndarray:
     comp = np.zeros(len(X), dtype=np.int64) if components is None else components
     tot = np.bincount(comp, weights=masses)
     mean = np.stack([np.bincount(comp, weights=masses * X[:, c]) for c in range(X.shape[1])], axis=1) / tot[:, None]
@@ -33,7 +33,7 @@ def _centered(X: np.ndarray, masses: np.ndarray, components: np.ndarray | None) 
 
 def l2_v(X: np.ndarray, X_gt: np.ndarray, masses: np.ndarray, components: np.ndarray | None = None) -> float:
     """L2-V (×100) of one prediction ``X (n, d)`` against ``X_gt (n, d)``."""
-    A, B = _centered(X, masses, components), _centered(X_gt, masses, components)
+    A, B = centered(X, masses, components), centered(X_gt, masses, components)
     radius = np.linalg.norm(B, axis=1).max()
     return float(100.0 * np.linalg.norm(A - B, axis=1).mean() / radius)
 

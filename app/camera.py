@@ -1,0 +1,159 @@
+"""Screen-space picking and dragging of handles, as plain camera math (no polyscope import).
+
+:class:`Camera` is a snapshot of polyscope's perspective view: the 4x4 world-to-view
+matrix (``ps.get_camera_view_matrix()``, the camera looking down its ``-z``), the
+vertical field of view and the window size in pixels, with ``(0, 0)`` the top-left
+corner as in ImGui's mouse position. :func:`pick` finds what is under the mouse on
+screen (a sphere within a few pixels of its outline, the one nearest to the camera
+first); :class:`Drag` moves a grabbed handle in the plane through it facing the
+camera, or, with the depth modifier, towards or away from the camera.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """A perspective camera.
+
+    Attributes
+    ----------
+    view : (4, 4) float64
+        World to view coordinates.
+    fov_deg : float
+        Vertical field of view in degrees.
+    width, height : int
+        Window size in pixels.
+    """
+
+    view: np.ndarray
+    fov_deg: float
+    width: int
+    height: int
+
+    @property
+    def position(self) -> np.ndarray:
+        """Camera centre in world coordinates."""
+        R, t = self.view[:3, :3], self.view[:3, 3]
+        return -R.T @ t
+
+    @property
+    def look(self) -> np.ndarray:
+        """Unit viewing direction in world coordinates."""
+        return -self.view[2, :3] / np.linalg.norm(self.view[2, :3])
+
+    @property
+    def _focal(self) -> float:
+        """Pixels per unit of ``x / depth`` (and ``y / depth``)."""
+        return 0.5 * self.height / np.tan(np.radians(self.fov_deg) / 2.0)
+
+    def project(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel positions ``(k, 2)`` and depths ``(k,)`` (positive in front) of world points ``P`` ``(k, 3)``."""
+        P = np.atleast_2d(np.asarray(P, dtype=np.float64))
+        C = P @ self.view[:3, :3].T + self.view[:3, 3]
+        depth = -C[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            px = np.stack([0.5 * self.width + self._focal * C[:, 0] / depth,
+                           0.5 * self.height - self._focal * C[:, 1] / depth], axis=1)
+        return px, depth
+
+    def ray(self, x: float, y: float) -> np.ndarray:
+        """Unit world direction from the camera through pixel ``(x, y)``."""
+        c = np.array([(x - 0.5 * self.width) / self._focal, -(y - 0.5 * self.height) / self._focal, -1.0])
+        d = self.view[:3, :3].T @ c
+        return d / np.linalg.norm(d)
+
+    def pixel_size(self, depth):
+        """World length of one pixel at ``depth`` (float or array) in front of the camera."""
+        return depth / self._focal
+
+    def on_plane(self, x: float, y: float, point: np.ndarray, normal: np.ndarray) -> np.ndarray | None:
+        """Where the ray through ``(x, y)`` meets the plane through ``point`` with ``normal`` (None: none in front)."""
+        d, o = self.ray(x, y), self.position
+        denom = float(d @ normal)
+        if abs(denom) < 1e-9:
+            return None
+        s = float((np.asarray(point) - o) @ normal) / denom
+        return o + s * d if s > 0 else None
+
+
+def pick(camera: Camera, points: np.ndarray, radius: float, x: float, y: float, slack_px: float,
+         owners: np.ndarray | None = None) -> int | None:
+    """What is under pixel ``(x, y)``: a sphere's outline within ``slack_px`` pixels; nearest to the camera wins.
+
+    Parameters
+    ----------
+    camera : Camera
+    points : (k, 3) float
+        Sphere centres (``radius`` 0: points).
+    radius : float
+        Sphere radius (world units).
+    x, y : float
+        Mouse position in pixels.
+    slack_px : float
+    owners : (k,) int, optional
+        What each point stands for (default: its index).
+
+    Returns
+    -------
+    int or None
+        The owner of the point hit.
+    """
+    if len(points) == 0:
+        return None
+    px, depth = camera.project(points)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        reach = radius / camera.pixel_size(depth) + slack_px
+    hit = (depth > 0) & (np.linalg.norm(px - [x, y], axis=1) <= reach)
+    if not hit.any():
+        return None
+    k = int(np.flatnonzero(hit)[np.argmin(depth[hit])])
+    return k if owners is None else int(owners[k])
+
+
+class Drag:
+    """One drag gesture of a handle: mouse positions -> target positions.
+
+    Parameters
+    ----------
+    camera : Camera
+        The view when the drag started (camera motion is suspended while dragging).
+    target : (3,) float
+        The handle's target when grabbed.
+    x, y : float
+        Where the mouse grabbed it.
+    depth_mode : bool
+        Start in depth mode (see :meth:`move`).
+    """
+
+    def __init__(self, camera: Camera, target: np.ndarray, x: float, y: float, depth_mode: bool = False):
+        self.camera, self.normal = camera, camera.look
+        self.last = np.asarray(target, dtype=np.float64).copy()
+        self._anchor(x, y, depth_mode)
+
+    def _anchor(self, x: float, y: float, depth_mode: bool) -> None:
+        """Restart the motion from the current target at ``(x, y)`` (no jump when the mode changes)."""
+        self.depth_mode, self.anchor, self.anchor_y = depth_mode, self.last.copy(), float(y)
+        self.depth = float((self.anchor - self.camera.position) @ self.normal)
+        hit = self.camera.on_plane(x, y, self.anchor, self.normal)
+        self.offset = np.zeros(3) if hit is None else self.anchor - hit  # the grabbed point stays under the mouse
+
+    def move(self, x: float, y: float, depth_mode: bool = False) -> np.ndarray:
+        """The target for the mouse at ``(x, y)``.
+
+        Without ``depth_mode`` the handle follows the mouse in the plane through it facing the
+        camera; with it, moving the mouse up pushes the handle away from the camera, one pixel's
+        width (at the handle's depth) per pixel, and sideways motion is ignored.
+        """
+        if depth_mode != self.depth_mode:
+            self._anchor(x, y, depth_mode)
+        if depth_mode:
+            self.last = self.anchor + (self.anchor_y - y) * self.camera.pixel_size(self.depth) * self.normal
+        else:
+            hit = self.camera.on_plane(x, y, self.anchor, self.normal)
+            if hit is not None:
+                self.last = hit + self.offset
+        return self.last.copy()

@@ -1,0 +1,70 @@
+"""The ``view`` command: ``python main.py view [--mesh FILE] [--model FILE] [--resolution R] ...``.
+
+``add_parser`` registers it on the project's command line (:mod:`njf.cli`);
+``run_default`` is what a bare ``python main.py`` opens: the default scene (the
+critter with an untrained model, or whatever the options name). Failures while
+starting (a missing file, no display) raise :class:`njf.NJFError` with one line for
+the caller to print; once the window is open, they become lines in its messages panel.
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+from njf.options import options_from_dict
+from njf.shapes import CRITTER_RESOLUTIONS
+
+from .options import ViewerOptions
+
+#: Resolutions the command offers (``huge`` is left out: 400K triangles are not interactive on a CPU).
+RESOLUTIONS = tuple(r for r in CRITTER_RESOLUTIONS if r != "huge")
+
+
+def start(options: ViewerOptions, mesh=None, model=None, resolution: str | None = None, repair: bool = False,
+          backend: str = "auto") -> int:
+    """Open the scene (progress on stderr), then the window; returns the exit status when it closes."""
+    from njf.runtime import set_threads, tune_malloc
+
+    from . import viewer
+    from .scene import inference_options, open_scene
+    from .state import ViewerState
+
+    # The interface thread needs a core of its own: torch's threads spin-wait for each other, and one that
+    # shares a core with the render loop slows every MLP call several times over.
+    set_threads(options.threads or max(1, (os.cpu_count() or 2) - 1))
+    tune_malloc()
+    if mesh is None and model is None and resolution is None:
+        resolution = options.resolution
+    scene = open_scene(mesh, model, resolution, repair, inference_options(options.compile),
+                       progress=lambda stage: print(f"  {stage}...", file=sys.stderr, flush=True))
+    viewer.init(backend)  # before ViewerState: without a display, fail before any worker starts
+    state = ViewerState(scene, options)
+    viewer.run(state)
+    return 0
+
+
+def _cmd_view(args) -> int:
+    options = options_from_dict(ViewerOptions, {"threads": args.threads, "compile": not args.no_compile}, "view")
+    return start(options, args.mesh, args.model, args.resolution, args.repair)
+
+
+def add_parser(subparsers) -> None:
+    """Register the ``view`` command on an ``argparse`` subparsers object."""
+    v = subparsers.add_parser("view", help="the interactive viewer: drag handles or pose sliders, see the prediction")
+    v.add_argument("--mesh", help="mesh file to deform (default: the model's training mesh, or the critter)")
+    v.add_argument("--model", help="model file from train (default: an untrained model, the identity map)")
+    v.add_argument("--resolution", choices=RESOLUTIONS,
+                   help=f"use the procedural critter at this resolution (without a model: "
+                        f"{ViewerOptions.resolution})")
+    v.add_argument("--repair", action="store_true",
+                   help="repair a mesh file's blocking problems instead of refusing it")
+    v.add_argument("--threads", type=int, default=0,
+                   help="torch CPU threads (0: all cores but one, which the interface keeps)")
+    v.add_argument("--no-compile", action="store_true",
+                   help="fp32 eager live path: no compilation wait at start, slower frames")
+    v.set_defaults(func=_cmd_view)
+
+
+def run_default() -> int:
+    """Open the default scene (what a bare ``python main.py`` does)."""
+    return start(ViewerOptions())

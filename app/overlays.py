@@ -1,0 +1,100 @@
+"""Per-face and per-vertex diagnostics drawn on the prediction, each with a fixed colormap range.
+
+Every number is computed by :mod:`njf.metrics`, so what the viewer shows is what
+``eval`` reports:
+
+* ``distortion``: ``max(σ1, 1/σ2)`` of the predicted *map*'s jacobians
+  (:func:`njf.metrics.distortion` of ``solver.jacobians(X)``), range ``[1, threshold]``:
+  every triangle above the threshold has the top colour and is counted;
+* ``inverted``: 3D fold-overs against the rest shape (:func:`njf.metrics.inverted_3d`), 0/1;
+* ``jacobian error`` (needs the ground truth): ``‖R_i − J_i(gt)‖_F`` per triangle, ``R_i`` the
+  network's restricted jacobians, ``J_i(gt)`` those of the ARAP map; their area-weighted
+  mean ×10 is :func:`njf.metrics.l2_j`;
+* ``vertex error`` (needs the ground truth): per vertex ``100 ‖Φ̂_j − Ψ̂_j‖ / r`` after centering
+  both maps at their mass centroids, ``r`` the ground truth's bounding-sphere radius; their
+  mean is :func:`njf.metrics.l2_v`.
+
+Ranges are fixed (not fitted to the data) so colours compare across frames.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from njf import metrics
+from njf.preprocess import PreparedMesh
+
+#: Overlay names, in the order the interface lists them.
+OVERLAYS = ("distortion", "inverted", "jacobian error", "vertex error")
+#: The overlays that compare with the ground truth.
+NEEDS_GROUND_TRUTH = ("jacobian error", "vertex error")
+JACOBIAN_ERROR_RANGE = (0.0, 0.5)
+VERTEX_ERROR_RANGE = (0.0, 5.0)
+
+
+@dataclass(frozen=True, eq=False)
+class Overlay:
+    """One diagnostic ready to draw.
+
+    Attributes
+    ----------
+    name : str
+    values : (m,) or (n,) float64
+    defined_on : {"faces", "vertices"}
+    vminmax : (float, float)
+        Fixed colormap range.
+    cmap : str
+        Polyscope colormap name.
+    summary : str
+        One line for the interface (counts, the metric's value).
+    """
+
+    name: str
+    values: np.ndarray
+    defined_on: str
+    vminmax: tuple[float, float]
+    cmap: str
+    summary: str
+
+
+def restricted(M: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """The network's ``R_i = P_i B_i`` ``(m, 3, 2)`` from :meth:`njf.inference.Predictor.matrices` ``(m, 3, 3)``.
+
+    ``M[i, j, d] = P_i[d, j]`` (the right-hand side's layout), ``frames`` the ``B_i`` ``(m, 3, 2)``.
+    """
+    return np.einsum("ijd,ijk->idk", M, frames)
+
+
+def distortion(mesh: PreparedMesh, X: np.ndarray, threshold: float) -> Overlay:
+    """Distortion of the map ``X`` (n, 3), colours fixed on ``[1, threshold]``."""
+    d = metrics.distortion(mesh.solver.jacobians(X))
+    above = int((d > threshold).sum())
+    return Overlay("distortion", d, "faces", (1.0, float(threshold)), "reds",
+                   f"{above} triangles above {threshold:g} (max {d.max():.3g})")
+
+
+def inverted(mesh: PreparedMesh, X: np.ndarray) -> Overlay:
+    """Fold-overs of ``X`` against the rest shape, 1 for a folded triangle."""
+    flips = metrics.inverted_3d(mesh.F, X, mesh.V)
+    return Overlay("inverted", flips.astype(np.float64), "faces", (0.0, 1.0), "reds",
+                   f"{int(flips.sum())} inverted triangles ({100.0 * flips.mean():.2f}%)")
+
+
+def jacobian_error(mesh: PreparedMesh, R: np.ndarray, X_gt: np.ndarray) -> Overlay:
+    """``‖R_i − J_i(gt)‖_F`` of the network's jacobians ``R`` (m, 3, 2) against the ground truth's map."""
+    J_gt = mesh.solver.jacobians(X_gt)
+    err = np.linalg.norm((R - J_gt).reshape(len(R), -1), axis=1)
+    return Overlay("jacobian error", err, "faces", JACOBIAN_ERROR_RANGE, "reds",
+                   f"L2-J {metrics.l2_j(R, J_gt, mesh.ops.areas):.4g} (max {err.max():.3g})")
+
+
+def vertex_error(mesh: PreparedMesh, X: np.ndarray, X_gt: np.ndarray) -> Overlay:
+    """Per-vertex error of ``X`` against ``X_gt`` (n, 3) in percent of the ground truth's radius."""
+    ops = mesh.ops
+    labels = ops.components if ops.n_components > 1 else None
+    # njf.metrics' own centering (private there), so the mean is exactly L2-V.
+    A, B = (metrics.centered(Y, ops.masses, labels) for Y in (X, X_gt))
+    err = 100.0 * np.linalg.norm(A - B, axis=1) / np.linalg.norm(B, axis=1).max()
+    return Overlay("vertex error", err, "vertices", VERTEX_ERROR_RANGE, "reds",
+                   f"L2-V {metrics.l2_v(X, X_gt, ops.masses, labels):.4g} (max {err.max():.3g}%)")

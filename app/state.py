@@ -1,0 +1,515 @@
+"""The viewer's interaction state in plain Python, drivable without a window.
+
+:class:`ViewerState` holds the open :class:`app.scene.Scene`, the handle targets or
+pose values, the selection, the undo history, the overlay and ground-truth settings,
+and three :class:`app.worker.LatestWorker` threads:
+
+* ``predictions``: ``z -> MLP -> solve -> placement (+ the chosen overlay)``. Every change
+  asks for one; while one runs, newer requests replace each other (only the latest
+  runs), and :meth:`ViewerState.poll` shows the latest finished one, so the
+  interface never waits for the network, however large the mesh;
+* ``ground_truth``: converged ARAP (:mod:`app.groundtruth`) for the current code,
+  cancelled and restarted when the handles move, started when a gesture ends;
+* ``analysis``: the fold-over count of the latest shown prediction;
+* ``loading``: opening files (meshing, preprocessing, compilation take seconds).
+
+The code ``z`` is built exactly as the model file says (:meth:`ViewerState.z`):
+handles -> their target positions concatenated in the model's handle order; pose ->
+the parameter values in the model's order. A drag or slider gesture is one undo
+step. Failures become one-line messages (:attr:`ViewerState.messages`); a file that
+does not open leaves the previous scene as it was.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import overlays
+from .groundtruth import GroundTruth, GroundTruthProcess, GroundTruthSolver, Problem
+from .options import ViewerOptions
+from .scene import Scene, inference_options, open_scene
+from .stats import Stats
+from .worker import LatestWorker
+
+#: Message levels.
+INFO, WARNING, ERROR = "info", "warning", "error"
+_MAX_MESSAGES = 50
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """A finished prediction, ready to draw.
+
+    Attributes
+    ----------
+    scene : Scene
+        The scene it belongs to (frames of a scene no longer open are dropped).
+    z : (z_dim,) float64
+    X : (n, 3) float64
+        Vertex positions placed in the world frame (:func:`njf.evaluate.place`).
+    overlay : Overlay or None
+        The overlay chosen when it was requested, for these vertices.
+    timings : dict of str to float
+        Seconds of ``mlp``, ``solve``, ``place``, ``overlay`` (stages that ran).
+    """
+
+    scene: Scene
+    z: np.ndarray
+    X: np.ndarray
+    overlay: overlays.Overlay | None
+    timings: dict
+
+
+@dataclass(frozen=True)
+class Message:
+    """One line of the messages panel."""
+
+    level: str
+    text: str
+    time: float
+
+
+class _LivePath:
+    """The prediction job's body for one scene; caches the last prediction (overlay-only changes skip the MLP).
+
+    Only the ``predictions`` worker calls it, one call at a time.
+    """
+
+    def __init__(self, scene: Scene):
+        self.scene = scene
+        self._key: bytes | None = None
+        self._X: np.ndarray | None = None
+        self._R: np.ndarray | None = None
+
+    def __call__(self, z: np.ndarray, overlay: str | None, threshold: float, truth: GroundTruth | None) -> Frame:
+        from njf.evaluate import place
+
+        scene, timings = self.scene, {}
+        want_R = overlay == "jacobian error" and truth is not None
+        if z.tobytes() != self._key:
+            self._key, self._R = None, None
+            X = scene.predictor.predict(z)
+            timings |= {k: scene.predictor.timings[k] for k in ("mlp", "solve")}
+            t = time.perf_counter()
+            self._X = place(X, scene.mesh, scene.z_spec, z, scene.regions)
+            timings["place"] = time.perf_counter() - t
+            self._key = z.tobytes()
+        if want_R and self._R is None:
+            self._R = overlays.restricted(scene.predictor.matrices(z), scene.mesh.ops.frames)
+        t = time.perf_counter()
+        shown = self._overlay(overlay, threshold, truth)
+        if shown is not None:
+            timings["overlay"] = time.perf_counter() - t
+        return Frame(scene, z, self._X, shown, timings)
+
+    def _overlay(self, name: str | None, threshold: float, truth: GroundTruth | None) -> overlays.Overlay | None:
+        mesh, X = self.scene.mesh, self._X
+        if name == "distortion":
+            return overlays.distortion(mesh, X, threshold)
+        if name == "inverted":
+            return overlays.inverted(mesh, X)
+        if truth is None:
+            return None
+        if name == "jacobian error":
+            return overlays.jacobian_error(mesh, self._R, truth.X)
+        if name == "vertex error":
+            return overlays.vertex_error(mesh, X, truth.X)
+        return None
+
+
+def _count_flips(scene: Scene, X: np.ndarray) -> int:
+    from njf.metrics import inverted_3d
+
+    return int(inverted_3d(scene.mesh.F, X, scene.mesh.V).sum())
+
+
+class ViewerState:
+    """Everything the viewer shows and edits, without a window.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene to start with (:func:`app.scene.open_scene`).
+    options : ViewerOptions, optional
+    threaded : bool
+        Run predictions, ground truth and loading in background threads (``False``: inline, for tests).
+
+    Attributes
+    ----------
+    scene : Scene
+    targets : (h, 3) float64
+        Handle targets, in the model's order (handle scenes).
+    values : (p,) float64
+        Pose parameter values, in the model's order (pose scenes).
+    selected : int or None
+        Selected handle.
+    frame : Frame or None
+        The prediction on display.
+    ground_truth : GroundTruth or None
+        The latest finished ground truth (it may be for an older code: see :attr:`ground_truth_current`).
+    show_ground_truth : bool
+    overlay : str or None
+        One of :data:`app.overlays.OVERLAYS`.
+    threshold : float
+        Distortion threshold.
+    flips : int or None
+        Fold-overs of the frame on display (counted in the background; ``None`` until counted).
+    loading : str or None
+        Stage of the file being opened.
+    recent : list of str
+        Files opened successfully, newest first.
+    messages : list of Message
+    stats : Stats
+    """
+
+    def __init__(self, scene: Scene, options: ViewerOptions | None = None, threaded: bool = True):
+        self.options, self.threaded = options or ViewerOptions(), threaded
+        self.predictions = LatestWorker("njf-predict", threaded)
+        self.ground_truth_worker = LatestWorker("njf-arap", threaded)
+        self.analysis = LatestWorker("njf-analysis", threaded)
+        self.loading_worker = LatestWorker("njf-open", threaded)
+        self.messages: list[Message] = []
+        self.recent: list[str] = []
+        self.stats = Stats()
+        self.overlay: str | None = None
+        self.threshold = self.options.distortion_threshold
+        self.show_ground_truth = False
+        self.loading: str | None = None
+        self._truth: GroundTruthSolver | GroundTruthProcess | None = None
+        self._remember(scene)
+        self._set_scene(scene)
+
+    # ------------------------------------------------------------------ scene
+
+    def _set_scene(self, scene: Scene) -> None:
+        self.scene = scene
+        self._live = _LivePath(scene)
+        if self._truth is not None:
+            self._truth.close()
+        solver = GroundTruthProcess if self.threaded else GroundTruthSolver
+        self._truth = solver(Problem.of(scene), self.options.arap_chunk)
+        self.targets = np.array([h.rest for h in scene.handles], dtype=np.float64).reshape(-1, 3)
+        self.values = np.array([p.default for p in scene.parameters], dtype=np.float64)
+        self.selected: int | None = 0 if scene.handles else None
+        self.frame: Frame | None = None
+        self.ground_truth: GroundTruth | None = None
+        self.flips: int | None = None
+        self._counting: Frame | None = None
+        self._undo: list[np.ndarray] = []
+        self._redo: list[np.ndarray] = []
+        self._gesture: np.ndarray | None = None
+        self.ground_truth_worker.cancel()
+        for note in scene.notes:
+            self.say(note, WARNING)
+        self._request_prediction()
+        self._request_ground_truth()
+
+    def open(self, mesh=None, model=None, resolution: str | None = None, repair: bool = False) -> None:
+        """Open files in the background; :meth:`poll` swaps the scene in, or reports why not."""
+        inference = inference_options(self.options.compile)
+
+        def job(cancelled):
+            return open_scene(mesh, model, resolution, repair, inference, progress=self._progress)
+
+        self.loading = "starting"
+        self.loading_worker.submit(job)
+
+    def _progress(self, stage: str) -> None:
+        self.loading = stage  # one attribute store: safe from the loading thread
+
+    def open_path(self, path: str, repair: bool = False) -> None:
+        """Open a model file (``.safetensors``) with its training mesh, or a mesh file with the current model."""
+        path = path.strip()
+        if not path:
+            self.say("type a mesh or model file to open", WARNING)
+            return
+        if Path(path).suffix.lower() == ".safetensors":
+            self.open(model=path)
+        else:
+            self.open(mesh=path, model=self.scene.model_path, repair=repair)
+
+    # -------------------------------------------------------------- messages
+
+    def say(self, text: str, level: str = INFO) -> None:
+        """Add a line to the messages panel."""
+        self.messages.append(Message(level, text, time.time()))
+        del self.messages[:-_MAX_MESSAGES]
+
+    # ------------------------------------------------------------------ code
+
+    @property
+    def mode(self) -> str:
+        return self.scene.mode
+
+    def z(self) -> np.ndarray:
+        """The model's code for the current handles or pose, as the model file defines it."""
+        return self._edited().ravel().copy()
+
+    def _edited(self) -> np.ndarray:
+        return self.targets if self.mode == "handles" else self.values
+
+    # ------------------------------------------------------------- gestures
+
+    def begin_gesture(self) -> None:
+        """Start one undo step (a drag, a slider movement); nested calls are ignored."""
+        if self._gesture is None:
+            self._gesture = self._edited().copy()
+            self.ground_truth_worker.cancel()
+
+    def end_gesture(self) -> None:
+        """Close the undo step (dropped if nothing changed) and ask for the ground truth if shown."""
+        if self._gesture is None:
+            return
+        before, self._gesture = self._gesture, None
+        if not np.array_equal(before, self._edited()):
+            self._undo.append(before)
+            del self._undo[:-self.options.history]
+            self._redo.clear()
+        self._request_ground_truth()
+
+    @property
+    def in_gesture(self) -> bool:
+        return self._gesture is not None
+
+    def _edit(self, values: np.ndarray) -> None:
+        """Set the targets or values to ``values`` inside a gesture, its own one if none is open."""
+        own = self._gesture is None
+        self.begin_gesture()
+        self._edited()[...] = values
+        self._request_prediction()
+        if own:
+            self.end_gesture()
+
+    # --------------------------------------------------------------- handles
+
+    def _check_handle(self, i: int | None) -> int:
+        if self.mode != "handles":
+            raise IndexError("this scene has no handles (pose model)")
+        if i is None:
+            raise IndexError("no handle is selected")
+        if not 0 <= i < len(self.scene.handles):
+            raise IndexError(f"no handle {i}; there are {len(self.scene.handles)}")
+        return i
+
+    def _moved(self, i: int, position) -> np.ndarray:
+        """The targets with handle ``i`` at ``position``."""
+        targets = self.targets.copy()
+        targets[i] = np.asarray(position, dtype=np.float64)
+        return targets
+
+    def select(self, i: int | None) -> None:
+        """Select handle ``i`` (``None``: nothing)."""
+        self.selected = None if i is None else self._check_handle(i)
+
+    def begin_drag(self, i: int) -> None:
+        """Grab handle ``i``: select it and open the gesture (one undo step until :meth:`end_drag`)."""
+        self.select(i)
+        self.begin_gesture()
+
+    def drag_to(self, position) -> None:
+        """Move the selected handle's target to ``position`` (3,)."""
+        self._edit(self._moved(self._check_handle(self.selected), position))
+
+    def drag_by(self, delta) -> None:
+        """Move the selected handle's target by ``delta`` (3,)."""
+        self.drag_to(self.targets[self._check_handle(self.selected)] + np.asarray(delta, dtype=np.float64))
+
+    def end_drag(self) -> None:
+        """Release the handle: the gesture becomes one undo step."""
+        self.end_gesture()
+
+    def move_handle(self, i: int, delta) -> None:
+        """Select handle ``i`` and move it by ``delta``: one undo step."""
+        self.begin_drag(i)
+        self.drag_by(delta)
+        self.end_drag()
+
+    def reset_handle(self, i: int) -> None:
+        """Put handle ``i`` back at rest (one undo step)."""
+        self._edit(self._moved(self._check_handle(i), self.scene.handles[i].rest))
+
+    def reset(self) -> None:
+        """Every handle back at rest, or every pose parameter at its default (one undo step)."""
+        self._edit(self.scene.rest_code().reshape(self._edited().shape))
+
+    # ------------------------------------------------------------------ pose
+
+    def set_parameter(self, i: int, value: float) -> None:
+        """Set pose parameter ``i``, clamped to its range (one undo step unless a gesture is open)."""
+        if self.mode != "pose":
+            raise IndexError("this scene has no pose parameters (handle model)")
+        p = self.scene.parameters[i]
+        values = self.values.copy()
+        values[i] = float(np.clip(value, p.min, p.max))
+        self._edit(values)
+
+    # ------------------------------------------------------------------ undo
+
+    @property
+    def can_undo(self) -> bool:
+        return bool(self._undo)
+
+    @property
+    def can_redo(self) -> bool:
+        return bool(self._redo)
+
+    def undo(self) -> bool:
+        """Go back one gesture; ``False`` if there is none."""
+        return self._travel(self._undo, self._redo)
+
+    def redo(self) -> bool:
+        """Redo one undone gesture; ``False`` if there is none."""
+        return self._travel(self._redo, self._undo)
+
+    def _travel(self, source: list, dest: list) -> bool:
+        if not source or self.in_gesture:
+            return False
+        dest.append(self._edited().copy())
+        self._edited()[...] = source.pop()
+        self._request_prediction()
+        self._request_ground_truth()
+        return True
+
+    # --------------------------------------------------------------- settings
+
+    def set_overlay(self, name: str | None) -> None:
+        """Show one of :data:`app.overlays.OVERLAYS` on the prediction, or none."""
+        if name not in (None, *overlays.OVERLAYS):
+            raise ValueError(f"unknown overlay {name!r}; valid overlays are {', '.join(overlays.OVERLAYS)}")
+        self.overlay = name
+        if name in overlays.NEEDS_GROUND_TRUTH and not self.show_ground_truth:
+            self.set_ground_truth(True)
+        self._request_prediction()
+
+    def set_threshold(self, threshold: float) -> None:
+        """Distortion threshold (> 1)."""
+        self.threshold = max(float(threshold), 1.0 + 1e-6)
+        if self.overlay == "distortion":
+            self._request_prediction()
+
+    def set_ground_truth(self, on: bool) -> None:
+        """Show (and compute) the ARAP ground truth, or stop."""
+        self.show_ground_truth = bool(on)
+        if on:
+            self._request_ground_truth()
+        else:
+            self.ground_truth_worker.cancel()
+
+    @property
+    def ground_truth_current(self) -> bool:
+        """The ground truth on hand is for the current code."""
+        return self.ground_truth is not None and np.array_equal(self.ground_truth.z, self.z())
+
+    # -------------------------------------------------------------- requests
+
+    def _request_prediction(self) -> None:
+        z, overlay, threshold, live = self.z(), self.overlay, self.threshold, self._live
+        truth = self.ground_truth if self.ground_truth_current else None
+        self.predictions.submit(lambda cancelled: live(z, overlay, threshold, truth))
+
+    def _request_ground_truth(self) -> None:
+        if not self.show_ground_truth or self.in_gesture or self.ground_truth_current:
+            return
+        z, solver = self.z(), self._truth
+        self.ground_truth_worker.submit(lambda cancelled: (solver, solver.solve(z, cancelled)), supersede=True)
+
+    # ------------------------------------------------------------------ poll
+
+    def poll(self) -> bool:
+        """Take finished background work; ``True`` when something shown changed.
+
+        Call once per interface frame (main thread).
+        """
+        changed = [self._take_scene(), self._take_ground_truth(), self._take_frame(), self._take_flips()]
+        return any(changed)
+
+    def _take_scene(self) -> bool:
+        loaded = self.loading_worker.poll()
+        if loaded is None:
+            return False
+        self.loading = None
+        if loaded.error is not None:
+            self.say(loaded.error, ERROR)
+            return False
+        self._remember(loaded.value)
+        self._set_scene(loaded.value)
+        self.say(f"opened {loaded.value.label}")
+        return True
+
+    def _take_ground_truth(self) -> bool:
+        done = self.ground_truth_worker.poll()
+        if done is None:
+            return False
+        if done.error is not None:
+            self.say(done.error, ERROR)
+            self.show_ground_truth = False
+            return False
+        solver, truth = done.value
+        if solver is not self._truth or truth is None:  # another scene's, or the solver was closed
+            return False
+        self.ground_truth = truth
+        if not truth.converged:
+            self.say(f"ground truth: ARAP stopped after {truth.iterations} iterations without converging", WARNING)
+        if self.overlay in overlays.NEEDS_GROUND_TRUTH and self.ground_truth_current:
+            self._request_prediction()
+        return True
+
+    def _take_frame(self) -> bool:
+        done = self.predictions.poll()
+        if done is None:
+            return False
+        if done.error is not None:
+            self.say(done.error, ERROR)
+            return False
+        if done.value.scene is not self.scene:
+            return False
+        self.frame, self.flips = done.value, None
+        for stage, seconds in done.value.timings.items():
+            self.stats.record(stage, seconds)
+        self.stats.tick("prediction")
+        return True
+
+    def _take_flips(self) -> bool:
+        """Count the fold-overs of the frame on display once the predictions have caught up (not every frame)."""
+        if self.frame is not None and self.flips is None and self._counting is not self.frame \
+                and not self.predictions.busy:
+            self._counting, scene, X = self.frame, self.scene, self.frame.X
+            self.analysis.submit(lambda cancelled: (scene, X, _count_flips(scene, X)))
+        done = self.analysis.poll()
+        if done is None or done.value is None:
+            return False
+        scene, X, flips = done.value
+        if self.frame is None or scene is not self.scene or X is not self.frame.X:
+            return False
+        self.flips = flips
+        return True
+
+    def wait(self, timeout: float = 120.0) -> bool:
+        """Block until all background work is done and taken (tests, scripts); ``False`` on timeout."""
+        end = time.monotonic() + timeout
+        while True:
+            for w in self._workers:
+                if not w.wait(max(0.0, end - time.monotonic())):
+                    return False
+            if not self.poll() and not any(w.busy for w in self._workers):
+                return True
+
+    def _remember(self, scene: Scene) -> None:
+        for path in (scene.model_path, scene.mesh_path):
+            if path is not None:
+                path = str(Path(path).resolve())
+                self.recent = [path] + [p for p in self.recent if p != path]
+        del self.recent[self.options.recent:]
+
+    def close(self) -> None:
+        """Stop the background threads."""
+        for w in self._workers:
+            w.close()
+        self._truth.close()
+
+    @property
+    def _workers(self) -> tuple[LatestWorker, ...]:
+        return self.loading_worker, self.ground_truth_worker, self.predictions, self.analysis

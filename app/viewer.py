@@ -1,0 +1,444 @@
+"""The polyscope window over a :class:`app.state.ViewerState`; every polyscope call is on the main thread.
+
+One user callback (``ps.set_user_callback``) per frame: take finished background work
+(:meth:`ViewerState.poll`), upload what changed (prediction vertices, overlay, handle
+spheres, ground truth), handle the mouse and keys, and draw the panel.
+
+Picking and dragging (:mod:`app.camera`): a left click within a few pixels of a handle
+sphere's outline on screen grabs it (the nearest to the camera wins), and so does a click
+on its coloured region (the spheres sit at the regions' centroids, often inside the
+surface; occlusion is not tested, the region nearest to the camera wins); polyscope's
+camera motion is suspended until the button is released, and the handle follows the
+mouse in the plane through it facing the camera; holding Shift moves it towards or
+away from the camera instead. Each drag is one undo step (Ctrl+Z / Ctrl+Y, or the
+buttons). Clicks on the panel never reach the scene (ImGui's ``WantCaptureMouse``).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import polyscope as ps
+import polyscope.imgui as psim
+import torch
+
+from njf.errors import NJFError
+
+from . import overlays
+from .camera import Camera, Drag, pick
+from .options import GROUND_TRUTH_LAYOUTS
+from .state import ERROR, WARNING, ViewerState
+
+MESH, HANDLES, TRUTH = "prediction", "handles", "ground truth"
+REGIONS = "handle regions"
+PANEL_WIDTH = 380
+_POLYSCOPE_PANEL_WIDTH = 320
+_SURFACE_COLOR, _REGION_COLOR, _TRUTH_COLOR = (0.86, 0.82, 0.75), (0.55, 0.7, 0.95), (0.6, 0.85, 0.6)
+_HANDLE_COLOR, _SELECTED_COLOR = (0.15, 0.45, 0.95), (1.0, 0.55, 0.05)
+_MESSAGE_COLORS = {ERROR: (1.0, 0.4, 0.35, 1.0), WARNING: (1.0, 0.8, 0.3, 1.0)}
+_INFO_COLOR = (0.9, 0.9, 0.9, 1.0)
+_UNTRAINED_COLOR = (1.0, 0.8, 0.3, 1.0)
+_MESSAGES_SHOWN = 8
+MAX_FPS = 60
+#: Seconds the main loop sleeps after each ``frame_tick``, releasing the GIL to the workers.
+YIELD_SECONDS = 0.002
+
+
+def frame_view(meshes: list[np.ndarray]) -> None:
+    """Look at the vertex sets ``meshes`` from the front (+z), fitting them between the two panels."""
+    P = np.concatenate(meshes)
+    lo, hi = P.min(axis=0), P.max(axis=0)
+    center, half = (lo + hi) / 2.0, (hi - lo) / 2.0
+    w, h = ps.get_window_size()
+    free = max(0.3, (w - PANEL_WIDTH - _POLYSCOPE_PANEL_WIDTH) / w)  # the share of the width the panels leave
+    t = np.tan(np.radians(ps.get_vertical_fov_degrees()) / 2.0)
+    distance = half[2] + 1.25 * max(half[0] / (t * w / h * free), half[1] / t)
+    ps.look_at(center + distance * np.array([0.0, 0.25, 1.0]) / np.hypot(0.25, 1.0), center)
+
+
+def camera() -> Camera:
+    """Polyscope's current view as a :class:`app.camera.Camera`."""
+    w, h = ps.get_window_size()
+    return Camera(np.array(ps.get_camera_view_matrix(), dtype=np.float64), float(ps.get_vertical_fov_degrees()),
+                  int(w), int(h))
+
+
+class Viewer:
+    """The window's per-frame logic.
+
+    Parameters
+    ----------
+    state : ViewerState
+    """
+
+    def __init__(self, state: ViewerState):
+        self.state = state
+        self._scene = None
+        self._frame = None
+        self._truth = None
+        self._targets: np.ndarray | None = None
+        self._selected: int | None = None
+        self._drag: Drag | None = None
+        self._path = ""
+        self._repair = False
+        self._layout: str | None = None
+        self._overlay_shown: str | None = None
+        self._region_colors: np.ndarray | None = None
+        self._region_vertices: np.ndarray | None = None
+        self._region_owners: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ frame
+
+    def callback(self) -> None:
+        """Polyscope's user callback: one interface frame."""
+        t = time.perf_counter()
+        self.state.stats.tick("frame", t)
+        self.state.poll()
+        self._sync()
+        self._mouse()
+        self._keys()
+        self._panel()
+        self.state.stats.record("callback", time.perf_counter() - t)
+
+    def _sync(self) -> None:
+        """Bring polyscope's structures up to date with the state."""
+        state = self.state
+        if state.scene is not self._scene:
+            self._register(state.scene)
+        if state.frame is not None and state.frame is not self._frame:
+            t = time.perf_counter()
+            mesh = ps.get_surface_mesh(MESH)
+            mesh.update_vertex_positions(state.frame.X)
+            self._show_overlay(mesh, state.frame.overlay)
+            self._frame = state.frame
+            state.stats.record("upload", time.perf_counter() - t)
+        if state.mode == "handles":
+            self._sync_handles()
+        self._sync_truth()
+
+    def _register(self, scene) -> None:
+        """A new scene: replace every structure and frame the camera on it."""
+        self._end_drag()
+        ps.remove_all_structures()
+        V, F = scene.mesh.V, scene.mesh.F
+        mesh = ps.register_surface_mesh(MESH, V, F, color=_SURFACE_COLOR, smooth_shade=True)
+        self._region_vertices = np.concatenate([h.region for h in scene.handles] or [np.zeros(0, np.int64)])
+        self._region_owners = np.repeat(np.arange(len(scene.handles)), [len(h.region) for h in scene.handles])
+        self._region_colors = np.tile(_SURFACE_COLOR, (len(V), 1))
+        self._region_colors[self._region_vertices] = _REGION_COLOR
+        if scene.handles:
+            mesh.add_color_quantity(REGIONS, self._region_colors, defined_on="vertices", enabled=True)
+            cloud = ps.register_point_cloud(HANDLES, np.array([h.rest for h in scene.handles]))
+            cloud.set_radius(self.state.options.handle_radius * scene.diagonal, relative=False)
+        self._scene, self._frame, self._truth, self._targets, self._selected = scene, None, None, None, -1
+        self._overlay_shown = None
+        frame_view([V])
+
+    def _show_overlay(self, mesh, overlay: overlays.Overlay | None) -> None:
+        """Draw the frame's overlay with its fixed range, or go back to the handle-region colours."""
+        name = None if overlay is None else overlay.name
+        if self._overlay_shown not in (None, name):
+            mesh.remove_quantity(self._overlay_shown)
+        if overlay is not None:
+            mesh.add_scalar_quantity(overlay.name, overlay.values, defined_on=overlay.defined_on,
+                                     vminmax=overlay.vminmax, cmap=overlay.cmap, enabled=True)
+        elif self._overlay_shown is not None and self._scene.handles:
+            mesh.add_color_quantity(REGIONS, self._region_colors, defined_on="vertices", enabled=True)
+        self._overlay_shown = name
+
+    def _sync_handles(self) -> None:
+        state = self.state
+        cloud = ps.get_point_cloud(HANDLES)
+        if self._targets is None or not np.array_equal(self._targets, state.targets):
+            cloud.update_point_positions(state.targets)
+            self._targets = state.targets.copy()
+        if state.selected != self._selected:
+            colors = np.tile(_HANDLE_COLOR, (len(state.targets), 1))
+            if state.selected is not None:
+                colors[state.selected] = _SELECTED_COLOR
+            cloud.add_color_quantity("selection", colors, enabled=True)
+            self._selected = state.selected
+
+    def _sync_truth(self) -> None:
+        """Show the ground truth beside the prediction (offset by 1.2 bounding-box widths) or over it."""
+        state = self.state
+        shown = state.show_ground_truth and state.ground_truth is not None
+        if not shown:
+            if ps.has_surface_mesh(TRUTH):
+                ps.remove_surface_mesh(TRUTH)
+            self._truth = None
+            return
+        key = (state.ground_truth, self.layout)
+        if key == self._truth:
+            return
+        X, layout = state.ground_truth.X, self.layout
+        if layout == "beside":
+            V = self._scene.mesh.V
+            X = X + np.array([1.2 * (V[:, 0].max() - V[:, 0].min()), 0.0, 0.0])
+        if ps.has_surface_mesh(TRUTH):
+            truth = ps.get_surface_mesh(TRUTH)
+            truth.update_vertex_positions(X)
+        else:
+            truth = ps.register_surface_mesh(TRUTH, X, self._scene.mesh.F, color=_TRUTH_COLOR, smooth_shade=True)
+            if layout == "beside":
+                frame_view([self._scene.mesh.V, X])
+        truth.set_transparency(1.0 if layout == "beside" else 0.45)
+        self._truth = key
+
+    # ------------------------------------------------------------------ input
+
+    def _mouse(self) -> None:
+        io = psim.GetIO()
+        x, y = io.MousePos
+        if self._drag is not None:
+            if psim.IsMouseDown(0):
+                target = self._drag.move(x, y, io.KeyShift)
+                if not np.array_equal(target, self.state.targets[self.state.selected]):
+                    self.state.drag_to(target)
+            else:
+                self._end_drag()
+            return
+        if io.WantCaptureMouse or self.state.mode != "handles" or not psim.IsMouseClicked(0):
+            return
+        if ps.get_view_projection_mode() != "perspective":
+            self.state.say("handles can be dragged in the perspective view only", WARNING)
+            return
+        view, slack = camera(), self.state.options.pick_pixels
+        i = pick(view, self.state.targets, self.state.options.handle_radius * self._scene.diagonal, x, y, slack)
+        if i is None and self._frame is not None:  # a sphere inside the surface: its coloured region works too
+            i = pick(view, self._frame.X[self._region_vertices], 0.0, x, y, slack, self._region_owners)
+        if i is None:
+            return
+        self.state.begin_drag(i)
+        self._drag = Drag(view, self.state.targets[i], x, y, io.KeyShift)
+        ps.set_do_default_mouse_interaction(False)
+
+    def _end_drag(self) -> None:
+        if self._drag is not None:
+            self._drag = None
+            self.state.end_drag()
+            ps.set_do_default_mouse_interaction(True)
+
+    @property
+    def dragging(self) -> bool:
+        return self._drag is not None
+
+    def _keys(self) -> None:
+        io = psim.GetIO()
+        if io.WantCaptureKeyboard or not io.KeyCtrl:
+            return
+        if psim.IsKeyPressed(psim.ImGuiKey_Z, False):
+            self.state.redo() if io.KeyShift else self.state.undo()
+        elif psim.IsKeyPressed(psim.ImGuiKey_Y, False):
+            self.state.redo()
+
+    # ------------------------------------------------------------------ panel
+
+    def _panel(self) -> None:
+        w, _ = ps.get_window_size()
+        psim.SetNextWindowPos((w - PANEL_WIDTH - 10, 10), psim.ImGuiCond_Always)  # docked at the right edge
+        psim.SetNextWindowSize((PANEL_WIDTH, 0), psim.ImGuiCond_Always)
+        if psim.Begin("NJF Viewer"):
+            self._scene_section()
+            if self.state.mode == "handles":
+                self._handles_section()
+            else:
+                self._pose_section()
+            self._overlay_section()
+            self._truth_section()
+            self._stats_section()
+            self._messages_section()
+        psim.End()
+
+    def _scene_section(self) -> None:
+        state, scene = self.state, self.state.scene
+        psim.TextWrapped(scene.label)
+        psim.Text(f"{scene.mesh.ops.n_vertices:,} vertices, {scene.mesh.ops.n_faces:,} triangles")
+        if scene.untrained:
+            psim.TextColored(_UNTRAINED_COLOR, "untrained model: predicts the identity map")
+        if state.loading is not None:
+            psim.TextColored(_UNTRAINED_COLOR, f"opening... {state.loading}")
+        if state.messages and state.messages[-1].level == ERROR:  # the messages panel may be scrolled away
+            self._message(state.messages[-1])
+        if psim.CollapsingHeader("Open"):
+            _, self._path = psim.InputText("file", self._path)
+            _, self._repair = psim.Checkbox("repair mesh problems", self._repair)
+            if psim.Button("Open"):
+                state.open_path(self._path, self._repair)
+            psim.SameLine()
+            if psim.Button("Default critter"):
+                state.open(resolution=state.options.resolution)
+            for k, path in enumerate(state.recent):
+                if psim.Selectable(f"{Path(path).name}##recent{k}"):
+                    self._path = path
+                    state.open_path(path, self._repair)
+
+    def _history_buttons(self) -> None:
+        state = self.state
+        if psim.Button("Reset all"):
+            state.reset()
+        psim.SameLine()
+        psim.BeginDisabled(not state.can_undo)
+        if psim.Button("Undo (Ctrl+Z)"):
+            state.undo()
+        psim.EndDisabled()
+        psim.SameLine()
+        psim.BeginDisabled(not state.can_redo)
+        if psim.Button("Redo (Ctrl+Y)"):
+            state.redo()
+        psim.EndDisabled()
+
+    def _handles_section(self) -> None:
+        state = self.state
+        if not psim.CollapsingHeader("Handles", psim.ImGuiTreeNodeFlags_DefaultOpen):
+            return
+        psim.TextWrapped("Drag a sphere (or its blue region) to move it; hold Shift to move it towards or away "
+                         "from you.")
+        for i, h in enumerate(state.scene.handles):
+            if psim.RadioButton(f"{h.name}##select{i}", state.selected == i):
+                state.select(i)
+            psim.SameLine(150)
+            moved = state.targets[i] - h.rest
+            psim.Text(f"moved {np.linalg.norm(moved):.3f}")
+            psim.SameLine(260)
+            if psim.Button(f"reset##handle{i}"):
+                state.reset_handle(i)
+        self._history_buttons()
+
+    def _pose_section(self) -> None:
+        state = self.state
+        if not psim.CollapsingHeader("Pose", psim.ImGuiTreeNodeFlags_DefaultOpen):
+            return
+        for i, p in enumerate(state.scene.parameters):
+            changed, value = psim.SliderFloat(f"{p.name}##pose{i}", float(state.values[i]), p.min, p.max)
+            if psim.IsItemActivated():
+                state.begin_gesture()
+            if changed:
+                state.set_parameter(i, value)
+            if psim.IsItemDeactivated():
+                state.end_gesture()
+        self._history_buttons()
+
+    def _overlay_section(self) -> None:
+        state = self.state
+        if not psim.CollapsingHeader("Overlays", psim.ImGuiTreeNodeFlags_DefaultOpen):
+            return
+        for name in (None, *overlays.OVERLAYS):
+            if psim.RadioButton(name or "none", state.overlay == name):
+                state.set_overlay(name)
+        changed, t = psim.SliderFloat("threshold", state.threshold, 2.0, 50.0, "%.1f")
+        if changed:
+            state.set_threshold(t)
+        frame = state.frame
+        if frame is not None and frame.overlay is not None:
+            lo, hi = frame.overlay.vminmax
+            psim.Text(f"{frame.overlay.summary}")
+            psim.Text(f"colours fixed on [{lo:g}, {hi:g}]")
+        elif state.overlay in overlays.NEEDS_GROUND_TRUTH:
+            psim.Text("waiting for the ground truth...")
+        psim.Text(f"inverted triangles: {'counting...' if state.flips is None else state.flips}")
+
+    def _truth_section(self) -> None:
+        state = self.state
+        if not psim.CollapsingHeader("Ground truth (ARAP)", psim.ImGuiTreeNodeFlags_DefaultOpen):
+            return
+        changed, on = psim.Checkbox("show ground truth", state.show_ground_truth)
+        if changed:
+            state.set_ground_truth(on)
+        for layout in GROUND_TRUTH_LAYOUTS:
+            psim.SameLine()
+            if psim.RadioButton(layout, self.layout == layout):
+                self._layout = layout
+        truth = state.ground_truth
+        if not state.show_ground_truth:
+            return
+        if state.ground_truth_current:
+            verdict = "converged" if truth.converged else "not converged"
+            psim.Text(f"{verdict}: {truth.iterations} iterations, {truth.seconds:.2f} s")
+        elif state.in_gesture:
+            psim.Text("solves when the gesture ends")
+        else:
+            psim.Text("solving..." + (" (showing an older one)" if truth is not None else ""))
+
+    @property
+    def layout(self) -> str:
+        """Where the ground truth is drawn (starts as the options say, the panel changes it)."""
+        return self._layout or self.state.options.ground_truth_layout
+
+    def _stats_section(self) -> None:
+        state = self.state
+        if not psim.CollapsingHeader("Stats", psim.ImGuiTreeNodeFlags_DefaultOpen):
+            return
+        predictor = state.scene.predictor
+        compiled = predictor.options.compile and predictor.compile_error is None
+        psim.Text(f"live path: {predictor.options.dtype}, {'compiled' if compiled else 'eager'}, "
+                  f"{torch.get_num_threads()} torch thread(s)")
+        for line in state.stats.lines():
+            psim.Text(line)
+
+    def _messages_section(self) -> None:
+        state = self.state
+        if not psim.CollapsingHeader("Messages", psim.ImGuiTreeNodeFlags_DefaultOpen):
+            return
+        for m in state.messages[-_MESSAGES_SHOWN:]:
+            self._message(m)
+        if state.messages and psim.Button("Clear messages"):
+            state.messages.clear()
+
+    @staticmethod
+    def _message(m) -> None:
+        psim.PushTextWrapPos(0.0)
+        psim.TextColored(_MESSAGE_COLORS.get(m.level, _INFO_COLOR), m.text)
+        psim.PopTextWrapPos()
+
+
+def init(backend: str = "auto") -> None:
+    """Set polyscope's options and initialize it (once per process).
+
+    Raises
+    ------
+    NJFError
+        No window could be opened (no display).
+    """
+    ps.set_program_name("NJF Viewer")
+    ps.set_up_dir("y_up")
+    ps.set_ground_plane_mode("shadow_only")
+    ps.set_transparency_mode("simple")
+    ps.set_open_imgui_window_for_user_callback(False)
+    ps.set_use_prefs_file(False)  # no .polyscope.ini in the working folder
+    ps.set_enable_vsync(False)  # a blocking buffer swap would hold the GIL (see loop)
+    ps.set_max_fps(MAX_FPS)
+    ps.set_frame_tick_limit_fps_mode("skip_frames_to_hit_target")
+    try:
+        ps.init(backend)
+    except Exception as e:  # noqa: BLE001 - polyscope raises plain RuntimeErrors for a missing display
+        # polyscope's own exit hook raises "not initialized" and aborts the interpreter; the
+        # windowless mock backend always initializes, so the hook then shuts down cleanly.
+        ps.init("openGL_mock")
+        detail = " ".join(str(e).split()).replace("[polyscope] [EXCEPTION] ", "")[:160]
+        raise NJFError(f"cannot open the viewer window (no display? run it in a desktop session or under "
+                       f"xvfb-run): {detail}") from None
+
+
+def loop(stop: Callable[[], bool]) -> None:
+    """Run interface frames until ``stop()``, sleeping briefly after each so the worker threads can run.
+
+    polyscope holds the GIL while it renders and ``ps.show()``'s own loop never lets it go: a
+    Python thread got 2% of its solo speed under ``ps.show()`` and 76% under this loop (measured).
+    """
+    while not stop():
+        ps.frame_tick()
+        time.sleep(YIELD_SECONDS)
+
+
+def run(state: ViewerState) -> None:
+    """Run the window opened by :func:`init` until it is closed."""
+    viewer = Viewer(state)
+    ps.set_user_callback(viewer.callback)
+    try:
+        loop(ps.window_requests_close)
+    finally:
+        ps.clear_user_callback()
+        state.close()

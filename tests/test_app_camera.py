@@ -1,0 +1,61 @@
+"""Screen-space picking and dragging math (no window)."""
+from __future__ import annotations
+
+import numpy as np
+
+from app.camera import Camera, Drag, pick
+
+
+def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """A world-to-view matrix (OpenGL convention: the camera looks down -z)."""
+    eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))
+    f = (target - eye) / np.linalg.norm(target - eye)
+    s = np.cross(f, up)
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    M = np.eye(4)
+    M[0, :3], M[1, :3], M[2, :3] = s, u, -f
+    M[:3, 3] = -M[:3, :3] @ eye
+    return M
+
+
+CAM = Camera(look_at([0.3, 0.4, 3.0], [0.0, 0.0, 0.0]), 45.0, 1280, 800)
+
+
+def test_project_and_ray_agree():
+    P = np.random.default_rng(0).uniform(-0.5, 0.5, (20, 3))
+    px, depth = CAM.project(P)
+    assert (depth > 0).all()
+    for p, (x, y) in zip(P, px):
+        d = (p - CAM.position) / np.linalg.norm(p - CAM.position)
+        np.testing.assert_allclose(CAM.ray(x, y), d, atol=1e-12)
+    np.testing.assert_allclose(CAM.project(np.zeros(3))[0], [[640.0, 400.0]], atol=1e-9)  # looks at the origin
+
+
+def test_pick_takes_the_nearest_sphere_under_the_mouse():
+    near = CAM.position + 1.0 * CAM.look
+    far = CAM.position + 2.0 * CAM.look
+    centers = np.array([far, near, [5.0, 5.0, 5.0]])
+    assert pick(CAM, centers, 0.02, 640, 400, 0.0) == 1
+    r_px = 0.02 / CAM.pixel_size(1.0)
+    assert pick(CAM, centers[[0, 2]], 0.02, 640 + 0.9 * r_px / 2, 400, 0.0) == 0  # inside the far sphere's outline
+    assert pick(CAM, centers[[0]], 0.02, 640 + 20, 400, 0.0) is None
+    assert pick(CAM, centers[[0]], 0.02, 640 + 20, 400, 20.0) == 0  # within the slack
+    behind = CAM.position - CAM.look
+    assert pick(CAM, behind[None], 0.02, 640, 400, 50.0) is None
+
+
+def test_drag_follows_the_mouse_in_the_plane_and_in_depth():
+    target = np.array([0.1, -0.1, 0.2])
+    (x, y), = CAM.project(target)[0]
+    drag = Drag(CAM, target, x + 3, y - 2)  # grabbed off-centre: the grabbed point stays under the mouse
+    p = drag.move(x + 103, y + 48)
+    np.testing.assert_allclose(CAM.project(p)[0][0], [x + 100, y + 50], atol=1e-9)
+    assert abs((p - target) @ CAM.look) < 1e-12
+    np.testing.assert_allclose(drag.move(x + 103, y + 48, depth_mode=True), p)  # switching modes does not jump
+    q = drag.move(x + 150, y + 28, depth_mode=True)  # 20 pixels up, sideways ignored
+    depth = (p - CAM.position) @ CAM.look
+    np.testing.assert_allclose(q - p, 20 * CAM.pixel_size(depth) * CAM.look, atol=1e-12)
+    r = drag.move(x + 160, y + 28)  # back to the plane (through q) without a jump
+    np.testing.assert_allclose((r - q) @ CAM.look, 0.0, atol=1e-12)
+    assert np.linalg.norm(r - q) < 12 * CAM.pixel_size(depth)

@@ -1,0 +1,361 @@
+"""The viewer's state without a window: handles, poses, undo, coalescing, ground truth, overlays, bad files."""
+from __future__ import annotations
+
+import threading
+import time
+
+import igl
+import numpy as np
+import pytest
+import torch
+
+from app import overlays
+from app.options import ViewerOptions
+from app.scene import inference_options, open_scene
+from app.state import ERROR, ViewerState
+from app.worker import LatestWorker
+from njf import metrics
+from njf.checkpoint import describe, save_model
+from njf.errors import OptionsError
+from njf.evaluate import place
+from njf.features import FeatureOptions
+from njf.model import NJF, JacobianMLP
+from njf.options import options_from_dict
+from njf.shapes import CRITTER_PARTS, critter, critter_handle_regions
+
+EAGER = inference_options(False)
+
+
+def write_model(path, V, F, kind: str = "handles", seed: int = 0, scale: float = 0.05) -> NJF:
+    """A model file as training writes it, with random weights (its prediction depends on ``z``)."""
+    from njf import prepare
+
+    mesh = prepare(V, F)
+    if kind == "handles":
+        regions = critter_handle_regions(V)
+        z = {"kind": "handles", "handles": [{"name": n, "rest": V[r].mean(0).tolist()} for n, r in regions.items()]}
+        extras = {f"region.{n}": r for n, r in regions.items()}
+        z_dim = 3 * len(regions)
+    else:
+        from njf.datagen import POSE_PARAMETERS
+
+        z = {"kind": "pose", "parameters": [{"name": p["name"], "min": np.radians(p["min_deg"]),
+                                             "max": np.radians(p["max_deg"]), "default": 0.0}
+                                            for p in POSE_PARAMETERS]}
+        extras, z_dim = {}, len(POSE_PARAMETERS)
+    torch.manual_seed(seed)
+    net = JacobianMLP(mesh.features.shape[1], z_dim)
+    torch.nn.init.normal_(net.last.weight, std=scale)
+    model = NJF(net).eval()
+    save_model(path, model, describe(model, FeatureOptions(), z=z, mesh_hash=mesh.hash),
+               {"source_vertices": V, "source_faces": F, **extras})
+    return model
+
+
+@pytest.fixture(scope="module")
+def coarse():
+    return critter("coarse")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread():
+    """One thread: two are several times slower when another process holds a core (see njf.runtime)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory, coarse):
+    """``kind -> (model file, model, scene)`` for a handle model, a pose model and the untrained default."""
+    root = tmp_path_factory.mktemp("models")
+    out = {}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("NJF_CACHE_DIR", str(root / "cache"))
+        for kind in ("handles", "pose"):
+            path = root / f"{kind}.safetensors"
+            out[kind] = (path, write_model(path, *coarse, kind=kind), open_scene(model_path=path, inference=EAGER))
+        out["default"] = (None, None, open_scene(resolution="coarse", inference=EAGER))
+    return out
+
+
+def direct(model: NJF, scene, z) -> np.ndarray:
+    """The prediction through NJF.forward (the reference model code), placed like the viewer places it."""
+    with torch.no_grad():
+        X, _ = model(scene.mesh, torch.as_tensor(np.asarray(z, dtype=np.float32))[None])
+    return place(X[0].double().numpy(), scene.mesh, scene.z_spec, z, scene.regions)
+
+
+def test_default_scene_is_the_untrained_critter_with_six_handles(coarse, files):
+    scene = files["default"][2]
+    assert scene.untrained and scene.mode == "handles" and scene.model_path is None
+    assert [h.name for h in scene.handles] == list(CRITTER_PARTS)
+    for h, (name, region) in zip(scene.handles, critter_handle_regions(coarse[0]).items()):
+        np.testing.assert_array_equal(h.region, region)
+        np.testing.assert_allclose(h.rest, coarse[0][region].mean(0))
+    state = ViewerState(scene, threaded=False)
+    state.wait()
+    np.testing.assert_allclose(state.frame.X, coarse[0], atol=1e-9)  # identity map, placed at rest
+    state.move_handle(4, [0.0, 0.1, 0.0])
+    state.wait()
+    # Identity jacobians: the map only translates so that the regions best follow their handles.
+    assert np.ptp(state.frame.X - coarse[0], axis=0).max() < 1e-9
+    assert state.frame.X[:, 1].mean() > coarse[0][:, 1].mean()
+
+
+def test_drag_changes_z_and_prediction_as_the_model_says(files):
+    _, model, scene = files["handles"]
+    state = ViewerState(scene, threaded=False)
+    assert not scene.untrained
+    rest = scene.rest_code()
+    np.testing.assert_array_equal(state.z(), rest)
+    state.begin_drag(2)
+    for step in ([0.02, 0.0, 0.0], [0.02, 0.03, 0.0], [0.0, 0.0, -0.01]):
+        state.drag_by(step)
+    state.end_drag()
+    state.wait()
+    z = rest.copy()
+    z[6:9] += [0.04, 0.03, -0.01]
+    np.testing.assert_allclose(state.z(), z)
+    np.testing.assert_allclose(state.frame.z, z)
+    X = state.frame.X
+    diag = scene.diagonal
+    assert np.abs(X - direct(model, scene, rest)).max() > 1e-3 * diag  # the handle move changed the shape
+    np.testing.assert_allclose(X, direct(model, scene, z), atol=1e-5 * diag)
+    np.testing.assert_allclose(X, place(scene.predictor.predict(z), scene.mesh, scene.z_spec, z, scene.regions),
+                               atol=1e-12)
+
+
+def test_undo_redo_reset_one_step_per_gesture(files):
+    scene = files["handles"][2]
+    state = ViewerState(scene, threaded=False)
+    rest = state.targets.copy()
+    state.begin_drag(0)
+    state.end_drag()  # a click without motion is no step
+    assert not state.can_undo
+    state.begin_drag(1)
+    for _ in range(5):
+        state.drag_by([0.01, 0.0, 0.0])
+    state.end_drag()
+    moved = state.targets.copy()
+    state.move_handle(3, [0.0, 0.05, 0.0])
+    assert state.undo()
+    np.testing.assert_allclose(state.targets, moved)
+    assert state.undo()
+    np.testing.assert_allclose(state.targets, rest)
+    assert not state.undo()
+    assert state.redo() and state.redo() and not state.redo()
+    state.reset_handle(1)
+    np.testing.assert_allclose(state.targets[1], rest[1])
+    assert state.targets[3, 1] == pytest.approx(rest[3, 1] + 0.05)
+    state.reset()
+    np.testing.assert_allclose(state.targets, rest)
+    state.undo()
+    np.testing.assert_allclose(state.targets[3], rest[3] + [0.0, 0.05, 0.0])
+    state.move_handle(0, [0.01, 0.0, 0.0])  # a new gesture clears the redo list
+    assert not state.can_redo
+    state.wait()
+    np.testing.assert_allclose(state.frame.z, state.z())
+    assert state.selected == 0
+
+
+def test_pose_sliders_ranges_from_the_model_file(files):
+    _, model, scene = files["pose"]
+    state = ViewerState(scene, threaded=False)
+    assert scene.mode == "pose" and not scene.handles
+    from njf.datagen import POSE_PARAMETERS
+
+    assert [p.name for p in scene.parameters] == [p["name"] for p in POSE_PARAMETERS]
+    assert scene.parameters[0].max == pytest.approx(np.radians(POSE_PARAMETERS[0]["max_deg"]))
+    state.begin_gesture()
+    for v in (0.1, 0.2, 0.3):
+        state.set_parameter(3, v)
+    state.end_gesture()
+    state.set_parameter(0, 10.0)  # clamped to the range
+    assert state.values[0] == pytest.approx(scene.parameters[0].max)
+    z = np.zeros(len(POSE_PARAMETERS))
+    z[3], z[0] = 0.3, scene.parameters[0].max
+    np.testing.assert_allclose(state.z(), z)
+    state.wait()
+    np.testing.assert_allclose(state.frame.X, direct(model, scene, z), atol=1e-5 * scene.diagonal)
+    assert state.undo() and state.values[0] == 0.0 and state.values[3] == pytest.approx(0.3)
+    assert state.undo() and not state.values.any()
+    state.redo()
+    state.reset()
+    assert not state.values.any()
+    with pytest.raises(IndexError):
+        state.move_handle(0, [0.0, 0.0, 0.0])
+
+
+def test_worker_runs_only_the_latest_request():
+    started, gate, ran = threading.Event(), threading.Event(), []
+    worker = LatestWorker("test")
+
+    def job(k):
+        def run(cancelled):
+            if k == 0:
+                started.set()
+                gate.wait(10)
+            ran.append(k)
+            return k
+        return run
+
+    worker.submit(job(0))
+    started.wait(10)  # the first request is running; the next nine wait, each replacing the one before
+    for k in range(1, 10):
+        worker.submit(job(k))
+    gate.set()
+    assert worker.wait(10)
+    assert ran == [0, 9] and worker.coalesced == 8 and worker.ran == 2
+    assert worker.poll().value == 9 and worker.poll() is None
+    worker.submit(lambda cancelled: 1 / 0)
+    worker.wait(10)
+    assert worker.poll().error == "internal error: ZeroDivisionError: division by zero"
+    worker.close()
+
+
+def test_state_coalesces_predictions_and_shows_the_latest(files):
+    state = ViewerState(files["handles"][2], threaded=True)
+    state.begin_drag(5)
+    for _ in range(40):
+        state.drag_by([0.002, 0.0, 0.0])
+        state.poll()
+    state.end_drag()
+    assert state.wait(30)
+    assert state.predictions.ran < state.predictions.submitted  # some requests were overtaken, never run
+    np.testing.assert_allclose(state.frame.z, state.z())
+    state.close()
+
+
+def test_ground_truth_is_libigl_arap_to_convergence(coarse, files):
+    scene = files["default"][2]
+    state = ViewerState(scene, threaded=False)
+    state.move_handle(0, [0.0, 0.08, 0.05])
+    state.move_handle(5, [-0.05, 0.0, 0.0])
+    state.set_ground_truth(True)
+    state.wait()
+    truth = state.ground_truth
+    assert state.ground_truth_current and truth.converged and truth.iterations > 10
+    V, F = coarse
+    regions = list(critter_handle_regions(V).values())
+    b = np.concatenate(regions)
+    offsets = state.targets - [h.rest for h in scene.handles]
+    bc = V[b] + np.repeat(offsets, [len(r) for r in regions], axis=0)
+    data = igl.ARAPData()
+    data.energy = igl.ARAP_ENERGY_TYPE_SPOKES
+    data.max_iter = truth.iterations
+    igl.arap_precomputation(V, F, 3, b.astype(np.int32), data)
+    U = igl.arap_solve(bc, data, V.copy())
+    np.testing.assert_allclose(truth.X, U, atol=1e-6 * scene.diagonal)
+    np.testing.assert_allclose(truth.X[b], bc, atol=1e-12)
+
+
+def test_ground_truth_is_cancelled_when_handles_move(files):
+    state = ViewerState(files["handles"][2], options_from_dict(ViewerOptions, {"arap_chunk": 1}), threaded=True)
+    state.move_handle(0, [0.0, 0.1, 0.0])
+    state.set_ground_truth(True)
+    deadline = time.monotonic() + 10
+    while not state.ground_truth_worker.running and time.monotonic() < deadline:
+        time.sleep(0.001)
+    state.begin_drag(1)  # cancels the solve under way; nothing is solved until the gesture ends
+    state.drag_by([0.0, 0.05, 0.0])
+    state.ground_truth_worker.wait(30)
+    assert state.ground_truth_worker.cancelled == 1 and state.ground_truth is None
+    state.end_drag()
+    assert state.wait(60)
+    assert state.ground_truth_current and state.ground_truth.converged
+    state.close()
+
+
+def test_overlays_equal_njf_metrics(files):
+    _, model, scene = files["handles"]
+    state = ViewerState(scene, threaded=False)
+    state.move_handle(4, [0.05, 0.1, 0.0])
+    state.set_ground_truth(True)
+    state.wait()
+    X, X_gt, z = state.frame.X, state.ground_truth.X, state.z()
+    mesh, ops = scene.mesh, scene.mesh.ops
+    J = mesh.solver.jacobians(X)
+    shown = {}
+    for name in overlays.OVERLAYS:
+        state.set_overlay(name)
+        state.wait()
+        shown[name] = state.frame.overlay
+    np.testing.assert_array_equal(shown["distortion"].values, metrics.distortion(J))
+    assert shown["distortion"].vminmax == (1.0, 10.0)
+    flips = metrics.inverted_3d(ops.F, X, ops.V)
+    np.testing.assert_array_equal(shown["inverted"].values, flips)
+    assert state.flips == flips.sum()
+    with torch.no_grad():
+        R = model.jacobians(mesh, torch.as_tensor(z, dtype=torch.float32)[None])[0].double().numpy()
+    J_gt = mesh.solver.jacobians(X_gt)
+    err = shown["jacobian error"].values
+    np.testing.assert_allclose(err, np.linalg.norm((R - J_gt).reshape(len(R), -1), axis=1), atol=1e-5)
+    assert 10 * (ops.areas * err).sum() / ops.areas.sum() == pytest.approx(metrics.l2_j(R, J_gt, ops.areas), rel=1e-5)
+    assert shown["vertex error"].values.mean() == pytest.approx(metrics.l2_v(X, X_gt, ops.masses), rel=1e-12)
+    assert f"L2-V {metrics.l2_v(X, X_gt, ops.masses):.4g}" in shown["vertex error"].summary
+    state.set_overlay("distortion")
+    state.set_threshold(1.05)
+    state.wait()
+    assert shown["distortion"].vminmax != state.frame.overlay.vminmax
+    assert f"{int((metrics.distortion(J) > 1.05).sum())} triangles above 1.05" in state.frame.overlay.summary
+
+
+def test_model_on_another_triangulation_transfers_regions(tmp_path, files):
+    from njf.shapes import save_mesh
+
+    V, F = critter(target_faces=4000)
+    save_mesh(tmp_path / "other.obj", V, F)
+    scene = open_scene(tmp_path / "other.obj", files["handles"][0], inference=EAGER)
+    for h in scene.handles:
+        anchor = np.array(CRITTER_PARTS[h.name])
+        assert len(h.region) > 5 and np.linalg.norm(V[h.region] - anchor, axis=1).max() < 0.12
+
+
+def test_bad_files_leave_a_message_and_the_scene(tmp_path, files):
+    scene = files["handles"][2]
+    state = ViewerState(scene, threaded=True)
+    state.wait()
+    frame = state.frame
+    (tmp_path / "junk.safetensors").write_bytes(b"not a model at all")
+    (tmp_path / "broken.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n")
+    wrong_z = tmp_path / "wrong_z.safetensors"
+    model = NJF(JacobianMLP(scene.mesh.features.shape[1], 9))
+    save_model(wrong_z, model, describe(model, FeatureOptions(), z=scene.z_spec))  # 6 handles, 9 inputs
+    attempts = [(state.open_path, (str(tmp_path / "missing.obj"),), "missing.obj"),
+                (state.open_path, (str(tmp_path / "junk.safetensors"),), "not a model file"),
+                (state.open_path, (str(tmp_path / "broken.obj"),), "broken.obj"),
+                (state.open_path, (str(wrong_z),), "6 handles make a code of length 18, but the network takes 9"),
+                (state.open, (None, None, "gigantic"), "unknown resolution")]
+    for call, args, expected in attempts:
+        call(*args)
+        assert state.wait(60)
+        last = state.messages[-1]
+        assert last.level == ERROR and expected in last.text and "\n" not in last.text, last.text
+        assert state.scene is scene and state.frame is frame
+    state.close()
+
+
+def test_options_reject_unknown_keys_and_bad_values():
+    with pytest.raises(OptionsError, match="unknown option.*'handle_size'.*valid options are"):
+        options_from_dict(ViewerOptions, {"handle_size": 0.1})
+    with pytest.raises(OptionsError, match="ground_truth_layout"):
+        ViewerOptions(ground_truth_layout="above")
+    assert options_from_dict(ViewerOptions, {"distortion_threshold": 5}).distortion_threshold == 5.0
+
+
+def test_view_command_parses_and_refuses_a_missing_mesh_before_opening_a_window(tmp_path):
+    import argparse
+
+    from app.cli import add_parser, start
+    from njf.errors import MeshError
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers())
+    args = parser.parse_args(["view", "--mesh", "m.obj", "--resolution", "fine", "--threads", "1", "--no-compile"])
+    assert (args.mesh, args.model, args.resolution, args.threads, args.no_compile) == ("m.obj", None, "fine", 1, True)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["view", "--resolution", "huge"])
+    with pytest.raises(MeshError, match="missing.obj: no such file"):
+        start(ViewerOptions(compile=False), mesh=tmp_path / "missing.obj")

@@ -1,0 +1,223 @@
+"""The polyscope window, headless: injected mouse and key events pick and drag a real handle.
+
+The in-process tests use polyscope's ``openGL_mock`` backend (no rendering); one test renders
+a real screenshot through EGL in a subprocess (one backend per process) and is skipped where
+EGL cannot start.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ps = pytest.importorskip("polyscope")
+psim = pytest.importorskip("polyscope.imgui")
+
+from app import viewer  # noqa: E402
+from app.scene import inference_options, open_scene  # noqa: E402
+from app.state import ERROR, ViewerState  # noqa: E402
+from njf.shapes import critter  # noqa: E402
+from test_app_state import _one_torch_thread, write_model  # noqa: E402,F401 - the fixture applies here too
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def window():
+    viewer.init("openGL_mock")
+    ps.set_frame_tick_limit_fps_mode("ignore_limits")
+    ps.set_window_size(1280, 800)
+    yield
+    ps.clear_user_callback()
+    ps.remove_all_structures()
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """A handle model with random weights on the coarse critter, opened (one torch thread, as in test_app_state)."""
+    root = tmp_path_factory.mktemp("viewer")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("NJF_CACHE_DIR", str(root / "cache"))
+        write_model(root / "handles.safetensors", *critter("coarse"))
+        return open_scene(model_path=root / "handles.safetensors", inference=inference_options(False))
+
+
+@pytest.fixture
+def app(window, scene):
+    state = ViewerState(scene)
+    v = viewer.Viewer(state)
+    ps.set_user_callback(v.callback)
+    ticks(3)
+    state.wait()
+    ticks(1)
+    yield state, v
+    ps.clear_user_callback()
+    state.close()
+
+
+def ticks(n: int) -> None:
+    for _ in range(n):
+        ps.frame_tick()
+
+
+def uploaded() -> np.ndarray:
+    """The vertex positions polyscope holds for the prediction."""
+    buffer = ps.get_surface_mesh(viewer.MESH).get_buffer("vertexPositions")
+    return np.array([buffer.get_value(i).as_tuple() for i in range(buffer.size())])
+
+
+def drag(x0, y0, x1, y1, steps: int = 8, shift: bool = False) -> None:
+    """Press at (x0, y0), move to (x1, y1) in ``steps`` frames, release."""
+    io = psim.GetIO()
+    io.AddMousePosEvent(x0, y0)
+    ticks(1)
+    if shift:
+        io.AddKeyEvent(psim.ImGuiMod_Shift, True)
+    io.AddMouseButtonEvent(0, True)
+    ticks(1)
+    for s in np.linspace(0.0, 1.0, steps + 1)[1:]:
+        io.AddMousePosEvent(x0 + s * (x1 - x0), y0 + s * (y1 - y0))
+        ticks(1)
+    io.AddMouseButtonEvent(0, False)
+    if shift:
+        io.AddKeyEvent(psim.ImGuiMod_Shift, False)
+    ticks(1)
+
+
+def test_drag_a_handle_moves_the_mesh(app):
+    state, v = app
+    before = uploaded()
+    np.testing.assert_allclose(before, state.frame.X, atol=1e-6)
+    view0 = np.array(ps.get_camera_view_matrix())
+    cam = viewer.camera()
+    (x, y), = cam.project(state.targets[4])[0]
+    rest = state.targets[4].copy()
+    drag(x, y, x + 60, y - 40)
+    assert not v.dragging and state.selected == 4 and state.can_undo
+    np.testing.assert_array_equal(np.array(ps.get_camera_view_matrix()), view0)  # the camera stood still
+    moved = state.targets[4] - rest
+    assert abs(moved @ cam.look) < 1e-9 * state.scene.diagonal  # in the plane facing the camera
+    (x2, y2), = cam.project(state.targets[4])[0]
+    assert np.hypot(x2 - x - 60, y2 - y + 40) < 1.0  # the handle followed the mouse
+    state.wait()
+    ticks(1)
+    after = uploaded()
+    np.testing.assert_allclose(after, state.frame.X, atol=1e-6)
+    assert np.abs(after - before).max() > 0.01 * state.scene.diagonal
+    np.testing.assert_allclose(state.frame.z[12:15], state.targets[4])
+
+
+def test_shift_drag_moves_in_depth_and_ctrl_z_undoes(app):
+    state, v = app
+    cam = viewer.camera()
+    (x, y), = cam.project(state.targets[0])[0]
+    rest = state.targets[0].copy()
+    drag(x, y, x + 30, y - 50, shift=True)
+    moved = state.targets[0] - rest
+    assert moved @ cam.look > 0 and np.linalg.norm(np.cross(moved, cam.look)) < 1e-9  # straight away from the camera
+    io = psim.GetIO()
+    io.AddKeyEvent(psim.ImGuiMod_Ctrl, True)
+    io.AddKeyEvent(psim.ImGuiKey_Z, True)
+    ticks(1)
+    io.AddKeyEvent(psim.ImGuiKey_Z, False)
+    io.AddKeyEvent(psim.ImGuiMod_Ctrl, False)
+    ticks(1)
+    np.testing.assert_array_equal(state.targets[0], rest)
+    assert not state.can_undo and state.can_redo
+
+
+def test_a_click_on_a_handle_region_grabs_its_handle(app):
+    state, v = app
+    cam = viewer.camera()
+    region = state.scene.handles[5].region
+    px = cam.project(state.frame.X[region])[0]
+    (cx, cy), = cam.project(state.targets[5])[0]
+    x, y = px[np.argmax(np.hypot(*(px - [cx, cy]).T))]  # the region's vertex farthest from the sphere on screen
+    assert np.hypot(x - cx, y - cy) > 20
+    drag(x, y, x - 30, y - 30)
+    assert state.selected == 5 and state.can_undo
+
+
+def test_a_click_off_the_handles_grabs_nothing(app):
+    state, v = app
+    targets = state.targets.copy()
+    drag(20, 780, 200, 700)
+    assert not state.can_undo
+    np.testing.assert_array_equal(state.targets, targets)
+
+
+def test_overlays_ground_truth_and_a_bad_file_in_the_window(app, tmp_path):
+    state, v = app
+    state.move_handle(5, [0.0, 0.05, 0.0])
+    state.set_ground_truth(True)
+    for name in ("distortion", "vertex error", None):
+        state.set_overlay(name)
+        state.wait()
+        ticks(2)
+    assert ps.has_surface_mesh(viewer.TRUTH)
+    scene, frame = state.scene, state.frame
+    state.open_path(str(tmp_path / "nowhere.obj"))
+    state.wait()
+    ticks(2)
+    assert state.scene is scene and state.frame is frame and state.messages[-1].level == ERROR
+    state.set_ground_truth(False)
+    ticks(1)
+    assert not ps.has_surface_mesh(viewer.TRUTH)
+
+
+SCREENSHOT = textwrap.dedent("""
+    import sys
+    import numpy as np
+    import polyscope as ps
+    import polyscope.imgui as psim
+    import torch
+    from app import viewer
+    from app.scene import inference_options, open_scene
+    from app.state import ViewerState
+
+    ps.set_allow_headless_backends(True)
+    try:
+        viewer.init("openGL3_egl")
+    except Exception as e:
+        print(e)
+        sys.exit(77)
+    ps.set_window_size(1280, 800)
+    ps.set_frame_tick_limit_fps_mode("ignore_limits")
+    torch.set_num_threads(1)
+    state = ViewerState(open_scene(resolution="coarse", inference=inference_options(False)))
+    v = viewer.Viewer(state)
+    ps.set_user_callback(v.callback)
+    ps.frame_tick()
+    state.wait()
+    ps.frame_tick()
+    (x, y), = viewer.camera().project(state.targets[4])[0]
+    io = psim.GetIO()
+    io.AddMousePosEvent(x, y); ps.frame_tick()
+    io.AddMouseButtonEvent(0, True); ps.frame_tick()
+    for k in range(1, 6):
+        io.AddMousePosEvent(x + 10 * k, y - 8 * k); ps.frame_tick()
+    io.AddMouseButtonEvent(0, False); ps.frame_tick()
+    assert state.can_undo
+    state.wait()
+    ps.frame_tick()
+    ps.screenshot(sys.argv[1], transparent_bg=False, include_UI=True)
+    state.close()
+""")
+
+
+def test_egl_screenshot_after_a_drag(tmp_path):
+    out = tmp_path / "viewer.png"
+    run = subprocess.run([sys.executable, "-c", SCREENSHOT, str(out)], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120, env={**os.environ, "NJF_CACHE_DIR": str(tmp_path / "cache")})
+    if run.returncode == 77:
+        pytest.skip(f"EGL unavailable: {run.stdout.strip()[-200:]}")
+    assert run.returncode == 0, run.stderr[-2000:]
+    from PIL import Image
+
+    pixels = np.asarray(Image.open(out).convert("RGB"), dtype=np.float64)
+    assert pixels.shape == (800, 1280, 3) and pixels.std() > 10  # something drawn, not a blank frame
