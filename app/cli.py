@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 
 from njf.options import options_from_dict
 from njf.shapes import CRITTER_RESOLUTIONS
@@ -65,6 +66,14 @@ def add_parser(subparsers) -> None:
     v.set_defaults(func=_cmd_view)
 
 
+#: The shipped ARAP model of the default scene (see presets/critter-arap/README.md).
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "presets" / "critter-arap" / "model.safetensors"
+
+
 def run_default() -> int:
-    """Open the default scene (what a bare ``python main.py`` does)."""
-    return start(ViewerOptions())
+    """Open the default scene (what a bare ``python main.py`` does): the shipped critter ARAP model,
+    applied to the medium (20K-triangle) critter; the untrained model if the file is missing."""
+    options = ViewerOptions()
+    if DEFAULT_MODEL.exists():
+        return start(options, model=DEFAULT_MODEL, resolution=options.resolution)
+    return start(options)

@@ -359,3 +359,15 @@ def test_view_command_parses_and_refuses_a_missing_mesh_before_opening_a_window(
         parser.parse_args(["view", "--resolution", "huge"])
     with pytest.raises(MeshError, match="missing.obj: no such file"):
         start(ViewerOptions(compile=False), mesh=tmp_path / "missing.obj")
+
+
+def test_shipped_default_model_opens_on_the_medium_critter():
+    """The default scene: the shipped ARAP model, trained on the coarse critter, on the 20K one."""
+    from app.cli import DEFAULT_MODEL
+    from app.scene import open_scene
+    from njf.inference import InferenceOptions
+
+    scene = open_scene(model_path=DEFAULT_MODEL, resolution="medium", inference=InferenceOptions())
+    assert not scene.untrained and scene.mesh.ops.n_faces > 15_000
+    assert [h.name for h in scene.handles] == ["foot_fl", "foot_fr", "foot_bl", "foot_br", "head", "tail"]
+    assert all(len(r) > 0 for r in scene.regions.values())
