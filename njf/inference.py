@@ -43,7 +43,7 @@ class InferenceOptions:
     compile : bool
         Fuse each chunk's layers with ``torch.compile`` (first call compiles).
     chunk : int
-        Triangles per chunk.
+        Most triangles per chunk (evened out over the chunks a mesh needs).
     """
 
     dtype: str = "float32"
@@ -138,7 +138,12 @@ class Predictor:
             raise NJFError(f"inference dtype must be float32 or bfloat16, got {opts.dtype!r}")
         self.options, self.mesh, self.net = opts, mesh, net
         dt = getattr(torch, opts.dtype)
-        m, chunk = mesh.ops.n_faces, max(1, min(opts.chunk, mesh.ops.n_faces))
+        m = mesh.ops.n_faces
+        # As many chunks as `opts.chunk` asks for, evened out (to a multiple of 64 rows) so that
+        # padding the last one wastes little: 100,152 triangles pad to 100,800, not 102,400.
+        n_chunks = -(-m // max(1, opts.chunk))
+        per_chunk = -(-m // n_chunks)
+        chunk = min(-(-per_chunk // 64) * 64, m)
         self._m, self._chunk = m, chunk
         self._m_pad = -(-m // chunk) * chunk
         with torch.no_grad():
