@@ -209,9 +209,9 @@ class Predictor:
     def predict(self, z) -> np.ndarray:
         """Vertex positions ``(n, 3)`` for the code ``z`` ``(z_dim,)``; stage times in :attr:`timings`."""
         t0 = time.perf_counter()
-        M = self.matrices(z)
+        self.matrices(z)
         t1 = time.perf_counter()
-        X = self.mesh.solver.solve_stacked(M.reshape(-1, 3), 3)
+        X = self.mesh.solver.solve_stacked(self._out[: self._m].view(-1, 3), 3)
         t2 = time.perf_counter()
         self.timings = {"mlp": t1 - t0, "solve": t2 - t1, "total": t2 - t0}
         return X

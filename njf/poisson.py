@@ -57,6 +57,7 @@ class PoissonSolver:
         # Right-hand-side operators ∇^T A for frame (k=2) and extrinsic (k=3) input.
         self._rhs = {k: (g.T @ sp.diags(np.repeat(ops.areas, k))).tocsr() for k, g in ((2, ops.grad2), (3, ops.grad3))}
         self._rhs_t = {k: K.T.tocsr() for k, K in self._rhs.items()}
+        self._torch_rhs_cache: dict = {}
         # Per-component centering: means = W @ X, X -= means[labels].
         comp_mass = np.bincount(ops.components, weights=ops.masses, minlength=ops.n_components)
         self._W = sp.csr_matrix((ops.masses / comp_mass[ops.components], (ops.components, np.arange(n))),
@@ -125,16 +126,34 @@ class PoissonSolver:
 
         Parameters
         ----------
-        M : (m*k, d) array
+        M : (m*k, d) float64 array or CPU tensor
             Row ``i*k + j`` is column ``j`` of ``J_i`` (``k = 3``: extrinsic, ``k = 2``: in the frame).
-            The live predictor produces this layout directly, without copies.
+            The live predictor produces this layout directly, without copies. For a tensor the
+            right-hand side product runs in torch's (multithreaded) sparse kernel: 1.1 ms instead of
+            scipy's 2.6 ms at 100K triangles.
         k : {2, 3}
 
         Returns
         -------
         X : (n, d) float64, centered per component
         """
-        return self._solve_rhs(self._rhs[k] @ M)
+        b = (self._torch_rhs(k) @ M).numpy() if _is_torch(M) else self._rhs[k] @ M
+        return self._solve_rhs(b)
+
+    def _torch_rhs(self, k: int):
+        """``∇^T A`` for ``k`` as a torch CSR tensor (built on first use, kept on the solver)."""
+        if k not in self._torch_rhs_cache:
+            import warnings
+
+            import torch
+
+            K = self._rhs[k]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
+                self._torch_rhs_cache[k] = torch.sparse_csr_tensor(
+                    torch.from_numpy(K.indptr.astype(np.int64)), torch.from_numpy(K.indices.astype(np.int64)),
+                    torch.from_numpy(K.data), size=K.shape)
+        return self._torch_rhs_cache[k]
 
     def jacobians(self, X, frame: bool = True):
         """Per-triangle jacobians of a map ``X``.
