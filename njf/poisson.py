@@ -87,7 +87,7 @@ class PoissonSolver:
         """Transpose of :meth:`_forward`: (B, n, d) -> (B, m, d, k)."""
         B, n, d = g.shape
         G = np.ascontiguousarray(g.transpose(1, 0, 2)).reshape(n, B * d)
-        # Centering C = I - W^T S is a projection; its transpose is I - S^T W.
+        # Centering is C = I - S^T W (each vertex minus its component's mean); C^T = I - W^T S.
         G = G - self._W.T @ (self._S @ G)
         Y = np.zeros_like(G)
         Y[self._free] = self._factor.solve(G[self._free]).reshape(self._n_free, -1)
