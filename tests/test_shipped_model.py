@@ -20,7 +20,7 @@ def test_description_records_what_the_viewer_needs():
 
 def test_same_model_on_two_resolutions_gives_the_same_map(tmp_path):
     """Trained on the coarse critter (3K triangles), applied to the medium one (20K): the maps agree
-    to a small fraction of the deformation (measured: mean 0.18%, max 1.4% of the diagonal, for a
+    to a small fraction of the deformation (measured: mean 0.19%, max 1.4% of the diagonal, for a
     mean displacement of 7%)."""
     meshes = {}
     for res in ("coarse", "medium"):
