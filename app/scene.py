@@ -17,6 +17,7 @@ Every failure is an :class:`njf.NJFError` with one line; nothing here imports po
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -25,6 +26,7 @@ import numpy as np
 
 from njf.errors import ModelFileError, NJFError
 from njf.inference import InferenceOptions, Predictor
+from njf.operators import bbox_diagonal
 from njf.preprocess import PreparedMesh
 
 #: The kinds of code the viewer can drive (:mod:`njf.checkpoint`'s ``z`` description).
@@ -105,11 +107,10 @@ class Scene:
         """Handle name -> region vertices (empty for pose models)."""
         return {h.name: h.region for h in self.handles}
 
-    @property
+    @functools.cached_property
     def diagonal(self) -> float:
-        """Bounding-box diagonal of the rest shape."""
-        V = self.mesh.V
-        return float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+        """Bounding-box diagonal of the rest shape (computed once; picking asks every frame)."""
+        return bbox_diagonal(self.mesh.V)
 
     def rest_code(self) -> np.ndarray:
         """The code of the unmoved handles or the default pose."""

@@ -98,7 +98,9 @@ class _LivePath:
             timings["place"] = time.perf_counter() - t
             self._key = z.tobytes()
         if want_R and self._R is None:
-            self._R = overlays.restricted(scene.predictor.matrices(z), scene.mesh.ops.frames)
+            # Every prediction goes through here, so the predictor's last matrices are this z's:
+            # no second MLP pass for the jacobian overlay.
+            self._R = overlays.restricted(scene.predictor.last_matrices, scene.mesh.ops.frames)
         t = time.perf_counter()
         shown = self._overlay(overlay, threshold, truth)
         if shown is not None:

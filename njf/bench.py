@@ -17,7 +17,7 @@ import numpy as np
 from .factorization import available_backends, factorize
 from .features import FeatureOptions, centroid_features, vertex_wks
 from .inference import InferenceOptions, Predictor
-from .operators import MeshOperators
+from .operators import MeshOperators, bbox_diagonal
 from .poisson import PoissonSolver
 from .preprocess import PreparedMesh
 
@@ -86,7 +86,7 @@ def bench_size(target_faces: int, wks: bool = True, compile_modes: bool = False,
         fac = factorize(Lff, be)
         rec["factor_s"][be] = time.perf_counter() - t
         rec["solve_s"][be] = _best_of(lambda: fac.solve(b3), repeat)
-        del fac
+        fac = None  # free this factorization before the next backend builds its own
 
     solver = PoissonSolver(V, F, operators=ops)
     mesh = PreparedMesh(ops=ops, wks=w, features=feats, solver=solver, options=opts, hash="", cache_hit=False)
@@ -105,7 +105,7 @@ def bench_size(target_faces: int, wks: bool = True, compile_modes: bool = False,
         pred = Predictor(net, mesh, mode)
         X = pred.predict(z)  # warm-up (compiles when asked)
         ref = X if ref is None else ref
-        rec["max_dev"][name] = float(np.abs(X - ref).max() / np.linalg.norm(np.ptp(V, axis=0)))
+        rec["max_dev"][name] = float(np.abs(X - ref).max() / bbox_diagonal(V))
         rec["mlp_s"][name] = _best_of(lambda: pred.matrices(z), repeat)
         rec["frame_s"][name] = _best_of(lambda: pred.predict(z), repeat)
     rec["arap_pre_s"], rec["arap_solve_s"] = _arap_seconds(V, F, _handles(V), arap_iterations)

@@ -86,6 +86,7 @@ from .errors import MeshError, OptionsError
 from .features import FeatureOptions
 from .mesh import load_checked, mesh_hash
 from .metrics import inverted_3d
+from .operators import bbox_diagonal
 from .options import options_from_dict
 
 # --------------------------------------------------------------------------
@@ -393,11 +394,6 @@ def parse_handles(text: str, n: int) -> dict[str, np.ndarray]:
     except (OSError, ValueError) as err:
         raise OptionsError(f"{what}: not readable JSON ({' '.join(str(err).split())})") from None
     return check_regions(regions, n, what)
-
-
-def bbox_diagonal(V: np.ndarray) -> float:
-    """Length of the bounding-box diagonal of ``V`` (n, 3)."""
-    return float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
 
 
 class HandleProblem:

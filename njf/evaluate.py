@@ -48,6 +48,7 @@ from .features import FeatureOptions
 from .inference import Predictor
 from .metrics import distortion_stats, inverted_3d, l2_j, l2_n, l2_v
 from .model import NJF, JacobianMLP
+from .operators import bbox_diagonal
 from .options import check_keys, options_from_dict
 from .preprocess import PreparedMesh, prepare
 
@@ -147,7 +148,7 @@ class SurfaceTransfer:
 def transfer_to(V_src: np.ndarray, F_src: np.ndarray, V: np.ndarray, name: str) -> SurfaceTransfer:
     """:meth:`SurfaceTransfer.build` of the vertices ``V`` of mesh ``name``, refusing another surface."""
     transfer = SurfaceTransfer.build(V_src, F_src, V)
-    diag = float(np.linalg.norm(V_src.max(0) - V_src.min(0)))
+    diag = bbox_diagonal(V_src)
     worst = float(transfer.distance.max()) / diag
     if worst > MAX_TRANSFER_DISTANCE:
         raise NJFError(f"{name}: not a triangulation of the training surface (a vertex lies {100 * worst:.1f}% of "

@@ -20,7 +20,6 @@ change predictions by a measured amount (see the tests and the benchmark).
 from __future__ import annotations
 
 import contextlib
-import copy
 import time
 from dataclasses import dataclass
 
@@ -204,6 +203,12 @@ class Predictor:
             with self._compile_context():
                 for s in range(0, self._m_pad, c):
                     self._out[s:s + c] = self._run(self._H0[s:s + c], zb)
+        return self.last_matrices
+
+    @property
+    def last_matrices(self) -> np.ndarray:
+        """The ``P_i`` of the last :meth:`predict` or :meth:`matrices` call (layout of :meth:`matrices`);
+        a view, overwritten by the next call."""
         return self._out[: self._m].numpy().reshape(self._m, 3, 3)
 
     def predict(self, z) -> np.ndarray:

@@ -48,6 +48,11 @@ def face_frames(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return np.stack([e1, e2], axis=2)
 
 
+def bbox_diagonal(V: np.ndarray) -> float:
+    """Length of the bounding-box diagonal of points ``(n, 3)``."""
+    return float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+
+
 def face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Unit face normals ``(m, 3)`` (right-hand rule on ``F``'s vertex order)."""
     n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])

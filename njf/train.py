@@ -64,12 +64,12 @@ import numpy as np
 import torch
 
 from .atomic import atomic_path
-from .checkpoint import describe, load_model, save_model
+from .checkpoint import build_model, describe, load_model, save_model
 from .errors import NJFError, OptionsError
 from .evaluate import dataset_identity, evaluate_model, live_predictor, map_metrics, other_mesh, prepare_for
 from .features import FeatureOptions
 from .losses import total_loss
-from .model import GROUPS, NJF, GlobalMLP, JacobianMLP
+from .model import GROUPS, NJF, JacobianMLP
 from .options import options_from_dict
 from .preprocess import PreparedMesh, prepare
 
@@ -352,11 +352,12 @@ def read_samples(dataset, indices, mesh: PreparedMesh, progress: bool = False
     return np.stack([s["z"] for s in samples]), X, mesh.solver.jacobians(X)
 
 
-def build_model(arch: str, feature_dim: int, z_dim: int, n_faces: int, hidden: int, layers: int) -> NJF:
-    """An untrained :class:`NJF` around a :class:`JacobianMLP` (``"njf"``) or :class:`GlobalMLP`."""
-    net = (JacobianMLP(feature_dim, z_dim, hidden, layers) if arch == "njf" else
-           GlobalMLP(z_dim, n_faces, hidden, layers))
-    return NJF(net)
+def untrained_model(arch: str, feature_dim: int, z_dim: int, n_faces: int, hidden: int, layers: int) -> NJF:
+    """An untrained :class:`NJF` around a :class:`JacobianMLP` (``"njf"``) or :class:`GlobalMLP`,
+    built from the same description a model file stores (:func:`njf.checkpoint.build_model`)."""
+    desc = {"arch": "njf-mlp" if arch == "njf" else "global-mlp", "feature_dim": feature_dim, "z_dim": z_dim,
+            "n_faces": n_faces, "hidden": hidden, "n_layers": layers, "groups": GROUPS}
+    return build_model(desc)
 
 
 class _Loss:
@@ -527,7 +528,7 @@ class _Run:
         self.sets = {name: Samples(torch.as_tensor(self.norm(Z), **f32), torch.as_tensor(X, **f32),
                                    torch.as_tensor(J, **f32)) for name, (Z, X, J) in raw.items()}
         torch.manual_seed(opts.seed)
-        self.model = build_model(opts.arch, self.mesh.features.shape[1], self.sets["train"].z.shape[1],
+        self.model = untrained_model(opts.arch, self.mesh.features.shape[1], self.sets["train"].z.shape[1],
                                  self.mesh.ops.n_faces, opts.hidden, opts.layers).to(procs.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=opts.lr)
         self.plateau = Plateau(opts.lr, opts.min_lr, opts.patience)

@@ -62,7 +62,7 @@ from .errors import NJFError
 from .features import FeatureOptions, sample_surface, vertex_wks
 from .mesh import validate_mesh
 from .metrics import distortion_stats, inverted_2d
-from .operators import MeshOperators, face_areas, jacobians
+from .operators import MeshOperators, bbox_diagonal, face_areas, jacobians
 
 if TYPE_CHECKING:
     from .datagen import UvOptions
@@ -151,7 +151,7 @@ class PatchGrower:
     def __init__(self, V: np.ndarray, F: np.ndarray, min_faces: int = 1):
         self.V, self.F, self.min_faces = V, F, min_faces
         self.areas = face_areas(V, F)
-        self.diagonal = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+        self.diagonal = bbox_diagonal(V)
         e = _edges(F)
         length = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)
         self._graph = sp.csr_matrix((length, (e[:, 0], e[:, 1])), shape=(len(V), len(V)))

@@ -8,7 +8,7 @@ from njf.features import FeatureOptions, centroid_features, sample_surface, vert
 from njf.losses import center, jacobian_loss, total_loss, vertex_loss
 from njf.operators import MeshOperators
 from njf.poisson import PoissonSolver
-from tests.conftest import shared_mesh, two_components
+from tests.conftest import two_components
 
 
 def rotation(axis, angle):

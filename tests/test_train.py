@@ -29,7 +29,7 @@ from njf.metrics import inverted_3d
 from njf.preprocess import prepare
 from njf.shapes import save_mesh, sphere, two_spheres
 from njf.train import (Plateau, Standardization, TrainOptions, add_parser as add_train_parser,
-                       build_model, read_state, resumed_options, shard, state_path, train)
+                       untrained_model, read_state, resumed_options, shard, state_path, train)
 
 FAST = dict(wks_dim=8, n_eigen=16, hidden=32, layers=4, batch=4, epochs=3, val=0.25)
 HANDLES = ("left", "right")
@@ -175,7 +175,7 @@ def test_standardization_is_folded_into_the_first_layer(arch):
     V, F = sphere(1)
     mesh = prepare(V, F, FeatureOptions(wks_dim=0), cache_dir=False)
     torch.manual_seed(0)
-    model = build_model(arch, mesh.features.shape[1], 4, len(F), 16, 3)
+    model = untrained_model(arch, mesh.features.shape[1], 4, len(F), 16, 3)
     for p in model.parameters():
         p.data.normal_(0, 0.3)
     Z = np.random.default_rng(0).normal([1.0, -2.0, 0.5, 3.0], [0.1, 2.0, 0.01, 0.0], size=(8, 4))
