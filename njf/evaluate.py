@@ -176,9 +176,11 @@ class _ForwardPredictor:
         return X[0].double().numpy()
 
 
-def prepare_for(description: dict, V: np.ndarray, F: np.ndarray) -> PreparedMesh:
-    """``(V, F)`` prepared (:func:`njf.prepare`) with the feature settings of a model's description."""
-    return prepare(V, F, options_from_dict(FeatureOptions, description["features"], "model features"))
+def prepare_for(description: dict, V: np.ndarray, F: np.ndarray, progress=None) -> PreparedMesh:
+    """``(V, F)`` prepared (:func:`njf.prepare`, ``progress`` as there) with the feature settings of a model's
+    description."""
+    return prepare(V, F, options_from_dict(FeatureOptions, description["features"], "model features"),
+                   progress=progress)
 
 
 def live_predictor(model: NJF, description: dict, mesh: PreparedMesh, name: str):
@@ -218,11 +220,26 @@ def handle_regions(description: dict, extras: dict, mesh: PreparedMesh, name: st
     dict of str to (k,) int64
         Vertex indices of ``mesh`` per handle name; empty for models without handle regions.
     """
+    return regions_on(description, extras, mesh.V, mesh.hash, name)
+
+
+def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name: str) -> dict[str, np.ndarray]:
+    """:func:`handle_regions` of a mesh not prepared yet: its vertices ``V (n, 3)`` and :func:`njf.mesh.mesh_hash`.
+
+    Raises
+    ------
+    NJFError
+        ``V`` is not a triangulation of the training surface (see :func:`transfer_to`), or the
+        model file holds no training mesh to carry the regions over with.
+    """
     regions = {k[len("region."):]: v for k, v in extras.items() if k.startswith("region.")}
-    if not regions or mesh.hash == description.get("mesh_hash"):
+    if not regions or hash_ == description.get("mesh_hash"):
         return regions
+    if "source_vertices" not in extras:
+        raise ModelFileError(f"{name}: the model file holds no training mesh to carry its handle regions over "
+                             "to this mesh")
     V_src = extras["source_vertices"]
-    return transfer_to(V_src, extras["source_faces"], mesh.V, name).regions(regions, len(V_src))
+    return transfer_to(V_src, extras["source_faces"], V, name).regions(regions, len(V_src))
 
 
 # ---------------------------------------------------------------------------
@@ -231,7 +248,8 @@ def handle_regions(description: dict, extras: dict, mesh: PreparedMesh, name: st
 
 def dataset_identity(dataset) -> dict:
     """The ``dataset.json`` fields that tell datasets apart (recorded by training, checked by ``--split``)."""
-    return {k: dataset.spec[k] for k in ("kind", "mesh_hash", "params", "seed", "count")}
+    source = "sources" if dataset.kind == "uv" else "mesh_hash"
+    return {k: dataset.spec[k] for k in ("kind", source, "params", "seed", "count")}
 
 
 def split_indices(dataset, description: dict, split: str) -> list[int]:
@@ -312,9 +330,24 @@ def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: boo
     """
     from .dataset import Dataset
 
+    from .uvmodel import evaluate_uv, is_uv_model
+
     model, desc, _ = load_model(model_path)
     dataset = Dataset(data)
     indices = split_indices(dataset, desc, split)
+    if not indices:
+        raise NJFError(f"{data}: no finished samples" + ("" if split == "all" else f" in the {split} split"))
+    if is_uv_model(desc) != (dataset.kind == "uv"):
+        raise NJFError(f"{data}: a {dataset.kind!r} data set, but {model_path} is "
+                       f"{'a UV model' if is_uv_model(desc) else 'a ' + repr(desc['z'].get('kind')) + ' model'}")
+    if dataset.kind == "uv":
+        if mesh_path is not None:
+            raise NJFError(f"--mesh {mesh_path}: a UV model is evaluated on each patch of the data set itself")
+        return {"model": str(model_path), "data": str(data), "mesh": None, "split": split,
+                **evaluate_uv(model, desc, dataset, indices, progress)}
+    if desc["z_dim"] != dataset.z_dim:
+        raise ModelFileError(f"{model_path}: the model takes codes of length {desc['z_dim']}, the samples of {data} "
+                             f"have codes of length {dataset.z_dim}")
     V, F, transfer = other_mesh(dataset, mesh_path)
     mesh = prepare_for(desc, V, F)
     predictor = live_predictor(model, desc, mesh, str(mesh_path or Path(data) / "source"))
@@ -451,18 +484,28 @@ def predict(model_path, mesh_path, out, z=None, handles: dict | None = None, pos
     Returns
     -------
     (n, 3) float64
-        The written vertex positions.
+        The written vertex positions; for a UV model, ``(n, 2)`` the UV map written as the
+        ``vt`` of ``out`` (an ``.obj``) beside the mesh's own vertices.
     """
-    from .mesh import load_checked
+    from .mesh import load_checked, mesh_hash
     from .shapes import save_mesh
+
+    from .uvmodel import UVPredictor, is_uv_model
 
     model, desc, extras = load_model(model_path)
     V, F, _, _ = load_checked(mesh_path)
-    mesh = prepare_for(desc, V, F)
-    predictor = live_predictor(model, desc, mesh, str(mesh_path))
+    if is_uv_model(desc):
+        if z is not None or handles is not None or pose is not None:
+            raise NJFError(f"{model_path}: a UV model takes no --z, --handles or --pose (its code is the mesh's own)")
+        UV = UVPredictor(model, desc, V, F).predict()
+        save_mesh(out, V, F, UV)
+        return UV
     z_spec = desc.get("z") or {"kind": "raw"}
     code = code_from(z_spec, desc["z_dim"], z, handles, pose)
-    X = place(predictor.predict(code), mesh, z_spec, code, handle_regions(desc, extras, mesh, str(mesh_path)))
+    regions = regions_on(desc, extras, V, mesh_hash(V, F), str(mesh_path))  # refuse before preprocessing
+    mesh = prepare_for(desc, V, F)
+    predictor = live_predictor(model, desc, mesh, str(mesh_path))
+    X = place(predictor.predict(code), mesh, z_spec, code, regions)
     save_mesh(out, X, F)
     return X
 
@@ -488,12 +531,15 @@ def _json_arg(text: str | None, flag: str):
 
 def _table(results: dict) -> str:
     """The human-readable form of :func:`evaluate`'s result."""
-    keys = ("L2-V", "L2-J", "L2-N", "flips_avg", "flips_pct", "distortion_gt10_avg")
+    keys = [k for k in ("L2-V", "L2-J", "L2-N", "flips_avg", "flips_pct", "distortion_gt10_avg") if k in results]
     rows = [" " * 16 + "".join(f"{k:>21s}" for k in keys)]
-    for label, numbers in (("model", results), ("no deformation", results["no_deformation"])):
+    references = [("ground truth", results.get("ground_truth")), ("no deformation", results["no_deformation"])]
+    for label, numbers in [("model", results)] + [r for r in references if r[1]]:
         rows.append(f"{label:16s}" + "".join(f"{numbers[k]:21.4g}" for k in keys))
+    size = (f"{results['vertices']} vertices, {results['faces']} faces" if "vertices" in results else
+            f"patches of {results['faces']:.0f} faces on average (no deformation: projection to the plane)")
     return "\n".join([f"{results['samples']} sample(s) ({results['split']}) on {results['mesh'] or 'the source'}: "
-                      f"{results['vertices']} vertices, {results['faces']} faces", *rows,
+                      f"{size}", *rows,
                       f"live inference: {results['hz']:.1f} Hz ({results['ms_per_frame']:.2f} ms per frame)"])
 
 

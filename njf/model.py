@@ -185,20 +185,26 @@ class NJF(nn.Module):
         """``z`` itself, or the PointNet code of ``(B, N, in_dim)`` points."""
         return self.encoder(points_or_z) if self.encoder is not None else points_or_z
 
-    def forward(self, mesh, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, mesh, z: torch.Tensor):
         """Predict a map.
 
         Parameters
         ----------
-        mesh : PreparedMesh
+        mesh : PreparedMesh, or a sequence of B of them (one mesh per row of ``z``: UV patches)
         z : (B, z_dim) tensor, or (B, N, in_dim) points when the model has an encoder
 
         Returns
         -------
         X : (B, n, 3) tensor
-            Vertex positions (centered per component).
+            Vertex positions (centered per component). A list of B ``(1, n_b, 3)``
+            tensors when ``mesh`` is a sequence.
         R : (B, m, 3, 2) tensor
-            Restricted jacobians (for the jacobian loss).
+            Restricted jacobians (for the jacobian loss); a list of B ``(1, m_b, 3, 2)``
+            tensors when ``mesh`` is a sequence.
         """
-        R = self.jacobians(mesh, self.code(z))
+        code = self.code(z)
+        if isinstance(mesh, (list, tuple)):
+            Rs = [self.jacobians(m, code[b:b + 1]) for b, m in enumerate(mesh)]
+            return [m.solver.solve(R) for m, R in zip(mesh, Rs)], Rs
+        R = self.jacobians(mesh, code)
         return mesh.solver.solve(R), R

@@ -647,7 +647,7 @@ def two_spheres(subdivisions: int = 2) -> tuple[np.ndarray, np.ndarray]:
 # Output
 # --------------------------------------------------------------------------
 
-def save_mesh(path: str | os.PathLike, V: np.ndarray, F: np.ndarray) -> None:
+def save_mesh(path: str | os.PathLike, V: np.ndarray, F: np.ndarray, UV: np.ndarray | None = None) -> None:
     """Write a triangle mesh to an ``.obj`` or ``.ply`` file, atomically.
 
     Vertices and faces are written as given (no merging or reordering).
@@ -658,15 +658,27 @@ def save_mesh(path: str | os.PathLike, V: np.ndarray, F: np.ndarray) -> None:
         Destination; its suffix picks the format.
     V : (n, 3) float ndarray
     F : (m, 3) int ndarray
+    UV : (n, 2) float ndarray, optional
+        Per-vertex texture coordinates, written as the ``vt`` of an ``.obj`` (``f a/a b/b c/c``).
 
     Raises
     ------
     MeshError
-        If the suffix is neither ``.obj`` nor ``.ply``.
+        If the suffix is neither ``.obj`` nor ``.ply``, or UV coordinates are to go to a ``.ply``.
     """
     file_type = Path(path).suffix.lower().lstrip(".")
     if file_type not in ("obj", "ply"):
         raise MeshError(f"{path}: cannot write this mesh format; use .obj or .ply")
-    mesh = trimesh.Trimesh(np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64), process=False)
+    V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+    if UV is None:
+        mesh = trimesh.Trimesh(V, F, process=False)
+        with atomic_path(path) as tmp:
+            mesh.export(tmp, file_type=file_type)
+        return
+    if file_type != "obj":
+        raise MeshError(f"{path}: UV coordinates are written to .obj files, not .{file_type}")
+    # trimesh's OBJ export of texture coordinates names a material file it does not write.
+    rows = ([f"v {x!r} {y!r} {z!r}" for x, y, z in V.tolist()] + [f"vt {u!r} {v!r}" for u, v in
+            np.asarray(UV, dtype=np.float64).tolist()] + [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in (F + 1).tolist()])
     with atomic_path(path) as tmp:
-        mesh.export(tmp, file_type=file_type)
+        Path(tmp).write_text("\n".join(rows) + "\n")

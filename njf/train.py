@@ -1,4 +1,4 @@
-"""``train``: fit an NJF (or the global-MLP baseline of §4.4) to a dataset of maps of one source mesh (§3.3, §3.5).
+"""``train``: fit an NJF (or the global-MLP baseline of §4.4) to a dataset (§3.3, §3.5).
 
 The loop
 --------
@@ -22,6 +22,18 @@ standard deviation over the training split (entries that never vary are only
 centered); the standardization is folded into the first layer when the model is
 written, so a model file takes the raw code (``description["z_standardization"]``
 records the mean and std with ``"folded": true``; nothing needs reapplying).
+
+UV data sets
+------------
+In a ``uv`` set every sample is its own mesh, a disk patch (:mod:`njf.dataset`).
+Each patch is prepared once (features and factorization, cached on disk); the
+model gets a PointNet encoder (:class:`njf.model.PointNetEncoder`, code of
+:data:`CODE_DIM`) trained with the rest, whose input is the sample's stored
+points; a batch is one PointNet pass over its patches and one solve per patch,
+and its loss is the mean of eq. (9) over them. The target of a patch is its SLIM
+map as ``(u, v, 0)`` (see :mod:`njf.uvmodel` for this deviation from the paper's
+2x2 restriction). There is no standardization of the code, and no global-MLP
+baseline (it needs one mesh).
 
 Files
 -----
@@ -79,6 +91,8 @@ STATE_FORMAT = "njf-train-state"
 STATE_VERSION = 1
 #: Options a resumed run may change; the others must stay those of the interrupted run.
 RESUMABLE = ("epochs", "time_limit", "device")
+#: Length of the PointNet code of ``uv`` models.
+CODE_DIM = 256
 
 
 @dataclass(frozen=True)
@@ -319,24 +333,116 @@ def shard(order: np.ndarray, rank: int, world: int) -> np.ndarray:
     return np.concatenate([order, order[:pad]])[rank::world]
 
 
+class _Loss:
+    """Eq. (9) on one prepared mesh (its masses, areas and components as tensors on the device)."""
+
+    def __init__(self, mesh: PreparedMesh, device: torch.device):
+        ops = mesh.ops
+        self.masses = torch.as_tensor(ops.masses, dtype=torch.float32, device=device)
+        self.areas = torch.as_tensor(ops.areas, dtype=torch.float32, device=device)
+        self.components = torch.as_tensor(ops.components, device=device) if ops.n_components > 1 else None
+        self.n_components = ops.n_components
+
+    def __call__(self, X, R, X_gt, J_gt) -> tuple[torch.Tensor, dict[str, float]]:
+        """``(loss, parts)`` of predictions ``X (B, n, 3)``, ``R (B, m, 3, 2)``; ``parts``: the float terms."""
+        return total_loss(X, X_gt, R, J_gt, self.masses, self.areas, self.components, self.n_components)
+
+
 @dataclass
 class Samples:
-    """Standardized codes, targets and target jacobians, as tensors on the training device.
+    """The samples of one source mesh: standardized codes, targets and target jacobians on the training device.
 
     Attributes
     ----------
+    mesh : PreparedMesh
+    loss_fn : _Loss
+        Of ``mesh``.
     z : (N, z_dim) tensor
     X : (N, n, 3) tensor
     J : (N, m, 3, 2) tensor
         Ground-truth jacobians in the triangle frames.
     """
 
+    mesh: PreparedMesh
+    loss_fn: _Loss
     z: torch.Tensor
     X: torch.Tensor
     J: torch.Tensor
 
     def __len__(self) -> int:
         return len(self.z)
+
+    def loss(self, net, b: np.ndarray) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
+        """``(loss, parts, X)`` of the samples ``b`` (one batched forward pass and solve)."""
+        b = torch.as_tensor(b, device=self.z.device)
+        X, R = net(self.mesh, self.z[b])
+        return (*self.loss_fn(X, R, self.X[b], self.J[b]), X)
+
+    def maps(self, X: torch.Tensor, b: np.ndarray):
+        """``(mesh, X, X_gt, J_gt)`` per sample of ``b`` as float64 arrays, for :func:`map_metrics`."""
+        for i, k in enumerate(b):
+            yield self.mesh, X[i].double().cpu().numpy(), self.X[k].double().cpu().numpy(), \
+                self.J[k].double().cpu().numpy()
+
+
+@dataclass
+class PatchSamples:
+    """The samples of a ``uv`` dataset: every sample is its own mesh (a disk patch), coded by PointNet.
+
+    Attributes
+    ----------
+    meshes : list of PreparedMesh
+    losses : list of _Loss
+    points : (N, P, 6 + wks_dim) tensor
+        PointNet input of each patch.
+    X : list of (1, n_k, 3) tensors
+        The SLIM maps as ``(u, v, 0)`` (:func:`njf.uvmodel.uv_target`).
+    J : list of (1, m_k, 3, 2) tensors
+    """
+
+    meshes: list
+    losses: list
+    points: torch.Tensor
+    X: list
+    J: list
+
+    def __len__(self) -> int:
+        return len(self.meshes)
+
+    def loss(self, net, b: np.ndarray) -> tuple[torch.Tensor, dict[str, float], list]:
+        """``(loss, parts, X)``: eq. (9) averaged over the patches ``b`` (one PointNet pass, one solve each)."""
+        Xs, Rs = net([self.meshes[k] for k in b], self.points[torch.as_tensor(b, device=self.points.device)])
+        terms = [self.losses[k](X, R, self.X[k], self.J[k]) for k, X, R in zip(b, Xs, Rs)]
+        loss = torch.stack([t[0] for t in terms]).mean()
+        parts = {key: float(np.mean([t[1][key] for t in terms])) for key in terms[0][1]}
+        return loss, parts, Xs
+
+    def maps(self, X: list, b: np.ndarray):
+        """``(mesh, X, X_gt, J_gt)`` per patch of ``b`` as float64 arrays, for :func:`map_metrics`."""
+        for x, k in zip(X, b):
+            yield self.meshes[k], x[0].double().cpu().numpy(), self.X[k][0].double().cpu().numpy(), \
+                self.J[k][0].double().cpu().numpy()
+
+
+def read_patches(dataset, indices, features: FeatureOptions, device: torch.device, progress: bool = False
+                 ) -> PatchSamples:
+    """Prepare every patch of a ``uv`` dataset's samples (:func:`njf.prepare`, cached on disk) and its target."""
+    from tqdm import tqdm
+
+    from .uvmodel import uv_target
+
+    f32 = dict(dtype=torch.float32, device=device)
+    meshes, losses, points, X, J = [], [], [], [], []
+    for k in tqdm(indices, desc="preparing patches", disable=not progress, leave=False):
+        sample = dataset.sample(k)
+        mesh = prepare(sample["V"], sample["F"], features)
+        target = uv_target(sample["UV"])
+        meshes.append(mesh)
+        losses.append(_Loss(mesh, device))
+        points.append(sample["points"])
+        X.append(torch.as_tensor(target[None], **f32))
+        J.append(torch.as_tensor(mesh.solver.jacobians(target)[None], **f32))
+    return PatchSamples(meshes, losses, torch.as_tensor(np.stack(points), **f32), X, J)
 
 
 def read_samples(dataset, indices, mesh: PreparedMesh, progress: bool = False
@@ -352,44 +458,27 @@ def read_samples(dataset, indices, mesh: PreparedMesh, progress: bool = False
     return np.stack([s["z"] for s in samples]), X, mesh.solver.jacobians(X)
 
 
-def untrained_model(arch: str, feature_dim: int, z_dim: int, n_faces: int, hidden: int, layers: int) -> NJF:
+def untrained_model(arch: str, feature_dim: int, z_dim: int, n_faces: int, hidden: int, layers: int,
+                    encoder: dict | None = None) -> NJF:
     """An untrained :class:`NJF` around a :class:`JacobianMLP` (``"njf"``) or :class:`GlobalMLP`,
-    built from the same description a model file stores (:func:`njf.checkpoint.build_model`)."""
+    built from the same description a model file stores (:func:`njf.checkpoint.build_model`);
+    ``encoder`` (``{"in_dim", "code_dim"}``) adds a PointNet whose code is ``z``."""
     desc = {"arch": "njf-mlp" if arch == "njf" else "global-mlp", "feature_dim": feature_dim, "z_dim": z_dim,
-            "n_faces": n_faces, "hidden": hidden, "n_layers": layers, "groups": GROUPS}
+            "n_faces": n_faces, "hidden": hidden, "n_layers": layers, "groups": GROUPS, "encoder": encoder}
     return build_model(desc)
 
 
-class _Loss:
-    """Eq. (9) on one prepared mesh (its masses, areas and components as tensors on the device)."""
-
-    def __init__(self, mesh: PreparedMesh, device: torch.device):
-        ops = mesh.ops
-        self.masses = torch.as_tensor(ops.masses, dtype=torch.float32, device=device)
-        self.areas = torch.as_tensor(ops.areas, dtype=torch.float32, device=device)
-        self.components = torch.as_tensor(ops.components, device=device) if ops.n_components > 1 else None
-        self.n_components = ops.n_components
-
-    def __call__(self, model, mesh, z, X_gt, J_gt):
-        """``(loss, parts, X)`` of one batch; ``parts`` holds the float vertex and jacobian terms."""
-        X, R = model(mesh, z)
-        loss, parts = total_loss(X, X_gt, R, J_gt, self.masses, self.areas, self.components, self.n_components)
-        return loss, parts, X
-
-
-def validate(model: NJF, mesh: PreparedMesh, loss_fn: _Loss, data: Samples, procs: Processes, batch: int) -> dict:
-    """Validation loss, L2-V and L2-J averaged over ``data`` (every process takes its share; sums are reduced).
-
-    """
+def validate(model: NJF, data, procs: Processes, batch: int) -> dict:
+    """Validation loss, L2-V and L2-J averaged over ``data`` (:class:`Samples` or :class:`PatchSamples`;
+    every process takes its share; sums are reduced)."""
     mine = np.arange(procs.rank, len(data), procs.world)
     sums = [0.0, 0.0, 0.0, 0.0]  # loss, L2-V, L2-J, count
     with torch.no_grad():
         for s in range(0, len(mine), batch):
-            b = torch.as_tensor(mine[s:s + batch], device=procs.device)
-            loss, _, X = loss_fn(model, mesh, data.z[b], data.X[b], data.J[b])
+            b = mine[s:s + batch]
+            loss, _, X = data.loss(model, b)
             sums[0] += loss.item() * len(b)
-            for x, x_gt, j_gt in zip(X.double().cpu().numpy(), data.X[b].double().cpu().numpy(),
-                                     data.J[b].double().cpu().numpy()):
+            for mesh, x, x_gt, j_gt in data.maps(X, b):
                 m = map_metrics(mesh, x, x_gt, j_gt, full=False)
                 sums[1] += m["L2-V"]
                 sums[2] += m["L2-J"]
@@ -512,7 +601,10 @@ class _Run:
             raise NJFError(f"--resume: {data} is not the dataset the interrupted run trained on")
         if opts.batch % procs.world:
             raise NJFError(f"--batch {opts.batch} must be a multiple of the {procs.world} training processes")
-        self.mesh = prepare(*self.dataset.source(), opts.features)
+        self.patches = self.dataset.kind == "uv"
+        if self.patches and opts.arch != "njf":
+            raise NJFError(f"{data}: a uv data set has a mesh per sample; the global-MLP baseline needs one mesh")
+        self.mesh = None if self.patches else prepare(*self.dataset.source(), opts.features)
         self.train_idx, self.val_idx = self.dataset.split(opts.val, opts.seed)
         if len(self.train_idx) == 0:
             raise NJFError(f"{data}: no training samples (the dataset holds {len(self.dataset.indices())})")
@@ -520,21 +612,33 @@ class _Run:
         if info and info["samples"] != counts:
             raise NJFError(f"--resume: {data} now holds {counts['train']} + {counts['val']} finished samples, the "
                            f"interrupted run had {info['samples']['train']} + {info['samples']['val']}")
-        raw = {name: read_samples(self.dataset, idx, self.mesh, self.say)
-               for name, idx in (("train", self.train_idx), ("val", self.val_idx)) if len(idx)}
-        self.norm = (Standardization.from_json(info["z_standardization"]) if info else
-                     Standardization.fit(raw["train"][0]))
-        f32 = dict(dtype=torch.float32, device=procs.device)
-        self.sets = {name: Samples(torch.as_tensor(self.norm(Z), **f32), torch.as_tensor(X, **f32),
-                                   torch.as_tensor(J, **f32)) for name, (Z, X, J) in raw.items()}
+        splits = [(name, idx) for name, idx in (("train", self.train_idx), ("val", self.val_idx)) if len(idx)]
         torch.manual_seed(opts.seed)
-        self.model = untrained_model(opts.arch, self.mesh.features.shape[1], self.sets["train"].z.shape[1],
-                                 self.mesh.ops.n_faces, opts.hidden, opts.layers).to(procs.device)
+        if self.patches:
+            self.norm = None  # the code comes from the PointNet encoder, trained with the rest
+            self.sets = {name: read_patches(self.dataset, idx, opts.features, procs.device, self.say)
+                         for name, idx in splits}
+            first = self.sets["train"].meshes[0]
+            encoder = {"in_dim": self.dataset.point_shape[1], "code_dim": CODE_DIM}
+            self.model = untrained_model(opts.arch, first.features.shape[1], CODE_DIM, first.ops.n_faces,
+                                         opts.hidden, opts.layers, encoder)
+            self.z_spec, self.extras = self.dataset.z_spec, {}
+        else:
+            raw = {name: read_samples(self.dataset, idx, self.mesh, self.say) for name, idx in splits}
+            self.norm = (Standardization.from_json(info["z_standardization"]) if info else
+                         Standardization.fit(raw["train"][0]))
+            f32 = dict(dtype=torch.float32, device=procs.device)
+            loss_fn = _Loss(self.mesh, procs.device)
+            self.sets = {name: Samples(self.mesh, loss_fn, torch.as_tensor(self.norm(Z), **f32),
+                                       torch.as_tensor(X, **f32), torch.as_tensor(J, **f32))
+                         for name, (Z, X, J) in raw.items()}
+            self.model = untrained_model(opts.arch, self.mesh.features.shape[1], self.sets["train"].z.shape[1],
+                                         self.mesh.ops.n_faces, opts.hidden, opts.layers)
+            self.z_spec, self.extras = _model_files(self.mesh, self.dataset.z_spec)
+        self.model = self.model.to(procs.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=opts.lr)
         self.plateau = Plateau(opts.lr, opts.min_lr, opts.patience)
         self.history, self.best, self.start = [], None, 0
-        self.loss = _Loss(self.mesh, procs.device)
-        self.z_spec, self.extras = _model_files(self.mesh, self.dataset.z_spec)
         self.training = {"data": str(data), "dataset": identity, "options": dataclasses.asdict(opts),
                          "world_size": procs.world, "device": str(procs.device),
                          "samples": counts}
@@ -545,8 +649,8 @@ class _Run:
 
     def description(self, model: NJF, metrics: dict) -> dict:
         """The model file's description of ``model`` (the best so far) with ``metrics``."""
-        return describe(model, self.opts.features, self.z_spec, mesh_hash=self.mesh.hash,
-                        z_standardization={**self.norm.to_json(), "folded": True},
+        return describe(model, self.opts.features, self.z_spec, mesh_hash=self.mesh and self.mesh.hash,
+                        z_standardization=self.norm and {**self.norm.to_json(), "folded": True},
                         training={**self.training, "history": self.history, "best_epoch": self.best["epoch"]},
                         metrics=metrics)
 
@@ -562,8 +666,8 @@ class _Run:
         with tqdm(total=len(mine) * procs.world, desc=f"epoch {epoch + 1}/{self.opts.epochs}", disable=not self.say,
                   leave=False) as bar:
             for s in range(0, len(mine), step):
-                b = torch.as_tensor(mine[s:s + step], device=procs.device)
-                loss, parts, _ = self.loss(net, self.mesh, data.z[b], data.X[b], data.J[b])
+                b = mine[s:s + step]
+                loss, parts, _ = data.loss(net, b)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()
@@ -603,7 +707,7 @@ class _Run:
             t0 = time.perf_counter()
             tr = self._train_epoch(net, epoch)
             self.model.eval()
-            va = (validate(self.model, self.mesh, self.loss, self.sets["val"], procs, self.opts.batch)
+            va = (validate(self.model, self.sets["val"], procs, self.opts.batch)
                   if "val" in self.sets else None)
             value = (va or tr)["loss"]
             if not math.isfinite(value):
@@ -631,23 +735,29 @@ class _Run:
     def _write(self, improved: bool, va: dict | None) -> None:
         """Write the best model (when it improved) and then the training state, each atomically."""
         if improved:
-            best = self.norm.fold(self.model).cpu()
+            best = (self.norm.fold(self.model) if self.norm else copy.deepcopy(self.model)).cpu()
             save_model(self.out, best, self.description(best, {"epoch": self.best["epoch"], **(va or {})}),
                        self.extras)
         save_state(state_path(self.out), self.model, self.optimizer,
                    {"epoch": self.history[-1]["epoch"], "options": self.training["options"],
                     "dataset": self.training["dataset"], "samples": self.training["samples"],
                     "history": self.history, "best": self.best,
-                    "plateau": dataclasses.asdict(self.plateau), "z_standardization": self.norm.to_json()})
+                    "plateau": dataclasses.asdict(self.plateau),
+                    "z_standardization": self.norm and self.norm.to_json()})
 
     def finish(self, apply_mesh=None) -> tuple[NJF, dict]:
         """Evaluate the best model in full (and on ``apply_mesh``); write it again with those metrics."""
         model, _, _ = load_model(self.out)
         description = self.description(model, {})
         split, indices = ("val", self.val_idx) if len(self.val_idx) else ("train", self.train_idx)
-        predictor = live_predictor(model, description, self.mesh, "source")
-        metrics = {"split": split, "epoch": self.best["epoch"],
-                   **_without_samples(evaluate_model(self.mesh, predictor, self.dataset, indices))}
+        if self.patches:
+            from .uvmodel import evaluate_uv
+
+            result = evaluate_uv(model, description, self.dataset, indices)
+        else:
+            result = evaluate_model(self.mesh, live_predictor(model, description, self.mesh, "source"),
+                                    self.dataset, indices)
+        metrics = {"split": split, "epoch": self.best["epoch"], **_without_samples(result)}
         if apply_mesh is not None:
             V, F, transfer = other_mesh(self.dataset, apply_mesh)
             mesh = prepare_for(description, V, F)
@@ -692,6 +802,8 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
         raise NJFError("--apply-mesh: the global-MLP baseline cannot be applied to another triangulation")
     with processes(opts.device) as procs:
         run = _Run(data, out, opts, procs, info, tensors, progress)
+        if run.patches and apply_mesh is not None:
+            raise NJFError("--apply-mesh: a uv model is applied to each patch itself; there is no source surface")
         stopped = run.epochs()
         if not procs.main:
             return None
@@ -721,7 +833,8 @@ def _cmd_train(args) -> int:
     per_epoch = np.mean([e["seconds"] for e in h]) if h else 0.0
     print(f"wrote {result.path}: best epoch {m['epoch']} of {len(h)} (stopped: {result.stopped}; "
           f"{per_epoch:.2f} s per epoch); {m['split']} L2-V {m['L2-V']:.3f}, L2-J {m['L2-J']:.3f}, "
-          f"L2-N {m['L2-N']:.2f}, flips {m['flips_avg']:.1f}, live {m['hz']:.0f} Hz")
+          + (f"L2-N {m['L2-N']:.2f}, " if "L2-N" in m else "")
+          + f"flips {m['flips_avg']:.1f}, live {m['hz']:.0f} Hz")
     return 0
 
 

@@ -1,0 +1,197 @@
+"""UV models (§4.1): a PointNet code of a disk patch drives the jacobian MLP, and the Poisson solve gives its UV map.
+
+A ``uv`` data set (:mod:`njf.dataset`) holds, per sample, a patch moved onto the
+``xy`` plane (:func:`njf.uvdata.align_to_plane`), its SLIM map aligned to the
+projection by 2D Procrustes, and PointNet input points sampled on the patch.
+
+Deviation from the paper: the paper restricts ``P_i`` to a 2x2 matrix for UV
+maps. This implementation keeps one network shape for every task: the model
+predicts a 3x2 jacobian per triangle like a deformation model, and is trained on
+the target ``(u, v, 0)`` (:func:`uv_target`), so its third row learns to vanish;
+the UV map is the first two coordinates of the solve (:func:`uv_of`). Every
+number reported for a UV map is computed on those two coordinates alone.
+
+Numbers (:func:`evaluate_uv`; Table 1 of the paper):
+
+* ``L2-V``, ``L2-J``: of the predicted ``(u, v)`` against SLIM's, as for deformations
+  (:mod:`njf.metrics`, translation removed);
+* ``flips_avg``: inverted triangles (negative jacobian determinant in the oriented
+  triangle frames) per patch; ``flips_pct``: percentage of patches with at least one;
+* ``distortion_gt10_avg``: triangles with ``max(σ1, 1/σ2) > 10`` per patch;
+* the same for SLIM itself (``ground_truth``: zero flips by construction, samples
+  with flips are dropped by the generator) and for the plain projection of the
+  patch onto its plane (``no_deformation``).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from .errors import ModelFileError, NJFError
+from .features import FeatureOptions, sample_surface, vertex_wks
+from .metrics import distortion_stats, l2_j, l2_v
+from .model import NJF
+from .options import options_from_dict
+from .preprocess import PreparedMesh
+from .uvdata import align_to_plane
+
+DISTORTION_THRESHOLD = 10.0
+
+
+def uv_target(UV: np.ndarray) -> np.ndarray:
+    """The training target ``(n, 3)`` of a UV map ``(n, 2)``: ``(u, v, 0)``."""
+    UV = np.asarray(UV, dtype=np.float64)
+    return np.concatenate([UV, np.zeros((len(UV), 1))], axis=1)
+
+
+def uv_of(X: np.ndarray) -> np.ndarray:
+    """The UV map ``(n, 2)`` of a predicted ``(n, 3)`` map: its first two coordinates."""
+    return np.ascontiguousarray(X[:, :2])
+
+
+def is_uv_model(description: dict) -> bool:
+    """Whether a model file's description is that of a UV model (a PointNet code)."""
+    return (description.get("z") or {}).get("kind") == "pointnet"
+
+
+def uv_metrics(mesh: PreparedMesh, UV: np.ndarray, UV_gt: np.ndarray | None = None) -> dict:
+    """Numbers of one UV map on ``mesh`` (a patch on the ``xy`` plane).
+
+    Parameters
+    ----------
+    mesh : PreparedMesh
+    UV : (n, 2) float
+    UV_gt : (n, 2) float, optional
+        The reference map; without it only the Table 1 numbers are computed.
+
+    Returns
+    -------
+    dict
+        ``flips``, ``flipped`` (0 or 1), ``distortion_gt10``, ``distortion_max`` and, with
+        ``UV_gt``, ``L2-V`` and ``L2-J``.
+    """
+    J = mesh.solver.jacobians(UV)
+    stats = distortion_stats(J, DISTORTION_THRESHOLD)
+    out = {"flips": stats["flips"], "flipped": float(stats["flips"] > 0), "distortion_gt10": stats["distortion_gt"],
+           "distortion_max": stats["distortion_max"]}
+    if UV_gt is not None:
+        out["L2-V"] = l2_v(uv_target(UV), uv_target(UV_gt), mesh.ops.masses)
+        out["L2-J"] = l2_j(J, mesh.solver.jacobians(UV_gt), mesh.ops.areas)
+    return out
+
+
+class UVPredictor:
+    """A UV model applied to one disk patch: prepare once, then :meth:`predict`.
+
+    Parameters
+    ----------
+    model : NJF
+        With a PointNet encoder (:func:`njf.checkpoint.load_model` of a UV model).
+    description : dict
+        Its description.
+    V : (n, 3) float
+    F : (m, 3) int
+        The patch, anywhere in space: it is moved onto its least-squares plane first
+        (:func:`njf.uvdata.align_to_plane`), as the training patches were.
+    align : bool
+        ``False``: the patch is on its plane already (a data set's sample); use it as it is.
+    seed : int
+        Seeds the PointNet sample points (fixed, so a patch's code is reproducible).
+    points : (P, 6 + wks_dim) float32, optional
+        The PointNet input itself instead (a data set's sample: what training saw).
+    progress : callable(str), optional
+        Called with each preprocessing stage's name.
+
+    Attributes
+    ----------
+    mesh : PreparedMesh
+        The patch on the ``xy`` plane.
+    rotation : (3, 3) float64
+    translation : (3,) float64
+        The rigid map from ``V`` to ``mesh.ops.V`` (identity when not ``align``).
+    points : (P, 6 + wks_dim) float32
+    timings : dict of str to float
+        Seconds of the last :meth:`predict`.
+    """
+
+    def __init__(self, model: NJF, description: dict, V: np.ndarray, F: np.ndarray, align: bool = True,
+                 seed: int = 0, points: np.ndarray | None = None, progress=None):
+        from .evaluate import prepare_for
+
+        if not is_uv_model(description) or model.encoder is None:
+            raise ModelFileError(f"this model's code is {(description.get('z') or {}).get('kind')!r}, not a UV "
+                                 f"model's PointNet code")
+        spec = description["z"]
+        V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+        Va, self.rotation, self.translation = align_to_plane(V, F) if align else (V, np.eye(3), np.zeros(3))
+        self.model, self.mesh = model, prepare_for(description, Va, F, progress)
+        if points is None:
+            point_features = options_from_dict(FeatureOptions, spec["features"], "model code features")
+            wks = self.mesh.wks if point_features == self.mesh.options else vertex_wks(self.mesh.ops, point_features)
+            points = sample_surface(self.mesh.ops, wks, int(spec["points"]), np.random.default_rng(seed))
+        self.points = np.asarray(points, dtype=np.float32)
+        if self.points.ndim != 2 or self.points.shape[1] != model.encoder.in_dim:
+            raise ModelFileError(f"the model's PointNet takes {model.encoder.in_dim} numbers per point, got points "
+                                 f"of shape {self.points.shape}")
+        self.timings: dict[str, float] = {}
+
+    def predict(self) -> np.ndarray:
+        """The predicted UV map ``(n, 2)`` float64 of the patch (in its plane's coordinates, centered)."""
+        t = time.perf_counter()
+        with torch.no_grad():
+            X, _ = self.model(self.mesh, torch.as_tensor(self.points)[None])
+        self.timings = {"total": time.perf_counter() - t}
+        return uv_of(X[0].double().numpy())
+
+
+def evaluate_uv(model: NJF, description: dict, dataset, indices, progress: bool = False) -> dict:
+    """Evaluate a UV model on samples of a ``uv`` data set (see the module docstring).
+
+    Parameters
+    ----------
+    model, description
+        From :func:`njf.checkpoint.load_model`.
+    dataset : njf.dataset.Dataset
+        Of kind ``uv``.
+    indices : sequence of int
+    progress : bool
+
+    Returns
+    -------
+    dict
+        ``L2-V``, ``L2-J``, ``flips_avg``, ``flips_pct``, ``distortion_gt10_avg``, ``hz`` and
+        ``ms_per_frame`` (network and solve of a prepared patch), ``samples``, ``faces`` (mean per
+        patch), ``ground_truth`` and ``no_deformation`` (the same numbers for SLIM and for the
+        projection onto the plane) and ``per_sample``.
+    """
+    from tqdm import tqdm
+
+    if len(indices) == 0:
+        raise NJFError("nothing to evaluate: the split holds no samples")
+    if dataset.kind != "uv":
+        raise NJFError(f"{dataset.path}: a UV model is evaluated on a 'uv' data set, not {dataset.kind!r}")
+    per_sample, truth, flat, seconds, faces = [], [], [], 0.0, []
+    for k in tqdm(indices, desc="evaluating", disable=not progress, leave=False):
+        s = dataset.sample(k)
+        predictor = UVPredictor(model, description, s["V"], s["F"], align=False, points=s["points"])
+        mesh = predictor.mesh
+        predictor.predict()  # warm-up: first-call allocations stay out of the timing
+        t = time.perf_counter()
+        UV = predictor.predict()
+        seconds += time.perf_counter() - t
+        per_sample.append({"index": int(k), **uv_metrics(mesh, UV, s["UV"])})
+        truth.append(uv_metrics(mesh, s["UV"], s["UV"]))
+        flat.append(uv_metrics(mesh, s["V"][:, :2], s["UV"]))
+        faces.append(len(s["F"]))
+    return {**_summary(per_sample), "hz": len(indices) / seconds, "ms_per_frame": 1000.0 * seconds / len(indices),
+            "samples": len(indices), "faces": float(np.mean(faces)), "ground_truth": _summary(truth),
+            "no_deformation": _summary(flat), "per_sample": per_sample}
+
+
+def _summary(rows: list[dict]) -> dict:
+    return {"L2-V": float(np.mean([r["L2-V"] for r in rows])), "L2-J": float(np.mean([r["L2-J"] for r in rows])),
+            "flips_avg": float(np.mean([r["flips"] for r in rows])),
+            "flips_pct": 100.0 * float(np.mean([r["flipped"] for r in rows])),
+            "distortion_gt10_avg": float(np.mean([r["distortion_gt10"] for r in rows]))}

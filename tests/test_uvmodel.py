@@ -1,0 +1,126 @@
+"""UV models: training on a ``uv`` data set (a mesh per sample, PointNet code), eval's Table 1 numbers, predict."""
+import numpy as np
+import pytest
+import torch
+
+from njf import datagen
+from njf.checkpoint import load_model
+from njf.dataset import Dataset
+from njf.errors import NJFError
+from njf.evaluate import evaluate, predict
+from njf.mesh import load_mesh
+from njf.shapes import save_mesh
+from njf.train import train
+from njf.uvmodel import UVPredictor, is_uv_model, uv_of, uv_target
+
+TINY = {"target_faces": 1000, "min_faces": 20, "points": 64}
+FAST = dict(wks_dim=8, n_eigen=16, hidden=32, layers=4, batch=4, epochs=4, val=0.25)
+
+
+@pytest.fixture(scope="module")
+def uv_work(tmp_path_factory):
+    work = tmp_path_factory.mktemp("uvmodel")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("NJF_CACHE_DIR", str(work / "cache"))
+    data = work / "set"
+    datagen.generate("uv", data, 8, seed=5, options=TINY, progress=False)
+    result = train(data, work / "uv.safetensors", FAST, progress=False)
+    yield work, data, result
+    mp.undo()
+
+
+def _frame_jacobians_2d(V, F, UV):
+    """(m, 2, 2) jacobians of a UV map from their definition, in each face's frame (first edge, normal x edge)."""
+    e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
+    b1 = e1 / np.linalg.norm(e1, axis=1, keepdims=True)
+    n = np.cross(e1, e2)
+    b2 = np.cross(n / np.linalg.norm(n, axis=1, keepdims=True), b1)
+    E = np.stack([np.stack([(e * b1).sum(1), (e * b2).sum(1)], 1) for e in (e1, e2)], axis=2)
+    D = np.stack([UV[F[:, 1]] - UV[F[:, 0]], UV[F[:, 2]] - UV[F[:, 0]]], axis=2)
+    return D @ np.linalg.inv(E)
+
+
+def test_uv_training_reduces_the_loss_and_writes_a_uv_model(uv_work):
+    work, data, result = uv_work
+    history = result.history
+    assert len(history) == 4 and history[-1]["train_loss"] < history[0]["train_loss"]
+    model, desc, extras = load_model(result.path)
+    assert is_uv_model(desc) and model.encoder is not None and model.encoder.in_dim == 6 + 50
+    assert desc["z"] == Dataset(data).z_spec and desc["z_standardization"] is None and extras == {}
+    assert desc["metrics"]["split"] == "val" and {"L2-V", "L2-J", "flips_avg", "flips_pct"} <= set(desc["metrics"])
+
+
+def test_uv_eval_numbers_equal_the_definitions(uv_work):
+    work, data, result = uv_work
+    res = evaluate(result.path, data, split="val")
+    model, desc, _ = load_model(result.path)
+    ds = Dataset(data)
+    assert res["samples"] == len(ds.split(0.25, 0)[1]) and res["ground_truth"]["flips_avg"] == 0
+    flips = []
+    for row in res["per_sample"]:
+        s = ds.sample(row["index"])
+        V, F = s["V"], s["F"]
+        with torch.no_grad():
+            X = model(UVPredictor(model, desc, V, F, align=False).mesh, torch.as_tensor(s["points"])[None])[0][0]
+        UV = X.double().numpy()[:, :2]
+        J = _frame_jacobians_2d(V, F, UV)
+        sv = np.linalg.svd(J, compute_uv=False)
+        assert row["flips"] == int((np.linalg.det(J) < 0).sum())
+        assert row["distortion_gt10"] == int((np.maximum(sv[:, 0], 1 / sv[:, 1]) > 10).sum())
+        area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+        masses = np.zeros(len(V))
+        np.add.at(masses, F.reshape(-1), np.repeat(area / 3, 3))
+        A, B = (Y - masses @ Y / masses.sum() for Y in (UV, s["UV"]))
+        want = 100 * np.linalg.norm(A - B, axis=1).mean() / np.linalg.norm(B, axis=1).max()
+        assert row["L2-V"] == pytest.approx(want, rel=1e-4)
+        flips.append(row["flips"])
+    assert res["flips_avg"] == pytest.approx(np.mean(flips))
+    assert res["flips_pct"] == pytest.approx(100 * np.mean(np.array(flips) > 0))
+
+
+def test_uv_predict_writes_texture_coordinates(uv_work, tmp_path):
+    work, data, result = uv_work
+    s = Dataset(data).sample(int(Dataset(data).indices()[0]))
+    # Anywhere in space: predict moves the patch onto its plane first.
+    R = np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))[0]
+    R *= np.sign(np.linalg.det(R))
+    V = s["V"] @ R.T + [1.0, -2.0, 0.5]
+    save_mesh(tmp_path / "patch.obj", V, s["F"])
+    UV = predict(result.path, tmp_path / "patch.obj", tmp_path / "out.obj")
+    V2, F2 = load_mesh(tmp_path / "out.obj")[:2]
+    assert np.allclose(V2, V) and np.array_equal(F2, s["F"])
+    vt = np.array([[float(x) for x in line.split()[1:]] for line in (tmp_path / "out.obj").read_text().splitlines()
+                   if line.startswith("vt ")])
+    assert vt.shape == UV.shape == (len(V), 2) and np.array_equal(vt, UV)
+    model, desc, _ = load_model(result.path)
+    assert np.allclose(UVPredictor(model, desc, V, s["F"]).predict(), UV)
+    with pytest.raises(NJFError, match="takes no --z"):
+        predict(result.path, tmp_path / "patch.obj", tmp_path / "o.obj", handles={})
+
+
+def test_uv_models_and_data_sets_do_not_mix(uv_work, tmp_path):
+    work, data, result = uv_work
+    with pytest.raises(NJFError, match="a 'uv' data set, but"):
+        evaluate(_untrained_handles_model(tmp_path), data)
+    with pytest.raises(NJFError, match="--mesh"):
+        evaluate(result.path, data, mesh_path=tmp_path / "x.obj")
+    with pytest.raises(NJFError, match="apply-mesh"):
+        train(data, tmp_path / "m.safetensors", FAST, apply_mesh=tmp_path / "x.obj", progress=False)
+
+
+def _untrained_handles_model(tmp_path):
+    from njf.checkpoint import describe, save_model
+    from njf.features import FeatureOptions
+    from njf.train import untrained_model
+
+    model = untrained_model("njf", 6 + 8, 3, 10, 32, 4)
+    path = tmp_path / "handles.safetensors"
+    save_model(path, model, describe(model, FeatureOptions(wks_dim=8, n_eigen=16),
+                                     {"kind": "handles", "handles": [{"name": "a", "rest": [0, 0, 0]}]}))
+    return path
+
+
+def test_uv_target_round_trip():
+    UV = np.random.default_rng(1).normal(size=(7, 2))
+    X = uv_target(UV)
+    assert X.shape == (7, 3) and np.all(X[:, 2] == 0) and np.array_equal(uv_of(X), UV)
