@@ -41,7 +41,8 @@ Files
 handle regions moved to ``extra.region.<name>`` vertex indices),
 ``mesh_hash``, ``features``, ``training`` (options, dataset identity, world size,
 history: epoch, seconds, lr, train loss, validation loss, L2-V and L2-J) and
-``metrics``, plus ``extra.source_vertices`` and ``extra.source_faces`` (to move
+``metrics`` (the final evaluation, with the numbers of :data:`CHECK_SAMPLES`
+held-out samples under ``check`` so that they can be regenerated and verified), plus ``extra.source_vertices`` and ``extra.source_faces`` (to move
 handle regions to other triangulations). ``MODEL.train-state``: written
 atomically after every epoch, a safetensors file holding the current weights,
 Adam's state (``optim.<param>.<key>``) and the torch RNG state, with JSON
@@ -91,6 +92,8 @@ STATE_FORMAT = "njf-train-state"
 STATE_VERSION = 1
 #: Options a resumed run may change; the others must stay those of the interrupted run.
 RESUMABLE = ("epochs", "time_limit", "device")
+#: Held-out samples whose own numbers a model file records (``metrics["check"]``).
+CHECK_SAMPLES = 3
 #: Length of the PointNet code of ``uv`` models.
 CODE_DIM = 256
 
@@ -757,7 +760,9 @@ class _Run:
         else:
             result = evaluate_model(self.mesh, live_predictor(model, description, self.mesh, "source"),
                                     self.dataset, indices)
-        metrics = {"split": split, "epoch": self.best["epoch"], **_without_samples(result)}
+        # A few per-sample numbers, so a test can regenerate those samples and check the file's claims.
+        metrics = {"split": split, "epoch": self.best["epoch"], **_without_samples(result),
+                   "check": result["per_sample"][:CHECK_SAMPLES]}
         if apply_mesh is not None:
             V, F, transfer = other_mesh(self.dataset, apply_mesh)
             mesh = prepare_for(description, V, F)

@@ -1,0 +1,70 @@
+"""The shipped models: they load, reproduce their recorded numbers, and are triangulation agnostic (§4.5)."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from njf import datagen
+from njf.checkpoint import read_description
+from njf.evaluate import evaluate, predict, transfer_to
+from njf.mesh import load_checked
+from njf.shapes import critter, save_mesh
+
+PRESETS = Path(__file__).resolve().parents[1] / "presets"
+MODEL = PRESETS / "critter-arap" / "model.safetensors"
+SHIPPED = ["critter-arap/model.safetensors", "critter-arap/global-mlp.safetensors",
+           "critter-pose/model.safetensors", "uv-patches/model.safetensors"]
+
+
+def regenerate(desc: dict, k: int, out: Path) -> Path:
+    """Sample ``k`` of the model's training data set, generated again from its recorded identity.
+
+    Sample ``k`` depends only on ``(seed, k)`` and the parameters, so the shard ``k+1/k+1`` of a
+    ``k+1``-sample set holds exactly it, byte for byte as in the original set.
+    """
+    ident = desc["training"]["dataset"]
+    params = dict(ident["params"])
+    mesh = params.pop("mesh", None)
+    resolution = mesh.split(":", 1)[1] if mesh else None
+    datagen.generate(ident["kind"], out, k + 1, seed=ident["seed"], shard=f"{k + 1}/{k + 1}", resolution=resolution,
+                     options=params, progress=False)
+    return out
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_models_reproduce_their_recorded_numbers(name, tmp_path):
+    path = PRESETS / name
+    desc = read_description(path)
+    checks = desc["metrics"]["check"]
+    assert len(checks) == 3 and desc["metrics"]["split"] == "val" and desc["training"]["samples"]["val"] >= 40
+    for row in checks[:2]:
+        got = evaluate(path, regenerate(desc, row["index"], tmp_path / str(row["index"])))["per_sample"][0]
+        assert got["index"] == row["index"]
+        for key in ("L2-V", "L2-J", "flips", "distortion_gt10"):
+            assert got[key] == pytest.approx(row[key], rel=1e-5, abs=1e-6), (name, key)
+
+
+def test_description_records_what_the_viewer_needs():
+    d = read_description(MODEL)
+    assert d["z"]["kind"] == "handles" and d["z_dim"] == 18
+    assert [h["name"] for h in d["z"]["handles"]] == ["foot_fl", "foot_fr", "foot_bl", "foot_br", "head", "tail"]
+    assert d["metrics"]["L2-V"] < 0.25 * d["metrics"]["no_deformation"]["L2-V"]
+
+
+def test_same_model_on_two_resolutions_gives_the_same_map(tmp_path):
+    """Trained on the coarse critter (3K triangles), applied to the medium one (20K): the maps agree
+    to a small fraction of the deformation (measured: mean 0.19%, max 1.4% of the diagonal, for a
+    mean displacement of 7%)."""
+    meshes = {}
+    for res in ("coarse", "medium"):
+        save_mesh(tmp_path / f"{res}.obj", *critter(res))
+        meshes[res] = load_checked(tmp_path / f"{res}.obj")[:2]
+    handles = {"head": [0.30, 0.45, 0.10], "tail": [-0.40, 0.45, 0.15], "foot_fl": [0.25, -0.25, -0.1]}
+    X = {res: predict(MODEL, tmp_path / f"{res}.obj", tmp_path / f"{res}-out.obj", handles=handles)
+         for res in meshes}
+    (Vc, Fc), (Vm, _) = meshes["coarse"], meshes["medium"]
+    diag = np.linalg.norm(np.ptp(Vc, axis=0))
+    err = np.linalg.norm(transfer_to(Vc, Fc, Vm, "medium").values(X["coarse"]) - X["medium"], axis=1) / diag
+    moved = np.linalg.norm(X["medium"] - Vm, axis=1) / diag
+    assert moved.mean() > 0.03
+    assert err.mean() < 0.005 and err.max() < 0.03
