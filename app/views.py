@@ -1,0 +1,209 @@
+"""Named camera views: capture and restore polyscope's camera, and fixed scene extents.
+
+A :class:`View` is either polyscope's own view JSON (what :func:`capture` records:
+the view matrix, projection, clip planes, up and front directions) or a hand-written
+camera position and target. Either way it carries the vertical field of view, which
+polyscope 2.6.1's ``set_view_from_json`` ignores: :func:`restore` sets it explicitly.
+The window size stored in polyscope's JSON is left out, so restoring a view never
+resizes the window (the renderer sets its own resolution).
+
+polyscope places the clip planes and the ground plane from the scene extents (bounding
+box and length scale), which it recomputes from whatever is registered: a deformed
+mesh moves them. :func:`fix_extents` pins them, so one view frames every method of a
+figure identically.
+
+:func:`request` / :func:`take_request` hand a view to the window's next frame: the
+viewer frames each newly registered scene itself, so a preset's view is restored
+after that, from the panel (polyscope has one window per process, hence one request slot).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import polyscope as ps
+
+from njf.errors import OptionsError
+from njf.options import check_keys
+
+#: Polyscope view-JSON keys that are not part of a view (restoring them would resize the window).
+_WINDOW_KEYS = ("windowWidth", "windowHeight")
+_VIEW_KEYS = ("polyscope", "eye", "target", "direction", "fov")
+DEFAULT_FOV = 45.0
+#: From the scene's centre towards the camera, for views framed automatically.
+DEFAULT_DIRECTION = (0.35, 0.3, 1.0)
+
+
+@dataclass(frozen=True)
+class View:
+    """One camera: polyscope's view JSON, an eye and a target, or a direction to frame the scene from.
+
+    Attributes
+    ----------
+    fov : float
+        Vertical field of view in degrees.
+    polyscope : dict or None
+        Polyscope's view JSON (``ps.get_view_as_json``) without the window size.
+    eye, target : (3,) tuple of float or None
+        Camera position and the point it looks at.
+    direction : (3,) tuple of float or None
+        From the scene's centre towards the camera; :meth:`resolved` fits the scene box into the image.
+    """
+
+    fov: float = DEFAULT_FOV
+    polyscope: dict | None = None
+    eye: tuple[float, float, float] | None = None
+    target: tuple[float, float, float] | None = None
+    direction: tuple[float, float, float] | None = None
+
+    def __post_init__(self):
+        kinds = [self.polyscope is not None, self.eye is not None and self.target is not None,
+                 self.direction is not None]
+        if sum(kinds) != 1 or (self.eye is None) != (self.target is None):
+            raise OptionsError("a view is one of: polyscope's view JSON, an eye and a target, or a direction")
+        if not 1.0 <= self.fov <= 170.0:
+            raise OptionsError(f"a view's fov must be between 1 and 170 degrees, got {self.fov!r}")
+        if self.direction is not None and np.hypot(self.direction[0], self.direction[2]) < 1e-6:
+            raise OptionsError(f"a view's direction cannot be vertical, got {list(self.direction)}")
+
+    @classmethod
+    def from_dict(cls, d, what: str = "view") -> "View":
+        """Parse ``{"polyscope": {...}}``, ``{"eye": [x, y, z], "target": [x, y, z]}`` or
+        ``{"direction": [x, y, z]}``, each with an optional ``"fov"`` (degrees)."""
+        if not isinstance(d, dict):
+            raise OptionsError(f"{what} must be an object with {', '.join(_VIEW_KEYS)}, got {d!r}")
+        check_keys(d, _VIEW_KEYS, what)
+        fov = d.get("fov", DEFAULT_FOV)
+        if isinstance(fov, bool) or not isinstance(fov, (int, float)) or not 1.0 <= fov <= 170.0:
+            raise OptionsError(f"{what}: fov must be a number of degrees between 1 and 170, got {fov!r}")
+        given = [k for k in ("polyscope", "direction") if k in d] + (["eye/target"] if "eye" in d or "target" in d
+                                                                   else [])
+        if len(given) != 1:
+            raise OptionsError(f"{what}: give one of polyscope (view JSON), eye and target, or direction; "
+                               f"got {', '.join(given) or 'none'}")
+        if "polyscope" in d:
+            if not isinstance(d["polyscope"], dict) or not isinstance(d["polyscope"].get("viewMat"), list):
+                raise OptionsError(f"{what}: 'polyscope' must be polyscope's view JSON object (with viewMat)")
+            return cls(float(fov), {k: v for k, v in d["polyscope"].items() if k not in _WINDOW_KEYS})
+        try:
+            if "direction" in d:
+                return cls(float(fov), direction=_point(d["direction"], f"{what}.direction"))
+            return cls(float(fov), eye=_point(d.get("eye"), f"{what}.eye"),
+                       target=_point(d.get("target"), f"{what}.target"))
+        except OptionsError as e:
+            raise OptionsError(str(e) if str(e).startswith(what) else f"{what}: {e}") from None
+
+    def to_dict(self) -> dict:
+        """The JSON form :meth:`from_dict` reads."""
+        if self.polyscope is not None:
+            return {"polyscope": self.polyscope, "fov": self.fov}
+        if self.direction is not None:
+            return {"direction": list(self.direction), "fov": self.fov}
+        return {"eye": list(self.eye), "target": list(self.target), "fov": self.fov}
+
+    def resolved(self, low, high, aspect: float) -> "View":
+        """A direction view as an eye and a target framing the box ``[low, high]``; other views unchanged."""
+        if self.direction is None:
+            return self
+        return framing(low, high, self.fov, aspect, self.direction)
+
+    def orbit(self, degrees: float, center) -> "View":
+        """This camera turned by ``degrees`` about the vertical (+y) axis through ``center``, looking at it
+        (a direction view must be :meth:`resolved` first)."""
+        eye, _ = self.eye_and_target()
+        a = np.radians(degrees)
+        rot = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+        center = np.asarray(center, dtype=np.float64)
+        return View(self.fov, eye=tuple((rot @ (eye - center) + center).tolist()), target=tuple(center.tolist()))
+
+    def eye_and_target(self) -> tuple[np.ndarray, np.ndarray]:
+        """Camera position and a point it looks at, ``(3,)`` each (from the view matrix for polyscope views)."""
+        if self.direction is not None:
+            raise OptionsError("a direction view has no camera position until it is resolved against a scene box")
+        if self.polyscope is None:
+            return np.array(self.eye, dtype=np.float64), np.array(self.target, dtype=np.float64)
+        M = np.array(self.polyscope["viewMat"], dtype=np.float64).reshape(4, 4)
+        R, t = M[:3, :3], M[:3, 3]
+        eye = -R.T @ t
+        return eye, eye - R[2]  # the camera looks down its -z axis
+
+
+def _point(value, what: str) -> tuple[float, float, float]:
+    ok = isinstance(value, list) and len(value) == 3 and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+    if not ok or not np.isfinite(value).all():
+        raise OptionsError(f"{what} must be a list of 3 numbers, got {value!r}")
+    return tuple(float(v) for v in value)
+
+
+def capture() -> View:
+    """The current polyscope camera as a :class:`View` (polyscope's JSON plus the field of view)."""
+    d = json.loads(ps.get_view_as_json())
+    return View(float(ps.get_vertical_fov_degrees()), {k: v for k, v in d.items() if k not in _WINDOW_KEYS})
+
+
+def restore(view: View) -> None:
+    """Put polyscope's camera where ``view`` says, field of view included (a direction view frames
+    polyscope's current scene box in the current window)."""
+    if view.direction is not None:
+        w, h = ps.get_window_size()
+        view = view.resolved(*ps.get_bounding_box(), aspect=w / max(h, 1))
+    if view.polyscope is not None:
+        ps.set_view_from_json(json.dumps(view.polyscope))
+    else:
+        ps.look_at(view.eye, view.target)
+    ps.set_vertical_fov_degrees(view.fov)
+
+
+def framing(low, high, fov: float = 30.0, aspect: float = 4.0 / 3.0, direction=DEFAULT_DIRECTION,
+            fill: float = 0.85) -> View:
+    """A view of the box ``[low, high]`` from ``direction`` that fits its eight corners in the image.
+
+    Parameters
+    ----------
+    low, high : (3,) float
+    fov : float
+        Vertical field of view, degrees.
+    aspect : float
+        Width over height of the image.
+    direction : (3,) float
+        From the box centre towards the camera (not vertical).
+    fill : float
+        The corners stay within this fraction of the half-width and half-height.
+    """
+    low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+    center = (low + high) / 2.0
+    back = np.asarray(direction, dtype=np.float64) / np.linalg.norm(direction)
+    right = np.cross([0.0, 1.0, 0.0], back)
+    right /= np.linalg.norm(right)
+    up = np.cross(back, right)
+    corners = np.array(np.meshgrid(*zip(low, high))).reshape(3, -1).T - center  # (8, 3)
+    ty = fill * np.tan(np.radians(fov) / 2.0)
+    tx = ty * aspect
+    distance = np.max(corners @ back + np.maximum(np.abs(corners @ right) / tx, np.abs(corners @ up) / ty))
+    return View(float(fov), eye=tuple((center + distance * back).tolist()), target=tuple(center.tolist()))
+
+
+def fix_extents(low, high) -> None:
+    """Pin polyscope's scene extents to the box ``[low, high]``: bounding box, and length scale its diagonal."""
+    low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+    ps.set_automatically_compute_scene_extents(False)
+    ps.set_bounding_box(low, high)
+    ps.set_length_scale(float(np.linalg.norm(high - low)))
+
+
+_requested: list[View] = []
+
+
+def request(view: View) -> None:
+    """Ask the window to show ``view`` at its next :func:`take_request` (replaces an earlier request)."""
+    _requested[:] = [view]
+
+
+def take_request() -> bool:
+    """Restore the requested view, if any; ``True`` if one was restored."""
+    if not _requested:
+        return False
+    restore(_requested.pop())
+    return True

@@ -1,0 +1,414 @@
+"""Presets without rendering: the schema, file checks, save/load round trips, the viewer's state to a preset and
+back, named views (polyscope's mock backend), and the generated shaders.
+
+The tiny model files here (random weights, each in a fraction of a second) stand in for the shipped ones
+the lead trains; :func:`filled_in` makes a shipped preset's copy that uses them where a shipped file is missing.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from app import preset as presets
+from app import shaders
+from app.preset import (GROUND_TRUTH, PRESETS, MeshSource, Method, Overlay, Patch, Preset, Turntable,
+                        load_preset, preset_from_state, save_preset, scene_arguments, session)
+from app.scene import inference_options, open_scene
+from app.state import ViewerState
+from app.views import View
+from njf.checkpoint import describe, load_model, save_model
+from njf.errors import NJFError
+from njf.features import FeatureOptions
+from njf.model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder
+from njf.shapes import critter
+from test_app_state import _one_torch_thread, write_model  # noqa: F401 - the fixture applies here too
+
+SHIPPED = ("critter-arap", "compare-arap", "critter-pose", "uv-patches")
+CRITTER_ARAP = PRESETS / "critter-arap" / "model.safetensors"
+
+
+# ---------------------------------------------------------------------------
+# Tiny model files
+
+
+def global_mlp_like(path: Path, reference: Path, seed: int = 0) -> Path:
+    """A global-MLP baseline (random weights) on ``reference``'s training mesh, with its handles."""
+    _, desc, extras = load_model(reference)
+    torch.manual_seed(seed)
+    net = GlobalMLP(desc["z_dim"], len(extras["source_faces"]), hidden=32, n_layers=3)
+    torch.nn.init.normal_(net.last.weight, std=1e-3)
+    model = NJF(net).eval()
+    save_model(path, model, describe(model, FeatureOptions(**desc["features"]), z=desc["z"],
+                                     mesh_hash=desc["mesh_hash"]), extras)
+    return path
+
+
+def uv_model(path: Path, seed: int = 0) -> Path:
+    """A UV model (PointNet code) with random weights and small features."""
+    features = FeatureOptions(wks_dim=8, n_eigen=16)
+    torch.manual_seed(seed)
+    model = NJF(JacobianMLP(features.dim, 32, hidden=32, n_layers=4), PointNetEncoder(features.dim, 32)).eval()
+    torch.nn.init.normal_(model.net.last.weight, std=0.05)
+    z = {"kind": "pointnet", "points": 64, "features": dataclasses.asdict(features)}
+    save_model(path, model, describe(model, features, z=z))
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """``kind -> model file``: handles and pose models on the coarse critter, a global MLP on the shipped
+    critter-arap model's training mesh (if shipped), a UV model."""
+    root = tmp_path_factory.mktemp("tiny")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("NJF_CACHE_DIR", str(root / "cache"))
+        V, F = critter("coarse")
+        out = {"handles": root / "handles.safetensors", "pose": root / "pose.safetensors"}
+        write_model(out["handles"], V, F, "handles")
+        write_model(out["pose"], V, F, "pose")
+        out["uv"] = uv_model(root / "uv.safetensors")
+        reference = CRITTER_ARAP if CRITTER_ARAP.is_file() else out["handles"]
+        out["global-mlp"] = global_mlp_like(root / "global-mlp.safetensors", reference)
+        out["root"] = root
+    return out
+
+
+#: The kind of tiny model that stands in for each shipped model file, by preset and method.
+STAND_INS = {("critter-arap", "njf"): "handles", ("compare-arap", "njf"): "handles",
+             ("compare-arap", "global-mlp"): "global-mlp", ("critter-pose", "njf"): "pose",
+             ("uv-patches", "njf"): "uv"}
+
+
+def filled_in(name: str, tiny: dict, folder: Path) -> tuple[Path, list[str]]:
+    """A copy of shipped preset ``name`` in ``folder`` whose missing model files are tiny stand-ins.
+
+    Returns the copy's folder and the methods that were replaced (empty: the preset as shipped).
+    """
+    d = json.loads((PRESETS / name / "preset.json").read_text())
+    replaced = []
+    for m in d["methods"]:
+        if m["model"] in (GROUND_TRUTH, presets.LSCM):
+            continue
+        if (PRESETS / name / m["model"]).is_file():
+            m["model"] = str((PRESETS / name / m["model"]).resolve())
+        else:  # the stand-in baseline is built on the training mesh of the (shipped or stand-in) NJF model
+            m["model"] = str(tiny[STAND_INS[(name, m["name"])]])
+            replaced.append(m["name"])
+    (folder / name).mkdir(parents=True, exist_ok=True)
+    (folder / name / "preset.json").write_text(json.dumps(d))
+    return folder / name, replaced
+
+
+def write_json(path: Path, d: dict) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(d))
+    return path
+
+
+def minimal(model: Path, **more) -> dict:
+    return {"format": "njf-preset", "version": 1, "mesh": {"critter": "coarse"},
+            "methods": [{"name": "njf", "model": str(model)}], **more}
+
+
+# ---------------------------------------------------------------------------
+# Schema
+
+
+@pytest.mark.parametrize("edit, key, valid", [
+    (lambda d: d.update(resolutoin=[10, 10]), "'resolutoin'", "resolution"),
+    (lambda d: d["methods"][0].update(modle="x"), "'modle'", "model"),
+    (lambda d: d.update(mesh={"critter": "coarse", "smooth": True}), "'smooth'", "critter, file, patch, repair"),
+    (lambda d: d.update(overlay={"name": "distortion", "colour": "red"}), "'colour'", "colormap, name, range"),
+    (lambda d: d.update(turntable={"frame": 3}), "'frame'", "degrees, fps, frames, mp4"),
+    (lambda d: d.update(views={"a": {"eye": [0, 0, 1], "target": [0, 0, 0], "zoom": 2}}), "'zoom'", "direction"),
+])
+def test_unknown_keys_are_refused_with_the_valid_ones(tmp_path, tiny, edit, key, valid):
+    d = minimal(tiny["handles"])
+    edit(d)
+    path = write_json(tmp_path / "p" / "preset.json", d)
+    with pytest.raises(NJFError) as err:
+        load_preset(path)
+    message = str(err.value)
+    assert message.startswith(str(path)) and "\n" not in message
+    assert f"unknown option(s) {key}" in message and valid in message
+
+
+@pytest.mark.parametrize("edit, expected", [
+    (lambda d: d.update(format="njf-model"), "not a preset"),
+    (lambda d: d.update(version=2), "version 2 is not supported"),
+    (lambda d: d["methods"].append({"name": "njf", "model": "ground-truth"}), "names must be unique"),
+    (lambda d: d["methods"].append({"name": "composite", "model": "ground-truth"}), "reserved"),
+    (lambda d: d.update(configurations={"up": {"hed": [0, 0, 0]}}), "unknown option(s) 'hed'"),
+    (lambda d: d.update(configurations={"up": {"head": [0, 0]}}), "head' must be a list of 3 numbers"),
+    (lambda d: d.update(configurations={"bad name": {}}), "a configuration name must be"),
+    (lambda d: d.update(overlay={"name": "distortion"}, material="jade"), "single-image matcap"),
+    (lambda d: d.update(overlay={"name": "distortion", "colormap": "reds"}), "njf-reds"),
+    (lambda d: d.update(overlay={"name": "distortion", "range": [3, 1]}), "low < high"),
+    (lambda d: d.update(resolution=[100000, 10]), "resolution must be"),
+    (lambda d: d.update(mesh={"critter": "coarse", "file": "a.obj"}), "exactly one of"),
+    (lambda d: d.update(views={"v": {"direction": [0, 1, 0]}}), "cannot be vertical"),
+    (lambda d: d.update(views={"v": {"eye": [0, 0, 1]}}), "views.v.target must be a list of 3 numbers"),
+    (lambda d: d["methods"].append({"name": "l", "model": "lscm"}), "UV models only"),
+])
+def test_bad_values_give_one_line(tmp_path, tiny, edit, expected):
+    d = minimal(tiny["handles"])
+    edit(d)
+    path = write_json(tmp_path / "p" / "preset.json", d)
+    with pytest.raises(NJFError) as err:
+        load_preset(path)
+    assert expected in str(err.value) and "\n" not in str(err.value), str(err.value)
+
+
+def test_missing_files_are_named_before_anything_runs(tmp_path, tiny):
+    path = write_json(tmp_path / "p" / "preset.json", minimal(tmp_path / "gone.safetensors"))
+    with pytest.raises(NJFError, match=r"p/preset.json: methods\[0\].model: no such file .*gone.safetensors"):
+        load_preset(path)
+    path = write_json(tmp_path / "q" / "preset.json", {**minimal(tiny["handles"]), "mesh": {"file": "mesh.obj"}})
+    with pytest.raises(NJFError, match=r"q/preset.json: mesh.file: no such file mesh.obj"):
+        load_preset(path)
+    with pytest.raises(NJFError, match="no such preset .*shipped presets: .*critter-arap"):
+        load_preset(tmp_path / "nowhere")
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "preset.json").write_text("{\"format\": ")
+    with pytest.raises(NJFError, match="r/preset.json: not readable JSON"):
+        load_preset(tmp_path / "r")
+
+
+def test_a_configuration_must_fit_every_model(tmp_path, tiny):
+    d = minimal(tiny["handles"], configurations={"sit": {"knee_bend_bl": 0.5}})
+    d["methods"].append({"name": "pose", "model": str(tiny["pose"])})
+    with pytest.raises(NJFError, match="the models' codes differ"):
+        load_preset(write_json(tmp_path / "a" / "preset.json", d))
+    d = minimal(tiny["pose"], configurations={"sit": {"knee_bend_bl": 0.5, "tail": [0, 0, 0]}})
+    with pytest.raises(NJFError, match=r"configurations.sit for method njf: .*unknown option\(s\) 'tail'"):
+        load_preset(write_json(tmp_path / "b" / "preset.json", d))
+    d = {**minimal(tiny["uv"]), "configurations": {"x": {}}}
+    with pytest.raises(NJFError, match="UV models take no handles or pose"):
+        load_preset(write_json(tmp_path / "c" / "preset.json", d))
+
+
+def test_save_and_load_round_trip_every_field(tmp_path, tiny):
+    view_json = {"farClip": 20.0, "fov": 45.0, "viewMat": [1.0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, -3.0, 0, 0, 0, 1],
+                 "upDir": "Y Up", "projectionMode": "Perspective"}
+    preset = Preset(
+        mesh=MeshSource(patch=Patch("cap", 500, 2)),
+        methods=(Method("njf", "NJF (ours)", Path(tiny["uv"]).resolve(), (0.2, 0.4, 0.6)),
+                 Method("slim", "SLIM", GROUND_TRUTH)),
+        views={"saved": View(37.5, view_json), "eye": View(20.0, eye=(1.0, 2.0, 3.0), target=(0.0, 0.1, 0.0)),
+               "framed": View(30.0, direction=(0.0, 0.3, 1.0))},
+        overlay=Overlay("distortion", "njf-viridis", (1.0, 4.0)), material="wax", color=(0.5, 0.5, 0.5),
+        smooth=False, edge_width=1.5, ground="tile", background="transparent", resolution=(640, 480), supersample=3,
+        turntable=Turntable(12, True, 30, 180.0), extents=((-1.0, -1.0, -1.0), (1.0, 2.0, 3.0)),
+        description="round trip")
+    written = save_preset(tmp_path / "saved" / "deep", preset)
+    assert written == tmp_path / "saved" / "deep" / "preset.json"
+    stored = json.loads(written.read_text())["methods"][0]["model"]
+    assert not Path(stored).is_absolute() and (written.parent / stored).resolve() == Path(tiny["uv"]).resolve()
+    loaded = load_preset(written)
+    assert loaded == preset and loaded.path == written.resolve()
+    again = save_preset(tmp_path / "again.json", loaded)
+    assert load_preset(again) == preset
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_every_shipped_preset_loads_and_round_trips(tmp_path, tiny, name):
+    folder, _ = filled_in(name, tiny, tmp_path)
+    preset = load_preset(folder)
+    assert load_preset(save_preset(tmp_path / "copy" / name, preset)) == preset
+
+
+# ---------------------------------------------------------------------------
+# The viewer: a scene to a preset and back
+
+
+@pytest.mark.parametrize("kind", ["handles", "pose"])
+def test_viewer_state_to_preset_and_back(tmp_path, tiny, kind):
+    scene = open_scene(model_path=tiny[kind], inference=inference_options(False))  # the model's training mesh
+    state = ViewerState(scene, threaded=False)
+    if kind == "handles":
+        state.move_handle(4, [0.0, 0.06, 0.02])
+        state.move_handle(1, [0.03, 0.0, 0.0])
+    else:
+        state.set_parameter(3, 0.2)
+        state.set_parameter(10, -0.3)
+    state.set_overlay("distortion")
+    state.set_threshold(6.5)
+    state.set_ground_truth(True)
+    view = View(33.0, eye=(0.5, 0.6, 2.0), target=(0.0, 0.0, 0.0))
+    saved = save_preset(tmp_path / "mine", preset_from_state(state, {"current": view}))
+    preset = load_preset(saved)
+    assert preset.mesh == MeshSource(training=True) and [m.model for m in preset.methods][1] == GROUND_TRUTH
+    assert preset.overlay == Overlay("distortion", "njf-reds", (1.0, 6.5)) and preset.views == {"current": view}
+    args = scene_arguments(preset)
+    assert args["model_path"] == Path(tiny[kind]).resolve() and args["mesh_path"] is None
+    fresh = ViewerState(open_scene(**args, inference=inference_options(False)), threaded=False)
+    assert session(fresh).adopt(fresh, preset) == view
+    fresh.wait()
+    np.testing.assert_allclose(fresh.z(), state.z(), rtol=0, atol=1e-12)
+    assert (fresh.overlay, fresh.threshold, fresh.show_ground_truth) == ("distortion", 6.5, True)
+    assert fresh.can_undo  # the preset's configuration is one undo step
+    fresh.undo()
+    np.testing.assert_array_equal(fresh.z(), fresh.scene.rest_code())
+    for s in (state, fresh):
+        s.close()
+
+
+def test_the_mesh_source_of_a_scene_is_recognized(tiny):
+    scene = open_scene(model_path=tiny["handles"], resolution="coarse", inference=inference_options(False))
+    assert presets.scene_mesh(scene) == MeshSource(critter="coarse")
+    scene = open_scene(model_path=tiny["handles"], inference=inference_options(False))
+    assert presets.scene_mesh(scene) == MeshSource(training=True)  # the tiny model was written on the coarse critter
+    untrained = open_scene(resolution="coarse", inference=inference_options(False))
+    with pytest.raises(NJFError, match="untrained default model has no file"):
+        preset_from_state(ViewerState(untrained, threaded=False), {})
+
+
+def test_presets_the_viewer_cannot_open_say_so(tmp_path, tiny):
+    path = write_json(tmp_path / "uv" / "preset.json", {**minimal(tiny["uv"]), "mesh": {"patch": {"kind": "cap"}}})
+    with pytest.raises(NJFError, match="render this one with python main.py render"):
+        scene_arguments(load_preset(path))
+    with pytest.raises(NJFError, match="a view name must be"):
+        presets.PresetSession().save_view("front view!", View(30.0, direction=(0.0, 0.0, 1.0)))
+
+
+# ---------------------------------------------------------------------------
+# Views (polyscope's mock backend: camera arithmetic without rendering)
+
+
+@pytest.fixture(scope="module")
+def mock_polyscope():
+    ps = pytest.importorskip("polyscope")
+    from app import viewer
+
+    viewer.init("openGL_mock")  # a second init in one process (test_app_viewer's) does nothing
+    ps.set_frame_tick_limit_fps_mode("ignore_limits")
+    ps.set_window_size(640, 480)
+    yield ps
+    ps.clear_user_callback()
+    ps.remove_all_structures()
+
+
+def test_views_save_and_restore_the_field_of_view(mock_polyscope):
+    ps = mock_polyscope
+    from app import views
+
+    ps.look_at((0.8, 0.7, 2.3), (0.0, 0.05, 0.0))
+    ps.set_vertical_fov_degrees(27.0)
+    saved = views.capture()
+    matrix = np.array(ps.get_camera_view_matrix())
+    assert saved.fov == 27.0 and "windowWidth" not in saved.polyscope
+    eye, target = saved.eye_and_target()
+    np.testing.assert_allclose(eye, [0.8, 0.7, 2.3], atol=1e-5)
+    look = (target - eye) / np.linalg.norm(target - eye)
+    np.testing.assert_allclose(look, -np.array([0.8, 0.65, 2.3]) / np.linalg.norm([0.8, 0.65, 2.3]), atol=1e-5)
+    ps.look_at((3.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    ps.set_vertical_fov_degrees(60.0)
+    ps.set_window_size(300, 200)
+    ps.set_view_from_json(json.dumps(saved.polyscope))
+    assert ps.get_vertical_fov_degrees() == 60.0  # polyscope 2.6.1 drops the fov: the reason for View.fov
+    views.restore(View.from_dict(json.loads(json.dumps(saved.to_dict()))))
+    assert ps.get_vertical_fov_degrees() == 27.0 and ps.get_window_size() == (300, 200)
+    np.testing.assert_allclose(np.array(ps.get_camera_view_matrix()), matrix, atol=1e-6)
+    ps.set_window_size(640, 480)
+
+
+def test_a_direction_view_frames_the_box(mock_polyscope):
+    from app import views
+
+    low, high = np.array([-0.5, -0.4, -0.2]), np.array([0.5, 0.4, 0.2])
+    view = View(30.0, direction=(0.35, 0.3, 1.0)).resolved(low, high, 4 / 3)
+    eye, target = view.eye_and_target()
+    np.testing.assert_allclose(target, 0.0, atol=1e-12)
+    d = (eye - target) / np.linalg.norm(eye - target)
+    np.testing.assert_allclose(d, np.array([0.35, 0.3, 1.0]) / np.linalg.norm([0.35, 0.3, 1.0]))
+    # Every corner projects inside the image, the outermost at 85% of the half-height or half-width.
+    right = np.cross([0, 1, 0], d)
+    right /= np.linalg.norm(right)
+    up = np.cross(d, right)
+    corners = np.array(np.meshgrid(*zip(low, high))).reshape(3, -1).T
+    depth = (eye - corners) @ d
+    ty = np.tan(np.radians(15.0))
+    extent = np.maximum(np.abs((corners - target) @ right) / (depth * ty * 4 / 3),
+                        np.abs((corners - target) @ up) / (depth * ty))
+    assert extent.max() == pytest.approx(0.85)
+    turned = view.orbit(90.0, target)
+    np.testing.assert_allclose(np.linalg.norm(turned.eye_and_target()[0]), np.linalg.norm(eye))
+    views.fix_extents(low, high)
+    import polyscope as ps
+
+    np.testing.assert_allclose(ps.get_bounding_box()[0], low)
+    assert ps.get_length_scale() == pytest.approx(np.linalg.norm(high - low))
+
+
+# ---------------------------------------------------------------------------
+# Shaders
+
+
+def test_the_committed_shaders_are_what_the_generator_writes(tmp_path):
+    written = shaders.generate(tmp_path)
+    assert {p.name for p in written} <= {p.name for p in shaders.SHADERS.iterdir()}
+    for path in written:
+        assert path.read_bytes() == (shaders.SHADERS / path.name).read_bytes(), path.name
+        assert path.stat().st_size < 40_000
+
+
+def test_the_blendable_matcap_keeps_colours():
+    """polyscope shades c as c_r R + c_g G + c_b B + (1 - c_r - c_g - c_b) K: with our four images that is d c + s."""
+    imgs = {c: shaders.read_png(shaders.SHADERS / f"njf_figure_{c}.png").astype(np.int64) for c in "rgbk"}
+    K = imgs["k"]
+    assert np.array_equal(K[..., 0], K[..., 1]) and np.array_equal(K[..., 1], K[..., 2])  # white highlight only
+    for i, c in enumerate("rgb"):
+        others = [j for j in range(3) if j != i]
+        assert np.abs(imgs[c][..., others] - K[..., others]).max() == 0  # no colour leaks into other channels
+    diffuse = [imgs[c][..., i] - K[..., i] for i, c in enumerate("rgb")]
+    assert np.abs(diffuse[0] - diffuse[1]).max() <= 1 and np.abs(diffuse[0] - diffuse[2]).max() <= 1
+    centre = shaders.SIZE // 2
+    assert 150 < diffuse[0][centre // 2, centre // 2] and diffuse[0][-centre // 4, -centre // 4] < 120  # lit upper left
+    for name in shaders.colormap_names():
+        colors = shaders.colormap_colors(name)
+        assert colors.shape == (256, 3) and colors.min() >= 0 and colors.max() <= 1
+    with pytest.raises(NJFError, match="valid colormaps are njf-reds"):
+        shaders.colormap_colors("reds")
+
+
+def test_shipped_preset_folders_hold_what_they_name():
+    for name in SHIPPED:
+        d = json.loads((PRESETS / name / "preset.json").read_text())
+        assert d["format"] == "njf-preset" and d["version"] == 1
+        models = [m["model"] for m in d["methods"] if m["model"] not in (GROUND_TRUTH, presets.LSCM)]
+        assert models and all(not Path(m).is_absolute() for m in models)
+
+
+def test_the_window_shows_a_preset_with_its_view(mock_polyscope, tmp_path, tiny):
+    """``view --preset``: the handles are set before the first frame; the view wins over the viewer's own framing."""
+    ps = mock_polyscope
+    from app import viewer, views
+
+    view = View(24.0, eye=(0.9, 0.5, 1.8), target=(0.0, 0.0, 0.0))
+    d = minimal(tiny["handles"], configurations={"up": {"head": [0.36, 0.42, 0.0]}},
+                views={"front": view.to_dict()}, overlay={"name": "distortion", "range": [1, 4]})
+    preset = load_preset(write_json(tmp_path / "p" / "preset.json", d))
+    state = ViewerState(open_scene(**scene_arguments(preset), inference=inference_options(False)), threaded=False)
+    session(state).adopt(state, preset)
+    window = viewer.Viewer(state)
+    ps.set_user_callback(window.callback)
+    for _ in range(3):
+        ps.frame_tick()
+    ps.clear_user_callback()
+    head = [h.name for h in state.scene.handles].index("head")
+    np.testing.assert_allclose(state.targets[head], [0.36, 0.42, 0.0])
+    assert state.overlay == "distortion" and state.threshold == 4.0
+    shown = np.array(ps.get_camera_view_matrix())
+    assert ps.get_vertical_fov_degrees() == 24.0
+    ps.look_at((3.0, 3.0, 3.0), (0.0, 0.0, 0.0))
+    views.restore(view)
+    np.testing.assert_allclose(shown, np.array(ps.get_camera_view_matrix()), atol=1e-6)
+    saved = load_preset(session(state).save(state, tmp_path / "again", views.capture()))
+    assert saved.configurations == {"current": {h.name: state.targets[i].tolist()
+                                                for i, h in enumerate(state.scene.handles)}}
+    assert saved.views == {"front": view} and saved.overlay.vminmax() == (1.0, 4.0)
+    state.close()

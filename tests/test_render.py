@@ -1,0 +1,213 @@
+"""``render``: every shipped preset rendered headless (EGL) at 160 x 120 in a subprocess, and the files checked.
+
+Shipped presets whose model files are not trained yet are rendered with tiny stand-ins (see
+:func:`test_presets.filled_in`), so every shipped preset's schema, configurations and views are exercised.
+One subprocess renders everything (polyscope initializes once per process); a second renders one preset
+again to show that two runs write identical bytes. Skipped where EGL cannot start.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app import render, shaders
+from app.preset import COMPOSITE, load_preset
+from njf.errors import NJFError
+from test_presets import SHIPPED, filled_in, tiny, write_json  # noqa: F401 - the fixture is used here
+
+ROOT = Path(__file__).resolve().parents[1]
+W, H = 160, 120
+BACKGROUND = np.array([255, 255, 255])
+
+#: Runs the jobs ``[[preset folder, out folder, {with_overrides keywords}], ...]`` given as JSON in argv[1].
+SCRIPT = textwrap.dedent("""
+    import json, sys
+    import torch
+    from app import render
+    from app.preset import load_preset
+    from njf.errors import NJFError
+
+    torch.set_num_threads(1)
+    try:
+        render.start_headless()
+    except NJFError as e:
+        print(e)
+        sys.exit(77)
+    for folder, out, overrides in json.loads(sys.argv[1]):
+        render.render(render.with_overrides(load_preset(folder), **overrides), out, say=lambda line: None)
+""")
+
+
+def run_jobs(jobs, tmp_path) -> None:
+    run = subprocess.run([sys.executable, "-c", SCRIPT, json.dumps([[str(a), str(b), c] for a, b, c in jobs])],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "NJF_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": str(ROOT)})
+    if run.returncode == 77:
+        pytest.skip(f"EGL unavailable: {run.stdout.strip()[-200:]}")
+    assert run.returncode == 0, run.stderr[-3000:]
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory, tiny):
+    """Every shipped preset at 160 x 120, compare-arap also transparent with the flat material, uv-patches
+    also as a turntable with an MP4 where imageio-ffmpeg is installed; ``name -> (preset, out)``."""
+    root = tmp_path_factory.mktemp("render")
+    small = {"width": W, "height": H, "supersample": 1}
+    jobs, out = [], {}
+    for name in SHIPPED:
+        folder, _ = filled_in(name, tiny, root / "presets")
+        out[name] = (load_preset(folder), root / name)
+        jobs.append((folder, root / name, small))
+    d = json.loads((out["compare-arap"][0].path.parent / "preset.json").read_text())
+    flat = write_json(root / "presets" / "flat" / "preset.json", {**d, "material": "flat"}).parent
+    jobs.append((flat, root / "flat", {**small, "transparent": True}))
+    out["flat"] = (load_preset(flat), root / "flat")
+    try:
+        render._require_video()
+        video = True
+    except NJFError:
+        video = False
+    uv = out["uv-patches"][0].path.parent
+    jobs.append((uv, root / "turntable", {**small, "turntable": 3, "mp4": video}))
+    out["turntable"] = (load_preset(uv), root / "turntable")
+    run_jobs(jobs, root)
+    return out, root, video
+
+
+def png(path: Path) -> np.ndarray:
+    return shaders.read_png(path)
+
+
+def expected_files(preset) -> set[str]:
+    views = preset.views or {render.DEFAULT_VIEW: None}
+    names = {f"{v}_{c}_{m.name}.png" for v in views for c in preset.configurations for m in preset.methods}
+    if len(preset.methods) > 1:
+        names |= {f"{v}_{c}_{COMPOSITE}.png" for v in views for c in preset.configurations}
+    return names | ({"colorbar.png"} if preset.overlay is not None else set())
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_every_shipped_preset_renders_its_files_at_the_requested_size(rendered, name):
+    out, _, _ = rendered
+    preset, folder = out[name]
+    assert {p.name for p in folder.iterdir()} == expected_files(preset)
+    for m in preset.methods:
+        for path in folder.glob(f"*_{m.name}.png"):
+            pixels = png(path)
+            assert pixels.shape == (H, W, 3)
+            np.testing.assert_array_equal(pixels[0, 0], BACKGROUND)
+            covered = (np.abs(pixels.astype(int) - BACKGROUND).sum(axis=2) > 24).mean()
+            assert 0.03 < covered < 0.6, (path.name, covered)  # the mesh fills a plausible part of the frame
+    for path in folder.glob(f"*_{COMPOSITE}.png"):
+        n, gap, band = len(preset.methods), max(2, W // 40), max(14, H // 10)
+        assert png(path).shape == (H + band, n * W + (n - 1) * gap, 3)
+
+
+def test_the_background_is_transparent_where_asked(rendered):
+    out, _, _ = rendered
+    preset, folder = out["flat"]
+    for m in preset.methods:
+        pixels = png(next(folder.glob(f"*_{m.name}.png")))
+        assert pixels.shape == (H, W, 4)
+        alpha = pixels[..., 3]
+        assert alpha[0, 0] == 0 and alpha[:, 0].max() == 0
+        assert 0.03 < (alpha == 255).mean() < 0.6  # the mesh is opaque
+        assert ((alpha > 0) & (alpha < 255)).sum() > 20  # the shadow-only ground: partly transparent shadow
+    opaque = png(next(out["compare-arap"][1].glob("*_njf.png")))
+    clear = png(next(folder.glob("*_njf.png")))[..., 3] == 0
+    np.testing.assert_array_equal(opaque[clear], 255)  # where nothing is drawn, the opaque image is background
+
+
+def test_two_renders_write_identical_files(rendered, tmp_path):
+    out, root, _ = rendered
+    preset, first = out["uv-patches"]
+    again = tmp_path / "again"
+    run_jobs([(preset.path.parent, again, {"width": W, "height": H, "supersample": 1})], root)
+    names = sorted(p.name for p in first.iterdir())
+    assert names == sorted(p.name for p in again.iterdir())
+    for name in names:
+        assert (first / name).read_bytes() == (again / name).read_bytes(), name
+
+
+def test_the_colorbar_shows_the_overlay_colormap_and_range(rendered, tmp_path):
+    out, _, _ = rendered
+    preset, folder = out["compare-arap"]
+    spec = preset.overlay
+    assert spec.vminmax() == (0.0, 5.0)
+    colors = np.round(255 * shaders.colormap_colors(spec.colormap)).astype(int)
+    _, (left, top, right, bottom) = render.colorbar(tmp_path / "bar.png", spec.colormap, spec.vminmax(),
+                                                    render.COLORBAR_LABELS[spec.name])
+    assert (tmp_path / "bar.png").read_bytes() == (folder / "colorbar.png").read_bytes()
+    pixels = png(folder / "colorbar.png")[..., :3].astype(int)
+    row = pixels[(top + bottom) // 2]
+    np.testing.assert_array_equal(row[left + 2], colors[0])  # the low end is the colormap's first colour
+    np.testing.assert_array_equal(row[right - 3], colors[-1])  # the high end its last
+    middle = row[(left + right) // 2]
+    assert np.abs(colors - middle).sum(axis=1).min() <= 3  # and the middle is one of its colours
+
+
+def test_overlay_colours_are_the_colormap_colours(rendered):
+    """Flat shading draws the overlay's colours exactly: every opaque mesh pixel is a colour of the colormap."""
+    out, _, _ = rendered
+    preset, folder = out["flat"]
+    colors = np.round(255 * shaders.colormap_colors(preset.overlay.colormap)).astype(int)
+    pixels = png(next(folder.glob("*_njf.png"))).astype(int)
+    inside = pixels[..., 3] == 255
+    inside[1:-1, 1:-1] &= inside[:-2, 1:-1] & inside[2:, 1:-1] & inside[1:-1, :-2] & inside[1:-1, 2:]
+    distance = np.abs(pixels[inside][:, None, :3] - colors[None]).sum(axis=2).min(axis=1)
+    assert inside.sum() > 300 and np.mean(distance <= 6) > 0.95, np.percentile(distance, [50, 90, 99])
+    gt = png(next(folder.glob("*_arap.png"))).astype(int)
+    inside = gt[..., 3] == 255
+    assert np.abs(gt[inside][:, :3] - colors[0]).sum(axis=1).max() <= 6  # ground truth: zero error everywhere
+
+
+def test_turntable_frames_and_video(rendered):
+    out, _, video = rendered
+    preset, folder = out["turntable"]
+    for m in preset.methods:
+        frames = sorted((folder / "turntable" / f"default_{m.name}").iterdir())
+        assert [p.name for p in frames] == ["0000.png", "0001.png", "0002.png"]
+        first, second = png(frames[0]), png(frames[1])
+        assert first.shape == (H, W, 3) and np.abs(first.astype(int) - second).max() > 50  # the camera moved
+        mp4 = folder / "turntable" / f"default_{m.name}.mp4"
+        assert mp4.is_file() == video and (not video or mp4.stat().st_size > 1000)
+    if video:
+        import imageio.v2 as imageio
+
+        reader = imageio.get_reader(str(mp4))
+        assert reader.count_frames() == 3 and reader.get_meta_data()["size"] == (W, H)
+        reader.close()
+
+
+def test_a_missing_file_fails_before_anything_is_written(tmp_path, tiny):
+    d = json.loads((ROOT / "presets" / "compare-arap" / "preset.json").read_text())
+    d["methods"][1]["model"] = "gone.safetensors"
+    folder = write_json(tmp_path / "bad" / "preset.json", d).parent
+    out = tmp_path / "out"
+    run = subprocess.run([sys.executable, "main.py", "render", str(folder), "--out", str(out)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "NJF_CACHE_DIR": str(tmp_path / "cache")})
+    assert run.returncode == 2 and not out.exists()
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in run.stderr
+    assert lines[0].startswith(f"error: {folder / 'preset.json'}: methods[1].model: no such file gone.safetensors")
+
+
+def test_sizes_beyond_the_renderer_are_refused(tiny, tmp_path):
+    folder, _ = filled_in("critter-arap", tiny, tmp_path)
+    preset = load_preset(folder)
+    assert render.with_overrides(preset, width=4096, supersample=4).resolution == (4096, 3072)
+    assert render.with_overrides(preset, height=120).resolution == (160, 120)
+    with pytest.raises(NJFError, match="exceeds 16384 pixels per side"):
+        render.with_overrides(preset, width=8192, supersample=3)
+    with pytest.raises(NJFError, match="--width/--height must be"):
+        render.with_overrides(preset, width=9000, height=100)
+    with pytest.raises(NJFError, match="--mp4 needs turntable frames"):
+        render.with_overrides(preset, mp4=True)
