@@ -31,6 +31,9 @@ OVERLAYS = ("distortion", "inverted", "jacobian error", "vertex error")
 NEEDS_GROUND_TRUTH = ("jacobian error", "vertex error")
 JACOBIAN_ERROR_RANGE = (0.0, 0.5)
 VERTEX_ERROR_RANGE = (0.0, 5.0)
+#: The overlays' colormap: the file in shaders/ that :func:`app.shaders.load` registers and the figure
+#: colorbars read, so the viewer, the renders and the colorbars agree.
+CMAP = "njf-reds"
 
 
 @dataclass(frozen=True, eq=False)
@@ -70,14 +73,14 @@ def distortion(mesh: PreparedMesh, X: np.ndarray, threshold: float) -> Overlay:
     """Distortion of the map ``X`` (n, 3), colours fixed on ``[1, threshold]``."""
     d = metrics.distortion(mesh.solver.jacobians(X))
     above = int((d > threshold).sum())
-    return Overlay("distortion", d, "faces", (1.0, float(threshold)), "reds",
+    return Overlay("distortion", d, "faces", (1.0, float(threshold)), CMAP,
                    f"{above} triangles above {threshold:g} (max {d.max():.3g})")
 
 
 def inverted(mesh: PreparedMesh, X: np.ndarray) -> Overlay:
     """Fold-overs of ``X`` against the rest shape, 1 for a folded triangle."""
     flips = metrics.inverted_3d(mesh.F, X, mesh.V)
-    return Overlay("inverted", flips.astype(np.float64), "faces", (0.0, 1.0), "reds",
+    return Overlay("inverted", flips.astype(np.float64), "faces", (0.0, 1.0), CMAP,
                    f"{int(flips.sum())} inverted triangles ({100.0 * flips.mean():.2f}%)")
 
 
@@ -85,7 +88,7 @@ def jacobian_error(mesh: PreparedMesh, R: np.ndarray, X_gt: np.ndarray) -> Overl
     """``‖R_i − J_i(gt)‖_F`` of the network's jacobians ``R`` (m, 3, 2) against the ground truth's map."""
     J_gt = mesh.solver.jacobians(X_gt)
     err = np.linalg.norm((R - J_gt).reshape(len(R), -1), axis=1)
-    return Overlay("jacobian error", err, "faces", JACOBIAN_ERROR_RANGE, "reds",
+    return Overlay("jacobian error", err, "faces", JACOBIAN_ERROR_RANGE, CMAP,
                    f"L2-J {metrics.l2_j(R, J_gt, mesh.ops.areas):.4g} (max {err.max():.3g})")
 
 
@@ -96,5 +99,5 @@ def vertex_error(mesh: PreparedMesh, X: np.ndarray, X_gt: np.ndarray) -> Overlay
     # njf.metrics' own centering (private there), so the mean is exactly L2-V.
     A, B = (metrics.centered(Y, ops.masses, labels) for Y in (X, X_gt))
     err = 100.0 * np.linalg.norm(A - B, axis=1) / np.linalg.norm(B, axis=1).max()
-    return Overlay("vertex error", err, "vertices", VERTEX_ERROR_RANGE, "reds",
+    return Overlay("vertex error", err, "vertices", VERTEX_ERROR_RANGE, CMAP,
                    f"L2-V {metrics.l2_v(X, X_gt, ops.masses, labels):.4g} (max {err.max():.3g}%)")

@@ -429,20 +429,22 @@ class PatchSamples:
 
 def read_patches(dataset, indices, features: FeatureOptions, device: torch.device, progress: bool = False
                  ) -> PatchSamples:
-    """Prepare every patch of a ``uv`` dataset's samples (:func:`njf.prepare`, cached on disk) and its target."""
+    """Prepare every patch of a ``uv`` dataset's samples (:func:`njf.prepare`, cached on disk) and its target,
+    each scaled to unit size (:func:`njf.uvmodel.unit_scale`)."""
     from tqdm import tqdm
 
-    from .uvmodel import uv_target
+    from .uvmodel import scale_points, unit_scale, uv_target
 
     f32 = dict(dtype=torch.float32, device=device)
     meshes, losses, points, X, J = [], [], [], [], []
     for k in tqdm(indices, desc="preparing patches", disable=not progress, leave=False):
         sample = dataset.sample(k)
-        mesh = prepare(sample["V"], sample["F"], features)
-        target = uv_target(sample["UV"])
+        scale = unit_scale(sample["V"])  # every patch at unit size (see njf.uvmodel)
+        mesh = prepare(scale * sample["V"], sample["F"], features)
+        target = uv_target(scale * sample["UV"])
         meshes.append(mesh)
         losses.append(_Loss(mesh, device))
-        points.append(sample["points"])
+        points.append(scale_points(sample["points"], scale))
         X.append(torch.as_tensor(target[None], **f32))
         J.append(torch.as_tensor(mesh.solver.jacobians(target)[None], **f32))
     return PatchSamples(meshes, losses, torch.as_tensor(np.stack(points), **f32), X, J)

@@ -11,6 +11,16 @@ the target ``(u, v, 0)`` (:func:`uv_target`), so its third row learns to vanish;
 the UV map is the first two coordinates of the solve (:func:`uv_of`). Every
 number reported for a UV map is computed on those two coordinates alone.
 
+Scale: patches come in every size (0.1-0.3 of their source's diagonal, in its
+units), and the centroid positions and wave-kernel signatures the network sees
+scale with them (the WKS of mass-normalized eigenvectors as ``1 / area``). Every
+patch is therefore scaled to a unit bounding-box diagonal before it is prepared
+(:func:`unit_scale`), its SLIM target and PointNet points with it
+(:func:`scale_points`), and predictions are scaled back. Flips, distortion, L2-V
+(relative to the ground truth's radius) and L2-J do not change under this scaling.
+Without it, a network did not even fit nine training patches (its PointNet codes
+differed by 6% between patches).
+
 Numbers (:func:`evaluate_uv`; Table 1 of the paper):
 
 * ``L2-V``, ``L2-J``: of the predicted ``(u, v)`` against SLIM's, as for deformations
@@ -33,6 +43,7 @@ from .errors import ModelFileError, NJFError
 from .features import FeatureOptions, sample_surface, vertex_wks
 from .metrics import distortion_stats, l2_j, l2_v
 from .model import NJF
+from .operators import bbox_diagonal
 from .options import options_from_dict
 from .preprocess import PreparedMesh
 from .uvdata import align_to_plane
@@ -49,6 +60,20 @@ def uv_target(UV: np.ndarray) -> np.ndarray:
 def uv_of(X: np.ndarray) -> np.ndarray:
     """The UV map ``(n, 2)`` of a predicted ``(n, 3)`` map: its first two coordinates."""
     return np.ascontiguousarray(X[:, :2])
+
+
+def unit_scale(V: np.ndarray) -> float:
+    """The factor that gives a patch ``V (n, 3)`` a bounding-box diagonal of 1."""
+    return 1.0 / bbox_diagonal(V)
+
+
+def scale_points(points: np.ndarray, scale: float) -> np.ndarray:
+    """PointNet points ``(P, 6 + w)`` of a patch scaled by ``scale``: positions times it, normals kept,
+    wave-kernel signatures divided by its square (mass-normalized eigenvectors)."""
+    out = np.array(points, dtype=np.float32, copy=True)
+    out[:, :3] *= scale
+    out[:, 6:] /= scale**2
+    return out
 
 
 def is_uv_model(description: dict) -> bool:
@@ -107,10 +132,12 @@ class UVPredictor:
     Attributes
     ----------
     mesh : PreparedMesh
-        The patch on the ``xy`` plane.
+        The patch on the ``xy`` plane, scaled by ``scale``.
     rotation : (3, 3) float64
     translation : (3,) float64
-        The rigid map from ``V`` to ``mesh.ops.V`` (identity when not ``align``).
+        The rigid map from ``V`` to its plane (identity when not ``align``).
+    scale : float
+        :func:`unit_scale` of the patch: ``mesh.ops.V = scale * (V @ rotation.T + translation)``.
     points : (P, 6 + wks_dim) float32
     timings : dict of str to float
         Seconds of the last :meth:`predict`.
@@ -126,8 +153,11 @@ class UVPredictor:
         spec = description["z"]
         V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
         Va, self.rotation, self.translation = align_to_plane(V, F) if align else (V, np.eye(3), np.zeros(3))
-        self.model, self.mesh = model, prepare_for(description, Va, F, progress)
-        if points is None:
+        self.scale = unit_scale(Va)
+        self.model, self.mesh = model, prepare_for(description, self.scale * Va, F, progress)
+        if points is not None:
+            points = scale_points(points, self.scale)
+        else:
             point_features = options_from_dict(FeatureOptions, spec["features"], "model code features")
             wks = self.mesh.wks if point_features == self.mesh.options else vertex_wks(self.mesh.ops, point_features)
             points = sample_surface(self.mesh.ops, wks, int(spec["points"]), np.random.default_rng(seed))
@@ -138,12 +168,13 @@ class UVPredictor:
         self.timings: dict[str, float] = {}
 
     def predict(self) -> np.ndarray:
-        """The predicted UV map ``(n, 2)`` float64 of the patch (in its plane's coordinates, centered)."""
+        """The predicted UV map ``(n, 2)`` float64 of the patch (in its plane's coordinates and the patch's
+        units, centered)."""
         t = time.perf_counter()
         with torch.no_grad():
             X, _ = self.model(self.mesh, torch.as_tensor(self.points)[None])
         self.timings = {"total": time.perf_counter() - t}
-        return uv_of(X[0].double().numpy())
+        return uv_of(X[0].double().numpy()) / self.scale
 
 
 def evaluate_uv(model: NJF, description: dict, dataset, indices, progress: bool = False) -> dict:
@@ -181,9 +212,10 @@ def evaluate_uv(model: NJF, description: dict, dataset, indices, progress: bool 
         t = time.perf_counter()
         UV = predictor.predict()
         seconds += time.perf_counter() - t
-        per_sample.append({"index": int(k), **uv_metrics(mesh, UV, s["UV"])})
-        truth.append(uv_metrics(mesh, s["UV"], s["UV"]))
-        flat.append(uv_metrics(mesh, s["V"][:, :2], s["UV"]))
+        c = predictor.scale  # the numbers do not depend on it; the prepared patch is scaled
+        per_sample.append({"index": int(k), **uv_metrics(mesh, c * UV, c * s["UV"])})
+        truth.append(uv_metrics(mesh, c * s["UV"], c * s["UV"]))
+        flat.append(uv_metrics(mesh, c * s["V"][:, :2], c * s["UV"]))
         faces.append(len(s["F"]))
     return {**_summary(per_sample), "hz": len(indices) / seconds, "ms_per_frame": 1000.0 * seconds / len(indices),
             "samples": len(indices), "faces": float(np.mean(faces)), "ground_truth": _summary(truth),

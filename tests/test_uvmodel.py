@@ -60,9 +60,13 @@ def test_uv_eval_numbers_equal_the_definitions(uv_work):
     for row in res["per_sample"]:
         s = ds.sample(row["index"])
         V, F = s["V"], s["F"]
+        pred = UVPredictor(model, desc, V, F, align=False, points=s["points"])
+        assert pred.scale == pytest.approx(1 / np.linalg.norm(np.ptp(V, axis=0)))
+        assert np.allclose(pred.mesh.ops.V, pred.scale * V) and np.allclose(pred.points[:, :3], pred.scale *
+                                                                            s["points"][:, :3])
         with torch.no_grad():
-            X = model(UVPredictor(model, desc, V, F, align=False).mesh, torch.as_tensor(s["points"])[None])[0][0]
-        UV = X.double().numpy()[:, :2]
+            X = model(pred.mesh, torch.as_tensor(pred.points)[None])[0][0]
+        UV = X.double().numpy()[:, :2] / pred.scale
         J = _frame_jacobians_2d(V, F, UV)
         sv = np.linalg.svd(J, compute_uv=False)
         assert row["flips"] == int((np.linalg.det(J) < 0).sum())
@@ -94,6 +98,9 @@ def test_uv_predict_writes_texture_coordinates(uv_work, tmp_path):
     assert vt.shape == UV.shape == (len(V), 2) and np.array_equal(vt, UV)
     model, desc, _ = load_model(result.path)
     assert np.allclose(UVPredictor(model, desc, V, s["F"]).predict(), UV)
+    # Patches are scaled to unit size before the network sees them: a 3x larger patch gets a 3x larger map.
+    big = UVPredictor(model, desc, 3.0 * V, s["F"]).predict()
+    assert np.allclose(big, 3.0 * UV, atol=1e-4 * np.abs(UV).max())
     with pytest.raises(NJFError, match="takes no --z"):
         predict(result.path, tmp_path / "patch.obj", tmp_path / "o.obj", handles={})
 
