@@ -12,6 +12,7 @@ import os
 import sys
 from pathlib import Path
 
+from njf.errors import NJFError
 from njf.options import options_from_dict
 from njf.shapes import CRITTER_RESOLUTIONS
 
@@ -22,11 +23,15 @@ RESOLUTIONS = tuple(r for r in CRITTER_RESOLUTIONS if r != "huge")
 
 
 def start(options: ViewerOptions, mesh=None, model=None, resolution: str | None = None, repair: bool = False,
-          backend: str = "auto") -> int:
-    """Open the scene (progress on stderr), then the window; returns the exit status when it closes."""
+          backend: str = "auto", preset=None, uv: str | None = None) -> int:
+    """Open the scene (progress on stderr), then the window; returns the exit status when it closes.
+
+    ``preset`` (an :class:`app.preset.Preset` of this scene) sets the handles or pose, overlay and view;
+    ``uv`` (``file``, ``slim``, ``lscm``) opens the mesh for UV inspection showing that map.
+    """
     from njf.runtime import set_threads, tune_malloc
 
-    from . import viewer
+    from . import recent, viewer
     from .scene import inference_options, open_scene
     from .state import ViewerState
 
@@ -34,19 +39,32 @@ def start(options: ViewerOptions, mesh=None, model=None, resolution: str | None 
     # shares a core with the render loop slows every MLP call several times over.
     set_threads(options.threads or max(1, (os.cpu_count() or 2) - 1))
     tune_malloc()
-    if mesh is None and model is None and resolution is None:
+    if mesh is None and model is None and resolution is None and uv is None:
         resolution = options.resolution
     scene = open_scene(mesh, model, resolution, repair, inference_options(options.compile),
-                       progress=lambda stage: print(f"  {stage}...", file=sys.stderr, flush=True))
+                       progress=lambda stage: print(f"  {stage}...", file=sys.stderr, flush=True), uv=uv)
     viewer.init(backend)  # before ViewerState: without a display, fail before any worker starts
-    state = ViewerState(scene, options)
+    state = ViewerState(scene, options, recent_file=recent.default_path())
+    if preset is not None:
+        from .preset import session
+
+        session(state).adopt(state, preset)
     viewer.run(state)
     return 0
 
 
 def _cmd_view(args) -> int:
     options = options_from_dict(ViewerOptions, {"threads": args.threads, "compile": not args.no_compile}, "view")
-    return start(options, args.mesh, args.model, args.resolution, args.repair)
+    if args.preset is not None:
+        from .preset import load_preset, scene_arguments
+
+        if args.mesh or args.model or args.resolution:
+            raise NJFError("view: give --preset or --mesh/--model/--resolution, not both")
+        preset = load_preset(args.preset)
+        scene = scene_arguments(preset)
+        return start(options, scene["mesh_path"], scene["model_path"], scene["resolution"], scene["repair"],
+                     preset=preset)
+    return start(options, args.mesh, args.model, args.resolution, args.repair, uv=args.uv)
 
 
 def add_parser(subparsers) -> None:
@@ -57,6 +75,11 @@ def add_parser(subparsers) -> None:
     v.add_argument("--resolution", choices=RESOLUTIONS,
                    help=f"use the procedural critter at this resolution (without a model: "
                         f"{ViewerOptions.resolution})")
+    v.add_argument("--preset", help="open a preset (presets/NAME, a folder or its preset.json): its mesh, first "
+                                    "model, first configuration and first view")
+    v.add_argument("--uv", metavar="file|slim|lscm",
+                   help="inspect the mesh's UV map instead of deforming it: its OBJ texture coordinates, SLIM or "
+                        "LSCM (a UV model given with --model is compared with it)")
     v.add_argument("--repair", action="store_true",
                    help="repair a mesh file's blocking problems instead of refusing it")
     v.add_argument("--threads", type=int, default=0,

@@ -36,6 +36,10 @@ class ViewerOptions:
         Undo steps kept.
     recent : int
         Entries of the recent-files list.
+    shadow_faces : int
+        The ground plane's shadow is drawn under meshes of at most this many triangles. It renders the
+        scene a second time: under software rasterization (llvmpipe) it took 2/3 of each frame at 100K
+        triangles (318 ms per frame with it, 112 ms without, 1280x800), so larger meshes go without.
     """
 
     resolution: str = "medium"
@@ -48,6 +52,7 @@ class ViewerOptions:
     arap_chunk: int = 10
     history: int = 200
     recent: int = 8
+    shadow_faces: int = 50_000
 
     def __post_init__(self):
         checks = [
@@ -62,6 +67,7 @@ class ViewerOptions:
             (self.arap_chunk >= 1, f"arap_chunk must be >= 1, got {self.arap_chunk!r}"),
             (self.history >= 1, f"history must be >= 1, got {self.history!r}"),
             (self.recent >= 0, f"recent must be >= 0, got {self.recent!r}"),
+            (self.shadow_faces >= 0, f"shadow_faces must be >= 0, got {self.shadow_faces!r}"),
         ]
         for ok, message in checks:
             if not ok:

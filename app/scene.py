@@ -11,7 +11,13 @@ neither:
   *untrained* :class:`njf.model.JacobianMLP`, which predicts the identity map,
   so the ground truth and the whole interface still work;
 * mesh only: the same untrained model on that mesh (a critter-shaped mesh, for the
-  default handle regions).
+  default handle regions);
+* ``uv=`` (``"file"``, ``"slim"``, ``"lscm"``) or a UV model (its code is ``pointnet``): a
+  *UV scene* of a disk-like mesh, no deformation, its UV maps inspected (:mod:`app.uvstate`).
+
+:func:`retriangulated` reopens a scene on another triangulation of the same surface (the
+critter's other resolutions, a decimated or subdivided mesh) with the same model, for the
+viewer's triangulation swap.
 
 Every failure is an :class:`njf.NJFError` with one line; nothing here imports polyscope.
 """
@@ -29,8 +35,18 @@ from njf.inference import InferenceOptions, Predictor
 from njf.operators import bbox_diagonal
 from njf.preprocess import PreparedMesh
 
+from .uvstate import UV_SOURCES, UVInputs
+
 #: The kinds of code the viewer can drive (:mod:`njf.checkpoint`'s ``z`` description).
 MODES = ("handles", "pose")
+#: The ``z`` kind of UV models (:mod:`njf.uvmodel`), whose scenes are UV scenes.
+UV_MODEL_KIND = "pointnet"
+#: ``uv=`` choices of :func:`open_scene` (a model's prediction comes with the model file).
+UV_CHOICES = tuple(s for s in UV_SOURCES if s != "model")
+#: Triangulation swaps of :func:`retriangulated` for any mesh (the critter also offers its resolutions).
+DECIMATED, SUBDIVIDED = "decimated (1/4 of the triangles)", "subdivided (4x the triangles)"
+#: Subdivision is offered up to this many resulting triangles, decimation down to this many.
+MAX_SUBDIVIDED, MIN_DECIMATED = 120_000, 500
 
 
 @dataclass(frozen=True, eq=False)
@@ -70,10 +86,11 @@ class Scene:
     label : str
         What the interface calls it (file names, or the critter's resolution).
     mesh : PreparedMesh
-    predictor : Predictor
-        The live path ``z -> vertices``.
+    predictor : Predictor or None
+        The live path ``z -> vertices`` (``None`` in UV scenes).
     z_spec : dict
-        The model's ``z`` description (``{"kind": "handles", ...}`` or ``{"kind": "pose", ...}``).
+        The model's ``z`` description (``{"kind": "handles", ...}`` or ``{"kind": "pose", ...}``;
+        ``{"kind": "uv"}`` in UV scenes).
     handles : tuple of Handle
         In the model's ``z`` order (empty for pose models).
     parameters : tuple of Parameter
@@ -84,11 +101,17 @@ class Scene:
         The files it was opened from.
     notes : tuple of str
         One-line remarks for the messages panel (repairs, compilation fallback).
+    uv : UVInputs or None
+        What a UV scene inspects (the file's map, a UV model); ``None`` otherwise.
+    resolution : str or None
+        The critter's resolution when the mesh is the procedural critter.
+    mesh_label : str
+        What the interface calls the mesh alone (its file name, the critter, the training mesh).
     """
 
     label: str
     mesh: PreparedMesh
-    predictor: Predictor
+    predictor: Predictor | None
     z_spec: dict
     handles: tuple[Handle, ...]
     parameters: tuple[Parameter, ...]
@@ -96,10 +119,13 @@ class Scene:
     mesh_path: str | None
     model_path: str | None
     notes: tuple[str, ...] = ()
+    uv: UVInputs | None = None
+    resolution: str | None = None
+    mesh_label: str = "the mesh"
 
     @property
     def mode(self) -> str:
-        """``"handles"`` or ``"pose"``."""
+        """``"handles"``, ``"pose"`` or ``"uv"``."""
         return self.z_spec["kind"]
 
     @property
@@ -124,13 +150,61 @@ def inference_options(compile: bool) -> InferenceOptions:
     return Predictor.fastest_options() if compile else InferenceOptions()
 
 
-def _read_mesh(path, repair: bool, say) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    from njf.mesh import load_checked
 
-    say("reading mesh")
-    V, F, _, repaired = load_checked(path, repair=repair)
-    notes = [f"{Path(path).name}: {repaired.message()}"] if repaired is not None and repaired.changed else []
-    return V, F, notes
+@dataclass(frozen=True, eq=False)
+class Surface:
+    """A mesh given as arrays rather than a file: another triangulation of an open scene's surface.
+
+    Attributes
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int64
+    label : str
+        What the interface calls it.
+    """
+
+    V: np.ndarray
+    F: np.ndarray
+    label: str
+
+
+@dataclass(frozen=True, eq=False)
+class _Mesh:
+    """The mesh a scene is built on, with what the interface says about it."""
+
+    V: np.ndarray
+    F: np.ndarray
+    label: str
+    notes: tuple[str, ...] = ()
+    path: str | None = None
+    repaired: object = None  # njf.mesh.RepairReport of a repaired file
+    resolution: str | None = None
+
+    @property
+    def name(self) -> str:
+        """The mesh's name in messages: its file, or its label."""
+        return self.path or self.label
+
+
+def _mesh(mesh_path, resolution, surface: Surface | None, repair: bool, say) -> _Mesh | None:
+    """The mesh file, the critter at ``resolution``, or ``surface``; ``None`` when none is given."""
+    if surface is not None:
+        return _Mesh(surface.V, surface.F, surface.label)
+    if mesh_path is not None:
+        from njf.mesh import load_checked
+
+        say("reading mesh")
+        V, F, _, repaired = load_checked(mesh_path, repair=repair)
+        changed = repaired is not None and repaired.changed
+        notes = (f"{Path(mesh_path).name}: {repaired.message()}",) if changed else ()
+        return _Mesh(V, F, Path(mesh_path).name, notes, str(mesh_path), repaired if changed else None)
+    if resolution is not None:
+        from njf.shapes import critter
+
+        say(f"meshing the critter ({resolution})")
+        V, F = critter(resolution)
+        return _Mesh(V, F, f"the critter ({resolution})", resolution=resolution)
+    return None
 
 
 def _handles(z_spec: dict, regions: dict[str, np.ndarray], n: int, name: str) -> tuple[Handle, ...]:
@@ -155,7 +229,7 @@ def _check_spec(z_spec: dict, z_dim: int, path) -> None:
     """The code description must be one the viewer drives, well formed, and fit the network's input."""
     kind = z_spec.get("kind")
     if kind not in MODES:
-        raise ModelFileError(f"{path}: the viewer drives handle or pose models; this model's code is {kind!r}")
+        raise ModelFileError(f"{path}: the viewer drives handle, pose or UV models; this model's code is {kind!r}")
     try:
         if kind == "handles":
             count, size = len(z_spec["handles"]), 3 * len(z_spec["handles"])
@@ -185,14 +259,7 @@ def _compile_note(predictor: Predictor) -> tuple[str, ...]:
     return (f"torch.compile failed, running eager (slower): {predictor.compile_error}",)
 
 
-def _critter(resolution: str, say) -> tuple[np.ndarray, np.ndarray]:
-    from njf.shapes import critter
-
-    say(f"meshing the critter ({resolution})")
-    return critter(resolution)
-
-
-def _model_scene(model_path, mesh_path, resolution, repair, inference, say) -> Scene:
+def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
     from njf.checkpoint import load_model
     from njf.evaluate import handle_regions, prepare_for
 
@@ -200,19 +267,14 @@ def _model_scene(model_path, mesh_path, resolution, repair, inference, say) -> S
     model, desc, extras = load_model(model_path)
     z_spec = desc.get("z") or {"kind": "raw"}
     _check_spec(z_spec, desc["z_dim"], model_path)
-    notes: list[str] = []
-    if mesh_path is not None:
-        V, F, notes = _read_mesh(mesh_path, repair, say)
-        label = f"{Path(model_path).name} on {Path(mesh_path).name}"
-    elif resolution is not None:
-        V, F = _critter(resolution, say)
-        label = f"{Path(model_path).name} on the critter ({resolution})"
+    if source is not None:
+        V, F, name = source.V, source.F, source.name
+        label = f"{Path(model_path).name} on {source.label}"
     elif "source_vertices" in extras and "source_faces" in extras:
         V, F = extras["source_vertices"].astype(np.float64), extras["source_faces"].astype(np.int64)
-        label = Path(model_path).name
+        label = name = Path(model_path).name
     else:
         raise ModelFileError(f"{model_path}: the model file holds no training mesh; open a mesh with it")
-    name = str(mesh_path or model_path)
     say("preparing the mesh")
     mesh = prepare_for(desc, V, F)
     if desc.get("feature_dim", mesh.features.shape[1]) != mesh.features.shape[1]:
@@ -225,51 +287,96 @@ def _model_scene(model_path, mesh_path, resolution, repair, inference, say) -> S
                      for h in z_spec["handles"] if "region" in h}, **extras}
         if mesh.hash != desc.get("mesh_hash") and "source_vertices" not in extras:
             raise ModelFileError(f"{model_path}: the model file holds no training mesh to carry its handle "
-                                 f"regions over to {Path(name).name}")
+                                 f"regions over to {name}")
         say("handle regions")
         handles = _handles(z_spec, handle_regions(desc, extras, mesh, name), mesh.ops.n_vertices, name)
     predictor = _predictor(model.net, mesh, inference, say)
     parameters = _parameters(z_spec) if z_spec["kind"] == "pose" else ()
-    return Scene(label, mesh, predictor, z_spec, handles, parameters, False,
-                 None if mesh_path is None else str(mesh_path), str(model_path),
-                 tuple(notes) + _compile_note(predictor))
+    return Scene(label, mesh, predictor, z_spec, handles, parameters, False, source and source.path,
+                 str(model_path), (source.notes if source else ()) + _compile_note(predictor),
+                 resolution=source and source.resolution,
+                 mesh_label=source.label if source else f"the training mesh of {Path(model_path).name}")
 
 
-def _untrained_scene(mesh_path, resolution, repair, inference, say) -> Scene:
+def _untrained_scene(source: _Mesh, inference, say) -> Scene:
     from njf import prepare
     from njf.datagen import HandleProblem
     from njf.errors import MeshError
     from njf.model import JacobianMLP
     from njf.shapes import critter_handle_regions
 
-    if mesh_path is not None:
-        V, F, notes = _read_mesh(mesh_path, repair, say)
-        label = f"{Path(mesh_path).name} (untrained model)"
-    else:
-        V, F = _critter(resolution, say)
-        notes, label = [], f"critter ({resolution}), untrained model"
+    V, F = source.V, source.F
+    label = f"{source.label} (untrained model)" if source.resolution is None else \
+        f"critter ({source.resolution}), untrained model"
     try:
         regions = critter_handle_regions(V)
     except MeshError as e:
-        raise NJFError(f"{mesh_path}: without a model the viewer uses the critter's handle regions, "
+        raise NJFError(f"{source.name}: without a model the viewer uses the critter's handle regions, "
                        f"which do not fit this mesh ({e})") from None
     z_spec = HandleProblem(V, regions, 0.0).z_spec
     say("preparing the mesh")
     mesh = prepare(V, F, progress=say)
     predictor = _predictor(JacobianMLP(mesh.features.shape[1], 3 * len(regions)), mesh, inference, say)
     return Scene(label, mesh, predictor, z_spec, _handles(z_spec, regions, len(V), label), (), True,
-                 None if mesh_path is None else str(mesh_path), None, tuple(notes) + _compile_note(predictor))
+                 source.path, None, source.notes + _compile_note(predictor), resolution=source.resolution,
+                 mesh_label=source.label)
+
+
+def _uv_model(model_path, source: _Mesh, say):
+    """A UV model on the scene's mesh (``njf.uvmodel.UVPredictor``)."""
+    from njf.checkpoint import load_model
+
+    try:
+        from njf.uvmodel import UVPredictor
+    except ImportError:
+        raise ModelFileError(f"{model_path}: a UV model, but this version cannot run UV models "
+                             "(no njf.uvmodel)") from None
+    say("reading model")
+    model, desc, _ = load_model(model_path)
+    say("preparing the UV model's input")
+    return UVPredictor(model, desc, source.V, source.F)
+
+
+def _uv_scene(model_path, source: _Mesh | None, uv: str | None, say) -> Scene:
+    """A UV scene: the mesh, its file's texture coordinates if any, a UV model's prediction if given."""
+    from njf import prepare
+    from njf.errors import MeshError
+    from njf.uvmap import read_uv
+
+    if source is None:
+        what = f"{model_path}: a UV model needs" if model_path is not None else "UV inspection needs"
+        raise NJFError(f"{what} a disk-like mesh to parameterize: open a mesh file with it (--mesh)")
+    file_map = None
+    if source.path is not None and Path(source.path).suffix.lower() == ".obj":
+        try:
+            file_map = read_uv(source.path)
+        except MeshError:
+            if uv == "file":
+                raise
+        if file_map is not None and source.repaired is not None:
+            file_map = file_map.faces(source.repaired.face_map, source.F, len(source.V))
+    if uv == "file" and file_map is None:
+        raise MeshError(f"{source.name}: no texture coordinates (only OBJ files carry them)")
+    predictor = _uv_model(model_path, source, say) if model_path is not None else None
+    say("preparing the mesh")
+    mesh = prepare(source.V, source.F, progress=say)
+    inputs = UVInputs(file_map, predictor, uv or "model")
+    label = f"{Path(model_path).name} on {source.label}" if model_path is not None else source.label
+    return Scene(f"{label}: UV inspection", mesh, None, {"kind": "uv"}, (), (), False, source.path,
+                 None if model_path is None else str(model_path), source.notes, uv=inputs,
+                 resolution=source.resolution, mesh_label=source.label)
 
 
 def open_scene(mesh_path=None, model_path=None, resolution: str | None = None, repair: bool = False,
-               inference: InferenceOptions | None = None, progress: Callable[[str], None] | None = None) -> Scene:
+               inference: InferenceOptions | None = None, progress: Callable[[str], None] | None = None,
+               uv: str | None = None, surface: Surface | None = None) -> Scene:
     """Open a scene (see the module docstring for what each combination opens).
 
     Parameters
     ----------
     mesh_path : path-like, optional
     model_path : path-like, optional
-        A model file (:mod:`njf.checkpoint`) whose code is ``handles`` or ``pose``.
+        A model file (:mod:`njf.checkpoint`) whose code is ``handles``, ``pose`` or (a UV model) ``pointnet``.
     resolution : str, optional
         Use the critter at this resolution as the mesh (no ``mesh_path``); without a model
         the default is ``"medium"``, with one the model's training mesh.
@@ -279,6 +386,10 @@ def open_scene(mesh_path=None, model_path=None, resolution: str | None = None, r
         Live-path settings (default: :func:`inference_options` ``(True)``).
     progress : callable(str), optional
         Called with the name of each stage as it starts.
+    uv : {"file", "slim", "lscm"}, optional
+        Open a UV scene showing this map first (a UV model's scene shows its prediction first).
+    surface : Surface, optional
+        The mesh as arrays, instead of ``mesh_path`` or ``resolution``.
 
     Returns
     -------
@@ -288,12 +399,94 @@ def open_scene(mesh_path=None, model_path=None, resolution: str | None = None, r
     ------
     NJFError
         A missing or broken file, a model whose code the viewer cannot drive or that does not
-        fit its network, handle regions that do not transfer.
+        fit its network, handle regions that do not transfer, ``uv`` with a deformation model.
     """
-    if mesh_path is not None and resolution is not None:
+    from njf.checkpoint import read_description
+
+    if sum(x is not None for x in (mesh_path, resolution, surface)) > 1:
         raise NJFError("open a mesh file or the critter at a resolution, not both")
+    if uv is not None and uv not in UV_CHOICES:
+        raise NJFError(f"unknown UV map {uv!r}; valid maps are {', '.join(UV_CHOICES)}")
     inference = inference or inference_options(True)
     say = progress or (lambda stage: None)
+    kind = None if model_path is None else (read_description(model_path).get("z") or {}).get("kind")
+    if uv is not None and kind not in (None, UV_MODEL_KIND):
+        raise NJFError(f"{model_path}: a {kind} model deforms meshes; UV inspection (--uv) takes a mesh "
+                       "and optionally a UV model")
+    source = _mesh(mesh_path, resolution, surface, repair, say)
+    if uv is not None or kind == UV_MODEL_KIND:
+        return _uv_scene(model_path, source, uv, say)
     if model_path is not None:
-        return _model_scene(model_path, mesh_path, resolution, repair, inference, say)
-    return _untrained_scene(mesh_path, resolution or "medium", repair, inference, say)
+        return _model_scene(model_path, source, inference, say)
+    return _untrained_scene(source or _mesh(None, "medium", None, False, say), inference, say)
+
+
+# --------------------------------------------------------------------------
+# Another triangulation of the same surface
+
+
+def triangulations(scene: Scene) -> tuple[str, ...]:
+    """What :func:`retriangulated` can swap ``scene``'s mesh for: the critter's other resolutions, then
+    :data:`DECIMATED` and :data:`SUBDIVIDED` where the result stays between
+    :data:`MIN_DECIMATED` and :data:`MAX_SUBDIVIDED` triangles."""
+    from .cli import RESOLUTIONS
+
+    m = scene.mesh.ops.n_faces
+    critters = tuple(f"critter ({r})" for r in RESOLUTIONS if scene.resolution is not None and r != scene.resolution)
+    return critters + ((DECIMATED,) if m // 4 >= MIN_DECIMATED else ()) + \
+        ((SUBDIVIDED,) if 4 * m <= MAX_SUBDIVIDED else ())
+
+
+def _retriangulate(V: np.ndarray, F: np.ndarray, choice: str, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """libigl's decimation (shortest edge collapsed to its midpoint, a quarter of the faces) or midpoint
+    subdivision (:func:`igl.upsample`: the same piecewise-linear surface, 4x the faces), checked."""
+    import igl
+
+    from njf.mesh import check_solvable
+
+    if choice == SUBDIVIDED:
+        U, G = igl.upsample(V, F)
+    else:
+        U, G, _, _ = igl.decimate(np.asfortranarray(V), np.asfortranarray(F, dtype=np.int32), len(F) // 4)
+    U, G = np.ascontiguousarray(U, dtype=np.float64), np.ascontiguousarray(G, dtype=np.int64)
+    check_solvable(U, G, f"{name}, {choice}")
+    return U, G
+
+
+def retriangulated(scene: Scene, choice: str, inference: InferenceOptions | None = None,
+                   progress: Callable[[str], None] | None = None) -> Scene:
+    """``scene``'s model (or UV maps) on another triangulation of its surface.
+
+    Parameters
+    ----------
+    scene : Scene
+    choice : str
+        One of :func:`triangulations` ``(scene)``.
+    inference, progress
+        As for :func:`open_scene`.
+
+    Returns
+    -------
+    Scene
+        The same model file (handle regions carried over by closest point, as for any other
+        mesh) or, for a UV scene, the same map sources (the file's map does not carry over:
+        SLIM instead).
+
+    Raises
+    ------
+    NJFError
+        An unknown choice, a mesh libigl cannot decimate, a result a Poisson solve cannot use.
+    """
+    offered = triangulations(scene)
+    if choice not in offered:
+        raise NJFError(f"cannot swap this mesh for {choice!r}; offered: {', '.join(offered) or 'nothing'}")
+    uv = None  # a UV model's scene shows the model first again
+    if scene.mode == "uv" and scene.model_path is None:
+        uv = "slim" if scene.uv.initial == "file" else scene.uv.initial
+    if choice.startswith("critter ("):
+        return open_scene(model_path=scene.model_path, resolution=choice[len("critter ("):-1], inference=inference,
+                          progress=progress, uv=uv)
+    (progress or (lambda stage: None))(f"making the {choice.split(' (')[0]} mesh")
+    V, F = _retriangulate(scene.mesh.V, scene.mesh.F, choice, scene.mesh_label)
+    return open_scene(model_path=scene.model_path, inference=inference, progress=progress, uv=uv,
+                      surface=Surface(V, F, f"{scene.mesh_label}, {choice.split(' (')[0]}"))

@@ -11,13 +11,18 @@ and three :class:`app.worker.LatestWorker` threads:
 * ``ground_truth``: converged ARAP (:mod:`app.groundtruth`) for the current code,
   cancelled and restarted when the handles move, started when a gesture ends;
 * ``analysis``: the fold-over count of the latest shown prediction;
-* ``loading``: opening files (meshing, preprocessing, compilation take seconds).
+* ``loading``: opening files (meshing, preprocessing, compilation take seconds), and swapping
+  the mesh for another triangulation of its surface (:meth:`ViewerState.retriangulate`), which
+  keeps the handle targets or pose values, the selection and the undo history;
+* ``uv_worker``: the UV maps of a UV scene (:attr:`ViewerState.uv`, :mod:`app.uvstate`), computed
+  when the panel asks for a map not yet computed.
 
 The code ``z`` is built exactly as the model file says (:meth:`ViewerState.z`):
 handles -> their target positions concatenated in the model's handle order; pose ->
 the parameter values in the model's order. A drag or slider gesture is one undo
 step. Failures become one-line messages (:attr:`ViewerState.messages`); a file that
-does not open leaves the previous scene as it was.
+does not open leaves the previous scene as it was. Files that open go to the front of
+:attr:`ViewerState.recent`, kept between sessions when a ``recent_file`` is given (:mod:`app.recent`).
 """
 from __future__ import annotations
 
@@ -27,12 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import overlays
+from . import overlays, recent as recent_files
 from .groundtruth import GroundTruth, GroundTruthProcess, GroundTruthSolver, Problem
 from .options import ViewerOptions
-from .scene import Scene, inference_options, open_scene
+from .scene import Scene, inference_options, open_scene, retriangulated
 from .stats import Stats
-from .worker import LatestWorker
+from .uvstate import UVInspection
+from .worker import LatestWorker, error_line
 
 #: Message levels.
 INFO, WARNING, ERROR = "info", "warning", "error"
@@ -138,6 +144,8 @@ class ViewerState:
     options : ViewerOptions, optional
     threaded : bool
         Run predictions, ground truth and loading in background threads (``False``: inline, for tests).
+    recent_file : path-like, optional
+        Where the recent-files list persists (:func:`app.recent.default_path` in the viewer; none: in memory).
 
     Attributes
     ----------
@@ -163,18 +171,28 @@ class ViewerState:
         Stage of the file being opened.
     recent : list of str
         Files opened successfully, newest first.
+    uv : UVInspection or None
+        The UV maps of a UV scene (``None`` in deformation scenes).
     messages : list of Message
     stats : Stats
     """
 
-    def __init__(self, scene: Scene, options: ViewerOptions | None = None, threaded: bool = True):
+    def __init__(self, scene: Scene, options: ViewerOptions | None = None, threaded: bool = True,
+                 recent_file=None):
         self.options, self.threaded = options or ViewerOptions(), threaded
         self.predictions = LatestWorker("njf-predict", threaded)
         self.ground_truth_worker = LatestWorker("njf-arap", threaded)
         self.analysis = LatestWorker("njf-analysis", threaded)
         self.loading_worker = LatestWorker("njf-open", threaded)
+        self.uv_worker = LatestWorker("njf-uv", threaded)
         self.messages: list[Message] = []
+        self.recent_file = recent_file
         self.recent: list[str] = []
+        if recent_file is not None:
+            self.recent, problem = recent_files.load(recent_file)
+            if problem is not None:
+                self.say(problem, WARNING)
+        self.uv: UVInspection | None = None
         self.stats = Stats()
         self.overlay: str | None = None
         self.threshold = self.options.distortion_threshold
@@ -192,7 +210,12 @@ class ViewerState:
         if self._truth is not None:
             self._truth.close()
         solver = GroundTruthProcess if self.threaded else GroundTruthSolver
-        self._truth = solver(Problem.of(scene), self.options.arap_chunk)
+        self._truth = None if scene.mode == "uv" else solver(Problem.of(scene), self.options.arap_chunk)
+        if self.uv is not None:
+            self.uv.close()
+        self.uv_worker.cancel()
+        self.uv = None if scene.mode != "uv" else \
+            UVInspection(scene.mesh, scene.uv, scene.mesh_label, self.threaded)
         self.targets = np.array([h.rest for h in scene.handles], dtype=np.float64).reshape(-1, 3)
         self.values = np.array([p.default for p in scene.parameters], dtype=np.float64)
         self.selected: int | None = 0 if scene.handles else None
@@ -209,12 +232,28 @@ class ViewerState:
         self._request_prediction()
         self._request_ground_truth()
 
-    def open(self, mesh=None, model=None, resolution: str | None = None, repair: bool = False) -> None:
-        """Open files in the background; :meth:`poll` swaps the scene in, or reports why not."""
+    def open(self, mesh=None, model=None, resolution: str | None = None, repair: bool = False,
+             uv: str | None = None) -> None:
+        """Open files in the background; :meth:`poll` swaps the scene in, or reports why not.
+
+        ``uv`` (``"file"``, ``"slim"``, ``"lscm"``) opens the mesh as a UV scene showing that map.
+        """
         inference = inference_options(self.options.compile)
 
         def job(cancelled):
-            return open_scene(mesh, model, resolution, repair, inference, progress=self._progress)
+            return open_scene(mesh, model, resolution, repair, inference, progress=self._progress, uv=uv), False
+
+        self.loading = "starting"
+        self.loading_worker.submit(job)
+
+    def retriangulate(self, choice: str) -> None:
+        """Swap the mesh for another triangulation of its surface (:func:`app.scene.triangulations`) in the
+        background, with the same model; the handle targets or pose values, the selection and the undo
+        history carry over when the new scene is swapped in."""
+        scene, inference = self.scene, inference_options(self.options.compile)
+
+        def job(cancelled):
+            return retriangulated(scene, choice, inference, progress=self._progress), True
 
         self.loading = "starting"
         self.loading_worker.submit(job)
@@ -222,16 +261,33 @@ class ViewerState:
     def _progress(self, stage: str) -> None:
         self.loading = stage  # one attribute store: safe from the loading thread
 
-    def open_path(self, path: str, repair: bool = False) -> None:
-        """Open a model file (``.safetensors``) with its training mesh, or a mesh file with the current model."""
+    def open_path(self, path: str, repair: bool = False, uv: str | None = None) -> None:
+        """Open a model file (``.safetensors``) with its training mesh, or a mesh file with the current model.
+
+        In a UV scene, or with ``uv``, a mesh opens as a UV scene (showing ``uv``, else the map shown now).
+        """
         path = path.strip()
         if not path:
             self.say("type a mesh or model file to open", WARNING)
             return
         if Path(path).suffix.lower() == ".safetensors":
             self.open(model=path)
+        elif uv is None and self.uv is not None:
+            shown = self.uv.source
+            self.open(mesh=path, model=self.scene.model_path, repair=repair, uv=None if shown == "model" else shown)
         else:
-            self.open(mesh=path, model=self.scene.model_path, repair=repair)
+            self.open(mesh=path, model=None if uv is not None else self.scene.model_path, repair=repair, uv=uv)
+
+    def open_dropped(self, paths: list[str], repair: bool = False) -> None:
+        """Files dropped onto the window: one mesh, one model, or a model and a mesh to apply it to."""
+        models = [p for p in paths if Path(p).suffix.lower() == ".safetensors"]
+        meshes = [p for p in paths if p not in models]
+        if not paths or len(models) > 1 or len(meshes) > 1:
+            self.say(f"drop one mesh, one model file, or one of each ({len(paths)} files dropped)", WARNING)
+        elif models and meshes:
+            self.open(mesh=meshes[0], model=models[0], repair=repair)
+        else:
+            self.open_path(paths[0], repair)
 
     # -------------------------------------------------------------- messages
 
@@ -393,8 +449,8 @@ class ViewerState:
             self._request_prediction()
 
     def set_ground_truth(self, on: bool) -> None:
-        """Show (and compute) the ARAP ground truth, or stop."""
-        self.show_ground_truth = bool(on)
+        """Show (and compute) the ARAP ground truth, or stop (UV scenes have none)."""
+        self.show_ground_truth = bool(on) and self.mode != "uv"
         if on:
             self._request_ground_truth()
         else:
@@ -408,12 +464,14 @@ class ViewerState:
     # -------------------------------------------------------------- requests
 
     def _request_prediction(self) -> None:
+        if self.mode == "uv":
+            return
         z, overlay, threshold, live = self.z(), self.overlay, self.threshold, self._live
         truth = self.ground_truth if self.ground_truth_current else None
         self.predictions.submit(lambda cancelled: live(z, overlay, threshold, truth))
 
     def _request_ground_truth(self) -> None:
-        if not self.show_ground_truth or self.in_gesture or self.ground_truth_current:
+        if not self.show_ground_truth or self.in_gesture or self.ground_truth_current or self._truth is None:
             return
         z, solver = self.z(), self._truth
         self.ground_truth_worker.submit(lambda cancelled: (solver, solver.solve(z, cancelled)), supersede=True)
@@ -425,7 +483,8 @@ class ViewerState:
 
         Call once per interface frame (main thread).
         """
-        changed = [self._take_scene(), self._take_ground_truth(), self._take_frame(), self._take_flips()]
+        changed = [self._take_scene(), self._take_ground_truth(), self._take_frame(), self._take_flips(),
+                   self._take_uv()]
         return any(changed)
 
     def _take_scene(self) -> bool:
@@ -436,10 +495,50 @@ class ViewerState:
         if loaded.error is not None:
             self.say(loaded.error, ERROR)
             return False
-        self._remember(loaded.value)
-        self._set_scene(loaded.value)
-        self.say(f"opened {loaded.value.label}")
+        scene, keep = loaded.value
+        same_code = [h.name for h in scene.handles] == [h.name for h in self.scene.handles] and \
+            [p.name for p in scene.parameters] == [p.name for p in self.scene.parameters]
+        kept = (self.targets, self.values, self.selected, self._undo, self._redo) \
+            if keep and same_code and scene.mode == self.mode != "uv" else None
+        self._remember(scene)
+        self._set_scene(scene)
+        if kept is not None:
+            self.targets, self.values, self.selected, self._undo, self._redo = kept
+            self._request_prediction()
+        self.say(f"opened {scene.label}")
         return True
+
+    def _take_uv(self) -> bool:
+        """Take computed UV maps; ask for the shown ones not computed yet (after a change of source)."""
+        uv, changed = self.uv, False
+        done = self.uv_worker.poll()
+        if done is not None and done.error is not None:
+            self.say(done.error, ERROR)
+        elif done is not None and done.value is not None and done.value[0] is uv:
+            uv.take(done.value[1])
+            for source in done.value[1]:
+                if source in uv.errors:
+                    self.say(uv.errors[source], ERROR)
+            changed = True
+        if uv is not None and not self.uv_worker.busy and uv.wanted():
+            wanted = uv.wanted()
+
+            def job(cancelled):
+                results = {}
+                for source in wanted:
+                    try:
+                        shown = uv.compute(source, cancelled)
+                    except Exception as e:  # noqa: BLE001 - recorded for this source, so it is not asked again
+                        results[source] = error_line(e)
+                        continue
+                    if shown is None:
+                        return None
+                    results[source] = shown
+                return uv, results
+
+            self.uv_worker.submit(job)
+            return True  # maps are on the way (an inline worker already has them)
+        return changed
 
     def _take_ground_truth(self) -> bool:
         done = self.ground_truth_worker.poll()
@@ -500,18 +599,27 @@ class ViewerState:
                 return True
 
     def _remember(self, scene: Scene) -> None:
+        before = list(self.recent)
         for path in (scene.model_path, scene.mesh_path):
             if path is not None:
                 path = str(Path(path).resolve())
                 self.recent = [path] + [p for p in self.recent if p != path]
         del self.recent[self.options.recent:]
+        if self.recent_file is not None and self.recent != before:
+            try:
+                recent_files.save(self.recent_file, self.recent)
+            except OSError as e:
+                self.say(f"recent files: not saved ({' '.join(str(e).split())})", WARNING)
 
     def close(self) -> None:
         """Stop the background threads."""
         for w in self._workers:
             w.close()
-        self._truth.close()
+        if self._truth is not None:
+            self._truth.close()
+        if self.uv is not None:
+            self.uv.close()
 
     @property
     def _workers(self) -> tuple[LatestWorker, ...]:
-        return self.loading_worker, self.ground_truth_worker, self.predictions, self.analysis
+        return self.loading_worker, self.ground_truth_worker, self.predictions, self.analysis, self.uv_worker

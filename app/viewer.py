@@ -12,6 +12,11 @@ camera motion is suspended until the button is released, and the handle follows 
 mouse in the plane through it facing the camera; holding Shift moves it towards or
 away from the camera instead. Each drag is one undo step (Ctrl+Z / Ctrl+Y, or the
 buttons). Clicks on the panel never reach the scene (ImGui's ``WantCaptureMouse``).
+
+UV scenes are drawn by :class:`app.uvview.UVView` (a click selects a triangle in every view);
+mesh and model files dropped onto the window open through ``ps.set_files_dropped_callback``.
+A new scene's mesh stays hidden until its first prediction is uploaded, so it is built and
+rasterized once, with the predicted vertices, not once at rest and again when they arrive.
 """
 from __future__ import annotations
 
@@ -29,7 +34,10 @@ from njf.errors import NJFError
 from . import overlays
 from .camera import Camera, Drag, pick
 from .options import GROUND_TRUTH_LAYOUTS
+from .scene import UV_CHOICES, triangulations
 from .state import ERROR, WARNING, ViewerState
+from .uvstate import SOURCE_LABELS
+from .uvview import UVView
 
 MESH, HANDLES, TRUTH = "prediction", "handles", "ground truth"
 REGIONS = "handle regions"
@@ -88,6 +96,14 @@ class Viewer:
         self._region_colors: np.ndarray | None = None
         self._region_vertices: np.ndarray | None = None
         self._region_owners: np.ndarray | None = None
+        self._uv = UVView()
+        self._press: tuple[float, float] | None = None  # where a click in a UV scene started
+        self._open_uv: str | None = None  # open meshes as UV scenes showing this map
+        self._triangulation = 0
+
+    def files_dropped(self, paths) -> None:
+        """Polyscope's files-dropped callback: open the mesh and/or model files dropped onto the window."""
+        self.state.open_dropped([str(p) for p in paths], self._repair)
 
     # ------------------------------------------------------------------ frame
 
@@ -107,10 +123,15 @@ class Viewer:
         state = self.state
         if state.scene is not self._scene:
             self._register(state.scene)
+        if state.mode == "uv":
+            if self._uv.sync(state.uv, state.threshold):
+                frame_view(self._uv.extent())
+            return
         if state.frame is not None and state.frame is not self._frame:
             t = time.perf_counter()
             mesh = ps.get_surface_mesh(MESH)
             mesh.update_vertex_positions(state.frame.X)
+            mesh.set_enabled(True)
             self._show_overlay(mesh, state.frame.overlay)
             self._frame = state.frame
             state.stats.record("upload", time.perf_counter() - t)
@@ -122,8 +143,17 @@ class Viewer:
         """A new scene: replace every structure and frame the camera on it."""
         self._end_drag()
         ps.remove_all_structures()
+        shadow = scene.mesh.ops.n_faces <= self.state.options.shadow_faces
+        ps.set_ground_plane_mode("shadow_only" if shadow else "none")
+        if scene.mode == "uv":
+            self._scene, self._frame, self._truth, self._overlay_shown = scene, None, None, None
+            frame_view(self._uv.register(self.state.uv))
+            return
         V, F = scene.mesh.V, scene.mesh.F
-        mesh = ps.register_surface_mesh(MESH, V, F, color=_SURFACE_COLOR, smooth_shade=True)
+        # Hidden until its first prediction: drawing the rest shape first would build and render the
+        # mesh twice (at 100K triangles under llvmpipe, ~0.35 s of the interface's time each).
+        mesh = ps.register_surface_mesh(MESH, V, F, color=_SURFACE_COLOR, smooth_shade=True,
+                                        enabled=self.state.frame is not None)
         self._region_vertices = np.concatenate([h.region for h in scene.handles] or [np.zeros(0, np.int64)])
         self._region_owners = np.repeat(np.arange(len(scene.handles)), [len(h.region) for h in scene.handles])
         self._region_colors = np.tile(_SURFACE_COLOR, (len(V), 1))
@@ -200,6 +230,9 @@ class Viewer:
             else:
                 self._end_drag()
             return
+        if self.state.mode == "uv":
+            self._uv_click(x, y, io.WantCaptureMouse)
+            return
         if io.WantCaptureMouse or self.state.mode != "handles" or not psim.IsMouseClicked(0):
             return
         if ps.get_view_projection_mode() != "perspective":
@@ -214,6 +247,17 @@ class Viewer:
         self.state.begin_drag(i)
         self._drag = Drag(view, self.state.targets[i], x, y, io.KeyShift)
         ps.set_do_default_mouse_interaction(False)
+
+    def _uv_click(self, x: float, y: float, captured: bool) -> None:
+        """A click (press and release within ``pick_pixels``; a drag turns the camera) selects a triangle."""
+        if psim.IsMouseClicked(0):
+            self._press = None if captured else (x, y)
+        elif psim.IsMouseReleased(0) and self._press is not None:
+            (x0, y0), self._press = self._press, None
+            if np.hypot(x - x0, y - y0) <= self.state.options.pick_pixels:
+                face = self._uv.pick(x, y)
+                if face is not None:
+                    self.state.uv.select_face(face)
 
     def _end_drag(self) -> None:
         if self._drag is not None:
@@ -242,12 +286,17 @@ class Viewer:
         psim.SetNextWindowSize((PANEL_WIDTH, 0), psim.ImGuiCond_Always)
         if psim.Begin("NJF Viewer"):
             self._scene_section()
-            if self.state.mode == "handles":
+            self._triangulation_section()
+            if self.state.mode == "uv":
+                self._uv.section(self.state)
+            elif self.state.mode == "handles":
                 self._handles_section()
             else:
                 self._pose_section()
-            self._overlay_section()
-            self._truth_section()
+            if self.state.mode != "uv":
+                self._overlay_section()
+                self._truth_section()
+            self._preset_section()
             self._stats_section()
             self._messages_section()
         psim.End()
@@ -265,15 +314,39 @@ class Viewer:
         if psim.CollapsingHeader("Open"):
             _, self._path = psim.InputText("file", self._path)
             _, self._repair = psim.Checkbox("repair mesh problems", self._repair)
+            if psim.BeginCombo("open as", "deformation" if self._open_uv is None else
+                               f"UV inspection ({SOURCE_LABELS[self._open_uv]})"):
+                for choice in (None, *UV_CHOICES):
+                    label = "deformation" if choice is None else f"UV inspection ({SOURCE_LABELS[choice]})"
+                    if psim.Selectable(label, self._open_uv == choice):
+                        self._open_uv = choice
+                psim.EndCombo()
             if psim.Button("Open"):
-                state.open_path(self._path, self._repair)
+                state.open_path(self._path, self._repair, self._open_uv)
             psim.SameLine()
             if psim.Button("Default critter"):
                 state.open(resolution=state.options.resolution)
             for k, path in enumerate(state.recent):
                 if psim.Selectable(f"{Path(path).name}##recent{k}"):
                     self._path = path
-                    state.open_path(path, self._repair)
+                    state.open_path(path, self._repair, self._open_uv)
+                if psim.IsItemHovered():
+                    psim.SetTooltip(path)
+            psim.TextDisabled("or drop mesh and model files onto the window")
+
+    def _triangulation_section(self) -> None:
+        """Swap the mesh for another triangulation of its surface, keeping the model and the handles or pose."""
+        state = self.state
+        choices = triangulations(state.scene)
+        if not choices or not psim.CollapsingHeader("Triangulation"):
+            return
+        psim.TextWrapped("The same model on another triangulation of this surface: the prediction should not change.")
+        self._triangulation = min(self._triangulation, len(choices) - 1)
+        _, self._triangulation = psim.Combo("mesh##triangulation", self._triangulation, list(choices))
+        psim.BeginDisabled(state.loading is not None)
+        if psim.Button("Swap"):
+            state.retriangulate(choices[self._triangulation])
+        psim.EndDisabled()
 
     def _history_buttons(self) -> None:
         state = self.state
@@ -367,14 +440,52 @@ class Viewer:
         """Where the ground truth is drawn (starts as the options say, the panel changes it)."""
         return self._layout or self.state.options.ground_truth_layout
 
+    def _preset_section(self) -> None:
+        """Presets (:mod:`app.preset`): save the scene as one, open one; named camera views (:mod:`app.views`)."""
+        from . import preset, views
+
+        state, session = self.state, preset.session(self.state)
+        session.poll(state)  # a preset opened from here: apply it once its scene is shown
+        views.take_request()  # after _sync framed a new scene, so the preset's view wins
+        if not psim.CollapsingHeader("Presets and views"):
+            return
+        _, session.path = psim.InputText("preset##path", session.path)
+        psim.BeginDisabled(session.opening)
+        if psim.Button("Open preset"):
+            try:
+                session.open(state, session.path)
+            except NJFError as e:
+                state.say(str(e), ERROR)
+        psim.EndDisabled()
+        psim.SameLine()
+        if psim.Button("Save scene as preset"):
+            try:
+                state.say(f"saved {session.save(state, session.path or 'presets/saved', views.capture())}")
+            except (NJFError, OSError) as e:
+                state.say(str(e), ERROR)
+        _, session.view_name = psim.InputText("view name", session.view_name)
+        psim.SameLine()
+        if psim.Button("Save view"):
+            try:
+                session.save_view(session.view_name, views.capture())
+            except NJFError as e:
+                state.say(str(e), ERROR)
+        for k, name in enumerate(list(session.views)):
+            if psim.Button(f"{name}##view{k}"):
+                views.restore(session.views[name])
+            psim.SameLine()
+            if psim.SmallButton(f"forget##view{k}"):
+                del session.views[name]
+
     def _stats_section(self) -> None:
         state = self.state
         if not psim.CollapsingHeader("Stats", psim.ImGuiTreeNodeFlags_DefaultOpen):
             return
         predictor = state.scene.predictor
-        compiled = predictor.options.compile and predictor.compile_error is None
-        psim.Text(f"live path: {predictor.options.dtype}, {'compiled' if compiled else 'eager'}, "
-                  f"{torch.get_num_threads()} torch thread(s)")
+        if predictor is not None:
+            compiled = predictor.options.compile and predictor.compile_error is None
+            psim.Text(f"live path: {predictor.options.dtype}, {'compiled' if compiled else 'eager'}, "
+                      f"{torch.get_num_threads()} torch thread(s)")
         for line in state.stats.lines():
             psim.Text(line)
 
@@ -420,6 +531,9 @@ def init(backend: str = "auto") -> None:
         detail = " ".join(str(e).split()).replace("[polyscope] [EXCEPTION] ", "")[:160]
         raise NJFError(f"cannot open the viewer window (no display? run it in a desktop session or under "
                        f"xvfb-run): {detail}") from None
+    from . import shaders
+
+    shaders.load()  # the figure materials and colormaps (shaders/)
 
 
 def loop(stop: Callable[[], bool]) -> None:
@@ -437,8 +551,10 @@ def run(state: ViewerState) -> None:
     """Run the window opened by :func:`init` until it is closed."""
     viewer = Viewer(state)
     ps.set_user_callback(viewer.callback)
+    ps.set_files_dropped_callback(viewer.files_dropped)
     try:
         loop(ps.window_requests_close)
     finally:
         ps.clear_user_callback()
+        ps.clear_files_dropped_callback()
         state.close()

@@ -34,8 +34,9 @@ def two_components():
 
 @pytest.fixture(autouse=True)
 def _isolated_cache(tmp_path, monkeypatch):
-    """Every test gets its own on-disk cache folder."""
+    """Every test gets its own on-disk cache folder and viewer settings folder (the recent-files list)."""
     monkeypatch.setenv("NJF_CACHE_DIR", str(tmp_path / "njf-cache"))
+    monkeypatch.setenv("NJF_CONFIG_DIR", str(tmp_path / "njf-config"))
 
 
 @pytest.fixture

@@ -1,0 +1,549 @@
+"""UV maps and their inspection (njf.uvmap, app.uvstate, app.uvview), the triangulation swap, recent
+files and dropped files: the state without a window, the window under openGL_mock, a click through EGL."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import igl
+import numpy as np
+import pytest
+
+from app import overlays, recent
+from app.options import ViewerOptions
+from app.scene import DECIMATED, SUBDIVIDED, open_scene, retriangulated, triangulations
+from app.state import ERROR, WARNING, ViewerState
+from app.uvstate import distortion_overlay
+from njf import metrics
+from njf.errors import MeshError, NJFError, OptionsError
+from njf.evaluate import transfer_to
+from njf.operators import MeshOperators, jacobians
+from njf.shapes import critter, patch, save_mesh, sphere
+from njf.uvdata import slim_uv
+from njf.uvmap import UVMap, corner_jacobians, equal_area, read_uv, reference_uv, uv_stats
+from test_app_state import EAGER, _one_torch_thread, write_model  # noqa: F401 - the fixture applies here too
+
+ROOT = Path(__file__).resolve().parents[1]
+SPOT = ROOT.parent / "shared" / "meshes" / "deform" / "common-3d-test-models" / "spot.obj"
+#: Vertices of the patch whose UV is pushed past a neighbour's, flipping triangles around them.
+PLANTED = (40, 120, 200)
+
+
+def write_uv_obj(path, V, F, UV) -> Path:
+    """An OBJ file with one texture coordinate per vertex (``f a/a b/b c/c``), full precision."""
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in V.tolist()] + [f"vt {u!r} {v!r}" for u, v in UV.tolist()]
+    lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in F]
+    Path(path).write_text("\n".join(lines) + "\n")
+    return Path(path)
+
+
+def planted(V, F) -> np.ndarray:
+    """SLIM's map of the patch with :data:`PLANTED` vertices pushed 2.5 times the way to a neighbour."""
+    UV = slim_uv(V, F)[0]
+    for k in PLANTED:
+        ring = F[(F == k).any(axis=1)].ravel()
+        UV[k] += 2.5 * (UV[ring[ring != k][0]] - UV[k])
+    return UV
+
+
+@pytest.fixture(scope="module")
+def small_patch():
+    return patch("bumpy", 600, seed=1)
+
+
+@pytest.fixture(scope="module")
+def flipped_file(tmp_path_factory, small_patch):
+    """``(path, UV)``: the small patch with a planted-flip map as its texture coordinates."""
+    UV = planted(*small_patch)
+    return write_uv_obj(tmp_path_factory.mktemp("uv") / "flipped.obj", *small_patch, UV), UV
+
+
+# ------------------------------------------------------------------ njf.uvmap
+
+
+def test_read_uv_equals_libigl_and_finds_seams(tmp_path, flipped_file, small_patch):
+    if not SPOT.exists():
+        pytest.skip(f"{SPOT} not available")
+    uv = read_uv(SPOT)
+    _, TC, _, F, FTC, _ = igl.readOBJ(str(SPOT))
+    np.testing.assert_array_equal(uv.corners, TC[FTC])
+    assert uv.seams and uv.corners.shape == (5856, 3, 2)
+    path, UV = flipped_file
+    uv = read_uv(path)
+    assert not uv.seams
+    np.testing.assert_array_equal(uv.vertices, UV)  # written with repr: exact
+    np.testing.assert_array_equal(uv.corners, UV[small_patch[1]])
+    # A quad with relative (negative) indices: fan-triangulated like the geometry, the same corners.
+    quad = tmp_path / "quad.obj"
+    quad.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 2 0\nvt 2 2\nvt 0 2\nf -4/-4 -3/-3 -2/-2 -1/-1\n")
+    np.testing.assert_array_equal(read_uv(quad).corners, [[[0, 0], [2, 0], [2, 2]], [[0, 0], [2, 2], [0, 2]]])
+
+
+TRIANGLE = "v 0 0 0\nv 1 0 0\nv 0 1 0\n"
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("f 1 2 3\n", "no texture coordinates (no vt lines)"),
+    ("vt 0 0\nvt 1 0\nf 1/1 2/2 3/7\n", "face 1 uses texture coordinate 7, but the file has 2"),
+    ("v 1 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\nf 2/2 4 3/3\n",
+     "face 2 has a corner without a texture coordinate"),
+    ("vt 0 0\nvt 1 0\nvt 0 1\nf 1 2 3\n", "the faces use no texture coordinates"),
+    ("vt 0 0\nvt 1\nvt 0 1\nf 1/1 2/2 3/3\n", "texture coordinate 2 has fewer than 2 values"),
+    ("vt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/x 3/3\n", "a texture coordinate index is not an integer"),
+])
+def test_read_uv_refuses_bad_files_with_one_line(tmp_path, text, expected):
+    path = tmp_path / "bad.obj"
+    path.write_text(TRIANGLE + text)
+    with pytest.raises(MeshError) as err:
+        read_uv(path)
+    assert str(err.value).startswith(str(path)) and expected in str(err.value) and "\n" not in str(err.value)
+
+
+def test_read_uv_refuses_other_formats_and_missing_files(tmp_path):
+    save_mesh(tmp_path / "m.ply", *sphere(1))
+    with pytest.raises(MeshError, match="m.ply: texture coordinates are read from OBJ files only"):
+        read_uv(tmp_path / "m.ply")
+    with pytest.raises(MeshError, match="nowhere.obj: no such file"):
+        read_uv(tmp_path / "nowhere.obj")
+
+
+def test_reference_maps_slim_and_lscm(small_patch):
+    V, F = small_patch
+    ops = MeshOperators.build(V, F)
+    np.testing.assert_array_equal(reference_uv(V, F, "slim"), slim_uv(V, F)[0])
+    UV = reference_uv(V, F, "lscm")
+    pinned = np.flatnonzero(np.all(np.isin(UV, [0.0, 1.0]), axis=1) & (UV[:, 1] == 0.0))
+    assert len(pinned) == 2 and sorted(UV[pinned, 0]) == [0.0, 1.0]  # the two pins, exactly
+    J = jacobians(ops.grad2, UV, 2)
+    s = metrics.singular_values(J)
+    assert not metrics.inverted_2d(J).any()
+    assert np.median(s[:, 0] / s[:, 1]) < 1.05  # conformal: nearly equal singular values (measured 1.01)
+    with pytest.raises(NJFError, match="sphere: SLIM needs a disk-like mesh, this one has 0 boundary loops"):
+        reference_uv(*sphere(1), "slim", name="sphere")
+    with pytest.raises(OptionsError, match="unknown UV method 'abf'; valid methods are slim, lscm"):
+        reference_uv(V, F, "abf")
+
+
+def test_stats_equal_njf_metrics_on_planted_flips(small_patch, flipped_file):
+    V, F = small_patch
+    ops = MeshOperators.build(V, F)
+    UV = flipped_file[1]
+    J = jacobians(ops.grad2, UV, 2)
+    seamed = UVMap(UV[F], None)  # the same map as corners only
+    np.testing.assert_allclose(corner_jacobians(ops.grad2, F, seamed.corners), J, atol=1e-12)
+    stats = uv_stats(ops, UVMap.from_vertices(F, UV))
+    expected = metrics.inverted_2d(J)
+    assert stats.flips == expected.sum() >= len(PLANTED)
+    np.testing.assert_array_equal(stats.flipped, expected)
+    np.testing.assert_allclose(stats.distortion, metrics.distortion(J), rtol=1e-12)
+    assert stats.above(10.0) == metrics.distortion_stats(J)["distortion_gt"]
+    scaled = equal_area(ops, UVMap.from_vertices(F, 7.0 * UV))
+    J2 = corner_jacobians(ops.grad2, F, scaled.corners)
+    assert ops.areas @ np.abs(np.linalg.det(J2)) == pytest.approx(ops.areas.sum(), rel=1e-12)
+
+
+# ------------------------------------------------------------------ app.uvstate through the state
+
+
+def test_uv_scene_switches_source_and_compares(flipped_file, small_patch):
+    path, UV = flipped_file
+    state = ViewerState(open_scene(path, uv="file"), threaded=False)
+    assert state.mode == "uv" and state.uv.sources == ("file", "slim", "lscm") and state.frame is None
+    state.wait()
+    ops = state.scene.mesh.ops
+    file_map = state.uv.maps["file"]
+    expected = metrics.inverted_2d(jacobians(ops.grad2, UV, 2))
+    assert file_map.stats.flips == expected.sum() > 0  # scale-free: measured at equal area, flips unchanged
+    state.uv.set_source("slim")
+    state.uv.set_compare("lscm")
+    state.wait()
+    assert set(state.uv.maps) == {"file", "slim", "lscm"}
+    assert state.uv.maps["slim"].stats.flips == 0 and state.uv.maps["lscm"].stats.flips == 0
+    placed = state.uv.layouts()
+    assert list(placed) == ["slim", "lscm"]
+    right = state.uv.display[:, 0].max()
+    slim_x, lscm_x = placed["slim"].points[:, 0], placed["lscm"].points[:, 0]
+    assert right < slim_x.min() < slim_x.max() < lscm_x.min()  # left to right, no overlap
+    # Each layout is its map at the surface's area, turned rigidly: same triangle shapes, same total area.
+    for source, layout in placed.items():
+        e1, e2 = (layout.points[layout.faces[:, k]] - layout.points[layout.faces[:, 0]] for k in (1, 2))
+        area = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum() / 2
+        assert area == pytest.approx(ops.areas.sum(), rel=1e-9), source
+    with pytest.raises(ValueError, match="unknown UV source 'model'; this mesh has file, slim, lscm"):
+        state.uv.set_source("model")
+    state.set_ground_truth(True)  # no ground truth in UV scenes
+    assert not state.show_ground_truth
+    state.close()
+
+
+def test_selecting_a_face_gives_its_triangle_in_every_view(flipped_file):
+    state = ViewerState(open_scene(flipped_file[0], uv="file"), threaded=False)
+    state.uv.set_compare("slim")
+    state.wait()
+    face = int(np.flatnonzero(state.uv.maps["file"].stats.flipped)[0])
+    state.uv.select_face(face)
+    h = state.uv.highlight()
+    F, placed = state.scene.mesh.F, state.uv.layouts()
+    np.testing.assert_array_equal(h.surface, state.uv.display[F[face]])
+    for source in ("file", "slim"):
+        np.testing.assert_array_equal(h.layouts[source], placed[source].points[placed[source].faces[face]])
+        # the layout triangle is the map's triangle up to a similarity: edge length ratios agree
+        corners = state.uv.maps[source].uv.corners[face]
+        ratio = np.linalg.norm(np.diff(h.layouts[source][[0, 1, 2, 0], :2], axis=0), axis=1) / \
+            np.linalg.norm(np.diff(corners[[0, 1, 2, 0]], axis=0), axis=1)
+        np.testing.assert_allclose(ratio, ratio[0], rtol=1e-9)
+    assert h.flipped == {"file": True, "slim": False}
+    assert h.distortion["file"] == state.uv.maps["file"].stats.distortion[face]
+    with pytest.raises(IndexError, match=f"no face {len(F)}"):
+        state.uv.select_face(len(F))
+    state.uv.select_face(None)
+    assert state.uv.highlight() is None
+    state.close()
+
+
+def test_large_meshes_compute_slim_in_a_child_process(monkeypatch, flipped_file):
+    """libigl holds the GIL during SLIM: a threaded state computes it in a child process, with the same result."""
+    from app import uvstate
+
+    monkeypatch.setattr(uvstate, "CHILD_FACES", 0)
+    state = ViewerState(open_scene(flipped_file[0], uv="slim"), threaded=True)
+    assert state.uv._child is not None
+    assert state.wait(120)
+    mesh = state.scene.mesh
+    np.testing.assert_array_equal(state.uv.maps["slim"].uv.vertices, reference_uv(mesh.V, mesh.F, "slim"))
+    state.close()
+
+
+def test_uv_distortion_uses_the_overlay_colormap_and_range(flipped_file):
+    state = ViewerState(open_scene(flipped_file[0], uv="lscm"), threaded=False)
+    state.wait()
+    shown, mesh = state.uv.maps["lscm"], state.scene.mesh
+    drawn = distortion_overlay(shown, 7.0)
+    reference = overlays.distortion(mesh, mesh.V, 7.0)
+    assert (drawn.cmap, drawn.vminmax, drawn.defined_on) == (reference.cmap, reference.vminmax, reference.defined_on)
+    J = jacobians(mesh.ops.grad2, shown.uv.vertices, 2)
+    np.testing.assert_allclose(drawn.values, metrics.distortion(J), rtol=1e-12)
+    lscm = reference_uv(mesh.V, mesh.F, "lscm")  # LSCM's own scale, measured at the surface's area
+    np.testing.assert_allclose(shown.uv.vertices, equal_area(mesh.ops, UVMap.from_vertices(mesh.F, lscm)).vertices)
+    state.close()
+
+
+def test_uv_scene_problems_are_one_line(tmp_path, small_patch, files_models):
+    save_mesh(tmp_path / "plain.obj", *small_patch)
+    with pytest.raises(MeshError, match="plain.obj: no texture coordinates"):
+        open_scene(tmp_path / "plain.obj", uv="file")
+    with pytest.raises(NJFError, match="a handles model deforms meshes; UV inspection"):
+        open_scene(tmp_path / "plain.obj", files_models["handles"], uv="slim")
+    with pytest.raises(NJFError, match="unknown UV map 'abf'"):
+        open_scene(tmp_path / "plain.obj", uv="abf")
+    save_mesh(tmp_path / "ball.obj", *sphere(1))
+    state = ViewerState(open_scene(tmp_path / "ball.obj", uv="slim"), threaded=False)
+    state.wait()
+    assert "ball.obj: SLIM needs a disk-like mesh" in state.uv.errors["slim"]
+    assert state.messages[-1].level == ERROR and "\n" not in state.messages[-1].text
+    state.uv.set_source("lscm")
+    state.wait()  # asked once per source, never again
+    assert set(state.uv.errors) == {"slim", "lscm"} and state.uv_worker.submitted == 2
+    state.close()
+
+
+def test_a_repaired_file_keeps_the_texture_coordinates_of_its_kept_faces(tmp_path, flipped_file, small_patch):
+    V, F = small_patch
+    path = tmp_path / "twice.obj"
+    path.write_text(Path(flipped_file[0]).read_text() + "f 1/1 2/2 3/3\nf 1/1 2/2 3/3\n")  # face 1 twice more
+    with pytest.raises(MeshError, match="rerun with repair"):
+        open_scene(path, uv="file")
+    scene = open_scene(path, uv="file", repair=True)
+    assert scene.notes[0] == "twice.obj: repaired: dropped 2 duplicate faces"
+    np.testing.assert_array_equal(scene.uv.file.corners, flipped_file[1][F])
+    np.testing.assert_array_equal(scene.uv.file.vertices, flipped_file[1])
+
+
+class _StubPredictor:
+    """Stands in for ``njf.uvmodel.UVPredictor`` (the lead's module): SLIM's map, scaled by 1.1."""
+
+    def __init__(self, model, description, V, F):
+        assert description["z"]["kind"] == "pointnet"
+        self.V, self.F = V, F
+
+    def predict(self):
+        return 1.1 * slim_uv(self.V, self.F)[0]
+
+
+def test_uv_model_scene_compares_the_prediction_with_slim(tmp_path, monkeypatch, small_patch):
+    import types
+
+    from njf.checkpoint import describe, save_model
+    from njf.features import FeatureOptions
+    from njf.model import NJF, JacobianMLP
+
+    model = NJF(JacobianMLP(FeatureOptions().dim, 4))
+    save_model(tmp_path / "uv.safetensors", model, describe(model, FeatureOptions(), z={"kind": "pointnet"}))
+    save_mesh(tmp_path / "p.obj", *small_patch)
+    with pytest.raises(NJFError, match="needs a disk-like mesh to parameterize: open a mesh file with it"):
+        open_scene(model_path=tmp_path / "uv.safetensors")
+    monkeypatch.setitem(sys.modules, "njf.uvmodel", types.SimpleNamespace(UVPredictor=_StubPredictor))
+    scene = open_scene(tmp_path / "p.obj", tmp_path / "uv.safetensors")
+    assert scene.mode == "uv" and scene.label == "uv.safetensors on p.obj: UV inspection"
+    state = ViewerState(scene, threaded=False)
+    assert state.uv.sources == ("slim", "lscm", "model") and state.uv.source == "model"
+    state.uv.set_compare("slim")
+    state.wait()
+    model_map, slim = state.uv.maps["model"], state.uv.maps["slim"]
+    np.testing.assert_allclose(model_map.uv.vertices, 1.1 * slim.uv.vertices)  # its own scale is kept
+    np.testing.assert_allclose(model_map.stats.distortion, np.maximum(
+        1.1 * metrics.singular_values(slim.stats.jacobians)[:, 0], 1 / (1.1 * metrics.singular_values(
+            slim.stats.jacobians)[:, 1])), rtol=1e-9)
+    assert model_map.stats.flips == slim.stats.flips == 0
+    state.close()
+
+
+def test_a_trained_uv_model_is_shown_as_njf_uvmodel_predicts(tmp_path, monkeypatch):
+    """A tiny UV model trained as tests/test_uvmodel.py trains one, opened on one of its patches (moved in space)."""
+    from njf import datagen
+    from njf.checkpoint import load_model
+    from njf.dataset import Dataset
+    from njf.train import train
+    from njf.uvmodel import UVPredictor
+    from test_uvmodel import FAST, TINY
+
+    datagen.generate("uv", tmp_path / "set", 8, seed=5, options=TINY, progress=False)
+    path = train(tmp_path / "set", tmp_path / "uv.safetensors", FAST, progress=False).path
+    sample = Dataset(tmp_path / "set").sample(0)
+    V, F = sample["V"] @ np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]) + 2.0, sample["F"]
+    save_mesh(tmp_path / "patch.obj", V, F)
+    state = ViewerState(open_scene(tmp_path / "patch.obj", path), threaded=False)
+    state.uv.set_compare("slim")
+    state.wait()
+    model, desc, _ = load_model(path)
+    shown = state.uv.maps["model"]
+    expected = UVPredictor(model, desc, V, F).predict()
+    np.testing.assert_allclose(shown.uv.vertices, expected, atol=1e-6 * np.ptp(expected))  # float32 network
+    J = jacobians(state.scene.mesh.ops.grad2, shown.uv.vertices, 2)
+    assert shown.stats.flips == metrics.inverted_2d(J).sum()
+    assert state.uv.maps["slim"].stats.flips == 0
+    state.close()
+
+
+# ------------------------------------------------------------------ triangulation swap
+
+
+@pytest.fixture(scope="module")
+def files_models(tmp_path_factory):
+    root = tmp_path_factory.mktemp("uvmodels")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("NJF_CACHE_DIR", str(root / "cache"))
+        write_model(root / "handles.safetensors", *critter("coarse"))
+    return {"handles": root / "handles.safetensors"}
+
+
+def test_triangulations_offered(small_patch, tmp_path):
+    scene = open_scene(resolution="coarse", inference=EAGER)
+    assert triangulations(scene) == ("critter (medium)", "critter (fine)", DECIMATED, SUBDIVIDED)
+    save_mesh(tmp_path / "p.obj", *small_patch)
+    assert triangulations(open_scene(tmp_path / "p.obj", uv="slim")) == (SUBDIVIDED,)  # 600 faces: no 150
+    with pytest.raises(NJFError, match="cannot swap this mesh for 'critter \\(huge\\)'; offered: critter"):
+        retriangulated(scene, "critter (huge)")
+
+
+def _agreement(old_scene, X_old, new_scene, X_new) -> tuple[float, float]:
+    """Mean and max distance of the new prediction from the old one carried over by closest point, per diagonal."""
+    transfer = transfer_to(old_scene.mesh.V, old_scene.mesh.F, new_scene.mesh.V, "new")
+    err = np.linalg.norm(transfer.values(X_old) - X_new, axis=1) / old_scene.diagonal
+    return float(err.mean()), float(err.max())
+
+
+#: Swaps of the coarse critter: agreement bounds (mean, max, per diagonal) of the shipped model's maps; measured
+#: mean/max 0.17%/1.5% (medium, 20K faces), 0.10%/0.38% (subdivided, 12K), 0.37%/2.1% (decimated, 754).
+SWAPS = {"critter (medium)": (0.004, 0.03), SUBDIVIDED: (0.003, 0.01), DECIMATED: (0.008, 0.04)}
+
+
+@pytest.mark.parametrize("choice", list(SWAPS))
+def test_swap_keeps_the_handles_and_the_prediction(choice):
+    """The shipped ARAP model (trained on the coarse critter) with two handles moved (mean displacement 3.9%
+    of the diagonal), swapped to another triangulation: the targets, selection and undo history carry over
+    and the new prediction agrees with the old one carried over by closest point."""
+    from app.cli import DEFAULT_MODEL
+
+    state = ViewerState(open_scene(model_path=DEFAULT_MODEL, resolution="coarse", inference=EAGER), threaded=False)
+    state.move_handle(4, [0.05, 0.12, 0.0])
+    state.move_handle(5, [-0.08, 0.06, 0.02])
+    state.wait()
+    old_scene, X_old, targets = state.scene, state.frame.X, state.targets.copy()
+    state.retriangulate(choice)
+    state.wait()
+    new = state.scene
+    assert new is not old_scene and state.messages[-1].text == f"opened {new.label}"
+    if choice == "critter (medium)":
+        assert new.resolution == "medium" and new.mesh.ops.n_faces > 15_000
+    else:
+        assert new.label == f"model.safetensors on the critter (coarse), {choice.split(' (')[0]}"
+        ratio = new.mesh.ops.n_faces / old_scene.mesh.ops.n_faces
+        assert ratio == pytest.approx(4.0 if choice == SUBDIVIDED else 0.25, rel=0.01)
+    np.testing.assert_array_equal(state.targets, targets)
+    np.testing.assert_array_equal(state.frame.z, targets.ravel())
+    assert state.selected == 5 and state.can_undo
+    moved = np.linalg.norm(X_old - old_scene.mesh.V, axis=1).mean() / old_scene.diagonal
+    mean, worst = _agreement(old_scene, X_old, new, state.frame.X)
+    assert moved > 0.03 and mean < SWAPS[choice][0] and worst < SWAPS[choice][1], (moved, mean, worst)
+    state.undo()
+    np.testing.assert_array_equal(state.targets[5], old_scene.handles[5].rest)  # undo reaches across the swap
+    state.close()
+
+
+# ------------------------------------------------------------------ recent files, dropped files
+
+
+def test_recent_files_persist_and_a_corrupt_list_is_ignored(tmp_path, monkeypatch, flipped_file):
+    monkeypatch.setenv("NJF_CONFIG_DIR", str(tmp_path / "config"))
+    path = recent.default_path()
+    assert path == tmp_path / "config" / "recent.json"
+    scene = open_scene(flipped_file[0], uv="slim")
+    state = ViewerState(scene, ViewerOptions(recent=2), threaded=False, recent_file=path)
+    assert json.loads(path.read_text())["files"] == [str(Path(flipped_file[0]).resolve())]
+    other = tmp_path / "other.obj"
+    save_mesh(other, *patch("cap", 200))
+    state.open_path(str(other))
+    state.wait()
+    assert state.scene.mode == "uv"  # a mesh opened in a UV scene is inspected too
+    expected = [str(other.resolve()), str(Path(flipped_file[0]).resolve())]
+    assert state.recent == expected and recent.load(path) == (expected, None)
+    state.close()
+    again = ViewerState(scene, ViewerOptions(recent=2), threaded=False, recent_file=path)
+    assert again.recent == [expected[1], expected[0]]  # read back, then the scene opened goes first
+    again.close()
+    for text in ("{not json", '{"format": "njf-viewer-recent", "files": [1, 2]}', "[]"):
+        path.write_text(text)
+        broken = ViewerState(scene, threaded=False, recent_file=path)
+        assert broken.messages[0].level == WARNING and "recent files: ignored" in broken.messages[0].text
+        assert broken.recent == [expected[1]] and recent.load(path) == ([expected[1]], None)  # rewritten whole
+        broken.close()
+    assert not list(path.parent.glob(".recent.json.*"))  # no temporary file left behind
+
+
+def test_dropped_files_open_a_model_on_a_mesh(tmp_path, files_models):
+    state = ViewerState(open_scene(resolution="coarse", inference=EAGER), threaded=False)
+    save_mesh(tmp_path / "other.obj", *critter(target_faces=4000))
+    state.open_dropped([str(tmp_path / "other.obj"), str(files_models["handles"])])
+    state.wait()
+    assert state.scene.label == "handles.safetensors on other.obj" and not state.scene.untrained
+    state.open_dropped([str(tmp_path / "a.obj"), str(tmp_path / "b.obj")])
+    assert state.messages[-1].level == WARNING and "2 files dropped" in state.messages[-1].text
+    state.close()
+
+
+def test_view_command_takes_uv():
+    import argparse
+
+    from app.cli import add_parser
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers())
+    assert parser.parse_args(["view", "--mesh", "p.obj", "--uv", "lscm"]).uv == "lscm"
+    assert parser.parse_args(["view", "--mesh", "p.obj"]).uv is None
+
+
+# ------------------------------------------------------------------ the window
+
+
+def test_uv_scene_in_the_window_mock(flipped_file, monkeypatch):
+    ps = pytest.importorskip("polyscope")
+    from app import viewer, uvview
+
+    viewer.init("openGL_mock")
+    ps.set_frame_tick_limit_fps_mode("ignore_limits")
+    grounds, set_ground = [], ps.set_ground_plane_mode
+    monkeypatch.setattr(ps, "set_ground_plane_mode", lambda mode: (grounds.append(mode), set_ground(mode)))
+    state = ViewerState(open_scene(flipped_file[0], uv="file"), ViewerOptions(shadow_faces=500), threaded=False)
+    v = viewer.Viewer(state)
+    ps.set_user_callback(v.callback)
+    try:
+        for _ in range(3):
+            ps.frame_tick()
+        state.wait()
+        ps.frame_tick()
+        assert grounds == ["none"]  # 600 triangles, above shadow_faces
+        flips = state.uv.maps["file"].stats.flips
+        layout = uvview.layout_name("file")
+        assert ps.has_surface_mesh(uvview.SURFACE) and ps.has_surface_mesh(layout)
+        assert ps.get_surface_mesh(uvview.SURFACE + uvview.FLIPPED).n_faces() == flips
+        assert ps.get_surface_mesh(layout + uvview.FLIPPED).n_faces() == flips
+        state.uv.set_compare("slim")
+        state.wait()
+        ps.frame_tick()
+        assert ps.has_surface_mesh(uvview.layout_name("slim"))
+        assert not ps.has_surface_mesh(uvview.layout_name("slim") + uvview.FLIPPED)  # SLIM flips nothing
+        state.uv.select_face(7)
+        ps.frame_tick()
+        for name in (uvview.SURFACE, layout, uvview.layout_name("slim")):
+            assert ps.get_surface_mesh(name + uvview.SELECTED).n_faces() == 1
+        v.files_dropped([str(flipped_file[0]), "x.obj", "y.obj"])  # what polyscope's drop callback calls
+        assert "3 files dropped" in state.messages[-1].text
+    finally:
+        ps.clear_user_callback()
+        ps.remove_all_structures()
+        state.close()
+
+
+EGL_CLICK = textwrap.dedent("""
+    import sys
+    import numpy as np
+    import polyscope as ps
+    import polyscope.imgui as psim
+    from app import viewer, uvview
+    from app.scene import open_scene
+    from app.state import ViewerState
+
+    ps.set_allow_headless_backends(True)
+    try:
+        viewer.init("openGL3_egl")
+    except Exception as e:
+        print(e)
+        sys.exit(77)
+    ps.set_window_size(1280, 800)
+    ps.set_frame_tick_limit_fps_mode("ignore_limits")
+    state = ViewerState(open_scene(sys.argv[1], uv="file"), threaded=False)
+    v = viewer.Viewer(state)
+    ps.set_user_callback(v.callback)
+    ps.frame_tick()
+    state.wait()
+    ps.frame_tick()
+    F = state.scene.mesh.F
+    layout = state.uv.layouts()["file"]
+    areas = np.abs(np.cross(*(layout.points[layout.faces[:, k]] - layout.points[layout.faces[:, 0]]
+                              for k in (1, 2)))[:, 2])
+    face = int(np.argsort(areas)[-len(F) // 3])  # a well-sized triangle, away from the planted flips
+    (x, y), = viewer.camera().project(layout.points[layout.faces[face]].mean(axis=0))[0]
+    io = psim.GetIO()
+    io.AddMousePosEvent(x, y); ps.frame_tick()
+    io.AddMouseButtonEvent(0, True); ps.frame_tick()
+    io.AddMouseButtonEvent(0, False); ps.frame_tick()
+    ps.frame_tick()
+    assert state.uv.selected == face, (state.uv.selected, face)
+    buffer = ps.get_surface_mesh(uvview.SURFACE + uvview.SELECTED).get_buffer("vertexPositions")
+    drawn = np.array([buffer.get_value(i).as_tuple() for i in range(buffer.size())])
+    lift = np.linalg.norm(drawn - state.uv.display[F[face]], axis=1)
+    assert lift.max() < 0.01, lift  # the 3D view highlights the same triangle, just above the surface
+    ps.screenshot(sys.argv[2], transparent_bg=False, include_UI=True)
+    state.close()
+""")
+
+
+def test_egl_click_in_the_layout_selects_the_triangle_in_the_mesh(tmp_path, flipped_file):
+    out = tmp_path / "uv.png"
+    run = subprocess.run([sys.executable, "-c", EGL_CLICK, str(flipped_file[0]), str(out)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "NJF_CACHE_DIR": str(tmp_path / "cache")})
+    if run.returncode == 77:
+        pytest.skip(f"EGL unavailable: {run.stdout.strip()[-200:]}")
+    assert run.returncode == 0, run.stderr[-2000:]
+    from PIL import Image
+
+    pixels = np.asarray(Image.open(out).convert("RGB"), dtype=np.float64)
+    assert pixels.shape == (800, 1280, 3) and pixels.std() > 10
+    orange = (pixels[:, :, 0] > 200) & (np.abs(pixels[:, :, 1] - 140) < 40) & (pixels[:, :, 2] < 60)
+    assert orange.sum() > 20  # the selection markers are drawn
