@@ -11,6 +11,16 @@ Modules, by what they hold:
 * :mod:`app.camera`: screen-space picking and dragging math;
 * :mod:`app.stats`: rolling stage timings;
 * :mod:`app.options`: the viewer's typed settings;
-* :mod:`app.viewer`: the polyscope window (the only module that imports polyscope);
+* :mod:`app.uvstate`: UV inspection's state in plain Python (maps per source, comparison, selected face);
+* :mod:`app.recent`: the recent-files list kept between sessions;
+* :mod:`app.preset`: the preset file format (a figure's scene), to and from a viewer state;
+* :mod:`app.viewer`: the polyscope window;
+* :mod:`app.uvview`: UV inspection in the polyscope window (drawing, picking, its panel section);
+* :mod:`app.views`: named camera views (polyscope's view JSON and the field of view);
+* :mod:`app.render`: the headless ``render`` command (figures from presets);
+* :mod:`app.shaders`: the generated matcaps and colormaps of ``shaders/``, and their loader;
 * :mod:`app.cli`: the ``view`` command.
+
+Only :mod:`app.viewer`, :mod:`app.uvview`, :mod:`app.views`, :mod:`app.render` and
+:mod:`app.shaders`'s loader touch polyscope; everything else runs without a window.
 """
