@@ -89,14 +89,21 @@ def add_parser(subparsers) -> None:
     v.set_defaults(func=_cmd_view)
 
 
-#: The shipped ARAP model of the default scene (see presets/critter-arap/README.md).
-DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "presets" / "critter-arap" / "model.safetensors"
+#: The default scene's preset and its shipped ARAP model (see presets/critter-arap/README.md).
+DEFAULT_PRESET = Path(__file__).resolve().parents[1] / "presets" / "critter-arap"
+DEFAULT_MODEL = DEFAULT_PRESET / "model.safetensors"
 
 
 def run_default() -> int:
-    """Open the default scene (what a bare ``python main.py`` does): the shipped critter ARAP model,
-    applied to the medium (20K-triangle) critter; the untrained model if the file is missing."""
+    """Open the default scene (what a bare ``python main.py`` does): the ``critter-arap`` preset, the shipped
+    ARAP model on the medium (20K-triangle) critter at rest, in the preset's first view; the critter with
+    the untrained model if the model file is missing."""
+    from .preset import load_preset, scene_arguments
+
     options = ViewerOptions()
-    if DEFAULT_MODEL.exists():
-        return start(options, model=DEFAULT_MODEL, resolution=options.resolution)
-    return start(options)
+    if not DEFAULT_MODEL.exists():
+        return start(options)
+    preset = load_preset(DEFAULT_PRESET)
+    scene = scene_arguments(preset)
+    return start(options, scene["mesh_path"], scene["model_path"], scene["resolution"], scene["repair"],
+                 preset=preset)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import threading
 import time
+from pathlib import Path
 
 import igl
 import numpy as np
@@ -371,3 +372,18 @@ def test_shipped_default_model_opens_on_the_medium_critter():
     assert not scene.untrained and scene.mesh.ops.n_faces > 15_000
     assert [h.name for h in scene.handles] == ["foot_fl", "foot_fr", "foot_bl", "foot_br", "head", "tail"]
     assert all(len(r) > 0 for r in scene.regions.values())
+
+
+def test_default_scene_is_the_critter_arap_preset_at_rest(monkeypatch):
+    """A bare ``python main.py`` opens the shipped model on the medium critter, at rest, in the preset's view."""
+    import app.cli as cli
+
+    seen = {}
+    monkeypatch.setattr(cli, "start", lambda options, *args, **kw: seen.update(args=args, kw=kw) or 0)
+    assert cli.run_default() == 0
+    mesh, model, resolution, repair = seen["args"]
+    assert mesh is None and Path(model) == cli.DEFAULT_MODEL and resolution == "medium" and not repair
+    preset = seen["kw"]["preset"]
+    assert next(iter(preset.configurations)) == "rest" and next(iter(preset.views)) == "three-quarter"
+    monkeypatch.setattr(cli, "DEFAULT_MODEL", cli.DEFAULT_PRESET / "missing.safetensors")
+    assert cli.run_default() == 0 and seen["args"] == () and "preset" not in seen["kw"]
