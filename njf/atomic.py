@@ -1,10 +1,25 @@
-"""Atomic file writes: a reader sees the old file or the complete new one."""
+"""Atomic file writes: a reader sees the old file or the complete new one.
+
+A write that fails (a full disk, a read-only or missing folder, a quota) leaves
+the destination as it was, removes its temporary file and raises
+:class:`WriteError`, one line naming the destination and the reason.
+"""
 from __future__ import annotations
 
 import contextlib
 import os
 import tempfile
 from pathlib import Path
+
+from .errors import NJFError
+
+
+class WriteError(NJFError, OSError):
+    """A file could not be written (``"path: cannot write (reason)"``); the old file, if any, is intact.
+
+    Also an ``OSError``, so callers that treat a failed write as optional (the
+    operator cache) catch it as before.
+    """
 
 
 @contextlib.contextmanager
@@ -13,7 +28,8 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
 
     The temporary file lives in the destination folder so the final
     :func:`os.replace` is atomic on POSIX. On error it is removed and ``path``
-    is left untouched.
+    is left untouched; an ``OSError`` of the folder, the writer or the rename
+    becomes a :class:`WriteError`.
 
     Parameters
     ----------
@@ -22,27 +38,36 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
     suffix : str, optional
         Suffix of the temporary file (some writers choose the format from it);
         defaults to the destination's suffix.
+
+    Raises
+    ------
+    WriteError
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix if suffix is not None else path.suffix + ".tmp",
-                               dir=path.parent)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; the result should be an ordinary file
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.",
+                                   suffix=suffix if suffix is not None else path.suffix + ".tmp", dir=path.parent)
+        os.close(fd)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; the result should be an ordinary file
         yield Path(tmp)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+    except BaseException as err:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        if isinstance(err, OSError) and not isinstance(err, WriteError):
+            reason = err.strerror or " ".join(str(err).split()) or type(err).__name__
+            raise WriteError(f"{path}: cannot write ({reason})") from None
         raise
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically."""
+    """Write ``data`` to ``path`` atomically (:class:`WriteError` if it cannot be written)."""
     with atomic_path(path) as tmp:
         Path(tmp).write_bytes(data)

@@ -6,9 +6,22 @@ per backend (3 right-hand sides) with its ratio to SuperLU, the MLP in each
 precision/compilation mode, the whole frame (MLP + solve, what the viewer
 runs per handle move) and libigl's ``arap_solve`` on the same mesh with six
 handle regions, as ratios. Weights are random: timing does not depend on them.
+
+``--memory`` measures peak resident memory instead, each size in a fresh process:
+after the imports, while building the mesh, during preprocessing (operators,
+WKS, factorization: :func:`njf.prepare` without the cache) and on the live path
+(building the :class:`~njf.inference.Predictor` with the viewer's settings and
+allocator tuning, and a hundred frames). Each stage's peak is Linux's ``VmHWM``
+after returning freed heap memory (``malloc_trim``) and resetting it
+(``/proc/self/clear_refs``) at the stage's start. Meshes above 400K triangles are the critter at a quarter
+of the size, subdivided once (``igl.upsample``).
+
+``--soak SECONDS`` drives the live path as a long drag does (a new code every
+frame, the viewer's settings) and prints resident memory over time with its trend.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 
@@ -23,6 +36,8 @@ from .preprocess import PreparedMesh
 
 SIZES = (5_000, 20_000, 100_000, 400_000)
 TARGET_MS = {20_000: 16.0, 100_000: 50.0}  # issue targets for a whole frame on 2 cores
+MEMORY_SIZES = (100_000, 1_000_000)
+_CRITTER_MAX = 400_000  # larger benchmark meshes are subdivided critters
 
 
 def _best_of(fn, repeat: int, warmup: int = 2) -> float:
@@ -150,3 +165,184 @@ def run(sizes=SIZES, wks: bool = True, compile_modes: bool = False, repeat: int 
         write_bytes_atomic(json_path, json.dumps(records, indent=1).encode())
     return records
 
+
+
+# ---------------------------------------------------------------------------
+# Memory
+
+
+def _status_kib(*keys: str) -> dict[str, int]:
+    """Fields of ``/proc/self/status`` in KiB (``VmRSS``: resident now, ``VmHWM``: peak)."""
+    with open("/proc/self/status") as fh:
+        fields = dict(line.split(":", 1) for line in fh)
+    return {k: int(fields[k].split()[0]) for k in keys}
+
+
+def _reset_peak() -> bool:
+    """Return freed heap memory to the system, then reset ``VmHWM`` to the resident size (Linux 4.0+).
+
+    Returns False where the kernel does not allow the reset.
+    """
+    import ctypes
+    import ctypes.util
+
+    with contextlib.suppress(OSError, AttributeError, TypeError):
+        ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim(0)  # glibc: what earlier stages freed
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def bench_mesh(target_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """The critter at ``target_faces`` triangles; above 400K, a quarter of that subdivided once (4x the faces)."""
+    import igl
+
+    from .shapes import critter
+
+    if target_faces <= _CRITTER_MAX:
+        return critter(target_faces=target_faces)
+    V, F = critter(target_faces=target_faces // 4)
+    V, F = igl.upsample(V, F)
+    return np.ascontiguousarray(V, dtype=np.float64), np.ascontiguousarray(F, dtype=np.int64)
+
+
+def memory_record(target_faces: int, frames: int = 100) -> dict:
+    """Peak resident memory (KiB) of each stage, in this process; see the module docstring.
+
+    Returns
+    -------
+    dict
+        ``faces``, ``vertices``, ``arrays_kib`` (the arrays ``V``, ``F``), ``imports_kib``
+        (resident before the mesh), and per stage ``{stage}_peak_kib`` and ``{stage}_kib``
+        (peak during it, resident after it) for ``mesh``, ``preprocessing`` and ``live``;
+        ``peaks_reset`` is False where the kernel refused the reset (peaks are then cumulative).
+    """
+    import torch
+
+    from .inference import Predictor
+    from .model import JacobianMLP
+    from .preprocess import prepare
+    from .runtime import tune_malloc
+
+    rec: dict = {"target_faces": target_faces, "imports_kib": _status_kib("VmRSS")["VmRSS"]}
+    reset = True
+
+    def stage(name, fn):
+        nonlocal reset
+        reset &= _reset_peak()
+        out = fn()
+        now = _status_kib("VmRSS", "VmHWM")
+        rec[f"{name}_peak_kib"], rec[f"{name}_kib"] = now["VmHWM"], now["VmRSS"]
+        return out
+
+    V, F = stage("mesh", lambda: bench_mesh(target_faces))
+    rec |= {"faces": len(F), "vertices": len(V), "arrays_kib": (V.nbytes + F.nbytes) // 1024}
+    mesh = stage("preprocessing", lambda: prepare(V, F, cache_dir=False))
+    torch.manual_seed(0)
+    net = JacobianMLP(mesh.features.shape[1], 18).eval()
+    z = np.zeros(18, dtype=np.float32)
+
+    def live():
+        tune_malloc()  # the viewer's allocator settings for the frame loop
+        predictor = Predictor(net, mesh, Predictor.fastest_options())
+        for i in range(frames):
+            z[0] = 0.01 * i
+            predictor.predict(z)
+        return predictor
+
+    stage("live", live)
+    rec["peaks_reset"] = reset
+    return rec
+
+
+def run_memory(sizes=MEMORY_SIZES, echo=print) -> list[dict]:
+    """:func:`memory_record` of each size in a fresh Python process; prints a table (MiB)."""
+    import subprocess
+    import sys
+
+    from .errors import NJFError
+
+    code = "import json, sys; from njf.bench import memory_record; print(json.dumps(memory_record(int(sys.argv[1]))))"
+    mib = lambda kib: f"{kib / 1024:,.1f}"  # noqa: E731
+    echo("| triangles | vertices | mesh arrays | after imports | preprocessing: peak (after) | "
+         "per triangle | live path: peak (after) |")
+    echo("|---|---|---|---|---|---|---|")
+    records = []
+    for n in sizes:
+        run = subprocess.run([sys.executable, "-c", code, str(n)], capture_output=True, text=True)
+        if run.returncode != 0:
+            raise NJFError(f"bench --memory: the {n}-triangle measurement failed "
+                           f"({(run.stderr.strip().splitlines() or ['killed'])[-1][:200]})")
+        rec = json.loads(run.stdout.strip().splitlines()[-1])
+        records.append(rec)
+        echo(f"| {rec['faces']:,} | {rec['vertices']:,} | {mib(rec['arrays_kib'])} | {mib(rec['imports_kib'])} | "
+             f"{mib(rec['preprocessing_peak_kib'])} ({mib(rec['preprocessing_kib'])}) | "
+             f"{1024 * (rec['preprocessing_peak_kib'] - rec['mesh_kib']) / rec['faces']:,.0f} B | "
+             f"{mib(rec['live_peak_kib'])} ({mib(rec['live_kib'])}) |")
+    echo("(MiB of resident memory; per triangle: the preprocessing peak above the mesh stage's resident size)")
+    if not all(r["peaks_reset"] for r in records):
+        echo("(the kernel refused to reset peak memory: each peak includes the stages before it)")
+    return records
+
+
+def soak(seconds: float, target_faces: int = 20_000, compile_modes: bool = True, echo=print) -> dict:
+    """Drive the live path for ``seconds`` as a long drag does and report resident memory over time.
+
+    The code changes every frame (one handle circles around its rest position, the
+    others stay). The first tenth of the time (at most a minute) is warm-up; the
+    trend is the least-squares slope of resident memory over the rest.
+
+    Returns
+    -------
+    dict
+        ``frames``, ``hz``, ``samples`` ([seconds, frames, RSS KiB] once a second),
+        ``start_kib`` and ``end_kib`` (resident after warm-up and at the end), ``max_kib``,
+        ``slope_kib_per_min`` and ``options`` (the live path's settings).
+    """
+    import torch
+
+    from .inference import InferenceOptions, Predictor
+    from .model import JacobianMLP
+    from .preprocess import prepare
+    from .runtime import tune_malloc
+    from .shapes import critter_handle_regions
+
+    tune_malloc()
+    V, F = bench_mesh(target_faces)
+    mesh = prepare(V, F)
+    regions = critter_handle_regions(V)
+    rest = np.array([V[r].mean(axis=0) for r in regions.values()])
+    torch.manual_seed(0)
+    net = JacobianMLP(mesh.features.shape[1], rest.size).eval()
+    for p in net.parameters():
+        p.data.normal_(0, 0.05)
+    options = Predictor.fastest_options() if compile_modes else InferenceOptions()
+    predictor = Predictor(net, mesh, options)
+    radius = 0.1 * bbox_diagonal(V)
+    warm_up = min(0.1 * seconds, 60.0)
+    samples, frames, start = [], 0, time.perf_counter()
+    next_sample = next_line = 0.0
+    echo(f"soak: critter {len(F):,} triangles, live path {options}, {seconds:.0f} s (warm-up {warm_up:.0f} s)")
+    while (elapsed := time.perf_counter() - start) < seconds:
+        z = rest.copy()
+        z[0] += radius * np.array([np.cos(0.05 * frames), np.sin(0.05 * frames), 0.0])
+        predictor.predict(z.ravel().astype(np.float32))
+        frames += 1
+        if elapsed >= next_sample:
+            samples.append([elapsed, frames, _status_kib("VmRSS")["VmRSS"]])
+            next_sample += 1.0
+        if elapsed >= next_line:
+            echo(f"  {elapsed:7.0f} s  {frames:9,} frames  RSS {samples[-1][2] / 1024:8.1f} MiB")
+            next_line += seconds / 10
+    t, _, rss = np.array([s for s in samples if s[0] >= warm_up] or samples[-2:], dtype=np.float64).T
+    slope = float(np.polyfit(t / 60.0, rss, 1)[0]) if len(t) > 1 else 0.0
+    rec = {"frames": frames, "hz": frames / (time.perf_counter() - start), "samples": samples,
+           "start_kib": int(rss[0]), "end_kib": int(rss[-1]), "max_kib": int(max(s[2] for s in samples)),
+           "slope_kib_per_min": slope, "options": str(options)}
+    echo(f"soak: {frames:,} frames ({rec['hz']:.1f} Hz); RSS after warm-up {rec['start_kib'] / 1024:.1f} MiB, "
+         f"at the end {rec['end_kib'] / 1024:.1f} MiB, peak {rec['max_kib'] / 1024:.1f} MiB; "
+         f"trend {slope:+.1f} KiB/min")
+    return rec

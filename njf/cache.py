@@ -13,7 +13,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import zipfile
 from pathlib import Path
 from typing import Callable
 
@@ -52,7 +51,7 @@ def load_entry(path: Path, key: str) -> dict[str, np.ndarray] | None:
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {name: z[name] for name in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError):
+    except Exception:  # noqa: BLE001 - a corrupt archive raises anything from zipfile, zlib or numpy: a miss
         return None
     try:
         header = json.loads(bytes(arrays.pop("__header__")).decode())

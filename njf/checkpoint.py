@@ -11,6 +11,16 @@ A model file is a ``.safetensors`` file whose metadata holds
 
 Tensors are the model's ``state_dict`` under ``model.*`` and optional extra
 arrays (e.g. handle vertex regions) under ``extra.*``.
+
+Loading checks the file before trusting it: the description's sizes, feature
+settings and code description must agree with each other (a handle code has 3
+numbers per handle, a pose code one per parameter; the feature settings give
+``feature_dim`` numbers per triangle), every weight must have the shape the
+description implies (compared on torch's ``meta`` device before anything is
+allocated, so a hand-edited size cannot make the loader allocate gigabytes) and
+be finite, and the mesh arrays (``extra.source_vertices``, ``extra.source_faces``,
+``extra.region.<handle>``) must index each other. Any failure is one
+:class:`ModelFileError` line naming the file.
 """
 from __future__ import annotations
 
@@ -21,16 +31,23 @@ from pathlib import Path
 import numpy as np
 import torch
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import save_file
+from safetensors.torch import save
 
-from .atomic import atomic_path
-from .errors import ModelFileError
+from .atomic import write_bytes_atomic
+from .dataset import is_finite_number, is_integer
+from .errors import ModelFileError, OptionsError
 from .features import FeatureOptions
 from .model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder
+from .options import options_from_dict
 
 FORMAT = "njf-model"
 FORMAT_VERSION = 1
 ARCHS = ("njf-mlp", "global-mlp")
+#: Integer sizes each architecture's description must give.
+SIZES = {"njf-mlp": ("feature_dim", "z_dim", "hidden", "n_layers", "groups"),
+         "global-mlp": ("z_dim", "n_faces", "hidden", "n_layers", "groups")}
+#: What ``z`` can mean (see the module docstring).
+CODE_KINDS = ("handles", "pose", "pointnet", "raw")
 
 
 def describe(model: NJF, features: FeatureOptions, z: dict | None = None, **extra) -> dict:
@@ -74,8 +91,18 @@ def save_model(path, model: NJF, description: dict, extras: dict[str, np.ndarray
     for k, v in (extras or {}).items():
         tensors[f"extra.{k}"] = torch.as_tensor(np.ascontiguousarray(v))
     meta = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "description": json.dumps(description)}
-    with atomic_path(path, suffix=".safetensors") as tmp:
-        save_file(tensors, str(tmp), metadata=meta)
+    write_safetensors(path, tensors, meta)
+
+
+def write_safetensors(path, tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> None:
+    """Write a safetensors file atomically; a full disk or read-only folder raises :class:`njf.atomic.WriteError`.
+
+    The file is serialized in memory first, so every failure to write is an
+    ``OSError`` of the write itself (``safetensors.torch.save_file`` reports a
+    full disk as its own ``SafetensorError``) and the destination keeps its
+    old content.
+    """
+    write_bytes_atomic(path, save(tensors, metadata=metadata))
 
 
 def read_description(path) -> dict:
@@ -100,11 +127,104 @@ def _open(path):
                              f"(this version reads {FORMAT_VERSION})")
     try:
         desc = json.loads(meta["description"])
+        if not isinstance(desc, dict):
+            raise ValueError(f"a JSON {type(desc).__name__}, not an object")
         if desc.get("arch") not in ARCHS:
             raise ValueError(f"unknown architecture {desc.get('arch')!r}")
-    except (KeyError, ValueError, TypeError, AttributeError) as e:
+    except (KeyError, ValueError, TypeError) as e:
         raise ModelFileError(f"{path}: broken model description ({e})") from None
+    _check_description(path, desc)
     return path, desc, names
+
+
+def _check_description(path: Path, desc: dict) -> None:
+    """Raise :class:`ModelFileError` unless sizes, feature settings and the code description agree."""
+    bad = [key for key in SIZES[desc["arch"]] if not (is_integer(desc.get(key)) and desc[key] >= 1)]
+    if bad:
+        raise ModelFileError(f"{path}: broken model description ({', '.join(bad)} must be positive integers)")
+    try:
+        features = options_from_dict(FeatureOptions, desc.get("features"), "model features")
+    except (OptionsError, TypeError, ValueError) as e:
+        raise ModelFileError(f"{path}: broken model description ({e})") from None
+    if desc["arch"] == "njf-mlp" and features.dim != desc["feature_dim"]:
+        raise ModelFileError(f"{path}: the network takes {desc['feature_dim']} features per triangle, its "
+                             f"feature settings make {features.dim}")
+    _check_code(path, desc.get("z") or {"kind": "raw"}, desc["z_dim"])
+
+
+def _check_code(path: Path, z, z_dim: int) -> None:
+    """Raise :class:`ModelFileError` unless ``z`` is a well-formed code description of length ``z_dim``."""
+    kind = z.get("kind") if isinstance(z, dict) else None
+    if kind not in CODE_KINDS:
+        raise ModelFileError(f"{path}: broken model description ('z' must be an object with kind "
+                             f"{', '.join(map(repr, CODE_KINDS))})")
+    if kind in ("pointnet", "raw"):
+        return
+    key, what = ("handles", "handles") if kind == "handles" else ("parameters", "pose parameters")
+    items = z.get(key) if isinstance(z.get(key), list) else []
+    if kind == "handles":
+        ok = all(isinstance(h, dict) and isinstance(h.get("name"), str) and isinstance(h.get("rest"), list)
+                 and len(h["rest"]) == 3 and all(map(is_finite_number, h["rest"])) for h in items)
+        size, shape = 3 * len(items), "{name, rest: [x, y, z]}"
+    else:
+        ok = all(isinstance(p, dict) and isinstance(p.get("name"), str)
+                 and all(is_finite_number(p.get(k)) for k in ("min", "max", "default"))
+                 and p["min"] <= p["default"] <= p["max"] for p in items)
+        size, shape = len(items), "{name, min <= default <= max}"
+    if not (items and ok) or len({item["name"] for item in items}) != len(items):
+        raise ModelFileError(f"{path}: broken {kind} description in the model file ('z.{key}' must be a non-empty "
+                             f"list of {shape} with distinct names)")
+    if size != z_dim:
+        raise ModelFileError(f"{path}: the model's {len(items)} {what} make a code of length {size}, "
+                             f"but the network takes {z_dim}")
+
+
+def _check_shapes(path: Path, desc: dict, f) -> None:
+    """Compare the file's ``model.*`` tensors with those the description implies, allocating nothing."""
+    stored = {n: tuple(f.get_slice(n).get_shape()) for n in f.keys() if n.startswith("model.")}
+    if desc["n_layers"] > len(stored):  # every layer stores a weight: a larger count is an edit (and slow to build)
+        raise ModelFileError(f"{path}: weights do not match the description (n_layers {desc['n_layers']}, but the "
+                             f"file holds {len(stored)} weight tensors)")
+    try:
+        with torch.device("meta"):
+            expected = {f"model.{k}": tuple(v.shape) for k, v in build_model(desc).state_dict().items()}
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise ModelFileError(f"{path}: weights do not match the description ({_first_line(e)})") from None
+    problems = ([f"{n} missing" for n in expected if n not in stored]
+                + [f"unexpected {n}" for n in stored if n not in expected]
+                + [f"{n} has shape {stored[n]}, the description implies {expected[n]}"
+                   for n in expected if n in stored and stored[n] != expected[n]])
+    if problems:
+        more = f" and {len(problems) - 1} more" if len(problems) > 1 else ""
+        raise ModelFileError(f"{path}: weights do not match the description ({problems[0]}{more})")
+
+
+def _check_extras(path: Path, desc: dict, extras: dict[str, np.ndarray]) -> None:
+    """The training mesh and handle regions stored beside the weights must be a mesh and index into it."""
+    V, F = extras.get("source_vertices"), extras.get("source_faces")
+    if (V is None) != (F is None):
+        raise ModelFileError(f"{path}: holds only one of extra.source_vertices and extra.source_faces")
+    if V is not None:
+        if not (V.ndim == 2 and V.shape[1:] == (3,) and V.dtype.kind == "f" and np.isfinite(V).all()
+                and F.ndim == 2 and F.shape[1:] == (3,) and F.dtype.kind in "iu" and len(F)
+                and F.min() >= 0 and F.max() < len(V)):
+            raise ModelFileError(f"{path}: broken training mesh (extra.source_vertices must be finite (n, 3) "
+                                 f"numbers and extra.source_faces (m, 3) indices into them)")
+    z = desc.get("z") or {}
+    names = {h["name"] for h in z.get("handles", ())} if z.get("kind") == "handles" else set()
+    for key, region in extras.items():
+        if not key.startswith("region."):
+            continue
+        name = key[len("region."):]
+        in_range = region.size and region.min() >= 0 and (V is None or region.max() < len(V))
+        if name not in names or region.ndim != 1 or region.dtype.kind not in "iu" or not in_range:
+            raise ModelFileError(f"{path}: broken handle region extra.{key} (a non-empty list of vertex indices "
+                                 f"of the training mesh, for one of the handles {', '.join(sorted(names)) or '(none)'})")
+
+
+def _first_line(e: BaseException) -> str:
+    """The first line of an exception's message, or its type's name."""
+    return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
 
 
 def load_model(path, z_dim: int | None = None, device: str = "cpu") -> tuple[NJF, dict, dict[str, np.ndarray]]:
@@ -132,12 +252,17 @@ def load_model(path, z_dim: int | None = None, device: str = "cpu") -> tuple[NJF
     if z_dim is not None and desc.get("z_dim") != z_dim:
         raise ModelFileError(f"{path}: the model expects a code of length {desc.get('z_dim')}, this needs {z_dim}")
     try:
-        model = build_model(desc)
-        with safe_open(str(path), framework="pt", device=device) as f:
+        with safe_open(str(path), framework="pt") as f:
+            _check_shapes(path, desc, f)
             state = {n[len("model."):]: f.get_tensor(n) for n in names if n.startswith("model.")}
             extras = {n[len("extra."):]: f.get_tensor(n).numpy() for n in names if n.startswith("extra.")}
+        model = build_model(desc)
         model.load_state_dict(state, strict=True)
     except (KeyError, TypeError, ValueError, RuntimeError, SafetensorError) as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ModelFileError(f"{path}: weights do not match the description ({msg})") from None
+        raise ModelFileError(f"{path}: weights do not match the description ({_first_line(e)})") from None
+    bad = [n for n, t in state.items() if t.is_floating_point() and not torch.isfinite(t).all()]
+    if bad:
+        raise ModelFileError(f"{path}: non-finite weights in model.{bad[0]}" + (f" and {len(bad) - 1} more"
+                                                                               if len(bad) > 1 else ""))
+    _check_extras(path, desc, extras)
     return model.to(device).eval(), desc, extras

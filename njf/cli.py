@@ -1,11 +1,14 @@
 """The library's commands; ``main.py`` adds the viewer's (``view``, and a bare ``python main.py``).
 
 Every failure the user can cause (a bad mesh, a wrong model file, a bad
-option) ends as one line on stderr and exit status 2, never a traceback.
+option, a full disk or a read-only folder) ends as one line on stderr and exit
+status 2, never a traceback; an interrupt (Ctrl+C, SIGINT) ends with
+``interrupted`` and status 130, leaving every file written so far complete.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 
@@ -50,8 +53,19 @@ def _cmd_bench(args) -> int:
     from .runtime import set_threads
 
     set_threads(args.threads)
-    sizes = tuple(args.sizes) if args.sizes else (bench.SIZES[:3] if args.quick else bench.SIZES)
-    bench.run(sizes, wks=not args.no_wks, compile_modes=not args.no_compile, repeat=args.repeat, json_path=args.json)
+    if args.soak:
+        record = bench.soak(args.soak, args.sizes[0] if args.sizes else 20_000, compile_modes=not args.no_compile)
+    elif args.memory:
+        record = bench.run_memory(tuple(args.sizes) if args.sizes else bench.MEMORY_SIZES)
+    else:
+        sizes = tuple(args.sizes) if args.sizes else (bench.SIZES[:3] if args.quick else bench.SIZES)
+        bench.run(sizes, wks=not args.no_wks, compile_modes=not args.no_compile, repeat=args.repeat,
+                  json_path=args.json)
+        return 0
+    if args.json:
+        from .atomic import write_bytes_atomic
+
+        write_bytes_atomic(args.json, json.dumps(record, indent=1).encode())
     return 0
 
 
@@ -83,6 +97,10 @@ def build_parser(extra=()) -> argparse.ArgumentParser:
     b.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
     b.add_argument("--repeat", type=int, default=10)
     b.add_argument("--json", help="also write the records as JSON here")
+    b.add_argument("--memory", action="store_true",
+                   help="peak memory of preprocessing and the live path instead (default sizes 100K and 1M)")
+    b.add_argument("--soak", type=float, metavar="SECONDS",
+                   help="drive the live path this long (first --sizes, default 20K) and report memory over time")
     b.set_defaults(func=_cmd_bench)
 
     from .datagen import add_parser as add_generate
@@ -114,6 +132,10 @@ def main(argv=None, extra=(), default=None) -> int:
         return 130
     except MemoryError:
         print("error: out of memory", file=sys.stderr)
+        return 2
+    except OSError as e:  # a file or folder the OS refuses (permissions, a full disk): it names the file
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"error: {where}{e.strerror or ' '.join(str(e).split())}", file=sys.stderr)
         return 2
 
 

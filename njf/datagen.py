@@ -657,7 +657,10 @@ def _make_folder(out: Path) -> None:
     """Create ``out/samples`` if needed; :class:`njf.dataset.DatasetError` if ``out`` is a file."""
     if out.exists() and not out.is_dir():
         raise ds.DatasetError(f"{out}: exists and is not a folder")
-    (out / ds.SAMPLES_DIR).mkdir(parents=True, exist_ok=True)
+    try:
+        (out / ds.SAMPLES_DIR).mkdir(parents=True, exist_ok=True)
+    except OSError as err:  # a read-only parent, a file where a folder should be
+        raise ds.DatasetError(f"{out}: cannot create the data set folder ({err.strerror or err})") from None
 
 
 def _remove_stale_temporaries(samples: Path, shard: tuple[int, int]) -> None:
@@ -742,7 +745,10 @@ class _ArapJob:
 def _problem(kind: str, V: np.ndarray, handles: str | None, mesh: str | None, options):
     """The :class:`HandleProblem` or :class:`PoseProblem` to generate."""
     if kind == "pose":
-        return PoseProblem(V, options.core_radius, options.core_gap)
+        try:
+            return PoseProblem(V, options.core_radius, options.core_gap)
+        except MeshError as err:
+            raise MeshError(f"{mesh}: {err}" if mesh is not None else str(err)) from None
     if handles is not None:
         return HandleProblem(V, parse_handles(handles, len(V)), options.max_displacement)
     from .shapes import critter_handle_regions

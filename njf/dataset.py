@@ -61,6 +61,7 @@ hidden (``.000123.npz.*.tmp``) and never match the sample names.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import zipfile
@@ -192,15 +193,19 @@ def _check_array(path: Path, name: str, array: np.ndarray, schema: dict) -> None
 def _load_npz(path: Path, names, schema: dict = SAMPLE_ARRAYS) -> dict[str, np.ndarray]:
     """The named members of a sample file, each checked against ``schema``; :class:`DatasetError` if unreadable."""
     try:
-        with np.load(path, allow_pickle=False) as archive:
+        # Our own file handle: np.load leaks its handle when the archive is not a zip file.
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as archive:
             missing = [name for name in names if name not in archive.files]
             if missing:
                 raise DatasetError(f"{path}: corrupt sample (missing {', '.join(missing)})")
             out = {name: archive[name] for name in names}
     except FileNotFoundError:
         raise DatasetError(f"{path}: no such sample") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
-        raise DatasetError(f"{path}: corrupt or truncated sample ({' '.join(str(err).split())})") from None
+    except DatasetError:
+        raise
+    except Exception as err:  # noqa: BLE001 - zipfile, zlib and numpy raise many kinds on a corrupt archive
+        reason = " ".join(str(err).split()) or type(err).__name__
+        raise DatasetError(f"{path}: corrupt or truncated sample ({reason[:200]})") from None
     for name, array in out.items():
         _check_array(path, name, array, schema)
     return out
@@ -335,6 +340,34 @@ def _check_z_spec(path: Path, z, kind: str) -> None:
     if not isinstance(items, list) or not items or not all(isinstance(i, dict) and set(fields) <= set(i)
                                                           for i in items):
         raise DatasetError(f"{path}: corrupt 'z' entry ({key!r} must be a non-empty list of {{{', '.join(fields)}}})")
+    if z["kind"] == "handles":
+        ok = all(_numbers(h["rest"], 3) and isinstance(h["region"], list) and h["region"]
+                 and all(is_integer(i) and i >= 0 for i in h["region"]) for h in items)
+        what = "each handle needs a 3D 'rest' and a non-empty 'region' of vertex indices"
+    else:
+        ok = all(_numbers([p["min"], p["default"], p["max"]], 3) and p["min"] <= p["default"] <= p["max"]
+                 for p in items)
+        what = "each parameter needs numbers min <= default <= max"
+    if not ok or not all(isinstance(i["name"], str) for i in items) or len({i["name"] for i in items}) != len(items):
+        raise DatasetError(f"{path}: corrupt 'z' entry ({what}, and distinct names)")
+
+
+def is_integer(value) -> bool:
+    """A JSON integer (not a bool)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def is_finite_number(value) -> bool:
+    """A finite JSON number (not a bool)."""
+    try:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    except OverflowError:  # an integer too large for a float
+        return False
+
+
+def _numbers(values, count: int) -> bool:
+    """``values`` is a list of ``count`` finite JSON numbers."""
+    return isinstance(values, list) and len(values) == count and all(map(is_finite_number, values))
 
 
 def read_spec(path: str | os.PathLike) -> dict:
@@ -362,6 +395,8 @@ def read_spec(path: str | os.PathLike) -> dict:
             isinstance(s, dict) and isinstance(s.get("label"), str) and isinstance(s.get("hash"), str)
             for s in spec["sources"]):
         bad.append("sources (a list of {label, hash})")
+    if not bad and (spec["count"] < 1 or spec["seed"] < 0):
+        bad.append("count (at least 1) or seed (at least 0)")
     if bad:
         raise DatasetError(f"{path}: corrupt data set description (missing or mistyped {', '.join(bad)})")
     _check_z_spec(path, spec.get("z"), spec["kind"])
@@ -455,6 +490,10 @@ class Dataset:
         V, F, _, _ = load_checked(path)
         if mesh_hash(V, F) != self.spec["mesh_hash"]:
             raise DatasetError(f"{path}: does not match the mesh_hash of {self.path / SPEC_FILE}")
+        outside = [h["name"] for h in self.z_spec.get("handles", ()) if max(h["region"]) >= len(V)]
+        if outside:
+            raise DatasetError(f"{self.path / SPEC_FILE}: handle {outside[0]!r} has vertex indices outside "
+                               f"0..{len(V) - 1} of {path.name}")
         self._n_vertices = len(V)
         return V, F
 
@@ -464,6 +503,8 @@ class Dataset:
             names = os.listdir(self.path / SAMPLES_DIR)
         except FileNotFoundError:
             names = []
+        except OSError as err:  # not a folder, not readable
+            raise DatasetError(f"{self.path / SAMPLES_DIR}: cannot list the samples ({err.strerror or err})") from None
         found = (int(m[1]) for m in map(pattern.fullmatch, names) if m)
         return np.array(sorted(k for k in found if k < self.count), dtype=np.int64)
 

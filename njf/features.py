@@ -99,6 +99,10 @@ def wave_kernel_signature(evals: np.ndarray, evecs: np.ndarray, dim: int, varian
     """
     log_l = np.log(evals)
     e_min, e_max = log_l[0], log_l[-1]
+    if e_max - e_min <= 1e-9 * max(1.0, abs(e_max)):
+        # One distinct eigenvalue (a single triangle, a regular tetrahedron): every band weighs all
+        # eigenpairs alike, the formula's limit; the general case would divide by a zero band width.
+        return np.repeat((evecs**2).mean(axis=1, keepdims=True), dim, axis=1)
     sigma = variance * (e_max - e_min) / dim
     energies = np.linspace(e_min + 2 * sigma, e_max - 2 * sigma, dim)
     coefs = np.exp(-((energies[:, None] - log_l[None, :]) ** 2) / (2 * sigma**2))  # (dim, k)

@@ -40,9 +40,12 @@ Conventions used by :class:`MeshReport`
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import logging
 import os
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -606,7 +609,8 @@ def _read_with_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray, int]:
     """PLY, STL, glTF via trimesh (never processed); PLY triangle strips via libigl."""
     import trimesh
 
-    mesh = trimesh.load(path, process=False, maintain_order=True, force="mesh")
+    with _quiet("trimesh"):
+        mesh = trimesh.load(path, process=False, maintain_order=True, force="mesh")
     V = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float64)
     F = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
     if len(F) == 0 and path.suffix.lower() == ".ply" and _ply_elements(path).get("tristrips", 0):
@@ -616,6 +620,26 @@ def _read_with_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray, int]:
 
         V, F = igl.read_triangle_mesh(str(path))
     return V, F, 0
+
+
+@contextlib.contextmanager
+def _quiet(logger_name: str):
+    """Silence a library's logger and warnings while it parses a file.
+
+    trimesh logs a traceback to stderr when, e.g., an ASCII STL's normals do not
+    parse (it drops them and reads the faces), and numpy warns when a corrupt PLY
+    casts NaN to an index; the commands print one line (or nothing), never those.
+    What the file really holds is then judged by :func:`validate_mesh`.
+    """
+    logger = logging.getLogger(logger_name)  # its modules' loggers ("trimesh.util", ...) inherit the level
+    level = logger.level
+    logger.setLevel(logging.CRITICAL + 1)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        logger.setLevel(level)
 
 
 _READERS = {".obj": _read_obj, ".off": _read_off}

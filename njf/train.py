@@ -535,9 +535,30 @@ def read_state(path) -> tuple[dict, dict[str, torch.Tensor]]:
             tensors = {k: f.get_tensor(k) for k in f.keys()}
         if meta.get("format") != STATE_FORMAT or meta.get("format_version") != str(STATE_VERSION):
             raise ValueError(f"format {meta.get('format')!r} version {meta.get('format_version')!r}")
-        return json.loads(meta["state"]), tensors
-    except (SafetensorError, OSError, ValueError, KeyError) as e:
-        raise NJFError(f"{path}: not a readable training state ({str(e).splitlines()[0]})") from None
+        info = json.loads(meta["state"])
+        _check_state(info)
+        return info, tensors
+    except (SafetensorError, OSError, ValueError, KeyError, TypeError) as e:
+        raise NJFError(f"{path}: not a readable training state ({(str(e).splitlines() or [type(e).__name__])[0]})"
+                       ) from None
+
+
+#: The JSON entries of a training state and their types (``None`` allowed where listed twice).
+_STATE_ENTRIES = {"epoch": (int,), "options": (dict,), "dataset": (dict,), "samples": (dict,), "history": (list,),
+                  "best": (dict, type(None)), "plateau": (dict,), "z_standardization": (dict, type(None)),
+                  "param_groups": (list,)}
+
+
+def _check_state(info) -> None:
+    """Raise ``ValueError`` naming what is wrong in a training state's JSON (hand edits, other versions)."""
+    if not isinstance(info, dict):
+        raise ValueError("its description is not a JSON object")
+    for key, types in _STATE_ENTRIES.items():
+        if not isinstance(info.get(key), types):
+            raise ValueError(f"entry {key!r} is missing or not a {' or '.join(t.__name__ for t in types)}")
+    counts = info["samples"]
+    if not all(isinstance(counts.get(k), int) for k in ("train", "val")):
+        raise ValueError("entry 'samples' needs integer 'train' and 'val' counts")
 
 
 def restore_state(info: dict, tensors: dict, model: NJF, optimizer: torch.optim.Optimizer) -> None:
@@ -648,8 +669,12 @@ class _Run:
                          "world_size": procs.world, "device": str(procs.device),
                          "samples": counts}
         if info:
-            restore_state(info, tensors, self.model, self.optimizer)
-            self.plateau = Plateau(**info["plateau"])
+            try:
+                restore_state(info, tensors, self.model, self.optimizer)
+                self.plateau = Plateau(**info["plateau"])
+            except (RuntimeError, KeyError, ValueError, TypeError) as e:  # tensors or entries edited or truncated
+                detail = (str(e).splitlines() or [type(e).__name__])[0][:200]
+                raise NJFError(f"{state_path(out)}: the training state does not fit this run ({detail})") from None
             self.history, self.best, self.start = info["history"], info["best"], info["epoch"]
 
     def description(self, model: NJF, metrics: dict) -> dict:

@@ -1,0 +1,533 @@
+"""Bad input through every command that reads a mesh, a model file or a data set.
+
+Each case must either work (exit 0) or exit 2 with exactly one line on stderr that
+names the file, and never print a traceback. Commands run in-process through
+``njf.cli.main`` (what ``main.py`` runs) with the viewer's ``view`` registered; the
+window itself is replaced by a stub, so a case that would get as far as opening it
+is reported as such. A few cases run as real ``python main.py`` processes.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from app import render as app_render
+from app import shaders as app_shaders
+from app.cli import add_parser as add_view_parser
+from njf import cli
+from njf.checkpoint import describe, save_model
+from njf.dataset import sample_path, write_json, write_sample
+from njf.errors import NJFError
+from njf.features import FeatureOptions
+from njf.mesh import load_mesh, mesh_hash
+from njf.model import NJF, JacobianMLP
+from njf.shapes import critter, save_mesh, sphere
+
+ROOT = Path(__file__).resolve().parents[1]
+BAD = ROOT.parent / "shared" / "meshes" / "bad"
+FEATURES = FeatureOptions(wks_dim=8, n_eigen=16)
+NO_WINDOW = "cannot open a window or start EGL (stub: none in tests)"
+COMMANDS = (add_view_parser, app_render.add_parser, app_shaders.add_parser)  # what main.py registers
+TRI_OBJ = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
+
+
+# ---------------------------------------------------------------------------
+# Fixtures: a data set, a model, generated bad meshes
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    """Module-wide folder with its own NJF cache (module fixtures run before the per-test cache fixture)."""
+    root = tmp_path_factory.mktemp("entry")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("NJF_CACHE_DIR", str(root / "cache"))
+        yield root
+
+
+@pytest.fixture(scope="module")
+def data(work):
+    """A handle data set of 6 samples on an icosphere: two handle regions moved rigidly."""
+    path = work / "data"
+    (path / "samples").mkdir(parents=True)
+    save_mesh(path / "source.obj", *sphere(2))
+    V, F = load_mesh(path / "source.obj")
+    regions = [np.flatnonzero(V[:, 0] < -0.3), np.flatnonzero(V[:, 0] > 0.3)]
+    rests = np.array([V[r].mean(0) for r in regions])
+    rng = np.random.default_rng(0)
+    for k in range(6):
+        d = rng.uniform(-0.1, 0.1, (2, 3))
+        write_sample(sample_path(path, k), (rests + d).ravel(), V + np.where(V[:, :1] < 0, d[0], d[1]), 1, 0.0, 0.0)
+    write_json(path / "dataset.json", {
+        "format": "njf-dataset", "version": 1, "kind": "arap", "source": "source.obj", "mesh_hash": mesh_hash(V, F),
+        "z": {"kind": "handles", "handles": [{"name": n, "rest": r.tolist(), "region": g.tolist()}
+                                             for n, r, g in zip(("left", "right"), rests, regions)]},
+        "params": {}, "seed": 0, "count": 6})
+    return path
+
+
+@pytest.fixture(scope="module")
+def model(work, data):
+    """A handle model of the data set (random hidden weights), written as training writes one."""
+    spec = json.loads((data / "dataset.json").read_text())
+    V, F = load_mesh(data / "source.obj")
+    torch.manual_seed(0)
+    net = NJF(JacobianMLP(FEATURES.dim, 6, hidden=32, n_layers=3))
+    torch.nn.init.normal_(net.net.last.weight, std=0.01)
+    z = {"kind": "handles", "handles": [{"name": h["name"], "rest": h["rest"]} for h in spec["z"]["handles"]]}
+    extras = {"source_vertices": V, "source_faces": F,
+              **{f"region.{h['name']}": np.asarray(h["region"]) for h in spec["z"]["handles"]}}
+    path = work / "model.safetensors"
+    save_model(path, net, describe(net, FEATURES, z, mesh_hash=mesh_hash(V, F)), extras)
+    return path
+
+
+def generated_meshes(folder: Path) -> list[Path]:
+    """The generated bad cases of the issue, and their neighbours in other formats."""
+    folder.mkdir(exist_ok=True)
+    garbage = np.random.default_rng(6).bytes(4096)
+    save_mesh(folder / "critter.obj", *critter("coarse"))
+    critter_obj = (folder / "critter.obj").read_bytes()
+    (folder / "critter.obj").unlink()
+    cases = {
+        "empty.obj": b"", "empty.ply": b"", "empty.stl": b"",
+        **{f"garbage.{ext}": garbage for ext in ("obj", "off", "ply", "stl", "glb")},
+        "truncated.obj": critter_obj[: critter_obj.index(b"\nf ") // 2],  # cut among the vertices
+        "truncated_faces.obj": critter_obj.rstrip().rsplit(b" ", 1)[0],  # the last face lost its last corner
+        "past.obj": (TRI_OBJ + "f 1 2 9\n").encode(),
+        "huge_index.obj": (TRI_OBJ + "f 1 2 99999999999999999999\n").encode(),
+        "nan.obj": b"v 0 0 0\nv 1 nan 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\n",
+        "inf.off": b"OFF\n4 2 0\n0 0 0\n1 inf 0\n0 1 0\n0 0 1\n3 0 1 2\n3 0 2 3\n",
+        "tri.obj": TRI_OBJ.encode(),
+    }
+    for name, blob in cases.items():
+        (folder / name).write_bytes(blob)
+    save_mesh(folder / "tri.ply", np.eye(3), np.array([[0, 1, 2]]))
+    import trimesh
+
+    stl = trimesh.exchange.stl.export_stl_ascii(trimesh.Trimesh(*sphere(1), process=False))
+    (folder / "bad_normals.stl").write_text(stl.replace("facet normal", "facet normal x", 1))
+    return sorted(folder / name for name in [*cases, "tri.ply", "bad_normals.stl"])
+
+
+SHARED_BAD = sorted(p for p in BAD.rglob("*") if p.is_file()) if BAD.is_dir() else []
+GENERATED = ["empty.obj", "empty.ply", "empty.stl", "garbage.obj", "garbage.off", "garbage.ply", "garbage.stl",
+             "garbage.glb", "truncated.obj", "truncated_faces.obj", "past.obj", "huge_index.obj", "nan.obj", "inf.off",
+             "tri.obj", "tri.ply", "bad_normals.stl"]
+
+
+@pytest.fixture(scope="module")
+def generated(work):
+    return {p.name: p for p in generated_meshes(work / "generated")}
+
+
+@pytest.fixture
+def no_window(monkeypatch):
+    """``view`` and ``render`` stop where they would start polyscope (one backend per process: the tests'
+    is the mock)."""
+    from app import viewer
+
+    def refuse(*args):
+        raise NJFError(NO_WINDOW)
+
+    monkeypatch.setattr(viewer, "init", refuse)
+    monkeypatch.setattr(app_render, "start_headless", refuse)
+
+
+# ---------------------------------------------------------------------------
+# Checking one run
+
+
+_BAR = re.compile(r".*\d+/\d+ \[")  # a tqdm progress bar line
+
+
+def problem_lines(err: str) -> list[str]:
+    """Lines of stderr that are not indented progress stages or progress bars."""
+    lines = [line.rsplit("\r", 1)[-1] for line in err.splitlines()]
+    return [line for line in lines if line.strip() and not line.startswith("  ") and not _BAR.match(line)]
+
+
+def assert_clean(rc: int, err: str, name: str, what: str) -> str:
+    """Exit 0 with nothing to complain about, or 2 with one ``error:`` line naming ``name``; returns that line."""
+    assert "Traceback" not in err, f"{what}: traceback\n{err[-3000:]}"
+    lines = problem_lines(err)
+    if rc == 0:
+        assert lines == [], f"{what}: exit 0 but stderr says {lines}"
+        return ""
+    assert rc == 2, f"{what}: exit status {rc}, stderr {err[-500:]!r}"
+    assert len(lines) == 1 and lines[0].startswith("error: "), f"{what}: stderr is not one error line: {lines}"
+    assert name in lines[0] or lines[0] == f"error: {NO_WINDOW}", f"{what}: the error does not name {name}: {lines[0]}"
+    return lines[0]
+
+
+def run_main(argv: list[str], capsys) -> tuple[int, str]:
+    """``python main.py ARGV`` in this process: exit status and stderr, with the warnings a user would see."""
+    with warnings.catch_warnings(record=True) as warned:
+        warnings.simplefilter("always")
+        rc = cli.main([str(a) for a in argv], extra=COMMANDS)
+    shown = "".join(warnings.formatwarning(w.message, w.category, w.filename, w.lineno, "") for w in warned)
+    return rc, shown + capsys.readouterr().err
+
+
+def preset(folder: Path, mesh: Path, model: Path) -> Path:
+    """A figure preset of ``model`` on the mesh file ``mesh`` (what ``render`` takes)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "preset.json").write_text(json.dumps({"format": "njf-preset", "version": 1, "mesh": {"file": str(mesh)},
+                                                    "methods": [{"name": "njf", "label": "NJF", "model": str(model)}]}))
+    return folder / "preset.json"
+
+
+def mesh_commands(mesh: Path, model: Path, data: Path, out: Path) -> dict[str, list]:
+    """Every command that takes a mesh file (``render`` through a preset naming it)."""
+    return {
+        "predict": ["predict", "--model", model, "--mesh", mesh, "--out", out / "predicted.obj"],
+        "generate arap": ["generate", "arap", "--mesh", mesh, "--out", out / "arap", "--count", 1, "--quiet"],
+        "generate pose": ["generate", "pose", "--mesh", mesh, "--out", out / "pose", "--count", 1, "--quiet"],
+        "generate uv": ["generate", "uv", "--mesh", mesh, "--out", out / "uv", "--count", 1, "--quiet"],
+        "eval": ["eval", "--model", model, "--data", data, "--mesh", mesh, "--json"],
+        "view": ["view", "--mesh", mesh, "--no-compile"],
+        "view --model": ["view", "--mesh", mesh, "--model", model, "--no-compile"],
+        "render": ["render", preset(out / "preset", mesh, model), "--out", out / "figure"],
+    }
+
+
+# ---------------------------------------------------------------------------
+# Meshes through every command
+
+
+def _every_command(path: Path, model: Path, data: Path, out: Path, capsys) -> dict[str, str]:
+    results = {}
+    for what, argv in mesh_commands(path, model, data, out).items():
+        rc, err = run_main(argv, capsys)
+        results[what] = assert_clean(rc, err, path.name, f"{what} {path.name}")
+    return results
+
+
+@pytest.mark.skipif(not SHARED_BAD, reason=f"mesh collection not found at {BAD}")
+@pytest.mark.parametrize("path", SHARED_BAD, ids=lambda p: p.name)
+def test_shared_bad_meshes_through_every_command(path, model, data, tmp_path, capsys, no_window):
+    results = _every_command(path, model, data, tmp_path, capsys)
+    # Nothing here is a triangulation of the model's sphere or the critter: predict and eval refuse them all.
+    assert results["predict"] and results["eval"] and results["view"]
+
+
+@pytest.mark.parametrize("name", GENERATED)
+def test_generated_bad_meshes_through_every_command(name, generated, model, data, tmp_path, capsys, no_window):
+    results = _every_command(generated[name], model, data, tmp_path, capsys)
+    expected = {"empty": "empty file", "garbage": "", "truncated.obj": "",
+                "truncated_faces": "truncated or malformed file", "past": "out-of-range", "huge_index": "",
+                "nan": "non-finite", "inf": "non-finite", "tri": "not a triangulation of the training surface",
+                "bad_normals": ""}
+    key = next(k for k in expected if name.startswith(k))
+    assert expected[key] in results["predict"], results["predict"]
+    if not name.startswith(("tri", "bad_normals")):  # valid meshes (bad_normals is an icosphere of the model's
+        # surface: predict, eval and render take it; generate uv makes or drops its sample)
+        assert all(results.values()), results
+
+
+def test_a_good_mesh_works_where_a_bad_one_fails(model, data, tmp_path, capsys):
+    """The control case: the model's own training mesh goes through predict and eval."""
+    rc, err = run_main(["predict", "--model", model, "--mesh", data / "source.obj", "--out", tmp_path / "p.obj"],
+                       capsys)
+    assert (rc, problem_lines(err)) == (0, [])
+    V, F = load_mesh(tmp_path / "p.obj")
+    assert V.shape == (162, 3) and np.isfinite(V).all()
+    rc, err = run_main(["eval", "--model", model, "--data", data, "--mesh", data / "source.obj", "--json"], capsys)
+    assert (rc, problem_lines(err)) == (0, [])
+
+
+def test_repair_is_reported_then_the_next_problem_named(tmp_path, capsys, no_window):
+    """``view --repair`` repairs a bunny with unreferenced vertices, then names why it cannot drive it."""
+    bunny = BAD / "common-3d-test-models" / "stanford-bunny.obj"
+    if not bunny.exists():
+        pytest.skip("mesh collection not available")
+    rc, err = run_main(["view", "--mesh", bunny, "--repair", "--no-compile"], capsys)
+    line = assert_clean(rc, err, bunny.name, "view --repair")
+    assert "critter's handle regions" in line
+
+
+def test_predict_refuses_another_surface_before_preprocessing(model, tmp_path, monkeypatch):
+    """A mesh that is not the training surface is refused before its (expensive) preprocessing."""
+    from njf import evaluate
+
+    calls = []
+    monkeypatch.setattr(evaluate, "prepare_for", lambda *a: calls.append(a))
+    save_mesh(tmp_path / "far.obj", *sphere(2, radius=3.0))
+    with pytest.raises(NJFError, match="far.obj: not a triangulation of the training surface"):
+        evaluate.predict(model, tmp_path / "far.obj", tmp_path / "out.obj")
+    assert calls == [] and not (tmp_path / "out.obj").exists()
+
+
+def test_a_single_triangle_prepares_to_finite_features(generated):
+    from njf.preprocess import prepare
+
+    V, F = load_mesh(generated["tri.obj"])
+    assert np.isfinite(prepare(V, F, FEATURES, cache_dir=False).features).all()
+
+
+# ---------------------------------------------------------------------------
+# Model files
+
+
+def _edited(src: Path, dst: Path, description=None, tensors=None, metadata=None) -> Path:
+    from safetensors import safe_open
+
+    with safe_open(str(src), "pt") as f:
+        meta = f.metadata()
+    if description is not None:
+        meta = {**meta, "description": json.dumps(description(json.loads(meta["description"])))}
+    save_file(tensors(load_file(str(src))) if tensors else load_file(str(src)), str(dst),
+              metadata=metadata(meta) if metadata else meta)
+    return dst
+
+
+def _without_handles_rest(desc):
+    return {**desc, "z": {"kind": "handles", "handles": [{"name": "left"}, {"name": "right"}]}}
+
+
+def _nan_first_layer(tensors):
+    return {k: v * float("nan") if k.endswith("first.weight") else v for k, v in tensors.items()}
+
+
+MODEL_CASES = {
+    "truncated": ("not a model file", None),
+    "png": ("not a model file", None),
+    "pickle": ("not a model file", None),
+    "dataset": ("not a model file", None),
+    "other_format": ("not an NJF model file", dict(metadata=lambda m: {**m, "format": "njf-train-state"})),
+    "other_version": ("model format version '2' is not supported", dict(metadata=lambda m: {**m, "format_version": "2"})),
+    "z_wrong_size": ("the model's 3 handles make a code of length 9, but the network takes 6",
+                     dict(description=lambda d: {**d, "z": {**d["z"], "handles": d["z"]["handles"] + [
+                         {"name": "extra", "rest": [0, 0, 0]}]}})),
+    "z_dim_edited": ("the model's 2 handles make a code of length 6, but the network takes 9",
+                     dict(description=lambda d: {**d, "z_dim": 9})),
+    "handle_without_rest": ("broken handles description", dict(description=_without_handles_rest)),
+    "features_edited": ("the network takes 14 features per triangle, its feature settings make 18",
+                        dict(description=lambda d: {**d, "features": {**d["features"], "wks_dim": 12}})),
+    "unknown_feature": ("unknown option(s) 'wks'", dict(description=lambda d: {**d, "features": {"wks": 3}})),
+    "z_not_an_object": ("'z' must be an object", dict(description=lambda d: {**d, "z": "handles"})),
+    "huge_hidden": ("has shape", dict(description=lambda d: {**d, "hidden": 400_000})),
+    "huge_depth": ("n_layers 1000000000, but the file holds",
+                   dict(description=lambda d: {**d, "n_layers": 10**9})),
+    "architecture": ("unknown architecture 'resnet'", dict(description=lambda d: {**d, "arch": "resnet"})),
+    "description_not_json": ("broken model description", dict(metadata=lambda m: {**m, "description": "{oops"})),
+    "nan_weights": ("non-finite weights in model.net.first.weight", dict(tensors=_nan_first_layer)),
+    "region_out_of_range": ("broken handle region extra.region.left",
+                            dict(tensors=lambda t: {**t, "extra.region.left": torch.tensor([10_000])})),
+    "half_a_mesh": ("holds only one of extra.source_vertices and extra.source_faces",
+                    dict(tensors=lambda t: {k: v for k, v in t.items() if k != "extra.source_faces"})),
+}
+
+
+@pytest.fixture(scope="module")
+def bad_models(work, model, data):
+    folder = work / "models"
+    folder.mkdir()
+    out = {}
+    for name, (_, edit) in MODEL_CASES.items():
+        path = folder / f"{name}.safetensors"
+        if edit:
+            _edited(model, path, **edit)
+        out[name] = path
+    out["truncated"].write_bytes(model.read_bytes()[: model.stat().st_size // 2])
+    out["png"].write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(300))
+    torch.save({"model.net.first.weight": torch.zeros(3)}, out["pickle"])  # a pickle: refused, never unpickled
+    out["dataset"].write_bytes(sample_path(data, 0).read_bytes())
+    return out
+
+
+@pytest.mark.parametrize("case", list(MODEL_CASES))
+def test_bad_model_files_through_every_command(case, bad_models, data, tmp_path, capsys, no_window):
+    path, expected = bad_models[case], MODEL_CASES[case][0]
+    for what, argv in {
+        "predict": ["predict", "--model", path, "--mesh", data / "source.obj", "--out", tmp_path / "p.obj"],
+        "eval": ["eval", "--model", path, "--data", data, "--json"],
+        "view": ["view", "--model", path, "--no-compile"],
+        "render": ["render", preset(tmp_path / "preset", data / "source.obj", path), "--out", tmp_path / "figure"],
+    }.items():
+        rc, err = run_main(argv, capsys)
+        line = assert_clean(rc, err, path.name, f"{what} {case}")
+        assert rc == 2 and expected in line, f"{what} {case}: {line}"
+    assert not (tmp_path / "p.obj").exists()
+
+
+def test_a_huge_size_in_a_model_file_allocates_nothing(bad_models):
+    """``hidden: 400000`` would be 640 GB of weights: the shapes are compared before anything is built."""
+    import resource
+
+    from njf.checkpoint import load_model
+    from njf.errors import ModelFileError
+
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(ModelFileError, match="has shape"):
+        load_model(bad_models["huge_hidden"])
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 200_000  # KiB
+
+
+TRAIN = ["--epochs", 1, "--batch", 3, "--val", 0.0, "--wks-dim", 8, "--n-eigen", 16, "--hidden", 32, "--layers", 3]
+
+
+@pytest.fixture(scope="module")
+def trained(work, data):
+    """A model and its training state after one epoch."""
+    path = work / "trained.safetensors"
+    assert cli.main([str(a) for a in ["train", "--data", data, "--out", path, *TRAIN]]) == 0
+    return path
+
+
+STATE_EDITS = {
+    "truncated": lambda blob, meta, tensors: blob[: len(blob) // 2],
+    "no rng state": lambda blob, meta, tensors: ({k: v for k, v in tensors.items() if k != "rng.torch"}, meta),
+    "weights of another shape": lambda blob, meta, tensors: (
+        {k: (v[:1] if k.endswith("first.bias") else v) for k, v in tensors.items()}, meta),
+    "broken plateau record": lambda blob, meta, tensors: (
+        tensors, {**meta, "state": json.dumps({**json.loads(meta["state"]), "plateau": {"x": 1}})}),
+}
+
+
+@pytest.mark.parametrize("edit", list(STATE_EDITS))
+def test_a_broken_training_state_is_one_line(edit, trained, data, tmp_path, capsys):
+    from safetensors import safe_open
+
+    model = tmp_path / "m.safetensors"
+    model.write_bytes(trained.read_bytes())
+    state = Path(str(model) + ".train-state")
+    blob = Path(str(trained) + ".train-state").read_bytes()
+    (tmp_path / "orig").write_bytes(blob)
+    with safe_open(str(tmp_path / "orig"), "pt") as f:
+        meta = f.metadata()
+    edited = STATE_EDITS[edit](blob, meta, load_file(str(tmp_path / "orig")))
+    if isinstance(edited, bytes):
+        state.write_bytes(edited)
+    else:
+        save_file(edited[0], str(state), metadata=edited[1])
+    rc, err = run_main(["train", "--data", data, "--out", model, "--resume", "--epochs", 2], capsys)
+    assert_clean(rc, err, state.name, f"train --resume with a {edit} state")
+    assert rc == 2
+
+
+def test_codes_of_the_wrong_size(model, data, tmp_path, capsys):
+    for flag, value, expected in (("--z", "[1, 2]", "--z must be a list of 6 numbers"),
+                                  ("--z", "[1, 2, 3, 4, 5, 1e999]", "--z must be a list of 6 numbers"),
+                                  ("--handles", '{"left": [1, 2]}', "--handles 'left' must be a list of 3 numbers"),
+                                  ("--handles", '{"elbow": [0, 0, 0]}', "valid options are left, right"),
+                                  ("--pose", '{"bend": 1}', "this model's code is 'handles'"),
+                                  ("--z", "{not json", "--z: neither a JSON file nor valid JSON")):
+        rc, err = run_main(["predict", "--model", model, "--mesh", data / "source.obj", "--out", tmp_path / "p.obj",
+                            flag, value], capsys)
+        assert "Traceback" not in err and rc == 2 and problem_lines(err) == [f"error: {problem_lines(err)[0][7:]}"]
+        assert expected in err, err
+
+
+# ---------------------------------------------------------------------------
+# Data sets
+
+
+def _dataset_variants(data: Path, root: Path) -> dict[str, tuple[Path, str, str]]:
+    """``{case: (folder, file the error must name, phrase or phrases of which one must be in it)}``."""
+    import shutil
+
+    spec = json.loads((data / "dataset.json").read_text())
+    handles = spec["z"]["handles"]
+    edits = {
+        "truncated_sample": (lambda p: sample_path(p, 0).write_bytes(sample_path(p, 0).read_bytes()[:300]),
+                             "000000.npz", "corrupt or truncated sample"),
+        "z_wrong_size": (lambda p: write_sample(sample_path(p, 1), np.zeros(9), np.zeros((162, 3)), 1, 0.0, 0.0),
+                         "000001.npz", "expected (6,) and (162, 3)"),
+        "X_wrong_size": (lambda p: write_sample(sample_path(p, 2), np.zeros(6), np.zeros((10, 3)), 1, 0.0, 0.0),
+                         "000002.npz", "expected (6,) and (162, 3)"),
+        "pickled_sample": (lambda p: np.savez(sample_path(p, 0), z=np.array([{}], dtype=object), X=np.zeros((162, 3)),
+                                              iterations=1, rel_change=0.0, energy=0.0),
+                           "000000.npz", "corrupt or truncated sample"),
+        "other_version": ({**spec, "version": 2}, "dataset.json", "unsupported data set version 2"),
+        "other_format": ({**spec, "format": "njf-model"}, "dataset.json", "not an NJF data set"),
+        "hand_edited_json": (lambda p: (p / "dataset.json").write_text("{\"format\": \"njf-dataset\", "),
+                             "dataset.json", "unreadable"),
+        "rest_not_3d": ({**spec, "z": {"kind": "handles", "handles": [{**handles[0], "rest": [0, 0]}, handles[1]]}},
+                        "dataset.json", "corrupt 'z' entry"),
+        "region_past_the_mesh": ({**spec, "z": {"kind": "handles", "handles": [{**handles[0], "region": [500]},
+                                                                               handles[1]]}},
+                                 "dataset.json", "vertex indices outside 0..161"),
+        "count_zero": ({**spec, "count": 0}, "dataset.json", "count (at least 1)"),
+        "source_missing": (lambda p: (p / "source.obj").unlink(), "source.obj", "no such file"),
+        "source_edited": (lambda p: save_mesh(p / "source.obj", *sphere(2, radius=0.7)), "source.obj",
+                          "does not match the mesh_hash"),
+        "samples_not_a_folder": (lambda p: shutil.rmtree(p / "samples") or (p / "samples").write_text("x"),
+                                 "samples", "cannot list the samples"),
+        "no_samples": (lambda p: [f.unlink() for f in (p / "samples").iterdir()], "data",
+                       ("no finished samples", "no training samples")),
+    }
+    out = {}
+    for case, (edit, name, phrase) in edits.items():
+        folder = root / case / "data"
+        shutil.copytree(data, folder)
+        if callable(edit):
+            edit(folder)
+        else:
+            (folder / "dataset.json").write_text(json.dumps(edit))
+        out[case] = (folder, name, phrase)
+    return out
+
+
+def test_bad_data_sets_through_eval_and_train(model, data, tmp_path, capsys):
+    for case, (folder, name, phrase) in _dataset_variants(data, tmp_path).items():
+        argvs = {"eval": ["eval", "--model", model, "--data", folder, "--json"]}
+        if case not in ("truncated_sample", "z_wrong_size", "X_wrong_size", "pickled_sample"):
+            # train reads every sample before its first step; a bad one is refused as eval refuses it
+            argvs["train"] = ["train", "--data", folder, "--out", tmp_path / f"{case}.safetensors", "--epochs", 1,
+                              "--wks-dim", 8, "--n-eigen", 16, "--hidden", 32, "--layers", 3]
+        for what, argv in argvs.items():
+            rc, err = run_main(argv, capsys)
+            line = assert_clean(rc, err, name, f"{what} {case}")
+            phrases = (phrase,) if isinstance(phrase, str) else phrase
+            assert rc == 2 and any(p in line for p in phrases), f"{what} {case}: {line}"
+
+
+def test_eval_refuses_a_model_for_another_code(model, data, tmp_path, capsys):
+    """A data set whose codes are 9 long (3 handles) against a 6-input model."""
+    import shutil
+
+    other = tmp_path / "three"
+    shutil.copytree(data, other)
+    spec = json.loads((other / "dataset.json").read_text())
+    h = spec["z"]["handles"]
+    spec["z"]["handles"] = [h[0], h[1], {**h[0], "name": "third", "region": [0]}]
+    (other / "dataset.json").write_text(json.dumps(spec))
+    for k in range(6):
+        write_sample(sample_path(other, k), np.zeros(9), np.zeros((162, 3)), 1, 0.0, 0.0)
+    rc, err = run_main(["eval", "--model", model, "--data", other, "--json"], capsys)
+    line = assert_clean(rc, err, model.name, "eval")
+    assert "takes codes of length 6" in line and "codes of length 9" in line
+
+
+# ---------------------------------------------------------------------------
+# Real processes (what a user runs)
+
+
+def _main_py(*argv, timeout=60, **env) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "main.py", *map(str, argv)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, **env})
+
+
+def test_real_processes_exit_with_one_line(generated, bad_models, data, work, tmp_path):
+    """The same contract end to end: imports, argument parsing, exit status, nothing but the line."""
+    env = {"NJF_CACHE_DIR": str(work / "cache"), "DISPLAY": "", "WAYLAND_DISPLAY": ""}
+    runs = {  # (argv, file the error names, exit status)
+        "predict": (["predict", "--model", bad_models["z_wrong_size"], "--mesh", data / "source.obj", "--out",
+                     tmp_path / "p.obj"], "z_wrong_size.safetensors", 2),
+        "check": (["check", generated["bad_normals.stl"]], "", 0),  # trimesh logs a traceback reading it
+        "view": (["view", "--mesh", generated["garbage.glb"], "--no-compile"], "garbage.glb", 2),
+    }
+    for what, (argv, name, status) in runs.items():
+        run = _main_py(*argv, **env)
+        assert_clean(run.returncode, run.stderr, name, what)
+        assert run.returncode == status and (run.stdout == "") == (status == 2)
