@@ -76,8 +76,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .atomic import atomic_path
-from .checkpoint import build_model, describe, load_model, save_model
+from .checkpoint import build_model, describe, load_model, save_model, write_safetensors
 from .errors import NJFError, OptionsError
 from .evaluate import dataset_identity, evaluate_model, live_predictor, map_metrics, other_mesh, prepare_for
 from .features import FeatureOptions
@@ -503,8 +502,6 @@ def state_path(model_path) -> Path:
 
 def save_state(path, model: NJF, optimizer: torch.optim.Optimizer, info: dict) -> None:
     """Write the training state atomically (safetensors: weights, Adam state, RNG; JSON metadata: ``info``)."""
-    from safetensors.torch import save_file
-
     opt = optimizer.state_dict()
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     for pid, entry in opt["state"].items():
@@ -512,8 +509,7 @@ def save_state(path, model: NJF, optimizer: torch.optim.Optimizer, info: dict) -
     tensors["rng.torch"] = torch.get_rng_state()
     meta = {"format": STATE_FORMAT, "format_version": str(STATE_VERSION),
             "state": json.dumps({**info, "param_groups": opt["param_groups"]})}
-    with atomic_path(path, suffix=".safetensors") as tmp:
-        save_file(tensors, str(tmp), metadata=meta)
+    write_safetensors(path, tensors, meta)
 
 
 def read_state(path) -> tuple[dict, dict[str, torch.Tensor]]:

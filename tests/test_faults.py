@@ -342,9 +342,7 @@ def limited_writes(small, tmp_path_factory):
 
 @pytest.mark.parametrize("name", [
     "sample", "data set json", "model file", "cache entry", "mesh",
-    pytest.param("training state", marks=pytest.mark.xfail(
-        strict=True, reason="njf/train.py save_state writes through safetensors' save_file, which reports a failed "
-                            "write as a SafetensorError: use njf.checkpoint.write_safetensors"))])
+    "training state"])
 def test_a_real_failed_write_is_one_line_and_keeps_the_previous_file(limited_writes, name):
     out, report = limited_writes
     path, kind, text, content = report["results"][name]
@@ -389,3 +387,41 @@ def test_a_really_read_only_folder(small, tmp_path, capsys):
         assert (out / "p.obj").read_bytes() == b"previous" and sorted(os.listdir(out)) == ["p.obj"]
     finally:
         out.chmod(0o755)
+
+
+# ---------------------------------------------------------------------------
+# Memory over a long drag
+
+
+@pytest.mark.xfail(strict=True, reason="njf/inference.py enters a new torch._inductor.config.patch() on every "
+                                       "compiled call; each leaves a ContextVar behind (~170-350 B per frame)")
+def test_the_compiled_live_path_allocates_nothing_per_frame():
+    """Python-level allocations that survive frames (what ``bench --soak`` sees as a slow RSS climb), over the
+    second thousand frames of a drag: a leak keeps growing there, bounded caches have stopped."""
+    import tracemalloc
+
+    from njf.inference import Predictor
+    from njf.preprocess import prepare
+
+    mesh = prepare(*sphere(3), FeatureOptions(wks_dim=8, n_eigen=16))
+    torch.manual_seed(0)
+    predictor = Predictor(JacobianMLP(mesh.features.shape[1], 6).eval(), mesh, Predictor.fastest_options())
+    z = np.zeros(6, dtype=np.float32)
+
+    def drag(frames):
+        for i in range(frames):
+            z[0] = 0.001 * i
+            predictor.predict(z)
+
+    drag(50)
+    tracemalloc.start()
+    try:
+        drag(1000)  # caches that fill up and stop (torch's own) fill up here
+        before = tracemalloc.take_snapshot()
+        drag(1000)
+        grown = sum(s.size_diff for s in tracemalloc.take_snapshot().compare_to(before, "filename"))
+    finally:
+        tracemalloc.stop()
+    # 100 bytes a frame: 36 MB over an hour at 100 Hz. Measured: about 170-350 B/frame before the fix, 0-20 KB in
+    # all after it (torch's allocator and caches fluctuate).
+    assert grown < 100_000, f"{grown} bytes kept over 1000 frames ({predictor.compile_error or 'compiled'})"
