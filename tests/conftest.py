@@ -1,7 +1,9 @@
 """Shared fixtures: real meshes from ../shared/meshes (skipped when absent) and small synthetic ones."""
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 from pathlib import Path
 
 import igl
@@ -46,3 +48,18 @@ def knight():
 
 def slow_enabled() -> bool:
     return os.environ.get("NJF_SLOW") == "1"
+
+
+@contextlib.contextmanager
+def time_limit(seconds: float):
+    """Fail instead of hanging (the alarm interrupts Python code, not a stuck C call)."""
+    def expire(signum, frame):
+        raise TimeoutError(f"took longer than {seconds} s")
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)

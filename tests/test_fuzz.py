@@ -16,7 +16,6 @@ import contextlib
 import json
 import logging
 import os
-import signal
 import tempfile
 import time
 import warnings
@@ -36,6 +35,8 @@ from njf.features import FeatureOptions
 from njf.mesh import load_checked, mesh_hash, read_mesh, validate_mesh
 from njf.model import NJF, JacobianMLP
 from njf.shapes import save_mesh, sphere
+
+from conftest import time_limit
 
 BAD = Path(__file__).resolve().parents[1].parent / "shared" / "meshes" / "bad"
 SHARED_SEEDS = ("cgal/fused_vertices.off", "cgal/non_manifold_face_graph.off", "geometry-central/triple_vierbein.obj",
@@ -103,21 +104,6 @@ def mutate(data: bytes, rng: np.random.Generator) -> bytes:
         order = rng.permutation(len(lines))
         return b"\n".join(lines[i] for i in order)
     return rng.bytes(int(rng.integers(0, 4096)))  # garbage
-
-
-@contextlib.contextmanager
-def time_limit(seconds: float):
-    """Raise ``TimeoutError`` in Python code running longer than ``seconds``."""
-    def expire(signum, frame):
-        raise TimeoutError(f"took longer than {seconds} s")
-
-    previous = signal.signal(signal.SIGALRM, expire)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, previous)
 
 
 class _Records(logging.Handler):

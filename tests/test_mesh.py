@@ -5,7 +5,6 @@ import ast
 import contextlib
 import csv
 import re
-import signal
 import tempfile
 import time
 from pathlib import Path
@@ -27,6 +26,8 @@ from njf.mesh import (
     validate_mesh,
 )
 
+from conftest import time_limit
+
 MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 needs_meshes = pytest.mark.skipif(not MESHES.is_dir(), reason=f"mesh collection not found at {MESHES}")
 MESH_SUFFIXES = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
@@ -40,21 +41,6 @@ def _manifest() -> list[dict[str, str]]:
 
 
 MANIFEST = _manifest()
-
-
-@contextlib.contextmanager
-def time_limit(seconds: float):
-    """Fail instead of hanging (the alarm interrupts Python code, not a stuck C call)."""
-    def expire(signum, frame):
-        raise TimeoutError(f"took longer than {seconds} s")
-
-    previous = signal.signal(signal.SIGALRM, expire)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, previous)
 
 
 def report_of(relpath: str) -> MeshReport:
