@@ -4,6 +4,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import textwrap
 from pathlib import Path
 
 import igl
@@ -63,3 +64,23 @@ def time_limit(seconds: float):
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, previous)
+
+
+#: The start of a test script that opens the viewer's window headlessly (EGL) at 1280 x 800; it exits 77
+#: (the caller skips) where EGL is unavailable.
+EGL_WINDOW = textwrap.dedent("""
+    import sys
+    import numpy as np
+    import polyscope as ps
+    import polyscope.imgui as psim
+    from app import viewer
+
+    ps.set_allow_headless_backends(True)
+    try:
+        viewer.init("openGL3_egl")
+    except Exception as e:
+        print(e)
+        sys.exit(77)
+    ps.set_window_size(1280, 800)
+    ps.set_frame_tick_limit_fps_mode("ignore_limits")
+""")

@@ -26,6 +26,7 @@ from njf.shapes import critter, patch, save_mesh, sphere
 from njf.uvdata import slim_uv
 from njf.uvmap import UVMap, corner_jacobians, equal_area, read_uv, reference_uv, uv_stats
 from test_app_state import EAGER, _one_torch_thread, write_model  # noqa: F401 - the fixture applies here too
+from conftest import EGL_WINDOW
 
 ROOT = Path(__file__).resolve().parents[1]
 SPOT = ROOT.parent / "shared" / "meshes" / "deform" / "common-3d-test-models" / "spot.obj"
@@ -489,23 +490,11 @@ def test_uv_scene_in_the_window_mock(flipped_file, monkeypatch):
         state.close()
 
 
-EGL_CLICK = textwrap.dedent("""
-    import sys
-    import numpy as np
-    import polyscope as ps
-    import polyscope.imgui as psim
-    from app import viewer, uvview
+EGL_CLICK = EGL_WINDOW + textwrap.dedent("""
+    from app import uvview
     from app.scene import open_scene
     from app.state import ViewerState
 
-    ps.set_allow_headless_backends(True)
-    try:
-        viewer.init("openGL3_egl")
-    except Exception as e:
-        print(e)
-        sys.exit(77)
-    ps.set_window_size(1280, 800)
-    ps.set_frame_tick_limit_fps_mode("ignore_limits")
     state = ViewerState(open_scene(sys.argv[1], uv="file"), threaded=False)
     v = viewer.Viewer(state)
     ps.set_user_callback(v.callback)

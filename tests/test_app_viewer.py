@@ -23,6 +23,7 @@ from app.scene import inference_options, open_scene  # noqa: E402
 from app.state import ERROR, ViewerState  # noqa: E402
 from njf.shapes import critter  # noqa: E402
 from test_app_state import _one_torch_thread, write_model  # noqa: E402,F401 - the fixture applies here too
+from conftest import EGL_WINDOW  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -170,24 +171,11 @@ def test_overlays_ground_truth_and_a_bad_file_in_the_window(app, tmp_path):
     assert not ps.has_surface_mesh(viewer.TRUTH)
 
 
-SCREENSHOT = textwrap.dedent("""
-    import sys
-    import numpy as np
-    import polyscope as ps
-    import polyscope.imgui as psim
+SCREENSHOT = EGL_WINDOW + textwrap.dedent("""
     import torch
-    from app import viewer
     from app.scene import inference_options, open_scene
     from app.state import ViewerState
 
-    ps.set_allow_headless_backends(True)
-    try:
-        viewer.init("openGL3_egl")
-    except Exception as e:
-        print(e)
-        sys.exit(77)
-    ps.set_window_size(1280, 800)
-    ps.set_frame_tick_limit_fps_mode("ignore_limits")
     torch.set_num_threads(1)
     state = ViewerState(open_scene(resolution="coarse", inference=inference_options(False)))
     v = viewer.Viewer(state)
