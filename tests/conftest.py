@@ -84,3 +84,12 @@ EGL_WINDOW = textwrap.dedent("""
     ps.set_window_size(1280, 800)
     ps.set_frame_tick_limit_fps_mode("ignore_limits")
 """)
+
+
+@contextlib.contextmanager
+def module_folder(tmp_path_factory, name: str):
+    """A module-wide folder with its own NJF cache (module fixtures run before the per-test cache fixture)."""
+    root = tmp_path_factory.mktemp(name)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("NJF_CACHE_DIR", str(root / "cache"))
+        yield root

@@ -26,7 +26,7 @@ from njf.shapes import critter, patch, save_mesh, sphere
 from njf.uvdata import slim_uv
 from njf.uvmap import UVMap, corner_jacobians, equal_area, read_uv, reference_uv, uv_stats
 from test_app_state import EAGER, _one_torch_thread, write_model  # noqa: F401 - the fixture applies here too
-from conftest import EGL_WINDOW
+from conftest import EGL_WINDOW, module_folder
 
 ROOT = Path(__file__).resolve().parents[1]
 SPOT = ROOT.parent / "shared" / "meshes" / "deform" / "common-3d-test-models" / "spot.obj"
@@ -335,9 +335,7 @@ def test_a_trained_uv_model_is_shown_as_njf_uvmodel_predicts(tmp_path, monkeypat
 
 @pytest.fixture(scope="module")
 def files_models(tmp_path_factory):
-    root = tmp_path_factory.mktemp("uvmodels")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("NJF_CACHE_DIR", str(root / "cache"))
+    with module_folder(tmp_path_factory, "uvmodels") as root:
         write_model(root / "handles.safetensors", *critter("coarse"))
     return {"handles": root / "handles.safetensors"}
 

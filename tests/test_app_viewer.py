@@ -23,7 +23,7 @@ from app.scene import inference_options, open_scene  # noqa: E402
 from app.state import ERROR, ViewerState  # noqa: E402
 from njf.shapes import critter  # noqa: E402
 from test_app_state import _one_torch_thread, write_model  # noqa: E402,F401 - the fixture applies here too
-from conftest import EGL_WINDOW  # noqa: E402
+from conftest import EGL_WINDOW, module_folder  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -41,9 +41,7 @@ def window():
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     """A handle model with random weights on the coarse critter, opened (one torch thread, as in test_app_state)."""
-    root = tmp_path_factory.mktemp("viewer")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("NJF_CACHE_DIR", str(root / "cache"))
+    with module_folder(tmp_path_factory, "viewer") as root:
         write_model(root / "handles.safetensors", *critter("coarse"))
         return open_scene(model_path=root / "handles.safetensors", inference=inference_options(False))
 

@@ -32,6 +32,7 @@ from njf.features import FeatureOptions
 from njf.mesh import load_mesh, mesh_hash
 from njf.model import NJF, JacobianMLP
 from njf.shapes import critter, save_mesh, sphere
+from conftest import module_folder
 
 ROOT = Path(__file__).resolve().parents[1]
 BAD = ROOT.parent / "shared" / "meshes" / "bad"
@@ -47,10 +48,7 @@ TRI_OBJ = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
 
 @pytest.fixture(scope="module")
 def work(tmp_path_factory):
-    """Module-wide folder with its own NJF cache (module fixtures run before the per-test cache fixture)."""
-    root = tmp_path_factory.mktemp("entry")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("NJF_CACHE_DIR", str(root / "cache"))
+    with module_folder(tmp_path_factory, "entry") as root:
         yield root
 
 

@@ -31,6 +31,8 @@ from njf.shapes import save_mesh, sphere, two_spheres
 from njf.train import (Plateau, Standardization, TrainOptions, add_parser as add_train_parser,
                        untrained_model, read_state, resumed_options, shard, state_path, train)
 
+from conftest import module_folder
+
 FAST = dict(wks_dim=8, n_eigen=16, hidden=32, layers=4, batch=4, epochs=3, val=0.25)
 HANDLES = ("left", "right")
 POSE = [{"name": "bend", "min": -0.6, "max": 0.6, "default": 0.0},
@@ -90,10 +92,7 @@ def write_dataset(path, kind, count, seed=0, subdivisions=2):
 
 @pytest.fixture(scope="module")
 def work(tmp_path_factory):
-    """Module-wide folder with its own NJF cache (module fixtures run before the per-test cache fixture)."""
-    root = tmp_path_factory.mktemp("train")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("NJF_CACHE_DIR", str(root / "cache"))
+    with module_folder(tmp_path_factory, "train") as root:
         yield root
 
 

@@ -12,6 +12,7 @@ from njf.mesh import load_mesh
 from njf.shapes import save_mesh
 from njf.train import train
 from njf.uvmodel import UVPredictor, is_uv_model, uv_of, uv_target
+from conftest import module_folder
 
 TINY = {"target_faces": 1000, "min_faces": 20, "points": 64}
 FAST = dict(wks_dim=8, n_eigen=16, hidden=32, layers=4, batch=4, epochs=4, val=0.25)
@@ -19,14 +20,11 @@ FAST = dict(wks_dim=8, n_eigen=16, hidden=32, layers=4, batch=4, epochs=4, val=0
 
 @pytest.fixture(scope="module")
 def uv_work(tmp_path_factory):
-    work = tmp_path_factory.mktemp("uvmodel")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("NJF_CACHE_DIR", str(work / "cache"))
-    data = work / "set"
-    datagen.generate("uv", data, 8, seed=5, options=TINY, progress=False)
-    result = train(data, work / "uv.safetensors", FAST, progress=False)
-    yield work, data, result
-    mp.undo()
+    with module_folder(tmp_path_factory, "uvmodel") as work:
+        data = work / "set"
+        datagen.generate("uv", data, 8, seed=5, options=TINY, progress=False)
+        result = train(data, work / "uv.safetensors", FAST, progress=False)
+        yield work, data, result
 
 
 def _frame_jacobians_2d(V, F, UV):
