@@ -397,9 +397,13 @@ class PatchSamples:
     losses : list of _Loss
     points : (N, P, 6 + wks_dim) tensor
         PointNet input of each patch.
-    X : list of (1, n_k, 3) tensors
-        The SLIM maps as ``(u, v, 0)`` (:func:`njf.uvmodel.uv_target`).
-    J : list of (1, m_k, 3, 2) tensors
+    X : list of (1, n_k, 2) tensors
+        The SLIM maps.
+    J : list of (1, m_k, 2, 2) tensors
+        Their jacobians in the triangle frames.
+
+    As in the paper (§4.1), a prediction is treated as two-dimensional: its third
+    coordinate is ignored by the loss and the numbers (:func:`njf.uvmodel.uv_of`).
     """
 
     meshes: list
@@ -414,7 +418,8 @@ class PatchSamples:
     def loss(self, net, b: np.ndarray) -> tuple[torch.Tensor, dict[str, float], list]:
         """``(loss, parts, X)``: eq. (9) averaged over the patches ``b`` (one PointNet pass, one solve each)."""
         Xs, Rs = net([self.meshes[k] for k in b], self.points[torch.as_tensor(b, device=self.points.device)])
-        terms = [self.losses[k](X, R, self.X[k], self.J[k]) for k, X, R in zip(b, Xs, Rs)]
+        Xs = [X[..., :2] for X in Xs]
+        terms = [self.losses[k](X, R[..., :2, :], self.X[k], self.J[k]) for k, X, R in zip(b, Xs, Rs)]
         loss = torch.stack([t[0] for t in terms]).mean()
         parts = {key: float(np.mean([t[1][key] for t in terms])) for key in terms[0][1]}
         return loss, parts, Xs
@@ -432,7 +437,7 @@ def read_patches(dataset, indices, features: FeatureOptions, device: torch.devic
     each scaled to unit size (:func:`njf.uvmodel.unit_scale`)."""
     from tqdm import tqdm
 
-    from .uvmodel import scale_points, unit_scale, uv_target
+    from .uvmodel import scale_points, unit_scale
 
     f32 = dict(dtype=torch.float32, device=device)
     meshes, losses, points, X, J = [], [], [], [], []
@@ -440,7 +445,7 @@ def read_patches(dataset, indices, features: FeatureOptions, device: torch.devic
         sample = dataset.sample(k)
         scale = unit_scale(sample["V"])  # every patch at unit size (see njf.uvmodel)
         mesh = prepare(scale * sample["V"], sample["F"], features)
-        target = uv_target(scale * sample["UV"])
+        target = scale * sample["UV"]
         meshes.append(mesh)
         losses.append(_Loss(mesh, device))
         points.append(scale_points(sample["points"], scale))

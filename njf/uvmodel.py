@@ -4,22 +4,19 @@ A ``uv`` data set (:mod:`njf.dataset`) holds, per sample, a patch moved onto the
 ``xy`` plane (:func:`njf.uvdata.align_to_plane`), its SLIM map aligned to the
 projection by 2D Procrustes, and PointNet input points sampled on the patch.
 
-Deviation from the paper: the paper restricts ``P_i`` to a 2x2 matrix for UV
-maps. This implementation keeps one network shape for every task: the model
-predicts a 3x2 jacobian per triangle like a deformation model, and is trained on
-the target ``(u, v, 0)`` (:func:`uv_target`), so its third row learns to vanish;
-the UV map is the first two coordinates of the solve (:func:`uv_of`). Every
-number reported for a UV map is computed on those two coordinates alone.
+As in the paper (§4.1), "we treat the output as 2-dimensional and ignore the
+output z-coordinate": the network and the Poisson solve are those of a
+deformation model, the loss and every number see only the first two
+coordinates of the solve (:func:`uv_of`) and of the jacobians.
 
 Scale: patches come in every size (0.1-0.3 of their source's diagonal, in its
-units), and the centroid positions and wave-kernel signatures the network sees
-scale with them (the WKS of mass-normalized eigenvectors as ``1 / area``). Every
-patch is therefore scaled to a unit bounding-box diagonal before it is prepared
+units), and the centroid positions the network sees scale with them. Every patch
+is therefore scaled to a unit bounding-box diagonal before it is prepared
 (:func:`unit_scale`), its SLIM target and PointNet points with it
-(:func:`scale_points`), and predictions are scaled back. Flips, distortion, L2-V
-(relative to the ground truth's radius) and L2-J do not change under this scaling.
-Without it, a network did not even fit nine training patches (its PointNet codes
-differed by 6% between patches).
+(:func:`scale_points`), and predictions are scaled back. The wave-kernel
+signatures need no scaling: they are computed with masses normalized to unit
+area (:mod:`njf.features`). Flips, distortion, L2-V (relative to the ground
+truth's radius) and L2-J do not change under this scaling.
 
 Numbers (:func:`evaluate_uv`; Table 1 of the paper):
 
@@ -51,12 +48,6 @@ from .uvdata import align_to_plane
 DISTORTION_THRESHOLD = 10.0
 
 
-def uv_target(UV: np.ndarray) -> np.ndarray:
-    """The training target ``(n, 3)`` of a UV map ``(n, 2)``: ``(u, v, 0)``."""
-    UV = np.asarray(UV, dtype=np.float64)
-    return np.concatenate([UV, np.zeros((len(UV), 1))], axis=1)
-
-
 def uv_of(X: np.ndarray) -> np.ndarray:
     """The UV map ``(n, 2)`` of a predicted ``(n, 3)`` map: its first two coordinates."""
     return np.ascontiguousarray(X[:, :2])
@@ -68,11 +59,10 @@ def unit_scale(V: np.ndarray) -> float:
 
 
 def scale_points(points: np.ndarray, scale: float) -> np.ndarray:
-    """PointNet points ``(P, 6 + w)`` of a patch scaled by ``scale``: positions times it, normals kept,
-    wave-kernel signatures divided by its square (mass-normalized eigenvectors)."""
+    """PointNet points ``(P, 6 + w)`` of a patch scaled by ``scale``: positions times it; normals and
+    wave-kernel signatures (unit-area normalized) are scale invariant."""
     out = np.array(points, dtype=np.float32, copy=True)
     out[:, :3] *= scale
-    out[:, 6:] /= scale**2
     return out
 
 
@@ -102,7 +92,7 @@ def uv_metrics(mesh: PreparedMesh, UV: np.ndarray, UV_gt: np.ndarray | None = No
     out = {"flips": stats["flips"], "flipped": float(stats["flips"] > 0), "distortion_gt10": stats["distortion_gt"],
            "distortion_max": stats["distortion_max"]}
     if UV_gt is not None:
-        out["L2-V"] = l2_v(uv_target(UV), uv_target(UV_gt), mesh.ops.masses)
+        out["L2-V"] = l2_v(UV, UV_gt, mesh.ops.masses)
         out["L2-J"] = l2_j(J, mesh.solver.jacobians(UV_gt), mesh.ops.areas)
     return out
 

@@ -11,7 +11,7 @@ from njf.evaluate import evaluate, predict
 from njf.mesh import load_mesh
 from njf.shapes import save_mesh
 from njf.train import train
-from njf.uvmodel import UVPredictor, is_uv_model, uv_of, uv_target
+from njf.uvmodel import UVPredictor, is_uv_model, scale_points, unit_scale
 from conftest import module_folder
 
 TINY = {"target_faces": 1000, "min_faces": 20, "points": 64}
@@ -125,7 +125,43 @@ def _untrained_handles_model(tmp_path):
     return path
 
 
-def test_uv_target_round_trip():
-    UV = np.random.default_rng(1).normal(size=(7, 2))
-    X = uv_target(UV)
-    assert X.shape == (7, 3) and np.all(X[:, 2] == 0) and np.array_equal(uv_of(X), UV)
+def test_point_signatures_do_not_change_with_the_patch_scale(uv_work):
+    """The stored PointNet points of a patch, scaled, are the points sampled on the scaled patch: positions
+    scale, normals and (unit-area) wave-kernel signatures do not."""
+    from njf.features import FeatureOptions, sample_surface, vertex_wks
+    from njf.operators import MeshOperators
+
+    work, data, result = uv_work
+    s = Dataset(data).sample(int(Dataset(data).indices()[0]))
+    opts = FeatureOptions(wks_dim=8, n_eigen=16)
+    c = 5.0
+    pts = [sample_surface(ops, vertex_wks(ops, opts), 64, np.random.default_rng(0))
+           for ops in (MeshOperators.build(s["V"], s["F"]), MeshOperators.build(c * s["V"], s["F"]))]
+    assert np.allclose(scale_points(pts[0], c), pts[1], rtol=1e-4, atol=1e-5)
+
+
+def test_uv_loss_sees_two_coordinates(uv_work):
+    """An untrained model predicts the identity; as a UV map (its first two coordinates) that is the plane
+    projection, and the training loss equals eq. (9) of the projection against SLIM computed by hand."""
+    from njf.features import FeatureOptions
+    from njf.train import read_patches, untrained_model
+
+    work, data, result = uv_work
+    ds = Dataset(data)
+    k = int(ds.indices()[0])
+    patches = read_patches(ds, [k], FeatureOptions(wks_dim=8, n_eigen=16), torch.device("cpu"))
+    mesh = patches.meshes[0]
+    model = untrained_model("njf", mesh.features.shape[1], 256, 0, 32, 4,
+                            {"in_dim": patches.points.shape[2], "code_dim": 256})
+    with torch.no_grad():
+        loss, parts, X = patches.loss(model, np.array([0]))
+    s, c = ds.sample(k), unit_scale(ds.sample(k)["V"])
+    V, UV, m, a = c * s["V"], c * s["UV"], mesh.ops.masses, mesh.ops.areas
+    A, B = (Y - m @ Y / m.sum() for Y in (V[:, :2], UV))
+    vertex = (m * ((A - B) ** 2).sum(1)).sum()
+    jac = (a * ((_frame_jacobians_2d(V, s["F"], V[:, :2]) - _frame_jacobians_2d(V, s["F"], UV)) ** 2).sum((1, 2))).sum()
+    assert X[0].shape == (1, len(V), 2) and vertex > 1e-6 and jac > 1e-4
+    assert parts["vertex"] == pytest.approx(vertex, rel=1e-4) and parts["jacobian"] == pytest.approx(jac, rel=1e-4)
+    assert float(loss) == pytest.approx(10 * vertex + jac, rel=1e-4)
+
+
