@@ -261,7 +261,8 @@ def _compile_note(predictor: Predictor) -> tuple[str, ...]:
 
 def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
     from njf.checkpoint import load_model
-    from njf.evaluate import handle_regions, prepare_for
+    from njf.evaluate import prepare_for, regions_on
+    from njf.mesh import mesh_hash
 
     say("reading model")
     model, desc, extras = load_model(model_path)
@@ -275,21 +276,20 @@ def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
         label = name = Path(model_path).name
     else:
         raise ModelFileError(f"{model_path}: the model file holds no training mesh; open a mesh with it")
+    regions: dict[str, np.ndarray] = {}
+    if z_spec["kind"] == "handles":
+        # Regions are extra arrays of the model file, or (dataset-style descriptions) lists inside the handles.
+        # They are carried over before preprocessing, so a mesh of another surface is refused at once.
+        extras = {**{f"region.{h['name']}": np.asarray(h["region"], dtype=np.int64)
+                     for h in z_spec["handles"] if "region" in h}, **extras}
+        say("handle regions")
+        regions = regions_on(desc, extras, V, mesh_hash(V, F), name)
     say("preparing the mesh")
     mesh = prepare_for(desc, V, F)
     if desc.get("feature_dim", mesh.features.shape[1]) != mesh.features.shape[1]:
         raise ModelFileError(f"{model_path}: the network takes {desc['feature_dim']} features per triangle, its "
                              f"feature settings make {mesh.features.shape[1]}")
-    handles: tuple[Handle, ...] = ()
-    if z_spec["kind"] == "handles":
-        # Regions are extra arrays of the model file, or (dataset-style descriptions) lists inside the handles.
-        extras = {**{f"region.{h['name']}": np.asarray(h["region"], dtype=np.int64)
-                     for h in z_spec["handles"] if "region" in h}, **extras}
-        if mesh.hash != desc.get("mesh_hash") and "source_vertices" not in extras:
-            raise ModelFileError(f"{model_path}: the model file holds no training mesh to carry its handle "
-                                 f"regions over to {name}")
-        say("handle regions")
-        handles = _handles(z_spec, handle_regions(desc, extras, mesh, name), mesh.ops.n_vertices, name)
+    handles = _handles(z_spec, regions, mesh.ops.n_vertices, name) if z_spec["kind"] == "handles" else ()
     predictor = _predictor(model.net, mesh, inference, say)
     parameters = _parameters(z_spec) if z_spec["kind"] == "pose" else ()
     return Scene(label, mesh, predictor, z_spec, handles, parameters, False, source and source.path,

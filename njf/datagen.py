@@ -219,6 +219,10 @@ class UvOptions(SolverOptions):
         Smaller patches are dropped.
     points : int
         PointNet input points per sample (1024 in the paper).
+    max_projection_folds : float
+        Largest fraction of a patch's triangles that its projection onto its plane
+        may invert; patches beyond it are dropped before SLIM runs. 0 keeps only
+        patches that are height fields over their plane; 1 (default) keeps all.
     """
 
     max_iterations: int = 1000
@@ -228,6 +232,7 @@ class UvOptions(SolverOptions):
     target_faces: int = 2000
     min_faces: int = 50
     points: int = 1024
+    max_projection_folds: float = 1.0
 
     def __post_init__(self):
         super().__post_init__()
@@ -237,6 +242,8 @@ class UvOptions(SolverOptions):
             value = getattr(self, name)
             _require(isinstance(value, int) and low <= value <= high, "UvOptions",
                      f"{name} must be an integer in [{low}, {high}], got {value!r}")
+        _require(0.0 <= self.max_projection_folds <= 1.0, "UvOptions",
+                 f"max_projection_folds must be in [0, 1], got {self.max_projection_folds!r}")
 
 
 _OPTIONS = {"arap": ArapOptions, "pose": PoseOptions, "uv": UvOptions}
@@ -984,6 +991,8 @@ _OPTION_HELP = {
     "target_faces": "triangles of the procedural sources (critters at 1x and 4x, patches); ignored with --mesh",
     "min_faces": "patches with fewer triangles are dropped",
     "points": "PointNet input points sampled on each patch",
+    "max_projection_folds": "largest fraction of a patch's triangles its projection onto its plane may invert "
+                            "(0: height fields over the plane only)",
 }
 _UV_OPTION_HELP = {
     "max_iterations": "SLIM iteration cap; unconverged samples are dropped",

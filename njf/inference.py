@@ -105,7 +105,12 @@ class _ChunkNet(nn.Module):
 
 
 def _freezing():
-    """Inductor's weight freezing for the compilation that the first call triggers."""
+    """Inductor's weight freezing for the compilation that the first call triggers.
+
+    Only the compiling call needs it: the frozen graph is kept, and later calls do not
+    recompile without it (checked in the tests). Entering the patch on every frame
+    leaked a few hundred bytes per frame (torch's config patches keep per-call state).
+    """
     try:
         import torch._inductor.config as inductor_config
     except ImportError:  # pragma: no cover - torch without Inductor
@@ -161,7 +166,6 @@ class Predictor:
             dynamo.config.recompile_limit = max(dynamo.config.recompile_limit, 256)
         # Freezing lets Inductor constant-fold and prepack the weights (oneDNN) for this one shape.
         self._run = torch.compile(chunk_net, dynamic=False) if opts.compile else chunk_net
-        self._compile_context = _freezing if opts.compile else contextlib.nullcontext
         self._out = torch.empty(self._m_pad, 9, dtype=torch.float64)  # what the sparse right-hand side product takes
         self._dt = dt
         self.timings: dict[str, float] = {}
@@ -176,11 +180,11 @@ class Predictor:
         predictor still works, at eager speed, and says why in ``compile_error``.
         """
         try:
-            with torch.no_grad(), self._compile_context():
+            with torch.no_grad(), _freezing():
                 self._run(self._H0[: self._chunk], self._b.to(self._dt))
         except Exception as e:  # noqa: BLE001 - any backend failure means "no compilation"
             self.compile_error = " ".join(str(e).split())[:300] or type(e).__name__
-            self._run, self._compile_context = eager, contextlib.nullcontext
+            self._run = eager
 
     @classmethod
     def fastest_options(cls) -> InferenceOptions:
@@ -200,9 +204,8 @@ class Predictor:
         with torch.no_grad():
             zb = (self._center @ (self._Wz @ z + self._b)).to(self._dt)
             c = self._chunk
-            with self._compile_context():
-                for s in range(0, self._m_pad, c):
-                    self._out[s:s + c] = self._run(self._H0[s:s + c], zb)
+            for s in range(0, self._m_pad, c):
+                self._out[s:s + c] = self._run(self._H0[s:s + c], zb)
         return self.last_matrices
 
     @property

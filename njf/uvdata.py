@@ -438,13 +438,18 @@ def uv_sample(grower: PatchGrower, label: str, seed_face: int, radius: float, rn
     Raises
     ------
     PatchError
-        No disk patch (see :meth:`PatchGrower.grow`).
+        No disk patch (see :meth:`PatchGrower.grow`), or its projection onto its plane
+        inverts more than ``options.max_projection_folds`` of its triangles.
     SlimError
         SLIM did not converge, or its map is non-finite or inverts triangles.
     """
     Vp, Fp, _ = grower.grow(seed_face, radius)
     Va, _, _ = align_to_plane(Vp, Fp)
     ops = MeshOperators.build(Va, Fp)
+    folds = int((np.linalg.det(jacobians(ops.grad2, Va[:, :2], 2)) < 0).sum())
+    if folds > options.max_projection_folds * len(Fp):
+        raise PatchError(f"its projection onto its plane inverts {folds} of {len(Fp)} triangles (more than "
+                         f"max_projection_folds {options.max_projection_folds:g})")
     UV, stats = slim_uv(Va, Fp, options.max_iterations, options.tolerance, operators=ops)
     if stats.flips:
         raise SlimError(f"SLIM: {stats.flips} inverted triangle(s)")

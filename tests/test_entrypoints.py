@@ -253,15 +253,21 @@ def test_repair_is_reported_then_the_next_problem_named(tmp_path, capsys, no_win
     assert "critter's handle regions" in line
 
 
-def test_predict_refuses_another_surface_before_preprocessing(model, tmp_path, monkeypatch):
-    """A mesh that is not the training surface is refused before its (expensive) preprocessing."""
+@pytest.mark.parametrize("entry", ["predict", "view"])
+def test_another_surface_is_refused_before_preprocessing(entry, model, tmp_path, monkeypatch):
+    """A mesh that is not the training surface is refused before its (expensive) preprocessing, by ``predict``
+    and by the viewer's scene loader alike."""
+    from app.scene import open_scene
     from njf import evaluate
 
     calls = []
     monkeypatch.setattr(evaluate, "prepare_for", lambda *a: calls.append(a))
     save_mesh(tmp_path / "far.obj", *sphere(2, radius=3.0))
     with pytest.raises(NJFError, match="far.obj: not a triangulation of the training surface"):
-        evaluate.predict(model, tmp_path / "far.obj", tmp_path / "out.obj")
+        if entry == "predict":
+            evaluate.predict(model, tmp_path / "far.obj", tmp_path / "out.obj")
+        else:
+            open_scene(tmp_path / "far.obj", model)
     assert calls == [] and not (tmp_path / "out.obj").exists()
 
 

@@ -393,12 +393,13 @@ def test_a_really_read_only_folder(small, tmp_path, capsys):
 # Memory over a long drag
 
 
-@pytest.mark.xfail(strict=True, reason="njf/inference.py enters a new torch._inductor.config.patch() on every "
-                                       "compiled call; each leaves a ContextVar behind (~170-350 B per frame)")
 def test_the_compiled_live_path_allocates_nothing_per_frame():
     """Python-level allocations that survive frames (what ``bench --soak`` sees as a slow RSS climb), over the
-    second thousand frames of a drag: a leak keeps growing there, bounded caches have stopped."""
+    second thousand frames of a drag: a leak keeps growing there, bounded caches have stopped. The frames run
+    the graph compiled (frozen) at construction: none of them compiles again."""
     import tracemalloc
+
+    from torch._dynamo.utils import counters
 
     from njf.inference import Predictor
     from njf.preprocess import prepare
@@ -414,6 +415,7 @@ def test_the_compiled_live_path_allocates_nothing_per_frame():
             predictor.predict(z)
 
     drag(50)
+    graphs = counters["stats"]["unique_graphs"]
     tracemalloc.start()
     try:
         drag(1000)  # caches that fill up and stop (torch's own) fill up here
@@ -422,6 +424,7 @@ def test_the_compiled_live_path_allocates_nothing_per_frame():
         grown = sum(s.size_diff for s in tracemalloc.take_snapshot().compare_to(before, "filename"))
     finally:
         tracemalloc.stop()
-    # 100 bytes a frame: 36 MB over an hour at 100 Hz. Measured: about 170-350 B/frame before the fix, 0-20 KB in
-    # all after it (torch's allocator and caches fluctuate).
+    # 100 bytes a frame: 36 MB over an hour at 100 Hz. Measured: about 170-350 B/frame when every frame entered
+    # Inductor's config patch, 0-20 KB in all without it (torch's allocator and caches fluctuate).
+    assert predictor.compile_error is not None or counters["stats"]["unique_graphs"] == graphs
     assert grown < 100_000, f"{grown} bytes kept over 1000 frames ({predictor.compile_error or 'compiled'})"

@@ -274,6 +274,28 @@ def test_slim_ground_truth_statistics(uv_set):
     assert manifest["iterations"]["max"] < 1000
 
 
+def test_height_field_patches_only(tmp_path):
+    """``max_projection_folds=0`` drops every patch whose projection onto its plane inverts a triangle (before
+    SLIM), and keeps the rest with the same arrays as an unfiltered run."""
+    from njf.operators import MeshOperators, jacobians
+
+    run = dict(seed=4, progress=False)
+    datagen.generate("uv", tmp_path / "all", 12, options=TINY, **run)
+    summary = datagen.generate("uv", tmp_path / "hf", 12, options={**TINY, "max_projection_folds": 0.0}, **run)
+    everything, height = Dataset(tmp_path / "all"), Dataset(tmp_path / "hf")
+    folds = {}
+    for k in everything.indices():
+        s = everything.sample(k)
+        folds[int(k)] = int((np.linalg.det(jacobians(MeshOperators.build(s["V"], s["F"]).grad2, s["V"][:, :2], 2))
+                             < 0).sum())
+    assert sorted(height.indices()) == [k for k, n in folds.items() if n == 0]
+    assert any(n > 0 for n in folds.values()) and len(height.indices()) > 0
+    for k in height.indices():
+        assert np.array_equal(height.sample(k)["UV"], everything.sample(k)["UV"])
+    reasons = [r["dropped"] for r in summary["computed"] if r["dropped"]]
+    assert any("its projection onto its plane inverts" in r for r in reasons)
+
+
 def test_shards_and_resume_give_identical_files(uv_set, tmp_path):
     out, _ = uv_set
     run = dict(count=6, seed=3, options=TINY, progress=False)
@@ -320,6 +342,7 @@ def test_command_line_with_param_meshes(tmp_path, capsys):
     ({"options": {"min_radius": 0.4, "max_radius": 0.2}}, "min_radius <= max_radius"),
     ({"options": {"target_faces": 10}}, "target_faces"), ({"options": {"radius": 1.0}}, "unknown option"),
     ({"options": {"points": 0}}, "points"), ({"resolution": "coarse"}, "arap and pose only"),
+    ({"options": {"max_projection_folds": 1.5}}, "max_projection_folds must be in"),
     ({"mesh": ["missing.obj"]}, "missing.obj"),
 ])
 def test_bad_uv_options_are_one_line_errors(tmp_path, kwargs, message):
