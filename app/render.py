@@ -234,18 +234,21 @@ def _reference_uv(method: Method, Va: np.ndarray, F: np.ndarray, areas: np.ndarr
 def _uv_shapes(preset: Preset, models: dict, V: np.ndarray, F: np.ndarray, say) -> dict:
     from njf.uvmodel import UVPredictor
 
-    uvs, meshes = {}, {}
+    uvs, meshes, scales = {}, {}, {}
     for m in preset.models:
         model, desc, _ = models[m.name]
         say(f"{m.name}: preparing the patch and predicting its UV map")
         predictor = UVPredictor(model, desc, V, F)
-        uvs[m.name], meshes[m.name] = predictor.predict(), predictor.mesh
-    mesh = meshes[preset.models[0].name]  # every model sees the same patch on the same plane
-    Va = mesh.ops.V
+        uvs[m.name], meshes[m.name], scales[m.name] = predictor.predict(), predictor.mesh, predictor.scale
+    first = preset.models[0].name  # every model sees the same patch on the same plane
+    mesh = meshes[first]
+    # The prepared patch is scaled to unit size; predictions come back in the patch's own units, and so
+    # must the patch and the reference maps drawn beside them.
+    Va = mesh.ops.V / scales[first]
     for m in preset.methods:
         if m.reference:
             say(f"{m.name}: {'SLIM' if m.model == GROUND_TRUTH else 'LSCM'} reference")
-            uvs[m.name], meshes[m.name] = _reference_uv(m, Va, F, mesh.ops.areas), mesh
+            uvs[m.name], meshes[m.name] = _reference_uv(m, Va, F, mesh.ops.areas / scales[first] ** 2), mesh
     width = float(np.ptp(Va[:, 0]))
     lowest = min(float(uv[:, 0].min()) for uv in uvs.values())
     shift = np.array([Va[:, 0].max() + 0.15 * width - lowest, 0.0, 0.0])  # one offset for every method
@@ -253,7 +256,7 @@ def _uv_shapes(preset: Preset, models: dict, V: np.ndarray, F: np.ndarray, say) 
     shapes = {}
     for m in preset.methods:
         UV = uvs[m.name]
-        shown = _uv_overlay(preset, meshes[m.name], UV)
+        shown = _uv_overlay(preset, meshes[m.name], scales[first] * UV)  # the prepared (unit-size) patch's map
         layout = np.concatenate([UV, np.zeros((len(UV), 1))], axis=1) + shift
         shapes[(config, m.name)] = Shape(m, config, Va, F, shown, UV / width, layout,
                                          "" if shown is None else shown.summary)

@@ -412,3 +412,32 @@ def test_the_window_shows_a_preset_with_its_view(mock_polyscope, tmp_path, tiny)
                                                 for i, h in enumerate(state.scene.handles)}}
     assert saved.views == {"front": view} and saved.overlay.vminmax() == (1.0, 4.0)
     state.close()
+
+
+def test_a_uv_figure_draws_every_map_in_the_patch_units(tmp_path, tiny):
+    """The UV figure's patch, its SLIM and LSCM references and the model's prediction share the patch's own
+    units (the prediction comes back from the unit-size patch the model saw): the drawn patch is the input
+    patch moved rigidly, NJF's layout is its prediction, and SLIM's and LSCM's layouts have the patch's area."""
+    from app import render
+    from njf.uvmodel import UVPredictor
+
+    folder, _ = filled_in("uv-patches", tiny, tmp_path)
+    preset = load_preset(folder)
+    figure = render.compute(preset, say=lambda line: None)
+    V, F = render.source_mesh(preset, {})
+    model, desc, _ = load_model(next(m.model for m in preset.methods if m.name == "njf"))
+    expected = UVPredictor(model, desc, V, F).predict()
+
+    def area(P):
+        e1, e2 = P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]]
+        return 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1).sum()
+
+    diagonal = np.linalg.norm(np.ptp(V, axis=0))
+    assert not 0.8 < diagonal < 1.25  # a patch that is not of unit size already
+    shapes = {s.method.name: s for s in figure.shapes.values()}
+    for name, s in shapes.items():
+        assert area(s.X) == pytest.approx(area(V), rel=1e-9), name
+    shift = shapes["njf"].layout[0] - np.append(expected[0], 0.0)
+    np.testing.assert_allclose(shapes["njf"].layout[:, :2] - shift[:2], expected, atol=1e-9 * diagonal)
+    for name in ("slim", "lscm"):
+        assert area(shapes[name].layout) == pytest.approx(area(V), rel=0.02), name
