@@ -52,12 +52,14 @@ class PoissonSolver:
         self._n_free = n - ops.n_components
         L = ops.laplacian
         Lff = L[self._free][:, self._free]
+        self._Lff = Lff.tocsr()
         self._factor = factorize(Lff, backend)
         self.backend = self._factor.name
         # Right-hand-side operators ∇^T A for frame (k=2) and extrinsic (k=3) input.
         self._rhs = {k: (g.T @ sp.diags(np.repeat(ops.areas, k))).tocsr() for k, g in ((2, ops.grad2), (3, ops.grad3))}
         self._rhs_t = {k: K.T.tocsr() for k, K in self._rhs.items()}
         self._torch_rhs_cache: dict = {}
+        self._devices: dict = {}  # torch device -> DeviceSolve, or the line that says why it cannot run there
         # Per-component centering: means = W @ X, X -= means[labels].
         comp_mass = np.bincount(ops.components, weights=ops.masses, minlength=ops.n_components)
         self._W = sp.csr_matrix((ops.masses / comp_mass[ops.components], (ops.components, np.arange(n))),
@@ -116,7 +118,7 @@ class PoissonSolver:
             raise NJFError(f"solve: jacobians must have shape (m, d, 2|3) or (B, m, d, 2|3) with m={self.n_faces}, "
                            f"got {tuple(J.shape)}")
         if _is_torch(J):
-            out = _poisson_function().apply(J if batched else J[None], self)
+            out = _poisson_function().apply(J if batched else J[None], self._on(J.device))
         else:
             out = self._forward(np.asarray(J, dtype=np.float64) if batched else np.asarray(J, dtype=np.float64)[None])
         return out if batched else out[0]
@@ -143,17 +145,44 @@ class PoissonSolver:
     def _torch_rhs(self, k: int):
         """``∇^T A`` for ``k`` as a torch CSR tensor (built on first use, kept on the solver)."""
         if k not in self._torch_rhs_cache:
-            import warnings
-
-            import torch
-
-            K = self._rhs[k]
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
-                self._torch_rhs_cache[k] = torch.sparse_csr_tensor(
-                    torch.from_numpy(K.indptr.astype(np.int64)), torch.from_numpy(K.indices.astype(np.int64)),
-                    torch.from_numpy(K.data), size=K.shape)
+            self._torch_rhs_cache[k] = _csr_tensor(self._rhs[k], "cpu")
         return self._torch_rhs_cache[k]
+
+    def _on(self, device):
+        """What solves tensors on ``device``: the numpy path on the CPU; elsewhere the device-resident solve,
+        or, where cholespy cannot run there, the numpy path with copies (see :attr:`device_errors`)."""
+        if device.type == "cpu":
+            return self
+        try:
+            return self.device_solve(device)
+        except NJFError:
+            return self
+
+    @property
+    def device_errors(self) -> dict:
+        """``device -> line`` for the devices where :meth:`device_solve` failed (solves there go through the CPU)."""
+        return {d: v for d, v in self._devices.items() if isinstance(v, str)}
+
+    def device_solve(self, device) -> "DeviceSolve":
+        """The solve resident on a torch ``device`` (built on first use and kept).
+
+        Raises
+        ------
+        NJFError
+            cholespy cannot factorize on that device (e.g. a CUDA build without a driver).
+        """
+        import torch
+
+        device = torch.device(device)
+        if device not in self._devices:
+            try:
+                self._devices[device] = DeviceSolve(self, device)
+            except (RuntimeError, ValueError, ImportError) as e:
+                self._devices[device] = f"no Poisson solve on {device}: {(str(e).splitlines() or [type(e).__name__])[0]}"
+        found = self._devices[device]
+        if isinstance(found, str):
+            raise NJFError(found)
+        return found
 
     def jacobians(self, X, frame: bool = True):
         """Per-triangle jacobians of a map ``X``.
@@ -171,6 +200,99 @@ def _is_torch(x) -> bool:
     return type(x).__module__.startswith("torch")
 
 
+class DeviceSolve:
+    """:class:`PoissonSolver`'s solve with every step on one torch device (the GPU path).
+
+    The right-hand side product ``∇^T A J`` is a torch sparse CSR product, the
+    factorization is cholespy's on that device (CUDA tensors give a GPU
+    factorization and triangular solves), and centering is a scatter over
+    components; nothing leaves the device. Built by
+    :meth:`PoissonSolver.device_solve`; :meth:`PoissonSolver.solve` uses it for
+    tensors on any device but the CPU (where the numpy path is faster). On the CPU it
+    computes the same as the numpy path (tested), which is how it is tested without a GPU.
+
+    Parameters
+    ----------
+    solver : PoissonSolver
+    device : torch.device
+    """
+
+    def __init__(self, solver: PoissonSolver, device):
+        import torch
+        from cholespy import CholeskySolverD, MatrixType
+
+        self.device, self.n_faces, self.n_vertices = device, solver.n_faces, solver.n_vertices
+        f64 = dict(dtype=torch.float64, device=device)
+        A = solver._Lff.copy()
+        A.sort_indices()
+        self._chol = CholeskySolverD(A.shape[0], torch.as_tensor(A.indptr.astype(np.int32), device=device),
+                                     torch.as_tensor(A.indices.astype(np.int32), device=device),
+                                     torch.as_tensor(A.data, **f64), MatrixType.CSR)
+        self._rhs = {k: _csr_tensor(K, device) for k, K in solver._rhs.items()}
+        self._rhs_t = {k: _csr_tensor(K, device) for k, K in solver._rhs_t.items()}
+        ops = solver.ops
+        self._free = torch.as_tensor(np.arange(ops.n_vertices)[solver._free], device=device)
+        self._components = torch.as_tensor(ops.components, device=device)
+        self._n_components = ops.n_components
+        comp_mass = np.bincount(ops.components, weights=ops.masses, minlength=ops.n_components)
+        self._w = torch.as_tensor(ops.masses / comp_mass[ops.components], **f64)[:, None]  # rows of W, per vertex
+
+    def _sums(self, x):
+        """Per-component sums ``(C, r)`` of the rows of ``x (n, r)``."""
+        import torch
+
+        return torch.zeros(self._n_components, x.shape[1], dtype=x.dtype, device=x.device).index_add_(
+            0, self._components, x)
+
+    def _solve_free(self, b):
+        """``x (n, r)`` with ``L_ff x_f = b_f`` and the pinned vertices at 0."""
+        import torch
+
+        x = torch.zeros_like(b)
+        bf = b[self._free].contiguous()
+        xf = torch.empty_like(bf)
+        self._chol.solve(bf, xf)
+        x[self._free] = xf
+        return x
+
+    def forward(self, J):
+        """``(B, m, d, k)`` float64 jacobians on the device -> ``(B, n, d)`` centered positions."""
+        B, m, d, k = J.shape
+        M = J.permute(1, 3, 0, 2).reshape(m * k, B * d)
+        x = self._solve_free(self._rhs[k] @ M)
+        x = x - self._sums(self._w * x)[self._components]
+        return x.reshape(self.n_vertices, B, d).permute(1, 0, 2)
+
+    def adjoint(self, g, k: int):
+        """Transpose of :meth:`forward`: ``(B, n, d) -> (B, m, d, k)``."""
+        B, n, d = g.shape
+        G = g.permute(1, 0, 2).reshape(n, B * d)
+        G = G - self._w * self._sums(G)[self._components]  # C^T = I - W^T S
+        M = self._rhs_t[k] @ self._solve_free(G)
+        return M.reshape(self.n_faces, k, B, d).permute(2, 0, 3, 1)
+
+    def solve(self, J):
+        """Differentiable :meth:`PoissonSolver.solve` of ``(B, m, d, k)`` or ``(m, d, k)`` jacobians on this
+        device (any dtype; computed in float64)."""
+        batched = J.ndim == 4
+        out = _poisson_function().apply(J if batched else J[None], self)
+        return out if batched else out[0]
+
+
+def _csr_tensor(K: sp.csr_matrix, device):
+    """A scipy CSR matrix as a float64 torch sparse CSR tensor on ``device``."""
+    import warnings
+
+    import torch
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
+        return torch.sparse_csr_tensor(torch.as_tensor(K.indptr.astype(np.int64), device=device),
+                                       torch.as_tensor(K.indices.astype(np.int64), device=device),
+                                       torch.as_tensor(K.data, dtype=torch.float64, device=device),
+                                       size=K.shape)
+
+
 @functools.cache
 def _poisson_function():
     """The torch autograd function, built on first use so that importing njf stays light."""
@@ -178,17 +300,25 @@ def _poisson_function():
     from torch.autograd.function import once_differentiable
 
     class PoissonFunction(torch.autograd.Function):
-        """Differentiable ``J (B, m, d, k) -> X (B, n, d)``; backward = one more solve."""
+        """Differentiable ``J (B, m, d, k) -> X (B, n, d)``; backward = one more solve.
+
+        ``solver`` is a :class:`DeviceSolve` (everything on its device) or a :class:`PoissonSolver`
+        (numpy on the CPU; tensors elsewhere are copied there and back).
+        """
 
         @staticmethod
         def forward(ctx, J, solver):
             ctx.solver, ctx.k = solver, J.shape[-1]
+            if isinstance(solver, DeviceSolve):
+                return solver.forward(J.detach().to(torch.float64)).to(J.dtype)
             out = solver._forward(J.detach().to("cpu", torch.float64).numpy())
             return torch.from_numpy(out).to(device=J.device, dtype=J.dtype)
 
         @staticmethod
         @once_differentiable
         def backward(ctx, g):
+            if isinstance(ctx.solver, DeviceSolve):
+                return ctx.solver.adjoint(g.detach().to(torch.float64), ctx.k).to(g.dtype), None
             gJ = ctx.solver._adjoint(g.detach().to("cpu", torch.float64).numpy(), ctx.k)
             return torch.from_numpy(np.ascontiguousarray(gJ)).to(device=g.device, dtype=g.dtype), None
 

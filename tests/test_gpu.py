@@ -64,6 +64,7 @@ def test_poisson_solve_on_cuda_tensors_equals_cpu(mesh):
     cpu = mesh.solver.solve(J)
     gpu = mesh.solver.solve(J.to(GPU))
     assert gpu.device == torch.device(GPU) and _rel(gpu, cpu) < 1e-10
+    assert not mesh.solver.device_errors  # solved on the GPU (cholespy's CUDA factorization), not via the CPU
     Jg = J.detach().clone().to(GPU).requires_grad_()
     (mesh.solver.solve(Jg) ** 2).sum().backward()
     Jc = J.detach().clone().requires_grad_()

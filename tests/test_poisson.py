@@ -116,6 +116,47 @@ def test_gradcheck_multi_component():
     assert torch.autograd.gradcheck(solver.solve, (J,), eps=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("which", ["knight", "two components"])
+def test_the_device_resident_solve_equals_the_numpy_path(which, knight):
+    """The GPU path (``DeviceSolve``: sparse product, cholespy and centering all in torch on one device) run on
+    the CPU: the same maps and gradients as the numpy path, centered per component, float32 in and out."""
+    V, F = knight if which == "knight" else two_components()
+    solver = PoissonSolver(V, F)
+    device = solver.device_solve("cpu")
+    assert solver.device_solve(torch.device("cpu")) is device  # built once per device
+    for shape in ((2, len(F), 3, 2), (len(F), 3, 3)):
+        J = torch.randn(*shape, dtype=torch.float64)
+        Ja, Jb = J.clone().requires_grad_(), J.clone().requires_grad_()
+        a, b = solver.solve(Ja), device.solve(Jb)
+        assert b.shape == a.shape and float((a - b).detach().norm() / a.detach().norm()) < 1e-12
+        w = torch.randn_like(a)
+        (a * w).sum().backward()
+        (b * w).sum().backward()
+        assert float((Ja.grad - Jb.grad).norm() / Ja.grad.norm()) < 1e-12
+    ops = solver.ops
+    X = device.solve(torch.randn(len(F), 3, 2, dtype=torch.float64)).numpy()
+    means = np.stack([ops.masses[ops.components == c] @ X[ops.components == c] for c in range(ops.n_components)])
+    assert ops.n_components == (1 if which == "knight" else 2) and np.abs(means).max() < 1e-12
+    J32 = torch.randn(1, len(F), 3, 2)
+    assert device.solve(J32).dtype == torch.float32
+    J = torch.randn(1, len(F), 3, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(device.solve, (J,), eps=1e-6, atol=1e-6, fast_mode=True)
+
+
+def test_a_device_cholespy_cannot_use_is_one_line_and_solves_go_through_the_cpu(knight, monkeypatch):
+    import cholespy
+
+    solver = PoissonSolver(*knight)
+
+    def no_device(*args, **kwargs):
+        raise RuntimeError("CUDA driver not found\nmore detail")
+
+    monkeypatch.setattr(cholespy, "CholeskySolverD", no_device)
+    with pytest.raises(NJFError, match=r"^no Poisson solve on meta: CUDA driver not found$"):
+        solver.device_solve("meta")
+    assert solver._on(torch.device("meta")) is solver and list(solver.device_errors) == [torch.device("meta")]
+
+
 def test_backward_reuses_the_factorization(knight, monkeypatch):
     V, F = knight
     solver = PoissonSolver(V, F)
