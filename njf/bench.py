@@ -6,6 +6,9 @@ per backend (3 right-hand sides) with its ratio to SuperLU, the MLP in each
 precision/compilation mode, the whole frame (MLP + solve, what the viewer
 runs per handle move) and libigl's ``arap_solve`` on the same mesh with six
 handle regions, as ratios. Weights are random: timing does not depend on them.
+Where CUDA is present it adds the GPU frame: the model's own forward pass on the
+device at batch 1 (MLP on every triangle, restriction, the device-resident Poisson
+solve), next to the paper's 84-142 Hz on a V100, and its deviation from the CPU.
 
 ``--memory`` measures peak resident memory instead, each size in a fresh process:
 after the imports, while building the mesh, during preprocessing (operators,
@@ -125,7 +128,34 @@ def bench_size(target_faces: int, wks: bool = True, compile_modes: bool = False,
         rec["frame_s"][name] = _best_of(lambda: pred.predict(z), repeat)
     rec["arap_pre_s"], rec["arap_solve_s"] = _arap_seconds(V, F, _handles(V), arap_iterations)
     rec["arap_iterations"] = arap_iterations
+    if torch.cuda.is_available():
+        rec["gpu"] = _gpu_frame(net, mesh, z, ref, repeat)
     return rec
+
+
+def _gpu_frame(net, mesh: PreparedMesh, z: np.ndarray, X_cpu: np.ndarray, repeat: int) -> dict:
+    """The model's forward pass on CUDA at batch 1: ``{"device", "frame_s", "solve_s", "max_dev"}``."""
+    import torch
+
+    from .model import NJF
+
+    model = NJF(net).to("cuda").eval()
+    zt = torch.as_tensor(z, device="cuda")[None]
+    J = torch.randn(1, mesh.ops.n_faces, 3, 2, dtype=torch.float64, device="cuda")
+
+    def synced(fn):
+        def call():
+            fn()
+            torch.cuda.synchronize()
+        return call
+
+    with torch.no_grad():
+        X = model(mesh, zt)[0][0].double().cpu().numpy()
+        frame = _best_of(synced(lambda: model(mesh, zt)), repeat)
+        solve = _best_of(synced(lambda: mesh.solver.solve(J)), repeat)
+    return {"device": torch.cuda.get_device_name(), "frame_s": frame, "solve_s": solve,
+            "resident": not mesh.solver.device_errors,
+            "max_dev": float(np.abs(X - X_cpu).max() / bbox_diagonal(mesh.ops.V))}
 
 
 def format_record(rec: dict) -> str:
@@ -145,6 +175,11 @@ def format_record(rec: dict) -> str:
                    f"{arap / s:6.1f}x faster than ARAP x{rec['arap_iterations']}  "
                    f"dev {rec['max_dev'][name]:.1e} diag{tgt}")
     out.append(f"  libigl ARAP: precompute {ms(rec['arap_pre_s'])}, {rec['arap_iterations']} iterations {ms(arap)}")
+    if "gpu" in rec:
+        g = rec["gpu"]
+        where = "on the GPU" if g["resident"] else "through the CPU (no cholespy on this GPU)"
+        out.append(f"  GPU {g['device']}: frame fp32 eager {ms(g['frame_s'])} ({1 / g['frame_s']:6.1f} Hz; the paper: "
+                   f"84-142 Hz on a V100), solve {ms(g['solve_s'])} {where}, dev {g['max_dev']:.1e} diag")
     return "\n".join(out)
 
 

@@ -428,3 +428,18 @@ def test_the_compiled_live_path_allocates_nothing_per_frame():
     # Inductor's config patch, 0-20 KB in all without it (torch's allocator and caches fluctuate).
     assert predictor.compile_error is not None or counters["stats"]["unique_graphs"] == graphs
     assert grown < 100_000, f"{grown} bytes kept over 1000 frames ({predictor.compile_error or 'compiled'})"
+
+
+def test_the_benchmark_measures_one_small_size_and_prints_ratios():
+    """``bench`` on a small critter: every backend's factor and solve, each live mode's deviation from fp32
+    eager, libigl ARAP; the printout has the ratios, and a GPU record (present where CUDA is) gets its line."""
+    from njf import bench
+    from njf.factorization import available_backends
+
+    rec = bench.bench_size(2000, wks=False, repeat=1, arap_iterations=2)
+    assert set(rec["solve_s"]) == set(available_backends()) and all(t > 0 for t in rec["solve_s"].values())
+    assert rec["max_dev"]["float32"] == 0 and 0 < rec["max_dev"]["bfloat16"] < 5e-3
+    rec["gpu"] = {"device": "Test GPU", "frame_s": 0.01, "solve_s": 0.002, "resident": True, "max_dev": 1e-6}
+    text = bench.format_record(rec)
+    assert "faster than superlu" in text and "faster than ARAP x2" in text
+    assert "GPU Test GPU: frame fp32 eager" in text and "100.0 Hz; the paper: 84-142 Hz on a V100" in text
