@@ -380,7 +380,7 @@ def test_shipped_preset_folders_hold_what_they_name():
         d = json.loads((PRESETS / name / "preset.json").read_text())
         assert d["format"] == "njf-preset" and d["version"] == 1
         models = [m["model"] for m in d["methods"] if m["model"] not in (GROUND_TRUTH, presets.LSCM)]
-        assert models and all(not Path(m).is_absolute() for m in models)
+        assert models and all(not Path(m).is_absolute() and (PRESETS / name / m).is_file() for m in models)
 
 
 def test_the_window_shows_a_preset_with_its_view(mock_polyscope, tmp_path, tiny):

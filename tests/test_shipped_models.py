@@ -12,8 +12,8 @@ from njf.shapes import critter, save_mesh
 
 PRESETS = Path(__file__).resolve().parents[1] / "presets"
 MODEL = PRESETS / "critter-arap" / "model.safetensors"
-# uv-patches/model.safetensors is not shipped yet (see the README's "Shipped models").
-SHIPPED = ["critter-arap/model.safetensors", "critter-arap/global-mlp.safetensors", "critter-pose/model.safetensors"]
+SHIPPED = ["critter-arap/model.safetensors", "critter-arap/global-mlp.safetensors", "critter-pose/model.safetensors",
+           "uv-patches/model.safetensors"]
 
 
 def regenerate(desc: dict, k: int, out: Path) -> Path:
