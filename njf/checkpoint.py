@@ -107,19 +107,32 @@ def write_safetensors(path, tensors: dict[str, torch.Tensor], metadata: dict[str
 
 def read_description(path) -> dict:
     """The JSON description of a model file, without loading weights."""
-    return _open(path)[1]
-
-
-def _open(path):
     path = Path(path)
+    with open_safetensors(path, ModelFileError, "model file") as f:
+        return _describe(path, f)[0]
+
+
+def open_safetensors(path: Path, error: type, noun: str):
+    """``safe_open`` a file with the numpy framework, or raise ``error`` naming the file as a ``noun``.
+
+    Deliberately not the torch framework: safetensors 0.8 builds torch tensors by mapping the
+    file again *by name*, so a file replaced atomically (a training writing its best model) after
+    its header was read gives the new file's bytes at the old offsets (seen as garbage training
+    meshes in a test that reads a model while it is being trained). The numpy framework reads every
+    tensor from the one open file.
+    """
     if not path.is_file():
-        raise ModelFileError(f"{path}: no such model file")
+        raise error(f"{path}: no such {noun}")
     try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-            names = list(f.keys())
+        return safe_open(str(path), framework="numpy")
     except (SafetensorError, OSError, ValueError) as e:
-        raise ModelFileError(f"{path}: not a model file (unreadable safetensors: {str(e).splitlines()[0]})") from None
+        raise error(f"{path}: not a {noun} (unreadable safetensors: {_first_line(e)})") from None
+
+
+def _describe(path: Path, f) -> tuple[dict, list[str]]:
+    """``(description, tensor names)`` of an open model file, checked (see :func:`_check_description`)."""
+    meta = f.metadata() or {}
+    names = list(f.keys())
     if meta.get("format") != FORMAT:
         raise ModelFileError(f"{path}: not an NJF model file (format {meta.get('format')!r})")
     if meta.get("format_version") != str(FORMAT_VERSION):
@@ -134,7 +147,7 @@ def _open(path):
     except (KeyError, ValueError, TypeError) as e:
         raise ModelFileError(f"{path}: broken model description ({e})") from None
     _check_description(path, desc)
-    return path, desc, names
+    return desc, names
 
 
 def _check_description(path: Path, desc: dict) -> None:
@@ -248,14 +261,19 @@ def load_model(path, z_dim: int | None = None, device: str = "cpu") -> tuple[NJF
     ModelFileError
         Missing, wrong kind, truncated, edited inconsistently, or for another ``z`` size.
     """
-    path, desc, names = _open(path)
-    if z_dim is not None and desc.get("z_dim") != z_dim:
-        raise ModelFileError(f"{path}: the model expects a code of length {desc.get('z_dim')}, this needs {z_dim}")
-    try:
-        with safe_open(str(path), framework="pt") as f:
+    path = Path(path)
+    with open_safetensors(path, ModelFileError, "model file") as f:
+        desc, names = _describe(path, f)
+        if z_dim is not None and desc.get("z_dim") != z_dim:
+            raise ModelFileError(f"{path}: the model expects a code of length {desc.get('z_dim')}, this needs "
+                                 f"{z_dim}")
+        try:
             _check_shapes(path, desc, f)
-            state = {n[len("model."):]: f.get_tensor(n) for n in names if n.startswith("model.")}
-            extras = {n[len("extra."):]: f.get_tensor(n).numpy() for n in names if n.startswith("extra.")}
+            state = {n[len("model."):]: torch.from_numpy(f.get_tensor(n)) for n in names if n.startswith("model.")}
+            extras = {n[len("extra."):]: f.get_tensor(n) for n in names if n.startswith("extra.")}
+        except (KeyError, TypeError, ValueError, RuntimeError, SafetensorError) as e:
+            raise ModelFileError(f"{path}: weights do not match the description ({_first_line(e)})") from None
+    try:
         model = build_model(desc)
         model.load_state_dict(state, strict=True)
     except (KeyError, TypeError, ValueError, RuntimeError, SafetensorError) as e:

@@ -531,9 +531,9 @@ def read_state(path) -> tuple[dict, dict[str, torch.Tensor]]:
     if not path.is_file():
         raise NJFError(f"{path}: no training state to resume from (train without --resume first)")
     try:
-        with safe_open(str(path), framework="pt") as f:
+        with safe_open(str(path), framework="numpy") as f:  # one open file (see njf.checkpoint.open_safetensors)
             meta = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
+            tensors = {k: torch.from_numpy(f.get_tensor(k)) for k in f.keys()}
         if meta.get("format") != STATE_FORMAT or meta.get("format_version") != str(STATE_VERSION):
             raise ValueError(f"format {meta.get('format')!r} version {meta.get('format_version')!r}")
         info = json.loads(meta["state"])

@@ -115,3 +115,33 @@ def test_cache_entry_with_wrong_key_is_not_trusted(tmp_path):
     (tmp_path / f"{k1}.npz").rename(tmp_path / f"{k2}.npz")  # stale: an entry filed under another key
     arrays, hit = cached(k2, build, tmp_path)
     assert not hit and len(calls) == 2
+
+
+def test_a_model_replaced_while_it_loads_gives_the_file_it_opened(tmp_path, monkeypatch):
+    """A training replaces its best model file (atomically) while the viewer loads it: the loader returns the
+    weights and training mesh of the file it opened, not the new file's bytes at the old file's offsets
+    (what safetensors' torch framework gave: it maps the tensors again by file name)."""
+    import shutil
+    from pathlib import Path
+
+    from njf import checkpoint
+
+    presets = Path(__file__).resolve().parents[1] / "presets"
+    first, other = presets / "critter-arap" / "model.safetensors", presets / "critter-pose" / "model.safetensors"
+    path = tmp_path / "model.safetensors"
+    shutil.copyfile(first, path)
+    describe_open = checkpoint._describe
+
+    def replaced_after_the_header(p, f):
+        out = describe_open(p, f)
+        shutil.copyfile(other, tmp_path / "new")
+        os.replace(tmp_path / "new", path)  # the header of the old file is read; the path is a new file now
+        return out
+
+    monkeypatch.setattr(checkpoint, "_describe", replaced_after_the_header)
+    model, desc, extras = load_model(path)
+    monkeypatch.undo()
+    want_model, want_desc, want_extras = load_model(first)
+    assert desc == want_desc and extras.keys() == want_extras.keys()
+    assert all(np.array_equal(extras[k], want_extras[k]) for k in extras)
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), want_model.state_dict().values()))
