@@ -93,3 +93,10 @@ def module_folder(tmp_path_factory, name: str):
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("NJF_CACHE_DIR", str(root / "cache"))
         yield root
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory, request):
+    """A module-wide folder (named for the test module) with its own NJF cache."""
+    with module_folder(tmp_path_factory, request.module.__name__.rsplit(".", 1)[-1]) as root:
+        yield root

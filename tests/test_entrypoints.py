@@ -32,7 +32,6 @@ from njf.features import FeatureOptions
 from njf.mesh import load_mesh, mesh_hash
 from njf.model import NJF, JacobianMLP
 from njf.shapes import critter, save_mesh, sphere
-from conftest import module_folder
 
 ROOT = Path(__file__).resolve().parents[1]
 BAD = ROOT.parent / "shared" / "meshes" / "bad"
@@ -44,12 +43,6 @@ TRI_OBJ = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
 
 # ---------------------------------------------------------------------------
 # Fixtures: a data set, a model, generated bad meshes
-
-
-@pytest.fixture(scope="module")
-def work(tmp_path_factory):
-    with module_folder(tmp_path_factory, "entry") as root:
-        yield root
 
 
 @pytest.fixture(scope="module")

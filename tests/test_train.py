@@ -31,7 +31,6 @@ from njf.shapes import save_mesh, sphere, two_spheres
 from njf.train import (Plateau, Standardization, TrainOptions, add_parser as add_train_parser,
                        untrained_model, read_state, resumed_options, shard, state_path, train)
 
-from conftest import module_folder
 
 FAST = dict(wks_dim=8, n_eigen=16, hidden=32, layers=4, batch=4, epochs=3, val=0.25)
 HANDLES = ("left", "right")
@@ -88,12 +87,6 @@ def write_dataset(path, kind, count, seed=0, subdivisions=2):
                                        "kind": "arap" if kind == "handles" else "pose", "mesh_hash": mesh_hash(V, F),
                                        "z": spec, "params": {}, "seed": seed, "count": count})
     return path
-
-
-@pytest.fixture(scope="module")
-def work(tmp_path_factory):
-    with module_folder(tmp_path_factory, "train") as root:
-        yield root
 
 
 @pytest.fixture(scope="module")
