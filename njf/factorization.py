@@ -44,17 +44,20 @@ class SuperLUFactor:
 
 
 class CholespyFactor:
-    """Cholesky factorization by cholespy (CPU here; CUDA tensors work too).
+    """Cholesky factorization by cholespy (on the CPU, or on a CUDA device).
 
     Parameters
     ----------
     A : (n, n) sparse
         Symmetric positive definite matrix.
+    device : str or torch.device
+        Where the factor lives; :meth:`solve_tensor` takes tensors there
+        (:class:`njf.poisson.DeviceSolve`).
     """
 
     name = "cholespy"
 
-    def __init__(self, A: sp.spmatrix):
+    def __init__(self, A: sp.spmatrix, device="cpu"):
         try:
             import torch
             from cholespy import CholeskySolverD, MatrixType
@@ -65,9 +68,9 @@ class CholespyFactor:
         A.sort_indices()
         n = A.shape[0]
         # cholespy copies what it needs; torch tensors avoid its slower numpy path.
-        solver = CholeskySolverD(n, torch.from_numpy(A.indptr.astype(np.int32)),
-                                 torch.from_numpy(A.indices.astype(np.int32)),
-                                 torch.from_numpy(A.data.astype(np.float64)), MatrixType.CSR)
+        solver = CholeskySolverD(n, torch.as_tensor(A.indptr.astype(np.int32), device=device),
+                                 torch.as_tensor(A.indices.astype(np.int32), device=device),
+                                 torch.as_tensor(A.data.astype(np.float64), device=device), MatrixType.CSR)
         # Free the native solver at interpreter exit at the latest (before nanobind's
         # shutdown check, which otherwise prints a "leaked instances" warning).
         self._box = [solver]
@@ -78,11 +81,13 @@ class CholespyFactor:
         return self._box[0]
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        torch = self._torch
-        bt = torch.from_numpy(np.ascontiguousarray(b, dtype=np.float64))
-        x = torch.empty_like(bt)
-        self._solver.solve(bt, x)
-        return x.numpy()
+        return self.solve_tensor(self._torch.from_numpy(np.ascontiguousarray(b, dtype=np.float64))).numpy()
+
+    def solve_tensor(self, b):
+        """``A^{-1} b`` for a contiguous float64 tensor ``(n,)`` or ``(n, r)`` on the factor's device."""
+        x = self._torch.empty_like(b)
+        self._solver.solve(b, x)
+        return x
 
 
 class CholmodFactor:

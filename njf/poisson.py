@@ -52,7 +52,6 @@ class PoissonSolver:
         self._n_free = n - ops.n_components
         L = ops.laplacian
         Lff = L[self._free][:, self._free]
-        self._Lff = Lff.tocsr()
         self._factor = factorize(Lff, backend)
         self.backend = self._factor.name
         # Right-hand-side operators ∇^T A for frame (k=2) and extrinsic (k=3) input.
@@ -219,15 +218,13 @@ class DeviceSolve:
 
     def __init__(self, solver: PoissonSolver, device):
         import torch
-        from cholespy import CholeskySolverD, MatrixType
+
+        from .factorization import CholespyFactor
 
         self.device, self.n_faces, self.n_vertices = device, solver.n_faces, solver.n_vertices
         f64 = dict(dtype=torch.float64, device=device)
-        A = solver._Lff.copy()
-        A.sort_indices()
-        self._chol = CholeskySolverD(A.shape[0], torch.as_tensor(A.indptr.astype(np.int32), device=device),
-                                     torch.as_tensor(A.indices.astype(np.int32), device=device),
-                                     torch.as_tensor(A.data, **f64), MatrixType.CSR)
+        L = solver.ops.laplacian
+        self._chol = CholespyFactor(L[solver._free][:, solver._free], device)
         self._rhs = {k: _csr_tensor(K, device) for k, K in solver._rhs.items()}
         self._rhs_t = {k: _csr_tensor(K, device) for k, K in solver._rhs_t.items()}
         ops = solver.ops
@@ -249,10 +246,7 @@ class DeviceSolve:
         import torch
 
         x = torch.zeros_like(b)
-        bf = b[self._free].contiguous()
-        xf = torch.empty_like(bf)
-        self._chol.solve(bf, xf)
-        x[self._free] = xf
+        x[self._free] = self._chol.solve_tensor(b[self._free].contiguous())
         return x
 
     def forward(self, J):

@@ -525,13 +525,15 @@ def read_state(path) -> tuple[dict, dict[str, torch.Tensor]]:
     NJFError
         Missing, not a training state, or unreadable.
     """
-    from safetensors import SafetensorError, safe_open
+    from safetensors import SafetensorError
+
+    from .checkpoint import open_safetensors
 
     path = Path(path)
     if not path.is_file():
         raise NJFError(f"{path}: no training state to resume from (train without --resume first)")
     try:
-        with safe_open(str(path), framework="numpy") as f:  # one open file (see njf.checkpoint.open_safetensors)
+        with open_safetensors(path, NJFError, "training state") as f:
             meta = f.metadata() or {}
             tensors = {k: torch.from_numpy(f.get_tensor(k)) for k in f.keys()}
         if meta.get("format") != STATE_FORMAT or meta.get("format_version") != str(STATE_VERSION):
