@@ -75,6 +75,9 @@ from .errors import NJFError, OptionsError
 FORMAT = "njf-dataset"
 VERSION = 1
 KINDS = ("arap", "pose", "uv")
+#: Most samples a data set may have: readers list every index below ``count``, so an edited
+#: ``count`` of 10**12 would otherwise take all memory and hours instead of being refused.
+MAX_COUNT = 10_000_000
 SPEC_FILE = "dataset.json"
 SOURCE_FILE = "source.obj"
 MANIFEST_FILE = "manifest.json"
@@ -395,8 +398,8 @@ def read_spec(path: str | os.PathLike) -> dict:
             isinstance(s, dict) and isinstance(s.get("label"), str) and isinstance(s.get("hash"), str)
             for s in spec["sources"]):
         bad.append("sources (a list of {label, hash})")
-    if not bad and (spec["count"] < 1 or spec["seed"] < 0):
-        bad.append("count (at least 1) or seed (at least 0)")
+    if not bad and not (1 <= spec["count"] <= MAX_COUNT and spec["seed"] >= 0):
+        bad.append(f"count (1 to {MAX_COUNT:,}) or seed (at least 0)")
     if bad:
         raise DatasetError(f"{path}: corrupt data set description (missing or mistyped {', '.join(bad)})")
     _check_z_spec(path, spec.get("z"), spec["kind"])

@@ -224,7 +224,7 @@ def test_a_folder_refuses_other_settings(arap_set, tiny, tmp_path):
 
 @pytest.mark.parametrize("kwargs, message", [
     ({"shard": "0/2"}, "--shard"), ({"shard": "3/2"}, "--shard"), ({"shard": "1-2"}, "--shard"),
-    ({"count": 0}, "count"), ({"seed": -1}, "seed"),
+    ({"count": 0}, "count"), ({"count": 10**8}, "count must be an integer from 1 to 10,000,000"), ({"seed": -1}, "seed"),
     ({"options": {"max_iteration": 5}}, "unknown option"), ({"options": {"tolerance": 0.0}}, "tolerance"),
     ({"options": {"max_displacement": -1.0}}, "max_displacement"), ({"resolution": "coarse"}, "not both"),
 ])

@@ -454,7 +454,9 @@ def _dataset_variants(data: Path, root: Path) -> dict[str, tuple[Path, str, str]
         "region_past_the_mesh": ({**spec, "z": {"kind": "handles", "handles": [{**handles[0], "region": [500]},
                                                                                handles[1]]}},
                                  "dataset.json", "vertex indices outside 0..161"),
-        "count_zero": ({**spec, "count": 0}, "dataset.json", "count (at least 1)"),
+        "count_zero": ({**spec, "count": 0}, "dataset.json", "count (1 to 10,000,000)"),
+        # every reader lists the indices below count: 10**12 would take all memory (a real CI OOM kill)
+        "count_huge": ({**spec, "count": 10**12}, "dataset.json", "count (1 to 10,000,000)"),
         "source_missing": (lambda p: (p / "source.obj").unlink(), "source.obj", "no such file"),
         "source_edited": (lambda p: save_mesh(p / "source.obj", *sphere(2, radius=0.7)), "source.obj",
                           "does not match the mesh_hash"),
