@@ -454,17 +454,27 @@ def read_patches(dataset, indices, features: FeatureOptions, device: torch.devic
     return PatchSamples(meshes, losses, torch.as_tensor(np.stack(points), **f32), X, J)
 
 
-def read_samples(dataset, indices, mesh: PreparedMesh, progress: bool = False
+def read_samples(dataset, indices, mesh: PreparedMesh, transfer=None, progress: bool = False
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Codes ``(N, z_dim)``, targets ``(N, n, 3)`` and their jacobians ``(N, m, 3, 2)`` (float64) of some samples.
+    """Codes ``(N, z_dim)`` float64, targets ``(N, n, 3)`` and their jacobians ``(N, m, 3, 2)`` (float32, what
+    training keeps) of some samples, on ``mesh``: the dataset's source, or another triangulation of it whose
+    targets ``transfer`` (:class:`njf.evaluate.SurfaceTransfer`) interpolates from the source's.
 
-    The dataset reader checks each sample's shapes against its z spec and source mesh.
+    The dataset reader checks each sample's shapes against its z spec and source mesh. Jacobians are
+    computed in float64 a few samples at a time (at 70K triangles all of them at once would need 10 GB).
     """
     from tqdm import tqdm
 
-    samples = [dataset.sample(k) for k in tqdm(indices, desc="reading samples", disable=not progress, leave=False)]
-    X = np.stack([s["X"] for s in samples])
-    return np.stack([s["z"] for s in samples]), X, mesh.solver.jacobians(X)
+    Z, X = [], []
+    for k in tqdm(indices, desc="reading samples", disable=not progress, leave=False):
+        sample = dataset.sample(k)
+        Z.append(sample["z"])
+        X.append((sample["X"] if transfer is None else transfer.values(sample["X"])).astype(np.float32))
+    X = np.stack(X)
+    J = np.empty((len(X), mesh.ops.n_faces, 3, 2), dtype=np.float32)
+    for s in range(0, len(X), 64):
+        J[s:s + 64] = mesh.solver.jacobians(X[s:s + 64].astype(np.float64))
+    return np.stack(Z), X, J
 
 
 def untrained_model(arch: str, feature_dim: int, z_dim: int, n_faces: int, hidden: int, layers: int,
@@ -603,11 +613,16 @@ def resumed_options(stored: dict, given) -> TrainOptions:
 # train()
 
 
-def _model_files(mesh: PreparedMesh, z_spec: dict) -> tuple[dict, dict[str, np.ndarray]]:
-    """The z spec as written to model files (handle regions moved out) and the extra arrays."""
+def _model_files(mesh: PreparedMesh, z_spec: dict, transfer=None, n_source: int = 0
+                 ) -> tuple[dict, dict[str, np.ndarray]]:
+    """The z spec as written to model files (handle regions moved out, and to ``mesh`` through ``transfer`` when
+    it is not the source of ``n_source`` vertices) and the extra arrays."""
     extras = {"source_vertices": mesh.V, "source_faces": mesh.F}
     if z_spec["kind"] == "handles":
-        extras |= {f"region.{h['name']}": np.asarray(h["region"], dtype=np.int64) for h in z_spec["handles"]}
+        regions = {h["name"]: np.asarray(h["region"], dtype=np.int64) for h in z_spec["handles"]}
+        if transfer is not None:
+            regions = transfer.regions(regions, n_source)
+        extras |= {f"region.{name}": region for name, region in regions.items()}
         z_spec = {**z_spec, "handles": [{k: v for k, v in h.items() if k != "region"} for h in z_spec["handles"]]}
     return z_spec, extras
 
@@ -619,7 +634,7 @@ class _Run:
     """
 
     def __init__(self, data, out: Path, opts: TrainOptions, procs: Processes, info: dict, tensors: dict,
-                 progress: bool):
+                 progress: bool, mesh=None):
         from .dataset import Dataset
 
         self.out, self.opts, self.procs, self.say = out, opts, procs, progress and procs.main
@@ -633,7 +648,13 @@ class _Run:
         self.patches = self.dataset.kind == "uv"
         if self.patches and opts.arch != "njf":
             raise NJFError(f"{data}: a uv data set has a mesh per sample; the global-MLP baseline needs one mesh")
-        self.mesh = None if self.patches else prepare(*self.dataset.source(), opts.features)
+        if self.patches and mesh is not None:
+            raise NJFError(f"--mesh {mesh}: a uv data set has a mesh per sample; there is no source surface")
+        V, F, self.transfer = (None, None, None) if self.patches else other_mesh(self.dataset, mesh)
+        self.mesh = None if self.patches else prepare(V, F, opts.features)
+        self.other_mesh_hash = None if self.transfer is None else self.mesh.hash  # None: the source (older states)
+        if info and info.get("other_mesh_hash") != self.other_mesh_hash:
+            raise NJFError(f"--resume: the interrupted run trained on another mesh than {mesh or 'the source'}")
         self.train_idx, self.val_idx = self.dataset.split(opts.val, opts.seed)
         if len(self.train_idx) == 0:
             raise NJFError(f"{data}: no training samples (the dataset holds {len(self.dataset.indices())})")
@@ -653,7 +674,7 @@ class _Run:
                                          opts.hidden, opts.layers, encoder)
             self.z_spec, self.extras = self.dataset.z_spec, {}
         else:
-            raw = {name: read_samples(self.dataset, idx, self.mesh, self.say) for name, idx in splits}
+            raw = {name: read_samples(self.dataset, idx, self.mesh, self.transfer, self.say) for name, idx in splits}
             self.norm = (Standardization.from_json(info["z_standardization"]) if info else
                          Standardization.fit(raw["train"][0]))
             f32 = dict(dtype=torch.float32, device=procs.device)
@@ -663,14 +684,15 @@ class _Run:
                          for name, (Z, X, J) in raw.items()}
             self.model = untrained_model(opts.arch, self.mesh.features.shape[1], self.sets["train"].z.shape[1],
                                          self.mesh.ops.n_faces, opts.hidden, opts.layers)
-            self.z_spec, self.extras = _model_files(self.mesh, self.dataset.z_spec)
+            self.z_spec, self.extras = _model_files(self.mesh, self.dataset.z_spec, self.transfer,
+                                                    len(self.dataset.source()[0]))
         self.model = self.model.to(procs.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=opts.lr)
         self.plateau = Plateau(opts.lr, opts.min_lr, opts.patience)
         self.history, self.best, self.start = [], None, 0
         self.training = {"data": str(data), "dataset": identity, "options": dataclasses.asdict(opts),
                          "world_size": procs.world, "device": str(procs.device),
-                         "samples": counts}
+                         "samples": counts, "mesh": None if mesh is None else str(mesh)}
         if info:
             try:
                 restore_state(info, tensors, self.model, self.optimizer)
@@ -774,6 +796,7 @@ class _Run:
         save_state(state_path(self.out), self.model, self.optimizer,
                    {"epoch": self.history[-1]["epoch"], "options": self.training["options"],
                     "dataset": self.training["dataset"], "samples": self.training["samples"],
+                    "other_mesh_hash": self.other_mesh_hash,
                     "history": self.history, "best": self.best,
                     "plateau": dataclasses.asdict(self.plateau),
                     "z_standardization": self.norm and self.norm.to_json()})
@@ -789,7 +812,7 @@ class _Run:
             result = evaluate_uv(model, description, self.dataset, indices)
         else:
             result = evaluate_model(self.mesh, live_predictor(model, description, self.mesh, "source"),
-                                    self.dataset, indices)
+                                    self.dataset, indices, self.transfer)
         # A few per-sample numbers, so a test can regenerate those samples and check the file's claims.
         metrics = {"split": split, "epoch": self.best["epoch"], **_without_samples(result),
                    "check": result["per_sample"][:CHECK_SAMPLES]}
@@ -805,7 +828,7 @@ class _Run:
 
 
 def train(data, out, options: TrainOptions | dict | None = None, resume: bool = False, apply_mesh=None,
-          progress: bool = True) -> TrainResult | None:
+          progress: bool = True, mesh=None) -> TrainResult | None:
     """Train a model on a dataset and write the best one to ``out``.
 
     Parameters
@@ -824,6 +847,10 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
         the global-MLP baseline.
     progress : bool
         Show progress bars and one line per epoch (rank 0 only).
+    mesh : path-like, optional
+        Train on this other triangulation of the source surface instead, with the ground truth (and handle
+        regions) transferred by closest point, as ``eval --mesh`` does: how the global-MLP baseline is trained
+        at a resolution where solving ARAP for every sample costs too much (70K triangles: 71 s a sample here).
 
     Returns
     -------
@@ -836,7 +863,7 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
     if opts.arch == "global-mlp" and apply_mesh is not None:
         raise NJFError("--apply-mesh: the global-MLP baseline cannot be applied to another triangulation")
     with processes(opts.device) as procs:
-        run = _Run(data, out, opts, procs, info, tensors, progress)
+        run = _Run(data, out, opts, procs, info, tensors, progress, mesh)
         if run.patches and apply_mesh is not None:
             raise NJFError("--apply-mesh: a uv model is applied to each patch itself; there is no source surface")
         stopped = run.epochs()
@@ -861,7 +888,7 @@ def _cmd_train(args) -> int:
 
     set_threads(args.threads)
     given = {k: v for k, v in vars(args).items() if k in _OPTION_NAMES}
-    result = train(args.data, args.out, given, resume=args.resume, apply_mesh=args.apply_mesh)
+    result = train(args.data, args.out, given, resume=args.resume, apply_mesh=args.apply_mesh, mesh=args.mesh)
     if result is None:  # not rank 0
         return 0
     h, m = result.history, result.description["metrics"]
@@ -907,5 +934,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run whose state is in MODEL.train-state")
     p.add_argument("--apply-mesh", metavar="FILE",
                    help="also evaluate the final model on this other triangulation of the source surface")
+    p.add_argument("--mesh", metavar="FILE",
+                   help="train on this other triangulation of the source surface, ground truth transferred by "
+                        "closest point (the global-MLP baseline at a resolution ARAP is too slow to solve at)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
     p.set_defaults(func=_cmd_train)

@@ -263,6 +263,31 @@ def test_global_mlp_trains_and_refuses_another_triangulation(work, handles_data,
         train(handles_data, work / "global2.safetensors", {**FAST, "arch": "global-mlp"}, apply_mesh=other_sphere)
 
 
+def test_training_on_another_triangulation_transfers_targets_and_regions(work, handles_data, other_sphere):
+    """--mesh: the global MLP learns the transferred ground truth on the finer sphere; its file describes that
+    mesh, its regions are the transferred ones, its recorded numbers are eval --mesh's, and --resume checks it."""
+    out = work / "global-fine.safetensors"
+    res = train(handles_data, out, {**FAST, "arch": "global-mlp", "lr": 3e-3}, progress=False, mesh=other_sphere)
+    V, F = load_mesh(other_sphere)
+    _, desc, extras = load_model(out)
+    assert desc["n_faces"] == len(F) == 1280 and desc["mesh_hash"] == mesh_hash(V, F)
+    assert np.array_equal(extras["source_vertices"], V)
+    dataset = Dataset(handles_data)
+    regions = {h["name"]: np.asarray(h["region"]) for h in dataset.z_spec["handles"]}
+    moved = SurfaceTransfer.build(*dataset.source(), V).regions(regions, len(dataset.source()[0]))
+    for name in HANDLES:
+        assert np.array_equal(extras[f"region.{name}"], moved[name]) and len(moved[name]) > len(regions[name])
+    ev = evaluate(out, handles_data, other_sphere, split="val")
+    m = res.description["metrics"]
+    assert m["faces"] == 1280 and m["L2-V"] == pytest.approx(ev["L2-V"], rel=1e-6) and m["L2-V"] < 0.5 * ev[
+        "no_deformation"]["L2-V"]
+    assert res.history[-1]["train_loss"] < res.history[0]["train_loss"]
+    with pytest.raises(NJFError, match="another mesh"):
+        train(handles_data, out, {"epochs": 4}, resume=True, progress=False)  # the source, not the fine sphere
+    assert train(handles_data, out, {"epochs": 4}, resume=True, progress=False, mesh=other_sphere).history[-1][
+        "epoch"] == 4
+
+
 def _worker(rank, port, data, out, opts, cache):
     os.environ.update(WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port), NJF_CACHE_DIR=cache)
