@@ -114,11 +114,14 @@ class SurfaceTransfer:
         Barycentric coordinates of the closest point in that triangle.
     distance : (k,) float64
         Distance of each query point to the source surface.
+    n_source : int
+        Vertices of the source mesh.
     """
 
     corners: np.ndarray
     bary: np.ndarray
     distance: np.ndarray
+    n_source: int
 
     @classmethod
     def build(cls, V_src: np.ndarray, F_src: np.ndarray, P: np.ndarray) -> "SurfaceTransfer":
@@ -130,15 +133,15 @@ class SurfaceTransfer:
         sq, face, C = igl.point_mesh_squared_distance(np.ascontiguousarray(P, dtype=np.float64), V_src, F_src)
         tri = F_src[face]
         bary = igl.barycentric_coordinates(C, *(np.ascontiguousarray(V_src[tri[:, j]]) for j in range(3)))
-        return cls(corners=tri, bary=bary, distance=np.sqrt(sq))
+        return cls(corners=tri, bary=bary, distance=np.sqrt(sq), n_source=len(V_src))
 
     def values(self, X: np.ndarray) -> np.ndarray:
         """Interpolate source per-vertex values ``(n_src, d)`` at the query points -> ``(k, d)``."""
         return np.einsum("kj,kjd->kd", self.bary, np.asarray(X, dtype=np.float64)[self.corners])
 
-    def regions(self, regions: dict[str, np.ndarray], n_src: int) -> dict[str, np.ndarray]:
+    def regions(self, regions: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Vertex regions of the source -> of the query points (the label of each closest point's nearest corner)."""
-        label = np.full(n_src, -1, dtype=np.int64)
+        label = np.full(self.n_source, -1, dtype=np.int64)
         for i, idx in enumerate(regions.values()):
             label[idx] = i
         nearest = label[self.corners[np.arange(len(self.corners)), np.argmax(self.bary, axis=1)]]
@@ -238,8 +241,7 @@ def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name:
     if "source_vertices" not in extras:
         raise ModelFileError(f"{name}: the model file holds no training mesh to carry its handle regions over "
                              "to this mesh")
-    V_src = extras["source_vertices"]
-    return transfer_to(V_src, extras["source_faces"], V, name).regions(regions, len(V_src))
+    return transfer_to(extras["source_vertices"], extras["source_faces"], V, name).regions(regions)
 
 
 # ---------------------------------------------------------------------------

@@ -613,15 +613,14 @@ def resumed_options(stored: dict, given) -> TrainOptions:
 # train()
 
 
-def _model_files(mesh: PreparedMesh, z_spec: dict, transfer=None, n_source: int = 0
-                 ) -> tuple[dict, dict[str, np.ndarray]]:
+def _model_files(mesh: PreparedMesh, z_spec: dict, transfer=None) -> tuple[dict, dict[str, np.ndarray]]:
     """The z spec as written to model files (handle regions moved out, and to ``mesh`` through ``transfer`` when
-    it is not the source of ``n_source`` vertices) and the extra arrays."""
+    it is not the source) and the extra arrays."""
     extras = {"source_vertices": mesh.V, "source_faces": mesh.F}
     if z_spec["kind"] == "handles":
         regions = {h["name"]: np.asarray(h["region"], dtype=np.int64) for h in z_spec["handles"]}
         if transfer is not None:
-            regions = transfer.regions(regions, n_source)
+            regions = transfer.regions(regions)
         extras |= {f"region.{name}": region for name, region in regions.items()}
         z_spec = {**z_spec, "handles": [{k: v for k, v in h.items() if k != "region"} for h in z_spec["handles"]]}
     return z_spec, extras
@@ -684,8 +683,7 @@ class _Run:
                          for name, (Z, X, J) in raw.items()}
             self.model = untrained_model(opts.arch, self.mesh.features.shape[1], self.sets["train"].z.shape[1],
                                          self.mesh.ops.n_faces, opts.hidden, opts.layers)
-            self.z_spec, self.extras = _model_files(self.mesh, self.dataset.z_spec, self.transfer,
-                                                    len(self.dataset.source()[0]))
+            self.z_spec, self.extras = _model_files(self.mesh, self.dataset.z_spec, self.transfer)
         self.model = self.model.to(procs.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=opts.lr)
         self.plateau = Plateau(opts.lr, opts.min_lr, opts.patience)

@@ -274,7 +274,7 @@ def test_training_on_another_triangulation_transfers_targets_and_regions(work, h
     assert np.array_equal(extras["source_vertices"], V)
     dataset = Dataset(handles_data)
     regions = {h["name"]: np.asarray(h["region"]) for h in dataset.z_spec["handles"]}
-    moved = SurfaceTransfer.build(*dataset.source(), V).regions(regions, len(dataset.source()[0]))
+    moved = SurfaceTransfer.build(*dataset.source(), V).regions(regions)
     for name in HANDLES:
         assert np.array_equal(extras[f"region.{name}"], moved[name]) and len(moved[name]) > len(regions[name])
     ev = evaluate(out, handles_data, other_sphere, split="val")
@@ -413,7 +413,7 @@ def test_surface_transfer_interpolates_and_moves_regions():
     t = SurfaceTransfer.build(V, F, W)
     np.testing.assert_allclose(t.values(V), W, atol=0.02)  # the closest points on the coarse sphere
     np.testing.assert_allclose(t.values(2 * V + 1), 2 * t.values(V) + 1, atol=1e-12)  # affine data exactly
-    moved = t.regions({"cap": np.flatnonzero(V[:, 0] > 0.3)}, len(V))["cap"]
+    moved = t.regions({"cap": np.flatnonzero(V[:, 0] > 0.3)})["cap"]
     assert (W[moved, 0] > 0.25).all() and len(moved) > 4 * (V[:, 0] > 0.3).sum() * 0.7
 
 
