@@ -633,7 +633,7 @@ class _Run:
     """
 
     def __init__(self, data, out: Path, opts: TrainOptions, procs: Processes, info: dict, tensors: dict,
-                 progress: bool, mesh=None):
+                 progress: bool, mesh=None, set_lr: float | None = None):
         from .dataset import Dataset
 
         self.out, self.opts, self.procs, self.say = out, opts, procs, progress and procs.main
@@ -699,6 +699,10 @@ class _Run:
                 detail = (str(e).splitlines() or [type(e).__name__])[0][:200]
                 raise NJFError(f"{state_path(out)}: the training state does not fit this run ({detail})") from None
             self.history, self.best, self.start = info["history"], info["best"], info["epoch"]
+            if set_lr is not None:  # a manual drop: the plateau rule goes on from this rate
+                self.plateau.lr, self.plateau.bad_epochs = set_lr, 0
+                for group in self.optimizer.param_groups:
+                    group["lr"] = set_lr
 
     def description(self, model: NJF, metrics: dict) -> dict:
         """The model file's description of ``model`` (the best so far) with ``metrics``."""
@@ -826,7 +830,7 @@ class _Run:
 
 
 def train(data, out, options: TrainOptions | dict | None = None, resume: bool = False, apply_mesh=None,
-          progress: bool = True, mesh=None) -> TrainResult | None:
+          progress: bool = True, mesh=None, set_lr: float | None = None) -> TrainResult | None:
     """Train a model on a dataset and write the best one to ``out``.
 
     Parameters
@@ -849,6 +853,9 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
         Train on this other triangulation of the source surface instead, with the ground truth (and handle
         regions) transferred by closest point, as ``eval --mesh`` does: how the global-MLP baseline is trained
         at a resolution where solving ARAP for every sample costs too much (70K triangles: 71 s a sample here).
+    set_lr : float, optional
+        With ``resume``: continue at this learning rate (a manual drop, e.g. when a time limit ended the run
+        before its plateau); the plateau rule then goes on from it (history records each epoch's rate).
 
     Returns
     -------
@@ -858,10 +865,12 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
     info, tensors = read_state(state_path(out)) if resume else ({}, {})
     opts = (resumed_options(info["options"], options) if resume else
             options if isinstance(options, TrainOptions) else options_from_dict(TrainOptions, options, "train"))
+    if set_lr is not None and not (resume and math.isfinite(set_lr) and set_lr > 0):
+        raise OptionsError(f"--set-lr {set_lr}: needs --resume and a positive rate")
     if opts.arch == "global-mlp" and apply_mesh is not None:
         raise NJFError("--apply-mesh: the global-MLP baseline cannot be applied to another triangulation")
     with processes(opts.device) as procs:
-        run = _Run(data, out, opts, procs, info, tensors, progress, mesh)
+        run = _Run(data, out, opts, procs, info, tensors, progress, mesh, set_lr)
         if run.patches and apply_mesh is not None:
             raise NJFError("--apply-mesh: a uv model is applied to each patch itself; there is no source surface")
         stopped = run.epochs()
@@ -886,7 +895,8 @@ def _cmd_train(args) -> int:
 
     set_threads(args.threads)
     given = {k: v for k, v in vars(args).items() if k in _OPTION_NAMES}
-    result = train(args.data, args.out, given, resume=args.resume, apply_mesh=args.apply_mesh, mesh=args.mesh)
+    result = train(args.data, args.out, given, resume=args.resume, apply_mesh=args.apply_mesh, mesh=args.mesh,
+                   set_lr=args.set_lr)
     if result is None:  # not rank 0
         return 0
     h, m = result.history, result.description["metrics"]
@@ -935,5 +945,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--mesh", metavar="FILE",
                    help="train on this other triangulation of the source surface, ground truth transferred by "
                         "closest point (the global-MLP baseline at a resolution ARAP is too slow to solve at)")
+    p.add_argument("--set-lr", type=float, metavar="LR",
+                   help="with --resume: continue at this learning rate (a manual drop); the plateau rule goes on")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
     p.set_defaults(func=_cmd_train)

@@ -223,6 +223,14 @@ def test_train_command_and_resume(work, pose_data):
     assert lines[0].startswith("epoch 1: ") and lines[-1].startswith(f"wrote {model}: best epoch")
     run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(model), "--resume", "--epochs", "3"])
     assert [h["epoch"] for h in read_description(model)["training"]["history"]] == [1, 2, 3]
+    # a manual drop of the rate (here before any plateau): the next epoch runs at it, and so does the optimizer
+    run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(model), "--resume", "--epochs", "4",
+                               "--set-lr", "1e-4"])
+    assert [h["lr"] for h in read_description(model)["training"]["history"]] == [1e-3, 1e-3, 1e-3, 1e-4]
+    info, tensors = read_state(state_path(model))
+    assert info["plateau"]["lr"] == 1e-4
+    with pytest.raises(OptionsError, match="--set-lr 0.0001: needs --resume"):
+        run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(model), "--set-lr", "1e-4"])
     with pytest.raises(OptionsError, match="hidden is 32 in the interrupted run, not 128"):
         run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(model), "--resume",
                                    "--hidden", "128"])
