@@ -47,7 +47,8 @@ handle regions to other triangulations). ``MODEL.train-state``: written
 atomically after every epoch, a safetensors file holding the current weights,
 Adam's state (``optim.<param>.<key>``) and the torch RNG state, with JSON
 metadata for the epoch, history, plateau state, best epoch, options, the
-standardization and the hash of the mesh trained on when ``--mesh`` named another one. Nothing is ever unpickled. ``--resume`` continues from it; the
+standardization and the hash of the mesh trained on when ``--mesh`` named another
+one. Nothing is ever unpickled. ``--resume`` continues from it; the
 shuffling order is a function of ``(seed, epoch)``, so an interrupted and
 resumed run ends with the same weights as an uninterrupted one (bitwise on CPU).
 

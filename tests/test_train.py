@@ -11,6 +11,7 @@ import io
 import json
 import multiprocessing
 import os
+import shutil
 import socket
 
 import numpy as np
@@ -224,11 +225,18 @@ def test_train_command_and_resume(work, pose_data):
     run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(model), "--resume", "--epochs", "3"])
     assert [h["epoch"] for h in read_description(model)["training"]["history"]] == [1, 2, 3]
     # a manual drop of the rate (here before any plateau): the next epoch runs at it, and so does the optimizer
+    # (Adam's steps scale with the rate: epoch 4 moves the weights about a tenth as far as it would at 1e-3)
+    same = work / "cli-same.safetensors"
+    shutil.copy(state_path(model), state_path(same))
+    before = state_tensors(model)
     run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(model), "--resume", "--epochs", "4",
                                "--set-lr", "1e-4"])
+    run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(same), "--resume", "--epochs", "4"])
     assert [h["lr"] for h in read_description(model)["training"]["history"]] == [1e-3, 1e-3, 1e-3, 1e-4]
-    info, tensors = read_state(state_path(model))
-    assert info["plateau"]["lr"] == 1e-4
+    assert read_state(state_path(model))[0]["plateau"]["lr"] == 1e-4
+    moved = {name: sum(float((t[k] - before[k]).norm()) for k in before if k.startswith("model."))
+             for name, t in (("drop", state_tensors(model)), ("same", state_tensors(same)))}
+    assert 0.05 < moved["drop"] / moved["same"] < 0.2, moved
     with pytest.raises(OptionsError, match="--set-lr 0.0001: needs --resume"):
         run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(model), "--set-lr", "1e-4"])
     with pytest.raises(OptionsError, match="hidden is 32 in the interrupted run, not 128"):
