@@ -19,6 +19,29 @@ from .errors import NJFError
 GROUPS = 4  # GroupNorm groups for the 128-channel layers (as in the official code)
 
 
+def group_norm_rows(h: torch.Tensor, norm: nn.GroupNorm) -> torch.Tensor:
+    """``norm(h)`` for ``h (N, C)``, each row one sample, computed as a layer norm over each group.
+
+    The same function as ``nn.GroupNorm`` (to float rounding); torch's GroupNorm kernels are slow for
+    inputs without spatial dimensions (forward + backward of 48K x 128 rows: 60 ms against 31 ms here,
+    half of a training step on the critter), so the per-triangle MLP calls this.
+
+    Parameters
+    ----------
+    h : (N, C) tensor
+    norm : nn.GroupNorm
+        Its groups, eps and per-channel affine ``weight``, ``bias`` (C,).
+
+    Returns
+    -------
+    (N, C) tensor
+    """
+    n, c = h.shape
+    g = c // norm.num_groups
+    y = nn.functional.layer_norm(h.reshape(n * norm.num_groups, g), (g,), eps=norm.eps).reshape(n, c)
+    return torch.addcmul(norm.bias, y, norm.weight)
+
+
 class JacobianMLP(nn.Module):
     """``f(z, c_i) -> P_i``: five linear layers, GroupNorm + ReLU after each but the last.
 
@@ -76,7 +99,7 @@ class JacobianMLP(nn.Module):
         h = h.reshape(B * m, self.hidden)
         layers = [*self.hidden_layers, self.last]
         for norm, lin in zip(self.norms, layers):
-            h = lin(torch.relu(norm(h)))
+            h = lin(torch.relu(group_norm_rows(h, norm)))
         eye = torch.eye(3, dtype=h.dtype, device=h.device)
         return h.reshape(B, m, 3, 3) + eye
 

@@ -6,7 +6,7 @@ import torch
 from njf.errors import NJFError
 from njf.features import FeatureOptions
 from njf.inference import InferenceOptions, Predictor
-from njf.model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder, restrict
+from njf.model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder, group_norm_rows, restrict
 from njf.preprocess import prepare
 from tests.conftest import shared_mesh
 
@@ -49,6 +49,24 @@ def test_split_first_layer_equals_concatenated_input(spot):
         h = lin(torch.relu(norm(h)))
     np.testing.assert_allclose(P.detach().numpy(), (h.reshape(3, 500, 3, 3) + torch.eye(3)).detach().numpy(),
                                atol=1e-12)
+
+
+def test_row_group_norm_equals_torch_group_norm():
+    """The MLP's layer-norm form of GroupNorm: same values and same gradients (input, weight, bias)."""
+    torch.manual_seed(3)
+    norm = torch.nn.GroupNorm(4, 32).double()
+    norm.weight.data.normal_(1.0, 0.5)
+    norm.bias.data.normal_(0.0, 0.5)
+    h = (torch.randn(200, 32, dtype=torch.float64) * torch.linspace(0.1, 5.0, 32, dtype=torch.float64)).requires_grad_()
+    upstream = torch.randn(200, 32, dtype=torch.float64)
+    results = []
+    for f in (norm, lambda x: group_norm_rows(x, norm)):
+        y = f(h)
+        grads = torch.autograd.grad((y * upstream).sum(), (h, norm.weight, norm.bias))
+        results.append([y, *grads])
+    for a, b in zip(*results):
+        assert a.abs().max() > 0.1
+        np.testing.assert_allclose(b.detach().numpy(), a.detach().numpy(), atol=1e-12)
 
 
 def test_mlp_is_per_triangle(spot):
