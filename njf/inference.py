@@ -29,6 +29,7 @@ from torch import nn
 
 from .errors import NJFError
 from .model import JacobianMLP
+from .runtime import native_bf16
 
 
 @dataclass(frozen=True)
@@ -189,8 +190,7 @@ class Predictor:
     @classmethod
     def fastest_options(cls) -> InferenceOptions:
         """bf16 + compilation where this CPU has native bf16 (AVX512-BF16/AMX), else fp32 + compilation."""
-        bf16 = bool(getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)())
-        return InferenceOptions(dtype="bfloat16" if bf16 else "float32", compile=True)
+        return InferenceOptions(dtype="bfloat16" if native_bf16("cpu") else "float32", compile=True)
 
     @property
     def z_dim(self) -> int:

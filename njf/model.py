@@ -70,6 +70,10 @@ class JacobianMLP(nn.Module):
         self.last = nn.Linear(hidden, 9)
         nn.init.zeros_(self.last.weight)
         nn.init.zeros_(self.last.bias)
+        #: Mixed precision for training (not stored in model files): when set, e.g. ``torch.bfloat16``, the
+        #: hidden layers' products run under ``torch.autocast`` in this type (normalization, the last layer
+        #: and the weights stay float32).
+        self.autocast_dtype: torch.dtype | None = None
 
     def split_first(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """First-layer weights split as ``(W_z (h, z_dim), W_c (h, feature_dim), bias (h,))``."""
@@ -93,13 +97,18 @@ class JacobianMLP(nn.Module):
             raise NJFError(f"the model expects codes of shape (B, {self.z_dim}), got {tuple(z.shape)}")
         if features.shape[-1] != self.feature_dim:
             raise NJFError(f"the model expects {self.feature_dim} features per triangle, got {features.shape[-1]}")
-        Wz, Wc, b = self.split_first()
-        h = (features @ Wc.T)[None] + (z @ Wz.T + b)[:, None]  # (B, m, h)
-        B, m, _ = h.shape
-        h = h.reshape(B * m, self.hidden)
-        layers = [*self.hidden_layers, self.last]
-        for norm, lin in zip(self.norms, layers):
-            h = lin(torch.relu(group_norm_rows(h, norm)))
+        dtype = features.dtype
+        with torch.autocast(features.device.type, dtype=self.autocast_dtype or torch.bfloat16,
+                            enabled=self.autocast_dtype is not None):
+            Wz, Wc, b = self.split_first()
+            h = (features @ Wc.T)[None] + (z @ Wz.T + b)[:, None]  # (B, m, h)
+            B, m, _ = h.shape
+            h = h.reshape(B * m, self.hidden)
+            for norm, lin in zip(self.norms, self.hidden_layers):
+                h = lin(torch.relu(group_norm_rows(h, norm)))
+        # The last layer and the identity stay in the input's precision: in bf16, I + f would keep
+        # only about 2 decimal digits of f.
+        h = self.last(torch.relu(group_norm_rows(h.to(dtype), self.norms[-1])))
         eye = torch.eye(3, dtype=h.dtype, device=h.device)
         return h.reshape(B, m, 3, 3) + eye
 

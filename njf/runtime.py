@@ -1,4 +1,4 @@
-"""Process-level settings for the live path (threads, allocator)."""
+"""Process-level settings and hardware facts (threads, allocator, native bf16)."""
 from __future__ import annotations
 
 import ctypes
@@ -45,3 +45,15 @@ def set_threads(n: int | None) -> int:
     if n:
         torch.set_num_threads(int(n))
     return torch.get_num_threads()
+
+
+def native_bf16(device_type: str = "cpu") -> bool:
+    """Whether ``device_type`` ("cpu" or "cuda") multiplies bf16 matrices natively (CPU: AVX512-BF16 or AMX).
+
+    Without it torch emulates bf16 and a bf16 product is slower than an fp32 one.
+    """
+    import torch
+
+    if device_type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    return bool(getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)())

@@ -9,7 +9,13 @@ a batch of targets of that mesh and minimizes eq. (9), ``10 l_vertex + l_jacobia
 (:func:`njf.losses.total_loss`), with Adam at 1e-3. When the validation loss
 plateaus (no relative improvement of 1e-4 for ``patience`` epochs) the rate
 drops tenfold, to at least 1e-4; a plateau at the minimum rate ends training,
-as §3.5 describes. The model with the lowest validation loss (training loss
+as §3.5 describes. ``schedule="cosine"`` instead anneals the rate from ``lr`` to
+``min_lr`` over the ``epochs`` (half a cosine, set before each epoch): a deliberate
+option beside the paper's rule, for runs whose length a time budget fixes (on this
+project's data the plateau rule at 1e-3 rarely fired within two hours, and both
+shipped ARAP runs gained most from their one drop). ``precision="bfloat16"`` runs
+the MLP's hidden products in bf16 (:attr:`njf.model.JacobianMLP.autocast_dtype`;
+validation and every recorded number stay float32). The model with the lowest validation loss (training loss
 when there is no validation split) is written after every improvement; at the
 end it is evaluated (:func:`njf.evaluate.evaluate_model`) and written again with
 those metrics.
@@ -85,13 +91,16 @@ from .losses import total_loss
 from .model import GROUPS, NJF, JacobianMLP
 from .options import options_from_dict
 from .preprocess import PreparedMesh, prepare
+from .runtime import native_bf16
 
 ARCHS = ("njf", "global-mlp")
 DEVICES = ("cpu", "cuda", "auto")
+SCHEDULES = ("plateau", "cosine")
+PRECISIONS = ("float32", "bfloat16")
 STATE_FORMAT = "njf-train-state"
 STATE_VERSION = 1
 #: Options a resumed run may change; the others must stay those of the interrupted run.
-RESUMABLE = ("epochs", "time_limit", "device")
+RESUMABLE = ("epochs", "time_limit", "device", "precision")
 #: Held-out samples whose own numbers a model file records (``metrics["check"]``).
 CHECK_SAMPLES = 3
 #: Length of the PointNet code of ``uv`` models.
@@ -111,7 +120,12 @@ class TrainOptions:
     lr, min_lr : float
         Initial and smallest learning rate.
     patience : int
-        Epochs without improvement that make a plateau.
+        Epochs without improvement that make a plateau (``schedule="plateau"``).
+    schedule : {"plateau", "cosine"}
+        The paper's tenfold drop on a plateau, or half a cosine from ``lr`` to ``min_lr`` over ``epochs``.
+    precision : {"float32", "bfloat16"}
+        Type of the per-triangle MLP's hidden products in training steps (bf16 needs a device with native
+        bf16; validation, the model file and every number stay float32).
     val : float
         Fraction of the samples held out for validation.
     seed : int
@@ -140,10 +154,16 @@ class TrainOptions:
     wks_dim: int = 50
     n_eigen: int = 64
     time_limit: float = 0.0
+    schedule: str = "plateau"
+    precision: str = "float32"
 
     def __post_init__(self):
         for name, ok, want in (("arch", self.arch in ARCHS, f"one of {', '.join(ARCHS)}"),
                                ("device", self.device in DEVICES, f"one of {', '.join(DEVICES)}"),
+                               ("schedule", self.schedule in SCHEDULES, f"one of {', '.join(SCHEDULES)}"),
+                               ("precision", self.precision in PRECISIONS and
+                                (self.precision == "float32" or self.arch == "njf"),
+                                f"one of {', '.join(PRECISIONS)} (bfloat16 only for the njf arch)"),
                                ("epochs", self.epochs >= 1, "at least 1"), ("batch", self.batch >= 1, "at least 1"),
                                ("lr", self.lr > 0, "positive"), ("min_lr", 0 < self.min_lr <= self.lr, "in (0, lr]"),
                                ("patience", self.patience >= 0, "at least 0"), ("val", 0 <= self.val < 1, "in [0, 1)"),
@@ -157,6 +177,10 @@ class TrainOptions:
     @property
     def features(self) -> FeatureOptions:
         return FeatureOptions(wks_dim=self.wks_dim, n_eigen=self.n_eigen)
+
+    def cosine_rate(self, epoch: int) -> float:
+        """The rate of epoch ``epoch`` (0-based) under ``schedule="cosine"``: ``lr`` at 0, ``min_lr`` at ``epochs``."""
+        return self.min_lr + 0.5 * (self.lr - self.min_lr) * (1.0 + math.cos(math.pi * min(epoch / self.epochs, 1.0)))
 
 
 @dataclass
@@ -638,6 +662,9 @@ class _Run:
         from .dataset import Dataset
 
         self.out, self.opts, self.procs, self.say = out, opts, procs, progress and procs.main
+        if opts.precision == "bfloat16" and not native_bf16(procs.device.type):
+            raise NJFError(f"--precision bfloat16: this {procs.device.type.upper()} has no native bf16 (emulated, it is "
+                           f"slower than float32); use --precision float32")
         self.t_start = time.perf_counter()
         self.dataset = Dataset(data)
         identity = dataset_identity(self.dataset)
@@ -712,6 +739,18 @@ class _Run:
                         training={**self.training, "history": self.history, "best_epoch": self.best["epoch"]},
                         metrics=metrics)
 
+    @contextlib.contextmanager
+    def _precision(self):
+        """Training steps in ``opts.precision`` (the model is float32 outside)."""
+        if self.opts.precision == "float32":
+            yield
+            return
+        self.model.net.autocast_dtype = torch.bfloat16
+        try:
+            yield
+        finally:
+            self.model.net.autocast_dtype = None
+
     def _train_epoch(self, net, epoch: int) -> dict:
         """One pass over the training samples; the mean loss and its two terms over all processes."""
         from tqdm import tqdm
@@ -721,7 +760,7 @@ class _Run:
         step = self.opts.batch // procs.world
         sums = np.zeros(4)  # loss, vertex, jacobian, count
         self.model.train()
-        with tqdm(total=len(mine) * procs.world, desc=f"epoch {epoch + 1}/{self.opts.epochs}", disable=not self.say,
+        with self._precision(), tqdm(total=len(mine) * procs.world, desc=f"epoch {epoch + 1}/{self.opts.epochs}", disable=not self.say,
                   leave=False) as bar:
             for s in range(0, len(mine), step):
                 b = mine[s:s + step]
@@ -762,6 +801,10 @@ class _Run:
                                f"{time.perf_counter() - self.t_start:.0f} s of set-up")
             if stop:
                 return stop
+            if self.opts.schedule == "cosine":
+                self.plateau.lr = self.opts.cosine_rate(epoch)
+                for group in self.optimizer.param_groups:
+                    group["lr"] = self.plateau.lr
             t0 = time.perf_counter()
             tr = self._train_epoch(net, epoch)
             self.model.eval()
@@ -771,9 +814,10 @@ class _Run:
             if not math.isfinite(value):
                 raise NJFError(f"training diverged (loss {value} in epoch {epoch + 1}); try a lower --lr")
             lr = self.plateau.lr
-            self.plateau.step(value)
-            for group in self.optimizer.param_groups:
-                group["lr"] = self.plateau.lr
+            if self.opts.schedule == "plateau":
+                self.plateau.step(value)
+                for group in self.optimizer.param_groups:
+                    group["lr"] = self.plateau.lr
             last_seconds = time.perf_counter() - t0
             self.history.append({"epoch": epoch + 1, "seconds": last_seconds, "lr": lr,
                                  "train_loss": tr["loss"], "train_vertex": tr["vertex"],
@@ -868,6 +912,8 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
             options if isinstance(options, TrainOptions) else options_from_dict(TrainOptions, options, "train"))
     if set_lr is not None and not (resume and math.isfinite(set_lr) and set_lr > 0):
         raise OptionsError(f"--set-lr {set_lr}: needs --resume and a positive rate")
+    if set_lr is not None and opts.schedule != "plateau":
+        raise OptionsError(f"--set-lr {set_lr}: the {opts.schedule} schedule sets every epoch's rate itself")
     if opts.arch == "global-mlp" and apply_mesh is not None:
         raise NJFError("--apply-mesh: the global-MLP baseline cannot be applied to another triangulation")
     with processes(opts.device) as procs:
@@ -914,8 +960,10 @@ _FLAG_HELP = {
     "epochs": "most epochs, a resumed run's earlier ones included",
     "batch": "targets per optimizer step, over all processes",
     "lr": "initial Adam learning rate",
-    "min_lr": "rate after the first plateau; a plateau at this rate ends training",
+    "min_lr": "rate after the first plateau; a plateau at this rate ends training (cosine: the last rate)",
     "patience": "epochs without improvement that make a plateau",
+    "schedule": "plateau (the paper's tenfold drop) or cosine (lr to min-lr over --epochs)",
+    "precision": "float32, or bfloat16 for the MLP's hidden products in training steps (native bf16 only)",
     "val": "fraction of the samples held out for validation",
     "seed": "seed of the initial weights, the split and every epoch's order",
     "device": f"{', '.join(DEVICES)} (auto: CUDA when available)",

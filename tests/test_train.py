@@ -28,6 +28,7 @@ from njf.inference import Predictor
 from njf.mesh import load_mesh, mesh_hash
 from njf.metrics import inverted_3d
 from njf.preprocess import prepare
+from njf.runtime import native_bf16
 from njf.shapes import save_mesh, sphere, two_spheres
 from njf.train import (Plateau, Standardization, TrainOptions, add_parser as add_train_parser,
                        untrained_model, read_state, resumed_options, shard, state_path, train)
@@ -258,11 +259,54 @@ def test_plateau_drops_the_rate_once_then_stops():
     assert p.done
 
 
+def test_cosine_schedule_sets_each_epochs_rate_in_the_optimizer(work, pose_data):
+    opts = TrainOptions(epochs=4, lr=1e-3, min_lr=1e-5, schedule="cosine")
+    assert [opts.cosine_rate(e) for e in (0, 2, 4)] == pytest.approx([1e-3, 0.5 * (1e-3 + 1e-5), 1e-5])
+    res = train(pose_data, work / "cosine.safetensors", {**FAST, "epochs": 4, "min_lr": 1e-5, "patience": 0,
+                                                          "schedule": "cosine"}, progress=False)
+    # patience 0 would drop the plateau's rate at the first stall; the cosine rule ignores it
+    assert [h["lr"] for h in res.history] == pytest.approx([opts.cosine_rate(e) for e in range(4)])
+    info = read_state(state_path(res.path))[0]
+    assert [g["lr"] for g in info["param_groups"]] == pytest.approx([opts.cosine_rate(3)])
+    assert res.stopped == "epochs"
+    with pytest.raises(OptionsError, match="the cosine schedule sets every epoch's rate itself"):
+        train(pose_data, res.path, {"epochs": 5}, resume=True, progress=False, set_lr=1e-4)
+
+
+def test_bf16_training_steps_learn_and_leave_a_float32_model(work, pose_data, monkeypatch):
+    """bf16 hidden products in the training steps only: the loss falls about as in float32, the weights are
+    float32 and close to float32 training's, and validation (the recorded numbers) runs in float32."""
+    if not native_bf16("cpu"):
+        pytest.skip("this CPU has no native bf16")
+    opts = {**FAST, "epochs": 6, "lr": 3e-3}
+    a = train(pose_data, work / "fp32.safetensors", opts, progress=False)
+    b = train(pose_data, work / "bf16.safetensors", {**opts, "precision": "bfloat16"}, progress=False)
+    la, lb = ([h["train_loss"] for h in r.history] for r in (a, b))
+    assert lb[-1] < 0.7 * lb[0] and lb[-1] == pytest.approx(la[-1], rel=0.05)
+    assert la != lb  # the steps did run in another precision
+    assert b.model.net.autocast_dtype is None
+    for k, v in b.model.state_dict().items():
+        assert v.dtype == torch.float32
+        np.testing.assert_allclose(v.numpy(), a.model.state_dict()[k].numpy(), atol=0.02, err_msg=k)
+    metrics = evaluate(b.path, pose_data, split="val", progress=False)
+    assert metrics["L2-V"] == pytest.approx(b.description["metrics"]["L2-V"], rel=1e-6)
+    resumed = train(pose_data, work / "bf16.safetensors", {"epochs": 7, "precision": "float32"}, resume=True,
+                    progress=False)
+    assert resumed.description["training"]["options"]["precision"] == "float32"
+    monkeypatch.setattr("njf.train.native_bf16", lambda device: False)
+    with pytest.raises(NJFError, match="--precision bfloat16: this CPU has no native bf16"):
+        train(pose_data, work / "nobf16.safetensors", {**opts, "precision": "bfloat16"}, progress=False)
+
+
 def test_options_are_typed():
     with pytest.raises(OptionsError, match="unknown option.*'epoch'"):
         train("nowhere", "x.safetensors", {"epoch": 3})
     with pytest.raises(OptionsError, match="'arch' must be one of njf, global-mlp"):
         TrainOptions(arch="gcn")
+    with pytest.raises(OptionsError, match="'schedule' must be one of plateau, cosine"):
+        TrainOptions(schedule="step")
+    with pytest.raises(OptionsError, match=r"'precision' must be one of float32, bfloat16 \(bfloat16 only for the njf"):
+        TrainOptions(arch="global-mlp", precision="bfloat16")
 
 
 def test_global_mlp_trains_and_refuses_another_triangulation(work, handles_data, other_sphere):
