@@ -15,10 +15,10 @@ option beside the paper's rule, for runs whose length a time budget fixes (on th
 project's data the plateau rule at 1e-3 rarely fired within two hours, and both
 shipped ARAP runs gained most from their one drop). ``precision="bfloat16"`` runs
 the MLP's hidden products in bf16 (:attr:`njf.model.JacobianMLP.autocast_dtype`;
-validation and every recorded number stay float32). The model with the lowest validation loss (training loss
-when there is no validation split) is written after every improvement; at the
-end it is evaluated (:func:`njf.evaluate.evaluate_model`) and written again with
-those metrics.
+validation and every recorded number stay float32). The model with the lowest
+validation loss (training loss when there is no validation split) is written
+after every improvement; at the end it is evaluated
+(:func:`njf.evaluate.evaluate_model`) and written again with those metrics.
 
 The code ``z``
 --------------
@@ -760,8 +760,8 @@ class _Run:
         step = self.opts.batch // procs.world
         sums = np.zeros(4)  # loss, vertex, jacobian, count
         self.model.train()
-        with self._precision(), tqdm(total=len(mine) * procs.world, desc=f"epoch {epoch + 1}/{self.opts.epochs}", disable=not self.say,
-                  leave=False) as bar:
+        with self._precision(), tqdm(total=len(mine) * procs.world, desc=f"epoch {epoch + 1}/{self.opts.epochs}",
+                                     disable=not self.say, leave=False) as bar:
             for s in range(0, len(mine), step):
                 b = mine[s:s + step]
                 loss, parts, _ = data.loss(net, b)
