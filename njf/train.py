@@ -728,9 +728,8 @@ class _Run:
                 raise NJFError(f"{state_path(out)}: the training state does not fit this run ({detail})") from None
             self.history, self.best, self.start = info["history"], info["best"], info["epoch"]
             if set_lr is not None:  # a manual drop: the plateau rule goes on from this rate
-                self.plateau.lr, self.plateau.bad_epochs = set_lr, 0
-                for group in self.optimizer.param_groups:
-                    group["lr"] = set_lr
+                self._set_rate(set_lr)
+                self.plateau.bad_epochs = 0
 
     def description(self, model: NJF, metrics: dict) -> dict:
         """The model file's description of ``model`` (the best so far) with ``metrics``."""
@@ -738,6 +737,12 @@ class _Run:
                         z_standardization=self.norm and {**self.norm.to_json(), "folded": True},
                         training={**self.training, "history": self.history, "best_epoch": self.best["epoch"]},
                         metrics=metrics)
+
+    def _set_rate(self, lr: float) -> None:
+        """Run the next epochs at ``lr``: the rate the plateau rule goes on from (and the history records) and Adam's."""
+        self.plateau.lr = lr
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
 
     @contextlib.contextmanager
     def _precision(self):
@@ -802,9 +807,7 @@ class _Run:
             if stop:
                 return stop
             if self.opts.schedule == "cosine":
-                self.plateau.lr = self.opts.cosine_rate(epoch)
-                for group in self.optimizer.param_groups:
-                    group["lr"] = self.plateau.lr
+                self._set_rate(self.opts.cosine_rate(epoch))
             t0 = time.perf_counter()
             tr = self._train_epoch(net, epoch)
             self.model.eval()
@@ -816,8 +819,7 @@ class _Run:
             lr = self.plateau.lr
             if self.opts.schedule == "plateau":
                 self.plateau.step(value)
-                for group in self.optimizer.param_groups:
-                    group["lr"] = self.plateau.lr
+                self._set_rate(self.plateau.lr)
             last_seconds = time.perf_counter() - t0
             self.history.append({"epoch": epoch + 1, "seconds": last_seconds, "lr": lr,
                                  "train_loss": tr["loss"], "train_vertex": tr["vertex"],
