@@ -15,7 +15,9 @@ option beside the paper's rule, for runs whose length a time budget fixes (on th
 project's data the plateau rule at 1e-3 rarely fired within two hours, and both
 shipped ARAP runs gained most from their one drop). ``precision="bfloat16"`` runs
 the MLP's hidden products in bf16 (:attr:`njf.model.JacobianMLP.autocast_dtype`;
-validation and every recorded number stay float32). The model with the lowest
+validation and every recorded number stay float32); ``compile=True`` runs the
+MLP's forward and backward in training steps through ``torch.compile`` (fused
+normalization and activations, 1.2-1.3x a step on the critter here). The model with the lowest
 validation loss (training loss when there is no validation split) is written
 after every improvement; at the end it is evaluated
 (:func:`njf.evaluate.evaluate_model`) and written again with those metrics.
@@ -100,7 +102,7 @@ PRECISIONS = ("float32", "bfloat16")
 STATE_FORMAT = "njf-train-state"
 STATE_VERSION = 1
 #: Options a resumed run may change; the others must stay those of the interrupted run.
-RESUMABLE = ("epochs", "time_limit", "device", "precision")
+RESUMABLE = ("epochs", "time_limit", "device", "precision", "compile")
 #: Held-out samples whose own numbers a model file records (``metrics["check"]``).
 CHECK_SAMPLES = 3
 #: Length of the PointNet code of ``uv`` models.
@@ -126,6 +128,9 @@ class TrainOptions:
     precision : {"float32", "bfloat16"}
         Type of the per-triangle MLP's hidden products in training steps (bf16 needs a device with native
         bf16; validation, the model file and every number stay float32).
+    compile : bool
+        Run the per-triangle MLP's forward and backward in training steps through ``torch.compile`` (fused
+        normalization and activations; one graph per batch size; validation stays eager).
     val : float
         Fraction of the samples held out for validation.
     seed : int
@@ -156,6 +161,7 @@ class TrainOptions:
     time_limit: float = 0.0
     schedule: str = "plateau"
     precision: str = "float32"
+    compile: bool = False
 
     def __post_init__(self):
         for name, ok, want in (("arch", self.arch in ARCHS, f"one of {', '.join(ARCHS)}"),
@@ -164,6 +170,8 @@ class TrainOptions:
                                ("precision", self.precision in PRECISIONS and
                                 (self.precision == "float32" or self.arch == "njf"),
                                 f"one of {', '.join(PRECISIONS)} (bfloat16 only for the njf arch)"),
+                               ("compile", isinstance(self.compile, bool) and (not self.compile or self.arch == "njf"),
+                                "a bool (true only for the njf arch)"),
                                ("epochs", self.epochs >= 1, "at least 1"), ("batch", self.batch >= 1, "at least 1"),
                                ("lr", self.lr > 0, "positive"), ("min_lr", 0 < self.min_lr <= self.lr, "in (0, lr]"),
                                ("patience", self.patience >= 0, "at least 0"), ("val", 0 <= self.val < 1, "in [0, 1)"),
@@ -673,6 +681,9 @@ class _Run:
         if opts.batch % procs.world:
             raise NJFError(f"--batch {opts.batch} must be a multiple of the {procs.world} training processes")
         self.patches = self.dataset.kind == "uv"
+        if self.patches and opts.compile:
+            raise NJFError(f"--compile: {data} is a uv data set, a mesh per sample and a compiled graph per mesh "
+                           f"size; train it without --compile")
         if self.patches and opts.arch != "njf":
             raise NJFError(f"{data}: a uv data set has a mesh per sample; the global-MLP baseline needs one mesh")
         if self.patches and mesh is not None:
@@ -713,6 +724,9 @@ class _Run:
                                          self.mesh.ops.n_faces, opts.hidden, opts.layers)
             self.z_spec, self.extras = _model_files(self.mesh, self.dataset.z_spec, self.transfer)
         self.model = self.model.to(procs.device)
+        # Compiled on the first training step (one graph per batch size), used only inside _steps().
+        self._compiled = torch.compile(self.model.net.forward, dynamic=False) if opts.compile else None
+        self._steps_taken = 0
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=opts.lr)
         self.plateau = Plateau(opts.lr, opts.min_lr, opts.patience)
         self.history, self.best, self.start = [], None, 0
@@ -745,16 +759,33 @@ class _Run:
             group["lr"] = lr
 
     @contextlib.contextmanager
-    def _precision(self):
-        """Training steps in ``opts.precision`` (the model is float32 outside)."""
-        if self.opts.precision == "float32":
-            yield
-            return
-        self.model.net.autocast_dtype = torch.bfloat16
+    def _steps(self):
+        """Training steps in ``opts.precision``, compiled with ``opts.compile`` (outside: float32, eager)."""
+        net = self.model.net
+        if self.opts.precision == "bfloat16":
+            net.autocast_dtype = torch.bfloat16
+        if self._compiled is not None:
+            net.forward = self._compiled  # an instance attribute: nn.Module.__call__ takes it over the method
         try:
             yield
         finally:
-            self.model.net.autocast_dtype = None
+            net.autocast_dtype = None
+            net.__dict__.pop("forward", None)
+
+    def _step(self, data, net, b: np.ndarray) -> tuple[torch.Tensor, dict]:
+        """One optimizer step on the targets ``b``; the first compiled one says clearly if compilation fails."""
+        try:
+            loss, parts, _ = data.loss(net, b)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+        except Exception as e:  # noqa: BLE001 - a compiler failure can be any exception type
+            if self._compiled is None or self._steps_taken:
+                raise
+            detail = " ".join(str(e).split())[:200] or type(e).__name__
+            raise NJFError(f"--compile: torch.compile failed here ({detail}); train without --compile") from None
+        self.optimizer.step()
+        self._steps_taken += 1
+        return loss, parts
 
     def _train_epoch(self, net, epoch: int) -> dict:
         """One pass over the training samples; the mean loss and its two terms over all processes."""
@@ -765,14 +796,11 @@ class _Run:
         step = self.opts.batch // procs.world
         sums = np.zeros(4)  # loss, vertex, jacobian, count
         self.model.train()
-        with self._precision(), tqdm(total=len(mine) * procs.world, desc=f"epoch {epoch + 1}/{self.opts.epochs}",
-                                     disable=not self.say, leave=False) as bar:
+        with self._steps(), tqdm(total=len(mine) * procs.world, desc=f"epoch {epoch + 1}/{self.opts.epochs}",
+                                 disable=not self.say, leave=False) as bar:
             for s in range(0, len(mine), step):
                 b = mine[s:s + step]
-                loss, parts, _ = data.loss(net, b)
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                self.optimizer.step()
+                loss, parts = self._step(data, net, b)
                 sums += len(b) * np.array([loss.item(), parts["vertex"], parts["jacobian"], 1.0])
                 bar.update(len(b) * procs.world)
                 bar.set_postfix(loss=f"{loss.item():.4g}", vertex=f"{parts['vertex']:.3g}",
@@ -966,6 +994,7 @@ _FLAG_HELP = {
     "patience": "epochs without improvement that make a plateau",
     "schedule": "plateau (the paper's tenfold drop) or cosine (lr to min-lr over --epochs)",
     "precision": "float32, or bfloat16 for the MLP's hidden products in training steps (native bf16 only)",
+    "compile": "run the MLP of training steps through torch.compile (njf arch, one mesh; first step compiles)",
     "val": "fraction of the samples held out for validation",
     "seed": "seed of the initial weights, the split and every epoch's order",
     "device": f"{', '.join(DEVICES)} (auto: CUDA when available)",
@@ -987,6 +1016,10 @@ def add_parser(subparsers) -> None:
     for name, text in _FLAG_HELP.items():
         default = getattr(defaults, name)
         # SUPPRESS: an option not given stays out of the namespace, so --resume can tell what was asked for.
+        if isinstance(default, bool):
+            p.add_argument("--" + name.replace("_", "-"), action=argparse.BooleanOptionalAction,
+                           default=argparse.SUPPRESS, help=f"{text} (default: off)")
+            continue
         p.add_argument("--" + name.replace("_", "-"), type=type(default), default=argparse.SUPPRESS,
                        help=f"{text} (default {default:g})" if isinstance(default, float) else
                        f"{text} (default {default})")

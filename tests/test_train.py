@@ -26,6 +26,7 @@ from njf.evaluate import (SurfaceTransfer, add_parser as add_eval_parsers, code_
                           handle_regions, place, predict, prepare_for)
 from njf.inference import Predictor
 from njf.mesh import load_mesh, mesh_hash
+from njf.model import JacobianMLP
 from njf.metrics import inverted_3d
 from njf.preprocess import prepare
 from njf.runtime import native_bf16
@@ -298,6 +299,47 @@ def test_bf16_training_steps_learn_and_leave_a_float32_model(work, pose_data, mo
         train(pose_data, work / "nobf16.safetensors", {**opts, "precision": "bfloat16"}, progress=False)
 
 
+def test_compiled_training_steps_equal_eager_ones(work, pose_data, monkeypatch):
+    """torch.compile'd steps compute the same function: the first step's loss and gradients equal the eager
+    ones to float32 reassociation, and whole runs stay together (Adam amplifies the last digits a little);
+    validation runs eager (the network's own forward is back after the epochs)."""
+    torch.manual_seed(0)
+    net = JacobianMLP(7, 3, hidden=32, n_layers=4)
+    for p in net.parameters():
+        p.data.normal_(0, 0.3)
+    z, feats = torch.randn(4, 3), torch.randn(50, 7)
+    grads = []
+    for fn in (net.forward, torch.compile(net.forward, dynamic=False)):
+        net.zero_grad()
+        out = fn(z, feats)
+        out.square().sum().backward()
+        grads.append([out.detach()] + [p.grad.clone() for p in net.parameters()])
+    for e, c in zip(*grads):
+        torch.testing.assert_close(c, e, rtol=1e-5, atol=1e-5)
+    opts = {**FAST, "epochs": 3, "lr": 3e-3}
+    a = train(pose_data, work / "eager.safetensors", opts, progress=False)
+    b = train(pose_data, work / "compiled.safetensors", {**opts, "compile": True}, progress=False)
+    la, lb = ([h["train_loss"] for h in r.history] for r in (a, b))
+    assert lb == pytest.approx(la, rel=5e-3) and lb[-1] < 0.95 * lb[0]
+    for k, v in b.model.state_dict().items():
+        np.testing.assert_allclose(v.numpy(), a.model.state_dict()[k].numpy(), atol=1e-2, err_msg=k)
+    assert "forward" not in vars(b.model.net)
+    assert b.description["training"]["options"]["compile"] is True
+    resumed = train(pose_data, work / "compiled.safetensors", {"epochs": 4, "compile": False}, resume=True,
+                    progress=False)
+    assert resumed.description["training"]["options"]["compile"] is False
+
+    def broken(fn, **kwargs):
+        def call(*args, **kw):
+            raise RuntimeError("Compiler: cc not found")
+        return call
+
+    monkeypatch.setattr("njf.train.torch.compile", broken)
+    with pytest.raises(NJFError, match=r"--compile: torch.compile failed here \(Compiler: cc not found\); "
+                                       r"train without --compile"):
+        train(pose_data, work / "nocc.safetensors", {**opts, "compile": True}, progress=False)
+
+
 def test_options_are_typed():
     with pytest.raises(OptionsError, match="unknown option.*'epoch'"):
         train("nowhere", "x.safetensors", {"epoch": 3})
@@ -307,6 +349,8 @@ def test_options_are_typed():
         TrainOptions(schedule="step")
     with pytest.raises(OptionsError, match=r"'precision' must be one of float32, bfloat16 \(bfloat16 only for the njf"):
         TrainOptions(arch="global-mlp", precision="bfloat16")
+    with pytest.raises(OptionsError, match=r"'compile' must be a bool \(true only for the njf arch\)"):
+        TrainOptions(arch="global-mlp", compile=True)
 
 
 def test_global_mlp_trains_and_refuses_another_triangulation(work, handles_data, other_sphere):

@@ -111,6 +111,8 @@ def test_uv_models_and_data_sets_do_not_mix(uv_work, tmp_path):
         evaluate(result.path, data, mesh_path=tmp_path / "x.obj")
     with pytest.raises(NJFError, match="apply-mesh"):
         train(data, tmp_path / "m.safetensors", FAST, apply_mesh=tmp_path / "x.obj", progress=False)
+    with pytest.raises(NJFError, match="--compile: .* is a uv data set, a mesh per sample"):
+        train(data, tmp_path / "m.safetensors", {**FAST, "compile": True}, progress=False)
 
 
 def _untrained_handles_model(tmp_path):
