@@ -239,6 +239,9 @@ def test_train_command_and_resume(work, pose_data):
     moved = {name: sum(float((t[k] - before[k]).norm()) for k in before if k.startswith("model."))
              for name, t in (("drop", state_tensors(model)), ("same", state_tensors(same)))}
     assert 0.05 < moved["drop"] / moved["same"] < 0.2, moved
+    run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(model), "--resume", "--epochs", "5",
+                               "--compile"])
+    assert read_description(model)["training"]["options"]["compile"] is True
     with pytest.raises(OptionsError, match="--set-lr 0.0001: needs --resume"):
         run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(model), "--set-lr", "1e-4"])
     with pytest.raises(OptionsError, match="hidden is 32 in the interrupted run, not 128"):
