@@ -239,9 +239,6 @@ def test_train_command_and_resume(work, pose_data):
     moved = {name: sum(float((t[k] - before[k]).norm()) for k in before if k.startswith("model."))
              for name, t in (("drop", state_tensors(model)), ("same", state_tensors(same)))}
     assert 0.05 < moved["drop"] / moved["same"] < 0.2, moved
-    run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(model), "--resume", "--epochs", "5",
-                               "--compile"])
-    assert read_description(model)["training"]["options"]["compile"] is True
     with pytest.raises(OptionsError, match="--set-lr 0.0001: needs --resume"):
         run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(model), "--set-lr", "1e-4"])
     with pytest.raises(OptionsError, match="hidden is 32 in the interrupted run, not 128"):
@@ -306,6 +303,10 @@ def test_compiled_training_steps_equal_eager_ones(work, pose_data, monkeypatch):
     """torch.compile'd steps compute the same function: the first step's loss and gradients equal the eager
     ones to float32 reassociation, and whole runs stay together (Adam amplifies the last digits a little);
     validation runs eager (the network's own forward is back after the epochs)."""
+    try:
+        torch.compile(torch.relu, dynamic=False)(torch.ones(2))
+    except Exception as e:  # noqa: BLE001 - no C++ compiler, or no Inductor
+        pytest.skip(f"torch.compile does not work here ({type(e).__name__})")
     torch.manual_seed(0)
     net = JacobianMLP(7, 3, hidden=32, n_layers=4)
     for p in net.parameters():
@@ -328,9 +329,12 @@ def test_compiled_training_steps_equal_eager_ones(work, pose_data, monkeypatch):
         np.testing.assert_allclose(v.numpy(), a.model.state_dict()[k].numpy(), atol=1e-2, err_msg=k)
     assert "forward" not in vars(b.model.net)
     assert b.description["training"]["options"]["compile"] is True
-    resumed = train(pose_data, work / "compiled.safetensors", {"epochs": 4, "compile": False}, resume=True,
-                    progress=False)
-    assert resumed.description["training"]["options"]["compile"] is False
+    run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(b.path), "--resume", "--epochs", "4",
+                               "--no-compile"])
+    assert read_description(b.path)["training"]["options"]["compile"] is False
+    run_cli(add_train_parser, ["train", "--data", str(pose_data), "--out", str(b.path), "--resume", "--epochs", "5",
+                               "--compile"])
+    assert read_description(b.path)["training"]["options"]["compile"] is True
 
     def broken(fn, **kwargs):
         def call(*args, **kw):
