@@ -303,6 +303,8 @@ def test_compiled_training_steps_equal_eager_ones(work, pose_data, monkeypatch):
     """torch.compile'd steps compute the same function: the first step's loss and gradients equal the eager
     ones to float32 reassociation, and whole runs stay together (Adam amplifies the last digits a little);
     validation runs eager (the network's own forward is back after the epochs)."""
+    from torch._dynamo.utils import counters
+
     try:
         torch.compile(torch.relu, dynamic=False)(torch.ones(2))
     except Exception as e:  # noqa: BLE001 - no C++ compiler, or no Inductor
@@ -322,7 +324,9 @@ def test_compiled_training_steps_equal_eager_ones(work, pose_data, monkeypatch):
         torch.testing.assert_close(c, e, rtol=1e-5, atol=1e-5)
     opts = {**FAST, "epochs": 3, "lr": 3e-3}
     a = train(pose_data, work / "eager.safetensors", opts, progress=False)
+    graphs = counters["stats"]["unique_graphs"]
     b = train(pose_data, work / "compiled.safetensors", {**opts, "compile": True}, progress=False)
+    assert counters["stats"]["unique_graphs"] > graphs  # the steps did run compiled
     la, lb = ([h["train_loss"] for h in r.history] for r in (a, b))
     assert lb == pytest.approx(la, rel=5e-3) and lb[-1] < 0.95 * lb[0]
     for k, v in b.model.state_dict().items():
