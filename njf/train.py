@@ -726,7 +726,7 @@ class _Run:
         self.model = self.model.to(procs.device)
         # Compiled on the first training step (one graph per batch size), used only inside _steps().
         self._compiled = torch.compile(self.model.net.forward, dynamic=False) if opts.compile else None
-        self._steps_taken = 0
+        self._compile_proven = False  # set by the first compiled step that ran
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=opts.lr)
         self.plateau = Plateau(opts.lr, opts.min_lr, opts.patience)
         self.history, self.best, self.start = [], None, 0
@@ -779,12 +779,12 @@ class _Run:
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
         except Exception as e:  # noqa: BLE001 - a compiler failure can be any exception type
-            if self._compiled is None or self._steps_taken:
+            if self._compiled is None or self._compile_proven:
                 raise
             detail = " ".join(str(e).split())[:200] or type(e).__name__
             raise NJFError(f"--compile: torch.compile failed here ({detail}); train without --compile") from None
         self.optimizer.step()
-        self._steps_taken += 1
+        self._compile_proven = self._compiled is not None
         return loss, parts
 
     def _train_epoch(self, net, epoch: int) -> dict:
@@ -1018,7 +1018,7 @@ def add_parser(subparsers) -> None:
         # SUPPRESS: an option not given stays out of the namespace, so --resume can tell what was asked for.
         if isinstance(default, bool):
             p.add_argument("--" + name.replace("_", "-"), action=argparse.BooleanOptionalAction,
-                           default=argparse.SUPPRESS, help=f"{text} (default: off)")
+                           default=argparse.SUPPRESS, help=f"{text} (default: {'on' if default else 'off'})")
             continue
         p.add_argument("--" + name.replace("_", "-"), type=type(default), default=argparse.SUPPRESS,
                        help=f"{text} (default {default:g})" if isinstance(default, float) else

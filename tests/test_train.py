@@ -300,8 +300,8 @@ def test_bf16_training_steps_learn_and_leave_a_float32_model(work, pose_data, mo
 
 
 def test_compiled_training_steps_equal_eager_ones(work, pose_data, monkeypatch):
-    """torch.compile'd steps compute the same function: the first step's loss and gradients equal the eager
-    ones to float32 reassociation, and whole runs stay together (Adam amplifies the last digits a little);
+    """torch.compile'd steps compute the same function: the compiled network's output and gradients equal the
+    eager ones to float32 reassociation, and whole runs stay together (Adam amplifies the last digits a little);
     validation runs eager (the network's own forward is back after the epochs)."""
     from torch._dynamo.utils import counters
 
