@@ -73,7 +73,15 @@ class PoissonSolver:
         x = np.zeros_like(b)
         x[self._free] = self._factor.solve(b[self._free]).reshape(self._n_free, -1)
         if self.ops.n_components == 1:
-            x -= self._weights @ x  # one component: a dense mass-weighted mean
+            # One component: a dense mass-weighted mean. The live path's 3 columns are subtracted one by
+            # one: numpy's broadcast over rows of 3 takes 0.27 ms at 50K vertices, 3 strided columns 0.08;
+            # for a training batch's 48 columns the broadcast is the faster (0.04 against 0.09 ms at 1.5K).
+            mean = self._weights @ x
+            if x.shape[1] > 4:
+                x -= mean
+            else:
+                for j, value in enumerate(mean):
+                    x[:, j] -= value
             return x
         return x - (self._W @ x)[self.ops.components]
 
