@@ -50,10 +50,41 @@ def set_threads(n: int | None) -> int:
 def native_bf16(device_type: str = "cpu") -> bool:
     """Whether ``device_type`` ("cpu" or "cuda") multiplies bf16 matrices natively (CPU: AVX512-BF16 or AMX).
 
-    Without it torch emulates bf16 and a bf16 product is slower than an fp32 one.
+    Without it torch emulates bf16 and a bf16 product is slower than an fp32 one (measured on a 2-core
+    Xeon with AVX-512 but no bf16 instructions: 28 GFLOP/s in bf16 against 100 in fp32). oneDNN's own
+    ``torch.ops.mkldnn._is_mkldnn_bf16_supported`` is no test of that: it is true wherever oneDNN can
+    emulate bf16 (any AVX-512 CPU), so it picked the slow precision on such machines.
     """
     import torch
 
     if device_type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-    return bool(getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)())
+    probes = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    if all(callable(p) for p in probes):
+        return any(bool(p()) for p in probes)
+    return bool(cpu_flags() & {"avx512_bf16", "amx_bf16"})  # pragma: no cover - torch without the probes
+
+
+def _cpuinfo(key: str) -> str | None:
+    """The first ``key : value`` line's value in Linux's ``/proc/cpuinfo``; None elsewhere."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                name, _, value = line.partition(":")
+                if name.strip() == key:
+                    return " ".join(value.split())
+    except OSError:
+        pass
+    return None
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags as Linux reports them; empty elsewhere."""
+    return set((_cpuinfo("flags") or "").split())
+
+
+def cpu_name() -> str:
+    """The CPU's model name (Linux), or the platform's processor string elsewhere."""
+    import platform
+
+    return _cpuinfo("model name") or platform.processor() or "unknown CPU"

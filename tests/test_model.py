@@ -1,4 +1,6 @@
 """The MLP, PointNet, NJF module and the live predictor."""
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -8,6 +10,7 @@ from njf.features import FeatureOptions
 from njf.inference import InferenceOptions, Predictor
 from njf.model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder, group_norm_rows, restrict
 from njf.preprocess import prepare
+from njf.runtime import cpu_flags, native_bf16
 from tests.conftest import shared_mesh
 
 FEATS = FeatureOptions(wks_dim=16, n_eigen=24)
@@ -101,6 +104,15 @@ def test_predictor_matches_the_model(spot, opts, tol):
     assert set(pred.timings) == {"mlp", "solve", "total"}
     with pytest.raises(NJFError, match="length 18"):
         pred.predict(np.zeros(5))
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the CPU's flags from /proc/cpuinfo")
+def test_fastest_options_pick_bf16_only_on_cpus_with_bf16_instructions():
+    """oneDNN reports bf16 "supported" on any AVX-512 CPU (emulated, 3.5x slower than fp32 on a Xeon
+    without bf16 instructions); the live path must take bf16 only where the instructions exist."""
+    native = bool(cpu_flags() & {"avx512_bf16", "amx_bf16"})
+    assert native_bf16("cpu") is native
+    assert Predictor.fastest_options() == InferenceOptions(dtype="bfloat16" if native else "float32", compile=True)
 
 
 def test_pointnet_is_permutation_invariant():

@@ -29,7 +29,6 @@ from njf.mesh import load_mesh, mesh_hash
 from njf.model import JacobianMLP
 from njf.metrics import inverted_3d
 from njf.preprocess import prepare
-from njf.runtime import native_bf16
 from njf.shapes import save_mesh, sphere, two_spheres
 from njf.train import (Plateau, Standardization, TrainOptions, add_parser as add_train_parser,
                        untrained_model, read_state, resumed_options, shard, state_path, train)
@@ -277,8 +276,9 @@ def test_cosine_schedule_sets_each_epochs_rate_in_the_optimizer(work, pose_data)
 def test_bf16_training_steps_learn_and_leave_a_float32_model(work, pose_data, monkeypatch):
     """bf16 hidden products in the training steps only: the loss falls about as in float32, the weights are
     float32 and close to float32 training's, and validation (the recorded numbers) runs in float32."""
-    if not native_bf16("cpu"):
-        pytest.skip("this CPU has no native bf16")
+    # Where the CPU lacks bf16 instructions torch emulates them: the same numbers, slower. The test runs
+    # either way; only the product refuses emulated bf16 (checked at the end).
+    monkeypatch.setattr("njf.train.native_bf16", lambda device: True)
     opts = {**FAST, "epochs": 6, "lr": 3e-3}
     a = train(pose_data, work / "fp32.safetensors", opts, progress=False)
     b = train(pose_data, work / "bf16.safetensors", {**opts, "precision": "bfloat16"}, progress=False)
