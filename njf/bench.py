@@ -187,9 +187,13 @@ def run(sizes=SIZES, wks: bool = True, compile_modes: bool = False, repeat: int 
         echo=print) -> list[dict]:
     """Benchmark every size, printing as it goes; optionally write all records as JSON."""
     from .atomic import write_bytes_atomic
-    from .runtime import tune_malloc
+    import torch
+
+    from .runtime import cpu_name, native_bf16, tune_malloc
 
     tuned = tune_malloc()
+    echo(f"{cpu_name()}, {torch.get_num_threads()} torch threads, native bf16: {native_bf16('cpu')} "
+         f"(the viewer's live path: {'bf16' if native_bf16('cpu') else 'fp32'} + compile)")
     echo(f"glibc malloc tuned for the frame loop: {tuned}; backends: {', '.join(available_backends())}")
     records = []
     for n in sizes:
