@@ -771,9 +771,10 @@ def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, han
               resolution: str | None, options: SolverOptions) -> _ArapJob:
     """Write ``source.obj`` and set up the ARAP solves of an ``arap`` or ``pose`` data set."""
     V0, F0, label = _input_mesh(mesh, resolution)
+    _problem(kind, V0, handles, mesh, options)  # refuse a mesh without handles before writing anything
     _make_folder(out)
     V, F = _write_source(out, V0, F0)
-    problem = _problem(kind, V, handles, mesh, options)
+    problem = _problem(kind, V, handles, mesh, options)  # from the read-back mesh the samples use
     spec = {"format": ds.FORMAT, "version": ds.VERSION, "kind": kind, "source": ds.SOURCE_FILE,
             "mesh_hash": mesh_hash(V, F), "z": problem.z_spec,
             "params": {"mesh": label, **dataclasses.asdict(options)}, "seed": int(seed), "count": int(count)}

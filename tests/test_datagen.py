@@ -187,8 +187,9 @@ def test_custom_handles_inline_and_file(tiny, tmp_path, source):
 ])
 def test_bad_handles_are_one_line_errors(tiny, tmp_path, handles, message):
     with pytest.raises(OptionsError, match=message) as err:
-        datagen.generate("arap", tmp_path, 1, mesh=tiny, handles=handles, progress=False)
+        datagen.generate("arap", tmp_path / "out", 1, mesh=tiny, handles=handles, progress=False)
     assert "\n" not in str(err.value)
+    assert not (tmp_path / "out").exists()
 
 
 def test_default_handles_need_the_critter(tmp_path):
@@ -197,6 +198,7 @@ def test_default_handles_need_the_critter(tmp_path):
     save_mesh(tmp_path / "ball.obj", *sphere(2))
     with pytest.raises(MeshError, match="give --handles"):
         datagen.generate("arap", tmp_path / "out", 1, mesh=str(tmp_path / "ball.obj"), progress=False)
+    assert not (tmp_path / "out").exists()  # refused before anything was written (no provisional source.obj)
 
 
 def test_every_component_needs_a_handle(tmp_path):

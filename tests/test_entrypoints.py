@@ -200,6 +200,9 @@ def _every_command(path: Path, model: Path, data: Path, out: Path, capsys) -> di
     for what, argv in mesh_commands(path, model, data, out).items():
         rc, err = run_main(argv, capsys)
         results[what] = assert_clean(rc, err, path.name, f"{what} {path.name}")
+        if rc != 0 and "--out" in argv:  # a refused command writes nothing, not even a provisional file
+            target = Path(argv[argv.index("--out") + 1])
+            assert not target.exists(), f"{what} {path.name}: refused but left {sorted(target.rglob('*'))[:5]}"
     return results
 
 
