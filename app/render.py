@@ -160,20 +160,25 @@ def _deformation_overlay(preset: Preset, mesh, X: np.ndarray, truth) -> overlays
 
 
 def _deformation_shapes(preset: Preset, models: dict, V: np.ndarray, F: np.ndarray, kind: str, say) -> dict:
-    from njf.evaluate import code_from, handle_regions, live_predictor, place, prepare_for
+    from njf.evaluate import code_from, live_predictor, place, prepare_for, regions_on
+    from njf.mesh import mesh_hash
 
     from .groundtruth import GroundTruthSolver, Problem
 
+    # Every model's regions first: they refuse a mesh that is not a triangulation of the training surface,
+    # which should not wait for the mesh's preparation (20 s for a 270K-triangle scan).
+    hash_ = mesh_hash(V, F)
+    regions = {m.name: regions_on(models[m.name][1], models[m.name][2], V, hash_, preset.mesh.label)
+               for m in preset.models}
     prepared, runs = {}, {}
     for m in preset.models:
-        model, desc, extras = models[m.name]
+        model, desc, _ = models[m.name]
         key = json.dumps(desc["features"], sort_keys=True)
         if key not in prepared:
             say(f"preparing the mesh ({len(F):,} triangles)")
             prepared[key] = prepare_for(desc, V, F)
         mesh = prepared[key]
-        runs[m.name] = (live_predictor(model, desc, mesh, preset.mesh.label), desc, mesh,
-                        handle_regions(desc, extras, mesh, preset.mesh.label))
+        runs[m.name] = (live_predictor(model, desc, mesh, preset.mesh.label), desc, mesh, regions[m.name])
     _, ref_desc, ref_mesh, ref_regions = runs[preset.models[0].name]
     ref_spec = ref_desc["z"]
     need_truth = (any(m.model == GROUND_TRUTH for m in preset.methods)

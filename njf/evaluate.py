@@ -149,14 +149,29 @@ class SurfaceTransfer:
 
 
 def transfer_to(V_src: np.ndarray, F_src: np.ndarray, V: np.ndarray, name: str) -> SurfaceTransfer:
-    """:meth:`SurfaceTransfer.build` of the vertices ``V`` of mesh ``name``, refusing another surface."""
-    transfer = SurfaceTransfer.build(V_src, F_src, V)
+    """:meth:`SurfaceTransfer.build` of the vertices ``V`` of mesh ``name``, refusing another surface.
+
+    A large mesh is first probed with an evenly spaced sample of its vertices: far from the source,
+    each closest-point query visits most of the source's bounding boxes, so refusing a 134K-vertex
+    scan against a 162-vertex sphere took 4.5 s from all of its vertices and takes milliseconds so.
+    """
     diag = bbox_diagonal(V_src)
+    if len(V) > _TRANSFER_PROBE:
+        sample = np.linspace(0, len(V) - 1, _TRANSFER_PROBE).astype(np.int64)
+        _refuse_far(SurfaceTransfer.build(V_src, F_src, V[sample]), diag, name)
+    transfer = SurfaceTransfer.build(V_src, F_src, V)
+    _refuse_far(transfer, diag, name)
+    return transfer
+
+
+_TRANSFER_PROBE = 2048
+
+
+def _refuse_far(transfer: SurfaceTransfer, diag: float, name: str) -> None:
     worst = float(transfer.distance.max()) / diag
     if worst > MAX_TRANSFER_DISTANCE:
         raise NJFError(f"{name}: not a triangulation of the training surface (a vertex lies {100 * worst:.1f}% of "
                        f"the source's diagonal away, more than {100 * MAX_TRANSFER_DISTANCE:.0f}%)")
-    return transfer
 
 
 # ---------------------------------------------------------------------------

@@ -200,6 +200,23 @@ def test_a_missing_file_fails_before_anything_is_written(tmp_path, tiny):
     assert lines[0].startswith(f"error: {folder / 'preset.json'}: methods[1].model: no such file gone.safetensors")
 
 
+def test_a_mesh_of_another_surface_is_refused_before_it_is_prepared(tiny, tmp_path, monkeypatch):
+    """The handle regions' transfer refuses another surface; render must not first spend the mesh's
+    preparation (WKS, factorization: 20 s for the 270K-triangle Igea scan) on it."""
+    from njf import evaluate
+    from njf.checkpoint import load_model
+    from njf.shapes import sphere
+
+    folder, _ = filled_in("critter-arap", tiny, tmp_path)
+    preset = load_preset(folder)
+    models = {m.name: load_model(m.model) for m in preset.models}
+    prepared = []
+    monkeypatch.setattr(evaluate, "prepare_for", lambda *a, **k: prepared.append(1))
+    with pytest.raises(NJFError, match="not a triangulation of the training surface"):
+        render._deformation_shapes(preset, models, *sphere(3), "handles", say=lambda line: None)
+    assert prepared == []
+
+
 def test_sizes_beyond_the_renderer_are_refused(tiny, tmp_path):
     folder, _ = filled_in("critter-arap", tiny, tmp_path)
     preset = load_preset(folder)

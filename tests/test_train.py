@@ -23,7 +23,7 @@ from njf.dataset import Dataset, sample_path, write_json, write_sample
 from njf.errors import ModelFileError, NJFError, OptionsError
 from njf.features import FeatureOptions
 from njf.evaluate import (SurfaceTransfer, add_parser as add_eval_parsers, code_from, evaluate,
-                          handle_regions, place, predict, prepare_for)
+                          handle_regions, place, predict, prepare_for, transfer_to)
 from njf.inference import Predictor
 from njf.mesh import load_mesh, mesh_hash
 from njf.model import JacobianMLP
@@ -530,6 +530,25 @@ def test_surface_transfer_interpolates_and_moves_regions():
     np.testing.assert_allclose(t.values(2 * V + 1), 2 * t.values(V) + 1, atol=1e-12)  # affine data exactly
     moved = t.regions({"cap": np.flatnonzero(V[:, 0] > 0.3)})["cap"]
     assert (W[moved, 0] > 0.25).all() and len(moved) > 4 * (V[:, 0] > 0.3).sum() * 0.7
+
+
+def test_another_surface_is_refused_from_a_sample_of_its_vertices(monkeypatch):
+    """A far mesh is refused after projecting an evenly spaced sample, not all its vertices (slow when far);
+    a mesh of the surface is projected whole, and an outlier the sample misses is still found."""
+    V, F = sphere(1)
+    W, _ = sphere(5)  # 10,242 vertices
+    queried = []
+    build = SurfaceTransfer.build.__func__
+    monkeypatch.setattr(SurfaceTransfer, "build", classmethod(lambda cls, A, B, P: queried.append(len(P))
+                                                               or build(cls, A, B, P)))
+    with pytest.raises(NJFError, match="not a triangulation"):
+        transfer_to(V, F, 1.5 * W, "far")
+    assert queried == [2048]
+    queried.clear()
+    assert len(transfer_to(V, F, W, "near").distance) == len(W) and queried == [2048, len(W)]
+    W[1] *= 1.5  # not in the sample (every ~5th vertex): the whole projection refuses it
+    with pytest.raises(NJFError, match="not a triangulation"):
+        transfer_to(V, F, W, "outlier")
 
 
 # ---------------------------------------------------------------------------
