@@ -247,15 +247,18 @@ def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name:
     Raises
     ------
     NJFError
-        ``V`` is not a triangulation of the training surface (see :func:`transfer_to`), or the
-        model file holds no training mesh to carry the regions over with.
+        ``V`` is not a triangulation of the training surface (see :func:`transfer_to`; checked for
+        every model that holds its training mesh, pose models too: their joint angles mean nothing on
+        another shape), or the model file holds no training mesh to carry its regions over with.
     """
     regions = {k[len("region."):]: v for k, v in extras.items() if k.startswith("region.")}
-    if not regions or hash_ == description.get("mesh_hash"):
+    if hash_ == description.get("mesh_hash"):
         return regions
     if "source_vertices" not in extras:
-        raise ModelFileError(f"{name}: the model file holds no training mesh to carry its handle regions over "
-                             "to this mesh")
+        if regions:
+            raise ModelFileError(f"{name}: the model file holds no training mesh to carry its handle regions over "
+                                 "to this mesh")
+        return regions
     return transfer_to(extras["source_vertices"], extras["source_faces"], V, name).regions(regions)
 
 

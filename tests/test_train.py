@@ -644,3 +644,9 @@ def test_pose_model_predicts_from_named_parameters(work, pose_data):
         predict(res.path, pose_data / "source.obj", out, pose={"roll": 0.5})
     with pytest.raises(NJFError, match="use --pose or --z"):
         predict(res.path, pose_data / "source.obj", out, handles={"left": [0, 0, 0]})
+    # Joint angles mean nothing on another shape: refused like a handle model (before any preprocessing).
+    V, F = load_mesh(pose_data / "source.obj")
+    save_mesh(work / "elsewhere.obj", V * [1.5, 1, 1], F)
+    with pytest.raises(NJFError, match="elsewhere.obj: not a triangulation of the training surface"):
+        predict(res.path, work / "elsewhere.obj", work / "no.obj", pose={"bend": 0.5})
+    assert not (work / "no.obj").exists()
