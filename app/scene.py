@@ -276,14 +276,13 @@ def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
         label = name = Path(model_path).name
     else:
         raise ModelFileError(f"{model_path}: the model file holds no training mesh; open a mesh with it")
-    regions: dict[str, np.ndarray] = {}
     if z_spec["kind"] == "handles":
         # Regions are extra arrays of the model file, or (dataset-style descriptions) lists inside the handles.
-        # They are carried over before preprocessing, so a mesh of another surface is refused at once.
         extras = {**{f"region.{h['name']}": np.asarray(h["region"], dtype=np.int64)
                      for h in z_spec["handles"] if "region" in h}, **extras}
         say("handle regions")
-        regions = regions_on(desc, extras, V, mesh_hash(V, F), name)
+    # Before preprocessing, so that a mesh of another surface is refused at once (pose models too).
+    regions = regions_on(desc, extras, V, mesh_hash(V, F), name)
     say("preparing the mesh")
     mesh = prepare_for(desc, V, F)
     if desc.get("feature_dim", mesh.features.shape[1]) != mesh.features.shape[1]:

@@ -17,7 +17,7 @@ from app.state import ERROR, ViewerState
 from app.worker import LatestWorker
 from njf import metrics
 from njf.checkpoint import describe, save_model
-from njf.errors import OptionsError
+from njf.errors import NJFError, OptionsError
 from njf.evaluate import place
 from njf.features import FeatureOptions
 from njf.model import NJF, JacobianMLP
@@ -312,6 +312,12 @@ def test_model_on_another_triangulation_transfers_regions(tmp_path, files):
     for h in scene.handles:
         anchor = np.array(CRITTER_PARTS[h.name])
         assert len(h.region) > 5 and np.linalg.norm(V[h.region] - anchor, axis=1).max() < 0.12
+    scene = open_scene(tmp_path / "other.obj", files["pose"][0], inference=EAGER)  # a pose model takes it too
+    assert scene.mesh.ops.n_faces == len(F) and not scene.handles
+    save_mesh(tmp_path / "stretched.obj", V * [1.5, 1, 1], F)
+    for kind in ("handles", "pose"):
+        with pytest.raises(NJFError, match="stretched.obj: not a triangulation of the training surface"):
+            open_scene(tmp_path / "stretched.obj", files[kind][0], inference=EAGER)
 
 
 def test_bad_files_leave_a_message_and_the_scene(tmp_path, files):
