@@ -23,6 +23,7 @@ Every failure is an :class:`njf.NJFError` with one line; nothing here imports po
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 from pathlib import Path
@@ -146,8 +147,9 @@ class Scene:
 
 
 def inference_options(compile: bool) -> InferenceOptions:
-    """The live path's settings: the fastest (bf16 where native, compiled), or plain fp32 eager."""
-    return Predictor.fastest_options() if compile else InferenceOptions()
+    """The live path's settings: the fastest (bf16 where native, compiled in the background so that the mesh
+    shows at once, eager until then), or plain fp32 eager."""
+    return dataclasses.replace(Predictor.fastest_options(), background=True) if compile else InferenceOptions()
 
 
 
@@ -249,11 +251,12 @@ def _check_spec(z_spec: dict, z_dim: int, path) -> None:
 
 
 def _predictor(net, mesh: PreparedMesh, inference: InferenceOptions, say) -> Predictor:
-    say("compiling the live path" if inference.compile else "building the live path")
+    say("compiling the live path" if inference.compile and not inference.background else "building the live path")
     return Predictor(net, mesh, inference)
 
 
-def _compile_note(predictor: Predictor) -> tuple[str, ...]:
+def compile_note(predictor: Predictor) -> tuple[str, ...]:
+    """The warning for a live path whose compilation failed (none while it is still compiling)."""
     if predictor.compile_error is None:
         return ()
     return (f"torch.compile failed, running eager (slower): {predictor.compile_error}",)
@@ -292,7 +295,7 @@ def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
     predictor = _predictor(model.net, mesh, inference, say)
     parameters = _parameters(z_spec) if z_spec["kind"] == "pose" else ()
     return Scene(label, mesh, predictor, z_spec, handles, parameters, False, source and source.path,
-                 str(model_path), (source.notes if source else ()) + _compile_note(predictor),
+                 str(model_path), (source.notes if source else ()) + compile_note(predictor),
                  resolution=source and source.resolution,
                  mesh_label=source.label if source else f"the training mesh of {Path(model_path).name}")
 
@@ -317,7 +320,7 @@ def _untrained_scene(source: _Mesh, inference, say) -> Scene:
     mesh = prepare(V, F, progress=say)
     predictor = _predictor(JacobianMLP(mesh.features.shape[1], 3 * len(regions)), mesh, inference, say)
     return Scene(label, mesh, predictor, z_spec, _handles(z_spec, regions, len(V), label), (), True,
-                 source.path, None, source.notes + _compile_note(predictor), resolution=source.resolution,
+                 source.path, None, source.notes + compile_note(predictor), resolution=source.resolution,
                  mesh_label=source.label)
 
 

@@ -35,7 +35,7 @@ import numpy as np
 from . import overlays, recent as recent_files
 from .groundtruth import GroundTruth, GroundTruthProcess, GroundTruthSolver, Problem
 from .options import ViewerOptions
-from .scene import Scene, inference_options, open_scene, retriangulated
+from .scene import Scene, compile_note, inference_options, open_scene, retriangulated
 from .stats import Stats
 from .uvstate import UVInspection
 from .worker import LatestWorker, error_line
@@ -199,6 +199,7 @@ class ViewerState:
         self.show_ground_truth = False
         self.loading: str | None = None
         self._truth: GroundTruthSolver | GroundTruthProcess | None = None
+        self._compile_seen = None  # the predictor whose background compilation was last noticed
         self._remember(scene)
         self._set_scene(scene)
 
@@ -484,8 +485,19 @@ class ViewerState:
         Call once per interface frame (main thread).
         """
         changed = [self._take_scene(), self._take_ground_truth(), self._take_frame(), self._take_flips(),
-                   self._take_uv()]
+                   self._take_uv(), self._take_compiled()]
         return any(changed)
+
+    def _take_compiled(self) -> bool:
+        """Notice the end of the scene's background compilation once; warn if it failed (frames stay eager)."""
+        predictor = self.scene.predictor
+        if predictor is None or not predictor.options.background or predictor.compiling \
+                or predictor is self._compile_seen:
+            return False
+        self._compile_seen = predictor
+        for note in compile_note(predictor):
+            self.say(note, WARNING)
+        return True
 
     def _take_scene(self) -> bool:
         loaded = self.loading_worker.poll()

@@ -483,9 +483,8 @@ class Viewer:
             return
         predictor = state.scene.predictor
         if predictor is not None:
-            compiled = predictor.options.compile and predictor.compile_error is None
-            psim.Text(f"live path: {predictor.options.dtype}, {'compiled' if compiled else 'eager'}, "
-                      f"{torch.get_num_threads()} torch thread(s)")
+            how = "compiled" if predictor.compiled else "eager, compiling..." if predictor.compiling else "eager"
+            psim.Text(f"live path: {predictor.options.dtype}, {how}, {torch.get_num_threads()} torch thread(s)")
         for line in state.stats.lines():
             psim.Text(line)
 

@@ -20,6 +20,7 @@ change predictions by a measured amount (see the tests and the benchmark).
 from __future__ import annotations
 
 import contextlib
+import threading
 import time
 from dataclasses import dataclass
 
@@ -44,11 +45,16 @@ class InferenceOptions:
         Fuse each chunk's layers with ``torch.compile`` (first call compiles).
     chunk : int
         Most triangles per chunk (evened out over the chunks a mesh needs).
+    background : bool
+        With ``compile``: compile in a background thread and run eager until it is done, so
+        that a viewer shows the mesh at once (compiling takes 3-12 s in a fresh process, most
+        of it torch.compile's own start-up). :meth:`Predictor.wait_compiled` waits for it.
     """
 
     dtype: str = "float32"
     compile: bool = False
     chunk: int = 4096
+    background: bool = False
 
 
 # Output index 3*j + d of the permuted last layer holds P[d, j] (row-major index 3*d + j).
@@ -158,34 +164,60 @@ class Predictor:
             self._center = group_centering(net.hidden, net.groups).float()
             H0[:m] = (feats @ Wc.T @ self._center).to(dt)  # the centering projector is symmetric
             self._H0, self._Wz, self._b = H0, Wz, b
-        chunk_net = _ChunkNet(net, dt)
+        chunk_net = self._eager = _ChunkNet(net, dt)
         if opts.compile:
             # Dynamo guards on the module instance: every Predictor (a new mesh, a new model) is a new
             # graph, and past the default limit of 8 it would silently fall back to eager.
             import torch._dynamo as dynamo
 
             dynamo.config.recompile_limit = max(dynamo.config.recompile_limit, 256)
-        # Freezing lets Inductor constant-fold and prepack the weights (oneDNN) for this one shape.
-        self._run = torch.compile(chunk_net, dynamic=False) if opts.compile else chunk_net
+        self._run = chunk_net  # what the frames call: the eager module until a compiled one replaces it
         self._out = torch.empty(self._m_pad, 9, dtype=torch.float64)  # what the sparse right-hand side product takes
         self._dt = dt
         self.timings: dict[str, float] = {}
         self.compile_error: str | None = None
+        self._compiler: threading.Thread | None = None
         if opts.compile:
-            self._warm_up(chunk_net)
+            # Freezing lets Inductor constant-fold and prepack the weights (oneDNN) for this one shape.
+            compiled = torch.compile(chunk_net, dynamic=False)
+            if opts.background:
+                self._compiler = threading.Thread(target=self._warm_up, args=(compiled,), name="njf-compile",
+                                                  daemon=True)
+                self._compiler.start()
+            else:
+                self._warm_up(compiled)
 
-    def _warm_up(self, eager: nn.Module) -> None:
-        """Compile now (not on the first live frame); fall back to eager if compilation fails.
+    def _warm_up(self, compiled) -> None:
+        """Compile now (not on the first live frame), then let the frames use it; stay eager if compilation fails.
 
         torch.compile needs a working C++ compiler at run time; without one the
         predictor still works, at eager speed, and says why in ``compile_error``.
+        Run in a background thread, this compiles a module the frames do not call
+        (Dynamo's frame hook is per thread) and swaps it in with one assignment.
         """
         try:
             with torch.no_grad(), _freezing():
-                self._run(self._H0[: self._chunk], self._b.to(self._dt))
+                compiled(self._H0[: self._chunk], self._b.to(self._dt))
         except Exception as e:  # noqa: BLE001 - any backend failure means "no compilation"
             self.compile_error = " ".join(str(e).split())[:300] or type(e).__name__
-            self._run = eager
+            return
+        self._run = compiled
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the frames run the compiled module (False while compiling, without ``compile``, or after a failure)."""
+        return self._run is not self._eager
+
+    @property
+    def compiling(self) -> bool:
+        """Whether a background compilation is still running."""
+        return self._compiler is not None and self._compiler.is_alive()
+
+    def wait_compiled(self, timeout: float | None = None) -> bool:
+        """Wait for a background compilation (at most ``timeout`` seconds); returns :attr:`compiled`."""
+        if self._compiler is not None:
+            self._compiler.join(timeout)
+        return self.compiled
 
     @classmethod
     def fastest_options(cls) -> InferenceOptions:
@@ -203,9 +235,9 @@ class Predictor:
             raise NJFError(f"the model expects a code of length {self.net.z_dim}, got {z.shape[0]}")
         with torch.no_grad():
             zb = (self._center @ (self._Wz @ z + self._b)).to(self._dt)
-            c = self._chunk
+            c, run = self._chunk, self._run  # one module for the whole frame, even if a compilation lands now
             for s in range(0, self._m_pad, c):
-                self._out[s:s + c] = self._run(self._H0[s:s + c], zb)
+                self._out[s:s + c] = run(self._H0[s:s + c], zb)
         return self.last_matrices
 
     @property

@@ -13,7 +13,7 @@ import torch
 from app import overlays
 from app.options import ViewerOptions
 from app.scene import inference_options, open_scene
-from app.state import ERROR, ViewerState
+from app.state import ERROR, WARNING, ViewerState
 from app.worker import LatestWorker
 from njf import metrics
 from njf.checkpoint import describe, save_model
@@ -393,3 +393,27 @@ def test_default_scene_is_the_critter_arap_preset_at_rest(monkeypatch):
     assert next(iter(preset.configurations)) == "rest" and next(iter(preset.views)) == "three-quarter"
     monkeypatch.setattr(cli, "DEFAULT_MODEL", cli.DEFAULT_PRESET / "missing.safetensors")
     assert cli.run_default() == 0 and seen["args"] == () and "preset" not in seen["kw"]
+
+
+def test_a_failed_background_compilation_is_said_once_and_the_frames_stay_eager(monkeypatch):
+    """The viewer compiles its live path in the background (the mesh shows at once); a failure arrives after
+    the scene opened, as one warning, and the frames go on eager."""
+    from njf.inference import InferenceOptions
+
+    def broken(*a, **k):
+        def fail(*a, **k):
+            time.sleep(0.2)  # still compiling when the state is built
+            raise RuntimeError("no C++ compiler")
+        return fail
+
+    monkeypatch.setattr(torch, "compile", broken)
+    assert inference_options(True).background and inference_options(True).compile
+    scene = open_scene(resolution="coarse", inference=InferenceOptions(compile=True, background=True))
+    state = ViewerState(scene, threaded=False)
+    state.poll()
+    assert scene.predictor.compiling and state.frame is not None  # a frame before the compilation ended
+    assert not scene.predictor.wait_compiled(60)
+    assert state.poll() and not state.poll()
+    warnings = [m.text for m in state.messages if m.level == WARNING]
+    assert warnings == ["torch.compile failed, running eager (slower): no C++ compiler"]
+    state.close()

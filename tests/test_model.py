@@ -115,6 +115,33 @@ def test_fastest_options_pick_bf16_only_on_cpus_with_bf16_instructions():
     assert Predictor.fastest_options() == InferenceOptions(dtype="bfloat16" if native else "float32", compile=True)
 
 
+def test_background_compilation_predicts_at_once_and_swaps_in_the_compiled_module(spot, monkeypatch):
+    """``background=True``: frames run eager while another thread compiles, then the compiled module; every
+    frame along the way is the same function (to the compiled path's tolerance). A failure keeps eager."""
+    net = random_net(spot.features.shape[1], 18)
+    z = np.random.default_rng(0).standard_normal(18).astype(np.float32)
+    ref = Predictor(net, spot, InferenceOptions(chunk=2048)).predict(z)
+    pred = Predictor(net, spot, InferenceOptions(compile=True, chunk=2048, background=True))
+    diag = np.linalg.norm(spot.V.max(0) - spot.V.min(0))
+    eager_frames = 0
+    while pred.compiling:  # frames during the compilation, in this thread
+        eager_frames += not pred.compiled
+        assert np.abs(pred.predict(z) - ref).max() <= 1e-5 * diag
+    assert pred.wait_compiled(300) and pred.compiled and pred.compile_error is None
+    assert eager_frames > 0  # the predictor answered before it was compiled
+    assert np.abs(pred.predict(z) - ref).max() <= 1e-5 * diag
+
+    def broken(*a, **k):
+        def fail(*a, **k):
+            raise RuntimeError("no C++ compiler")
+        return fail
+
+    monkeypatch.setattr(torch, "compile", broken)
+    pred = Predictor(net, spot, InferenceOptions(compile=True, chunk=2048, background=True))
+    assert not pred.wait_compiled(60) and pred.compile_error == "no C++ compiler" and not pred.compiling
+    np.testing.assert_array_equal(pred.predict(z), ref)
+
+
 def test_pointnet_is_permutation_invariant():
     torch.manual_seed(0)
     enc = PointNetEncoder(22, code_dim=32).eval()
