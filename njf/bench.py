@@ -186,9 +186,9 @@ def format_record(rec: dict) -> str:
 def run(sizes=SIZES, wks: bool = True, compile_modes: bool = False, repeat: int = 10, json_path=None,
         echo=print) -> list[dict]:
     """Benchmark every size, printing as it goes; optionally write all records as JSON."""
-    from .atomic import write_bytes_atomic
     import torch
 
+    from .atomic import write_bytes_atomic
     from .runtime import cpu_name, native_bf16, tune_malloc
 
     tuned = tune_malloc()

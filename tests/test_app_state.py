@@ -400,9 +400,11 @@ def test_a_failed_background_compilation_is_said_once_and_the_frames_stay_eager(
     the scene opened, as one warning, and the frames go on eager."""
     from njf.inference import InferenceOptions
 
+    release = threading.Event()
+
     def broken(*a, **k):
         def fail(*a, **k):
-            time.sleep(0.2)  # still compiling when the state is built
+            release.wait(60)  # still compiling until the test has seen a frame
             raise RuntimeError("no C++ compiler")
         return fail
 
@@ -412,6 +414,8 @@ def test_a_failed_background_compilation_is_said_once_and_the_frames_stay_eager(
     state = ViewerState(scene, threaded=False)
     state.poll()
     assert scene.predictor.compiling and state.frame is not None  # a frame before the compilation ended
+    assert not state.poll()  # nothing to say while it compiles
+    release.set()
     assert not scene.predictor.wait_compiled(60)
     assert state.poll() and not state.poll()
     warnings = [m.text for m in state.messages if m.level == WARNING]
