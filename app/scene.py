@@ -5,7 +5,7 @@ neither:
 
 * model only: the model's training mesh (stored in the model file);
 * mesh and model: the model applied to another mesh; handle regions are carried
-  over by closest point (:func:`njf.evaluate.handle_regions`);
+  over by closest point (:func:`njf.evaluate.regions_on`);
 * neither (a fresh machine, nothing trained yet): the procedural critter with its six
   default handle regions (:func:`njf.shapes.critter_handle_regions`) and an
   *untrained* :class:`njf.model.JacobianMLP`, which predicts the identity map,

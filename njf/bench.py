@@ -191,9 +191,9 @@ def run(sizes=SIZES, wks: bool = True, compile_modes: bool = False, repeat: int 
     from .atomic import write_bytes_atomic
     from .runtime import cpu_name, native_bf16, tune_malloc
 
-    tuned = tune_malloc()
-    echo(f"{cpu_name()}, {torch.get_num_threads()} torch threads, native bf16: {native_bf16('cpu')} "
-         f"(the viewer's live path: {'bf16' if native_bf16('cpu') else 'fp32'} + compile)")
+    tuned, bf16 = tune_malloc(), native_bf16("cpu")
+    echo(f"{cpu_name()}, {torch.get_num_threads()} torch threads, native bf16: {bf16} "
+         f"(the viewer's live path: {'bf16' if bf16 else 'fp32'} + compile)")
     echo(f"glibc malloc tuned for the frame loop: {tuned}; backends: {', '.join(available_backends())}")
     records = []
     for n in sizes:

@@ -148,6 +148,10 @@ class SurfaceTransfer:
         return {name: np.flatnonzero(nearest == i) for i, name in enumerate(regions)}
 
 
+#: Vertices of a large mesh projected first, to refuse another surface quickly (:func:`transfer_to`).
+_TRANSFER_PROBE = 2048
+
+
 def transfer_to(V_src: np.ndarray, F_src: np.ndarray, V: np.ndarray, name: str) -> SurfaceTransfer:
     """:meth:`SurfaceTransfer.build` of the vertices ``V`` of mesh ``name``, refusing another surface.
 
@@ -162,9 +166,6 @@ def transfer_to(V_src: np.ndarray, F_src: np.ndarray, V: np.ndarray, name: str) 
     transfer = SurfaceTransfer.build(V_src, F_src, V)
     _refuse_far(transfer, diag, name)
     return transfer
-
-
-_TRANSFER_PROBE = 2048
 
 
 def _refuse_far(transfer: SurfaceTransfer, diag: float, name: str) -> None:
@@ -230,19 +231,16 @@ def live_predictor(model: NJF, description: dict, mesh: PreparedMesh, name: str)
     return Predictor(model.net, mesh) if isinstance(model.net, JacobianMLP) else _ForwardPredictor(model, mesh)
 
 
-def handle_regions(description: dict, extras: dict, mesh: PreparedMesh, name: str) -> dict[str, np.ndarray]:
-    """The model's handle regions (``extra.region.<name>``) on ``mesh``, transferred by closest point if needed.
+def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name: str) -> dict[str, np.ndarray]:
+    """A model's handle regions (``extra.region.<name>``) on the mesh with vertices ``V (n, 3)`` and
+    :func:`njf.mesh.mesh_hash` ``hash_``, carried over by closest point if it is not the training mesh.
+
+    Called before the mesh is prepared, so that a mesh of another surface is refused at once.
 
     Returns
     -------
     dict of str to (k,) int64
-        Vertex indices of ``mesh`` per handle name; empty for models without handle regions.
-    """
-    return regions_on(description, extras, mesh.V, mesh.hash, name)
-
-
-def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name: str) -> dict[str, np.ndarray]:
-    """:func:`handle_regions` of a mesh not prepared yet: its vertices ``V (n, 3)`` and :func:`njf.mesh.mesh_hash`.
+        Vertex indices per handle name; empty for models without handle regions.
 
     Raises
     ------

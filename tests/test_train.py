@@ -23,7 +23,7 @@ from njf.dataset import Dataset, sample_path, write_json, write_sample
 from njf.errors import ModelFileError, NJFError, OptionsError
 from njf.features import FeatureOptions
 from njf.evaluate import (SurfaceTransfer, add_parser as add_eval_parsers, code_from, evaluate,
-                          handle_regions, place, predict, prepare_for, transfer_to)
+                          place, predict, prepare_for, regions_on, transfer_to)
 from njf.inference import Predictor
 from njf.mesh import load_mesh, mesh_hash
 from njf.model import JacobianMLP
@@ -605,7 +605,7 @@ def test_predict_on_another_triangulation_transfers_regions(trained, other_spher
     model, desc, extras = load_model(trained.path)
     V, F = load_mesh(other_sphere)
     mesh = prepare_for(desc, V, F)
-    regions = handle_regions(desc, extras, mesh, "sphere3")
+    regions = regions_on(desc, extras, mesh.V, mesh.hash, "sphere3")
     assert (V[regions["right"], 0] > 0.28).all() and (V[regions["left"], 0] < -0.28).all()
     assert len(regions["right"]) > 2 * len(extras["region.right"])
     X = predict(trained.path, other_sphere, work / "pred3.obj", z=np.concatenate(
