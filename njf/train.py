@@ -48,7 +48,9 @@ Files
 ``MODEL``: :func:`njf.checkpoint.save_model` with ``z`` (the dataset's z spec,
 handle regions moved to ``extra.region.<name>`` vertex indices),
 ``mesh_hash``, ``features``, ``training`` (options, dataset identity, world size,
-history: epoch, seconds, lr, train loss, validation loss, L2-V and L2-J) and
+history: epoch, seconds, lr, train loss, validation loss, L2-V and L2-J; ``init``:
+the model file a ``--init`` run started from, its SHA-256 and its own training
+record) and
 ``metrics`` (the final evaluation, with the numbers of :data:`CHECK_SAMPLES`
 held-out samples under ``check`` so that they can be regenerated and verified), plus ``extra.source_vertices`` and ``extra.source_faces`` (to move
 handle regions to other triangulations). ``MODEL.train-state``: written
@@ -75,6 +77,7 @@ import argparse
 import contextlib
 import copy
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -250,13 +253,21 @@ class Standardization:
 
     def fold(self, model: NJF) -> NJF:
         """A copy of ``model`` taking raw codes: the first layer's ``W_z / std`` and ``b - W_z mean / std``."""
+        return self._rescaled(model, 1.0 / self.std, -self.mean)
+
+    def unfold(self, model: NJF) -> NJF:
+        """The inverse of :meth:`fold`: a copy of a raw-code ``model`` taking standardized codes."""
+        return self._rescaled(model, self.std, self.mean / self.std)
+
+    def _rescaled(self, model: NJF, scale: np.ndarray, shift: np.ndarray) -> NJF:
+        """A copy of ``model`` whose first layer reads ``z * scale + shift``: ``W_z scale`` and ``b + W_z scale shift``."""
         out = copy.deepcopy(model)
         first = out.net.first if isinstance(out.net, JacobianMLP) else out.net.body[0]
         z_dim = len(self.mean)
-        mean, std = (torch.as_tensor(a, device=first.weight.device) for a in (self.mean, self.std))
+        scale, shift = (torch.as_tensor(a, device=first.weight.device) for a in (scale, shift))
         with torch.no_grad():
-            Wz = first.weight[:, :z_dim].double() / std
-            bias = first.bias.double() - Wz @ mean
+            Wz = first.weight[:, :z_dim].double() * scale
+            bias = first.bias.double() + Wz @ shift
             first.weight[:, :z_dim] = Wz.to(first.weight.dtype)
             first.bias.copy_(bias.to(first.bias.dtype))
         return out
@@ -643,6 +654,63 @@ def resumed_options(stored: dict, given) -> TrainOptions:
 
 
 # ---------------------------------------------------------------------------
+# Starting from a model file (--init)
+
+#: Description entries a model file given to ``--init`` must share with the run it starts.
+INIT_MUST_MATCH = ("arch", "feature_dim", "z_dim", "n_faces", "hidden", "n_layers", "groups", "encoder",
+                   "features", "z", "mesh_hash")
+
+
+def _shown(value, width: int = 60) -> str:
+    text = json.dumps(value)
+    return text if len(text) <= width else text[:width - 3] + "..."
+
+
+def initial_weights(path, model: NJF, description: dict, norm: Standardization | None) -> tuple[NJF, dict]:
+    """``model`` with the weights of the model file ``path``, to train on from there (``--init``: fine-tuning,
+    or more epochs after a run whose training state is gone).
+
+    Parameters
+    ----------
+    path : path-like
+        A model file of the same architecture, features, code and training mesh as ``description``.
+    model : NJF
+        The run's untrained model (only its structure is used).
+    description : dict
+        The run's description of ``model`` (:func:`njf.checkpoint.describe`).
+    norm : Standardization or None
+        The run's code standardization: model files take raw codes, so the first layer is unfolded into it.
+
+    Returns
+    -------
+    model : NJF
+    record : dict
+        What the new model file records about its start: ``path``, the file's SHA-256, its training record
+        (without the per-epoch history) and how many epochs that had.
+
+    Raises
+    ------
+    ModelFileError
+        The file is missing or not a model file.
+    NJFError
+        It does not fit the run; every differing entry is named.
+    """
+    loaded, desc, _ = load_model(path)
+    mine = json.loads(json.dumps(description))
+    differ = [k for k in INIT_MUST_MATCH if desc.get(k) != mine.get(k)]
+    if differ:
+        raise NJFError(f"--init {path}: the model does not fit this run: "
+                       + "; ".join(f"{k} is {_shown(desc.get(k))} there, {_shown(mine.get(k))} here" for k in differ))
+    out = copy.deepcopy(model)
+    out.load_state_dict(loaded.state_dict())
+    training = desc.get("training") or {}
+    record = {"model": str(path), "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+              "epochs": len(training.get("history") or []),
+              "training": {k: v for k, v in training.items() if k != "history"}}
+    return (norm.unfold(out) if norm else out), record
+
+
+# ---------------------------------------------------------------------------
 # train()
 
 
@@ -666,7 +734,7 @@ class _Run:
     """
 
     def __init__(self, data, out: Path, opts: TrainOptions, procs: Processes, info: dict, tensors: dict,
-                 progress: bool, mesh=None, set_lr: float | None = None):
+                 progress: bool, mesh=None, set_lr: float | None = None, init=None):
         from .dataset import Dataset
 
         self.out, self.opts, self.procs, self.say = out, opts, procs, progress and procs.main
@@ -723,6 +791,9 @@ class _Run:
             self.model = untrained_model(opts.arch, self.mesh.features.shape[1], self.sets["train"].z.shape[1],
                                          self.mesh.ops.n_faces, opts.hidden, opts.layers)
             self.z_spec, self.extras = _model_files(self.mesh, self.dataset.z_spec, self.transfer)
+        started = info.get("init")  # a resumed run keeps the record of the file it started from
+        if init is not None:
+            self.model, started = initial_weights(init, self.model, self._describe(self.model, {}), self.norm)
         self.model = self.model.to(procs.device)
         # Compiled on the first training step (one graph per batch size), used only inside _steps().
         self._compiled = torch.compile(self.model.net.forward, dynamic=False) if opts.compile else None
@@ -732,7 +803,7 @@ class _Run:
         self.history, self.best, self.start = [], None, 0
         self.training = {"data": str(data), "dataset": identity, "options": dataclasses.asdict(opts),
                          "world_size": procs.world, "device": str(procs.device),
-                         "samples": counts, "mesh": None if mesh is None else str(mesh)}
+                         "samples": counts, "mesh": None if mesh is None else str(mesh), "init": started}
         if info:
             try:
                 restore_state(info, tensors, self.model, self.optimizer)
@@ -745,12 +816,15 @@ class _Run:
                 self._set_rate(set_lr)
                 self.plateau.bad_epochs = 0
 
+    def _describe(self, model: NJF, extra: dict) -> dict:
+        return describe(model, self.opts.features, self.z_spec, mesh_hash=self.mesh and self.mesh.hash, **extra)
+
     def description(self, model: NJF, metrics: dict) -> dict:
         """The model file's description of ``model`` (the best so far) with ``metrics``."""
-        return describe(model, self.opts.features, self.z_spec, mesh_hash=self.mesh and self.mesh.hash,
-                        z_standardization=self.norm and {**self.norm.to_json(), "folded": True},
-                        training={**self.training, "history": self.history, "best_epoch": self.best["epoch"]},
-                        metrics=metrics)
+        return self._describe(model, {
+            "z_standardization": self.norm and {**self.norm.to_json(), "folded": True},
+            "training": {**self.training, "history": self.history, "best_epoch": self.best["epoch"]},
+            "metrics": metrics})
 
     def _set_rate(self, lr: float) -> None:
         """Run the next epochs at ``lr``: the rate the plateau rule goes on from (and the history records) and Adam's."""
@@ -873,7 +947,7 @@ class _Run:
         save_state(state_path(self.out), self.model, self.optimizer,
                    {"epoch": self.history[-1]["epoch"], "options": self.training["options"],
                     "dataset": self.training["dataset"], "samples": self.training["samples"],
-                    "other_mesh_hash": self.other_mesh_hash,
+                    "other_mesh_hash": self.other_mesh_hash, "init": self.training["init"],
                     "history": self.history, "best": self.best,
                     "plateau": dataclasses.asdict(self.plateau),
                     "z_standardization": self.norm and self.norm.to_json()})
@@ -905,7 +979,7 @@ class _Run:
 
 
 def train(data, out, options: TrainOptions | dict | None = None, resume: bool = False, apply_mesh=None,
-          progress: bool = True, mesh=None, set_lr: float | None = None) -> TrainResult | None:
+          progress: bool = True, mesh=None, set_lr: float | None = None, init=None) -> TrainResult | None:
     """Train a model on a dataset and write the best one to ``out``.
 
     Parameters
@@ -931,6 +1005,10 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
     set_lr : float, optional
         With ``resume``: continue at this learning rate (a manual drop, e.g. when a time limit ended the run
         before its plateau); the plateau rule then goes on from it (history records each epoch's rate).
+    init : path-like, optional
+        Start from this model file's weights instead of random ones (:func:`initial_weights`): fine-tuning on
+        more data, or more epochs after a run whose training state is gone. Adam starts afresh at ``lr`` and the
+        schedule runs from its first epoch; not with ``resume``.
 
     Returns
     -------
@@ -944,10 +1022,12 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
         raise OptionsError(f"--set-lr {set_lr}: needs --resume and a positive rate")
     if set_lr is not None and opts.schedule != "plateau":
         raise OptionsError(f"--set-lr {set_lr}: the {opts.schedule} schedule sets every epoch's rate itself")
+    if init is not None and resume:
+        raise OptionsError(f"--init {init}: --resume continues from the training state's weights; give one of them")
     if opts.arch == "global-mlp" and apply_mesh is not None:
         raise NJFError("--apply-mesh: the global-MLP baseline cannot be applied to another triangulation")
     with processes(opts.device) as procs:
-        run = _Run(data, out, opts, procs, info, tensors, progress, mesh, set_lr)
+        run = _Run(data, out, opts, procs, info, tensors, progress, mesh, set_lr, init)
         if run.patches and apply_mesh is not None:
             raise NJFError("--apply-mesh: a uv model is applied to each patch itself; there is no source surface")
         stopped = run.epochs()
@@ -973,7 +1053,7 @@ def _cmd_train(args) -> int:
     set_threads(args.threads)
     given = {k: v for k, v in vars(args).items() if k in _OPTION_NAMES}
     result = train(args.data, args.out, given, resume=args.resume, apply_mesh=args.apply_mesh, mesh=args.mesh,
-                   set_lr=args.set_lr)
+                   set_lr=args.set_lr, init=args.init)
     if result is None:  # not rank 0
         return 0
     h, m = result.history, result.description["metrics"]
@@ -1031,5 +1111,8 @@ def add_parser(subparsers) -> None:
                         "closest point (the global-MLP baseline at a resolution ARAP is too slow to solve at)")
     p.add_argument("--set-lr", type=float, metavar="LR",
                    help="with --resume: continue at this learning rate (a manual drop); the plateau rule goes on")
+    p.add_argument("--init", metavar="MODEL",
+                   help="start from this model file's weights (same architecture, code and mesh; a fresh optimizer "
+                        "and schedule): fine-tuning, or more epochs after a run whose training state is gone")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
     p.set_defaults(func=_cmd_train)

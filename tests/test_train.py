@@ -7,6 +7,7 @@ parameterized by ``z``, so the map from ``z`` to jacobians is easy to learn.
 import argparse
 import contextlib
 import dataclasses
+import hashlib
 import io
 import json
 import multiprocessing
@@ -179,6 +180,54 @@ def test_standardization_is_folded_into_the_first_layer(arch):
         a = norm.fold(model)(mesh, torch.as_tensor(Z, dtype=torch.float32))[0]
         b = model(mesh, torch.as_tensor(norm(Z), dtype=torch.float32))[0]
     np.testing.assert_allclose(a.numpy(), b.numpy(), atol=1e-5)
+    assert not np.allclose(a.numpy(), model(mesh, torch.as_tensor(Z, dtype=torch.float32))[0].detach().numpy(),
+                           atol=1e-2)  # the fold is not the identity on these codes
+    back = norm.unfold(norm.fold(model)).state_dict()  # float32 weights through a 1/std of 100 and back
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(back[k], v, rtol=1e-5, atol=1e-5)
+
+
+def _prediction(model, desc, extras, z):
+    mesh = prepare_for(desc, extras["source_vertices"], extras["source_faces"])
+    with torch.no_grad():
+        return model(mesh, torch.as_tensor(z, dtype=torch.float32)[None])[0].numpy()
+
+
+def test_training_from_a_model_file_starts_where_it_ended(work, trained, handles_data):
+    """--init with another seed (another split, so another standardization of the code) and a negligible rate
+    keeps the file's predictions; the same run from random weights does not; the start is recorded and kept
+    by --resume."""
+    desc = read_description(trained.path)
+    z = np.array(desc["z"]["handles"][0]["rest"] + [0.1, 0.2, 0.0])
+    extras = load_model(trained.path)[2]
+    before = _prediction(trained.model, desc, extras, z)
+    opts = {**FAST, "seed": 3, "epochs": 1, "lr": 1e-12, "min_lr": 1e-12}
+    out = work / "from-file.safetensors"
+    flags = [f"--{k.replace('_', '-')}={v}" for k, v in opts.items()]
+    run_cli(add_train_parser, ["train", "--data", str(handles_data), "--out", str(out), "--init", str(trained.path),
+                               *flags])
+    model, started, _ = load_model(out)
+    np.testing.assert_allclose(_prediction(model, started, extras, z), before, atol=1e-5)
+    scratch = train(handles_data, work / "scratch.safetensors", opts, progress=False)
+    assert np.abs(_prediction(scratch.model, started, extras, z) - before).max() > 1e-2
+    record = started["training"]["init"]
+    assert record["model"] == str(trained.path) and record["epochs"] == 20
+    assert record["sha256"] == hashlib.sha256(trained.path.read_bytes()).hexdigest()
+    assert record["training"]["options"]["seed"] == 0 and "history" not in record["training"]
+    resumed = train(handles_data, out, {"epochs": 2}, resume=True, progress=False)
+    assert resumed.description["training"]["init"] == record and len(resumed.history) == 2
+
+
+def test_training_from_a_model_file_refuses_what_does_not_fit(work, trained, handles_data, pose_data):
+    with pytest.raises(NJFError, match=r"hidden is 32 there, 16 here"):
+        train(handles_data, work / "narrow.safetensors", {**FAST, "hidden": 16}, init=trained.path, progress=False)
+    with pytest.raises(NJFError, match=r"--init .*: the model does not fit this run: z_dim is 6 there, 2 here; "
+                                       r"z is \{\"kind\": \"handles\""):
+        train(pose_data, work / "pose.safetensors", FAST, init=trained.path, progress=False)
+    with pytest.raises(OptionsError, match="--resume continues from the training state"):
+        train(handles_data, trained.path, {}, resume=True, init=trained.path, progress=False)
+    with pytest.raises(ModelFileError, match="missing.safetensors"):
+        train(handles_data, work / "x.safetensors", FAST, init=work / "missing.safetensors", progress=False)
 
 
 def test_two_runs_give_identical_weights(work, pose_data):
