@@ -1015,6 +1015,8 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
     TrainResult, or None in processes other than rank 0
     """
     out = Path(out)
+    if init is not None and resume:
+        raise OptionsError(f"--init {init}: --resume continues from the training state's weights; give one of them")
     info, tensors = read_state(state_path(out)) if resume else ({}, {})
     opts = (resumed_options(info["options"], options) if resume else
             options if isinstance(options, TrainOptions) else options_from_dict(TrainOptions, options, "train"))
@@ -1022,8 +1024,6 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
         raise OptionsError(f"--set-lr {set_lr}: needs --resume and a positive rate")
     if set_lr is not None and opts.schedule != "plateau":
         raise OptionsError(f"--set-lr {set_lr}: the {opts.schedule} schedule sets every epoch's rate itself")
-    if init is not None and resume:
-        raise OptionsError(f"--init {init}: --resume continues from the training state's weights; give one of them")
     if opts.arch == "global-mlp" and apply_mesh is not None:
         raise NJFError("--apply-mesh: the global-MLP baseline cannot be applied to another triangulation")
     with processes(opts.device) as procs:

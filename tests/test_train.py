@@ -225,7 +225,7 @@ def test_training_from_a_model_file_refuses_what_does_not_fit(work, trained, han
                                        r"z is \{\"kind\": \"handles\""):
         train(pose_data, work / "pose.safetensors", FAST, init=trained.path, progress=False)
     with pytest.raises(OptionsError, match="--resume continues from the training state"):
-        train(handles_data, trained.path, {}, resume=True, init=trained.path, progress=False)
+        train(handles_data, work / "never.safetensors", {}, resume=True, init=trained.path, progress=False)
     with pytest.raises(ModelFileError, match="missing.safetensors"):
         train(handles_data, work / "x.safetensors", FAST, init=work / "missing.safetensors", progress=False)
 
