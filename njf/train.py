@@ -666,24 +666,23 @@ def _shown(value, width: int = 60) -> str:
     return text if len(text) <= width else text[:width - 3] + "..."
 
 
-def initial_weights(path, model: NJF, description: dict, norm: Standardization | None) -> tuple[NJF, dict]:
-    """``model`` with the weights of the model file ``path``, to train on from there (``--init``: fine-tuning,
-    or more epochs after a run whose training state is gone).
+def initial_weights(path, description: dict, norm: Standardization | None) -> tuple[NJF, dict]:
+    """The model in the file ``path``, to train on from there (``--init``: fine-tuning, or more epochs after a
+    run whose training state is gone).
 
     Parameters
     ----------
     path : path-like
         A model file of the same architecture, features, code and training mesh as ``description``.
-    model : NJF
-        The run's untrained model (only its structure is used).
     description : dict
-        The run's description of ``model`` (:func:`njf.checkpoint.describe`).
+        The run's description of its untrained model (:func:`njf.checkpoint.describe`).
     norm : Standardization or None
         The run's code standardization: model files take raw codes, so the first layer is unfolded into it.
 
     Returns
     -------
     model : NJF
+        Built from the file's description, which equals the run's in every entry of :data:`INIT_MUST_MATCH`.
     record : dict
         What the new model file records about its start: ``path``, the file's SHA-256, its training record
         (without the per-epoch history) and how many epochs that had.
@@ -701,13 +700,11 @@ def initial_weights(path, model: NJF, description: dict, norm: Standardization |
     if differ:
         raise NJFError(f"--init {path}: the model does not fit this run: "
                        + "; ".join(f"{k} is {_shown(desc.get(k))} there, {_shown(mine.get(k))} here" for k in differ))
-    out = copy.deepcopy(model)
-    out.load_state_dict(loaded.state_dict())
     training = desc.get("training") or {}
     record = {"model": str(path), "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
               "epochs": len(training.get("history") or []),
               "training": {k: v for k, v in training.items() if k != "history"}}
-    return (norm.unfold(out) if norm else out), record
+    return (norm.unfold(loaded) if norm else loaded), record
 
 
 # ---------------------------------------------------------------------------
@@ -793,7 +790,7 @@ class _Run:
             self.z_spec, self.extras = _model_files(self.mesh, self.dataset.z_spec, self.transfer)
         started = info.get("init")  # a resumed run keeps the record of the file it started from
         if init is not None:
-            self.model, started = initial_weights(init, self.model, self._describe(self.model, {}), self.norm)
+            self.model, started = initial_weights(init, self._describe(self.model, {}), self.norm)
         self.model = self.model.to(procs.device)
         # Compiled on the first training step (one graph per batch size), used only inside _steps().
         self._compiled = torch.compile(self.model.net.forward, dynamic=False) if opts.compile else None
