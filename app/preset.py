@@ -51,7 +51,6 @@ fits the configurations, before anything is rendered. :func:`preset_from_state` 
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import weakref
@@ -62,7 +61,7 @@ import numpy as np
 
 from njf.atomic import write_bytes_atomic
 from njf.errors import NJFError, OptionsError
-from njf.options import check_keys, options_from_dict
+from njf.options import check_keys, finite_number, finite_numbers, options_from_dict
 
 from . import overlays
 from .shaders import colormap_names, material_kinds
@@ -256,20 +255,8 @@ class Preset:
 # Parsing
 
 
-def _number(value, what: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise OptionsError(f"{what} must be a number, got {value!r}")
-    return float(value)
-
-
-def _numbers(value, count: int, what: str) -> tuple[float, ...]:
-    if not isinstance(value, list) or len(value) != count:
-        raise OptionsError(f"{what} must be a list of {count} numbers, got {value!r}")
-    return tuple(_number(v, what) for v in value)
-
-
 def _color(value, what: str) -> tuple[float, float, float]:
-    c = _numbers(value, 3, what)
+    c = finite_numbers(value, 3, what)
     if not all(0.0 <= v <= 1.0 for v in c):
         raise OptionsError(f"{what} must hold 3 numbers in [0, 1], got {value!r}")
     return c
@@ -383,7 +370,7 @@ def _overlay(d) -> Overlay | None:
                            f"the same file), got {colormap!r}")
     rng = None
     if d.get("range") is not None:
-        rng = _numbers(d["range"], 2, "overlay.range")
+        rng = finite_numbers(d["range"], 2, "overlay.range")
         if not rng[0] < rng[1]:
             raise OptionsError(f"overlay.range must be [low, high] with low < high, got {d['range']!r}")
     return Overlay(d["name"], colormap, rng)
@@ -401,7 +388,7 @@ def _extents(d):
         return None
     d = _object(d, "extents")
     check_keys(d, ("low", "high"), "extents")
-    low, high = _numbers(d.get("low"), 3, "extents.low"), _numbers(d.get("high"), 3, "extents.high")
+    low, high = finite_numbers(d.get("low"), 3, "extents.low"), finite_numbers(d.get("high"), 3, "extents.high")
     if not all(a < b for a, b in zip(low, high)):
         raise OptionsError(f"extents: low must be below high on every axis, got {low} and {high}")
     return low, high
@@ -445,7 +432,7 @@ def from_dict(d: dict, folder: Path) -> Preset:
     description = d.get("description", "")
     if not isinstance(description, str):
         raise OptionsError(f"description must be a string, got {description!r}")
-    edge_width = _number(d.get("edge_width", 0.0), "edge_width")
+    edge_width = finite_number(d.get("edge_width", 0.0), "edge_width")
     preset = Preset(
         mesh=_mesh(d["mesh"], folder), methods=_methods(d["methods"], folder),
         configurations=_configurations(d.get("configurations")), views=_views(d.get("views")),

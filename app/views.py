@@ -25,7 +25,7 @@ import numpy as np
 import polyscope as ps
 
 from njf.errors import OptionsError
-from njf.options import check_keys
+from njf.options import check_keys, finite_numbers
 
 #: Polyscope view-JSON keys that are not part of a view (restoring them would resize the window).
 _WINDOW_KEYS = ("windowWidth", "windowHeight")
@@ -85,12 +85,13 @@ class View:
         if "polyscope" in d:
             if not isinstance(d["polyscope"], dict) or not isinstance(d["polyscope"].get("viewMat"), list):
                 raise OptionsError(f"{what}: 'polyscope' must be polyscope's view JSON object (with viewMat)")
+            finite_numbers(d["polyscope"]["viewMat"], 16, f"{what}: polyscope.viewMat")
             return cls(float(fov), {k: v for k, v in d["polyscope"].items() if k not in _WINDOW_KEYS})
         try:
             if "direction" in d:
-                return cls(float(fov), direction=_point(d["direction"], f"{what}.direction"))
-            return cls(float(fov), eye=_point(d.get("eye"), f"{what}.eye"),
-                       target=_point(d.get("target"), f"{what}.target"))
+                return cls(float(fov), direction=finite_numbers(d["direction"], 3, f"{what}.direction"))
+            return cls(float(fov), eye=finite_numbers(d.get("eye"), 3, f"{what}.eye"),
+                       target=finite_numbers(d.get("target"), 3, f"{what}.target"))
         except OptionsError as e:
             raise OptionsError(str(e) if str(e).startswith(what) else f"{what}: {e}") from None
 
@@ -127,14 +128,6 @@ class View:
         R, t = M[:3, :3], M[:3, 3]
         eye = -R.T @ t
         return eye, eye - R[2]  # the camera looks down its -z axis
-
-
-def _point(value, what: str) -> tuple[float, float, float]:
-    ok = isinstance(value, list) and len(value) == 3 and all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
-    if not ok or not np.isfinite(value).all():
-        raise OptionsError(f"{what} must be a list of 3 numbers, got {value!r}")
-    return tuple(float(v) for v in value)
 
 
 def capture() -> View:

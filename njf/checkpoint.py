@@ -34,11 +34,10 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save
 
 from .atomic import write_bytes_atomic
-from .dataset import is_finite_number, is_integer
 from .errors import ModelFileError, OptionsError
 from .features import FeatureOptions
 from .model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder
-from .options import options_from_dict
+from .options import is_finite_number, is_integer, options_from_dict
 
 FORMAT = "njf-model"
 FORMAT_VERSION = 1

@@ -61,7 +61,6 @@ hidden (``.000123.npz.*.tmp``) and never match the sample names.
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import zipfile
@@ -71,6 +70,7 @@ import numpy as np
 
 from .atomic import atomic_path, write_bytes_atomic
 from .errors import NJFError, OptionsError
+from .options import is_finite_number, is_integer
 
 FORMAT = "njf-dataset"
 VERSION = 1
@@ -353,19 +353,6 @@ def _check_z_spec(path: Path, z, kind: str) -> None:
         what = "each parameter needs numbers min <= default <= max"
     if not ok or not all(isinstance(i["name"], str) for i in items) or len({i["name"] for i in items}) != len(items):
         raise DatasetError(f"{path}: corrupt 'z' entry ({what}, and distinct names)")
-
-
-def is_integer(value) -> bool:
-    """A JSON integer (not a bool)."""
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def is_finite_number(value) -> bool:
-    """A finite JSON number (not a bool)."""
-    try:
-        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    except OverflowError:  # an integer too large for a float
-        return False
 
 
 def _numbers(values, count: int) -> bool:

@@ -6,6 +6,7 @@ error, never silently ignored.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Mapping, TypeVar
 
 from .errors import OptionsError
@@ -53,7 +54,7 @@ def options_from_dict(cls: type[T], values: Mapping[str, Any] | None, what: str 
         elif isinstance(default, (int, float)) and not isinstance(default, bool):
             try:
                 conv = type(default)(val)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):  # OverflowError: an integer too large for a float
                 raise OptionsError(
                     f"{what or cls.__name__}: option {name!r} must be a {type(default).__name__}, got {val!r}"
                 ) from None
@@ -64,3 +65,46 @@ def options_from_dict(cls: type[T], values: Mapping[str, Any] | None, what: str 
             raise OptionsError(f"{what or cls.__name__}: option {name!r} must be a string, got {val!r}")
         out[name] = val
     return cls(**out)
+
+
+def is_integer(value) -> bool:
+    """A JSON integer (not a bool)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def is_finite_number(value, limit: float = math.inf) -> bool:
+    """A finite JSON number (not a bool) of magnitude at most ``limit``."""
+    try:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and abs(float(value)) <= limit
+    except OverflowError:  # an integer too large for a float
+        return False
+
+
+def finite_number(value, what: str, limit: float = math.inf) -> float:
+    """``value`` as a float if it is a finite JSON number of magnitude at most ``limit``.
+
+    Raises
+    ------
+    OptionsError
+        Naming ``what`` and the value.
+    """
+    if not is_finite_number(value, limit):
+        raise OptionsError(f"{what} must be a number{_within(limit)}, got {value!r}")
+    return float(value)
+
+
+def finite_numbers(value, count: int, what: str, limit: float = math.inf) -> tuple[float, ...]:
+    """``value`` as ``count`` floats if it is a list of that many finite JSON numbers (see :func:`finite_number`).
+
+    Raises
+    ------
+    OptionsError
+        Naming ``what`` and the value.
+    """
+    if not (isinstance(value, list) and len(value) == count and all(is_finite_number(v, limit) for v in value)):
+        raise OptionsError(f"{what} must be a list of {count} numbers{_within(limit)}, got {value!r}")
+    return tuple(float(v) for v in value)
+
+
+def _within(limit: float) -> str:
+    return "" if limit == math.inf else f" of magnitude at most {limit:.3g}"
