@@ -160,7 +160,7 @@ def _deformation_overlay(preset: Preset, mesh, X: np.ndarray, truth) -> overlays
 
 
 def _deformation_shapes(preset: Preset, models: dict, V: np.ndarray, F: np.ndarray, kind: str, say) -> dict:
-    from njf.evaluate import code_from, live_predictor, place, prepare_for, regions_on
+    from njf.evaluate import code_from, live_predictor, outside_training, place, prepare_for, regions_on
     from njf.mesh import mesh_hash
 
     from .groundtruth import GroundTruthSolver, Problem
@@ -202,6 +202,8 @@ def _deformation_shapes(preset: Preset, models: dict, V: np.ndarray, F: np.ndarr
             else:
                 predictor, desc, mesh, regions = runs[m.name]
                 z = code_from(desc["z"], desc["z_dim"], **{kind: values})
+                for line in outside_training(desc, models[m.name][2], z):
+                    say(f"note: {config}, {m.name}: {line}")
                 X, note = place(predictor.predict(z), mesh, desc["z"], z, regions), ""
             shown = _deformation_overlay(preset, mesh, X, truth)
             if shown is not None:

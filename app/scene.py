@@ -108,6 +108,9 @@ class Scene:
         The critter's resolution when the mesh is the procedural critter.
     mesh_label : str
         What the interface calls the mesh alone (its file name, the critter, the training mesh).
+    handle_reach : float or None
+        The farthest handle move the model was trained on, in mesh units
+        (:func:`njf.evaluate.handle_reach`); ``None`` when the model records none.
     """
 
     label: str
@@ -123,6 +126,7 @@ class Scene:
     uv: UVInputs | None = None
     resolution: str | None = None
     mesh_label: str = "the mesh"
+    handle_reach: float | None = None
 
     @property
     def mode(self) -> str:
@@ -264,7 +268,7 @@ def compile_note(predictor: Predictor) -> tuple[str, ...]:
 
 def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
     from njf.checkpoint import load_model
-    from njf.evaluate import prepare_for, regions_on
+    from njf.evaluate import handle_reach, prepare_for, regions_on
     from njf.mesh import mesh_hash
 
     say("reading model")
@@ -297,7 +301,8 @@ def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
     return Scene(label, mesh, predictor, z_spec, handles, parameters, False, source and source.path,
                  str(model_path), (source.notes if source else ()) + compile_note(predictor),
                  resolution=source and source.resolution,
-                 mesh_label=source.label if source else f"the training mesh of {Path(model_path).name}")
+                 mesh_label=source.label if source else f"the training mesh of {Path(model_path).name}",
+                 handle_reach=handle_reach(desc, extras))
 
 
 def _untrained_scene(source: _Mesh, inference, say) -> Scene:

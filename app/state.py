@@ -386,6 +386,13 @@ class ViewerState:
         self.drag_by(delta)
         self.end_drag()
 
+    def handle_move(self, i: int) -> tuple[float, float | None]:
+        """How far handle ``i`` is from rest (mesh units), and that as a fraction of the farthest move the
+        model was trained on (``None`` when the model records none): above 1 the prediction extrapolates."""
+        distance = float(np.linalg.norm(self.targets[self._check_handle(i)] - self.scene.handles[i].rest))
+        reach = self.scene.handle_reach
+        return distance, None if reach is None else distance / reach
+
     def reset_handle(self, i: int) -> None:
         """Put handle ``i`` back at rest (one undo step)."""
         self._edit(self._moved(self._check_handle(i), self.scene.handles[i].rest))

@@ -373,9 +373,19 @@ class Viewer:
             if psim.RadioButton(f"{h.name}##select{i}", state.selected == i):
                 state.select(i)
             psim.SameLine(150)
-            moved = state.targets[i] - h.rest
-            psim.Text(f"moved {np.linalg.norm(moved):.3f}")
-            psim.SameLine(260)
+            distance, fraction = state.handle_move(i)
+            if fraction is None:
+                psim.Text(f"moved {distance:.3f}")
+            else:  # the share of the farthest training move; past it the model extrapolates
+                shown = f"moved {distance:.3f} ({fraction:.0%})"
+                if fraction > 1.0:
+                    psim.TextColored(_UNTRAINED_COLOR, shown)
+                else:
+                    psim.Text(shown)
+                if psim.IsItemHovered():
+                    psim.SetTooltip(f"{fraction:.0%} of the farthest move the model was trained on "
+                                    f"({state.scene.handle_reach:.3f})")
+            psim.SameLine(290)
             if psim.Button(f"reset##handle{i}"):
                 state.reset_handle(i)
         self._history_buttons()

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,11 +46,11 @@ import torch
 from .checkpoint import load_model
 from .errors import ModelFileError, NJFError
 from .features import FeatureOptions
-from .inference import Predictor
+from .inference import Predictor, finite_prediction, outside_compilation
 from .metrics import distortion_stats, inverted_3d, l2_j, l2_n, l2_v
 from .model import NJF, JacobianMLP
 from .operators import bbox_diagonal
-from .options import check_keys, options_from_dict
+from .options import check_keys, finite_number, finite_numbers, options_from_dict
 from .preprocess import PreparedMesh, prepare
 
 DISTORTION_THRESHOLD = 10.0
@@ -189,10 +190,10 @@ class _ForwardPredictor:
     def predict(self, z) -> np.ndarray:
         """Vertex positions ``(n, 3)`` float64 for one code ``z (z_dim,)``."""
         t = time.perf_counter()
-        with torch.no_grad():
+        with torch.no_grad(), outside_compilation():
             X, _ = self.model(self.mesh, torch.as_tensor(np.asarray(z, dtype=np.float32))[None])
         self.timings = {"total": time.perf_counter() - t}
-        return X[0].double().numpy()
+        return finite_prediction(X[0].double().numpy())
 
 
 def prepare_for(description: dict, V: np.ndarray, F: np.ndarray, progress=None) -> PreparedMesh:
@@ -390,12 +391,15 @@ def other_mesh(dataset, mesh_path=None) -> tuple[np.ndarray, np.ndarray, Surface
 
 
 def _numbers(value, count: int, what: str) -> np.ndarray:
-    """``value`` (a number, or a list of ``count`` numbers) as a float64 array, or a one-line error."""
-    items = value if isinstance(value, list) else [value]
-    if (len(items) != count or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in items)
-            or not np.isfinite(np.asarray(items, dtype=np.float64)).all()):
-        raise NJFError(f"{what} must be {'a number' if count == 1 else f'a list of {count} numbers'}, got {value!r}")
-    return np.asarray(items, dtype=np.float64)
+    """``value`` (a number, or a list of ``count`` numbers) as a float64 array, or a one-line error.
+
+    The numbers must be finite in float32, the precision the model computes in.
+    """
+    limit = float(np.finfo(np.float32).max)
+    if count == 1:
+        one = value[0] if isinstance(value, list) and len(value) == 1 else value
+        return np.array([finite_number(one, what, limit)])
+    return np.array(finite_numbers(value, count, what, limit))
 
 
 def code_from(z_spec: dict, z_dim: int, z=None, handles: dict | None = None, pose: dict | None = None) -> np.ndarray:
@@ -449,6 +453,57 @@ def code_from(z_spec: dict, z_dim: int, z=None, handles: dict | None = None, pos
     raise NJFError("this model takes a raw code: give --z")
 
 
+def handle_reach(description: dict, extras: dict) -> float | None:
+    """How far a handle-code model's training moved its handles, in the training mesh's units.
+
+    Parameters
+    ----------
+    description, extras : dict
+        Of :func:`njf.checkpoint.load_model`.
+
+    Returns
+    -------
+    float or None
+        The ``arap`` data set's ``max_displacement`` times the training mesh's bounding-box diagonal;
+        ``None`` for other codes, or a model that records neither.
+    """
+    params = (description.get("training") or {}).get("dataset", {}).get("params", {})
+    if (description.get("z") or {}).get("kind") != "handles" or "max_displacement" not in params \
+            or "source_vertices" not in extras:
+        return None
+    return float(params["max_displacement"]) * bbox_diagonal(np.asarray(extras["source_vertices"]))
+
+
+def outside_training(description: dict, extras: dict, z: np.ndarray) -> list[str]:
+    """One line per part of a code outside what the model was trained on (its prediction extrapolates).
+
+    Pose codes: a parameter outside its ``[min, max]``. Handle codes: a handle moved farther from its
+    rest position than :func:`handle_reach`.
+
+    Parameters
+    ----------
+    description, extras : dict
+        Of :func:`njf.checkpoint.load_model`.
+    z : (z_dim,) float array
+
+    Returns
+    -------
+    list of str
+        Empty when every part is inside the training range, or when the model records no range.
+    """
+    spec, z = description.get("z") or {}, np.asarray(z, dtype=np.float64).reshape(-1)
+    if spec.get("kind") == "pose":
+        return [f"pose {p['name']!r} = {v:.4g} is outside its trained range [{p['min']:.4g}, {p['max']:.4g}]"
+                for p, v in zip(spec["parameters"], z) if not p["min"] <= v <= p["max"]]
+    reach = handle_reach(description, extras)
+    if reach is None:
+        return []
+    moved = {h["name"]: float(np.linalg.norm(target - np.asarray(h["rest"])))
+             for h, target in zip(spec["handles"], z.reshape(-1, 3))}
+    return [f"handle {name!r} moved {d:.4g}, {d / reach:.0%} of the farthest move it was trained on ({reach:.4g})"
+            for name, d in moved.items() if d > reach * (1 + 1e-9)]
+
+
 def place(X: np.ndarray, mesh: PreparedMesh, z_spec: dict, z: np.ndarray, regions: dict) -> np.ndarray:
     """Translate a prediction (centered per component) into the source's world frame.
 
@@ -489,7 +544,8 @@ def place(X: np.ndarray, mesh: PreparedMesh, z_spec: dict, z: np.ndarray, region
     return X + shift[ops.components]
 
 
-def predict(model_path, mesh_path, out, z=None, handles: dict | None = None, pose: dict | None = None) -> np.ndarray:
+def predict(model_path, mesh_path, out, z=None, handles: dict | None = None, pose: dict | None = None,
+            note=None) -> np.ndarray:
     """``predict``: apply a model to a mesh for one code and write the result atomically.
 
     Parameters
@@ -498,6 +554,8 @@ def predict(model_path, mesh_path, out, z=None, handles: dict | None = None, pos
         ``out`` is an ``.obj`` or ``.ply`` file.
     z, handles, pose
         See :func:`code_from` (none of them: the rest/default code).
+    note : callable(str), optional
+        Called with each line of :func:`outside_training` for the code.
 
     Returns
     -------
@@ -520,6 +578,8 @@ def predict(model_path, mesh_path, out, z=None, handles: dict | None = None, pos
         return UV
     z_spec = desc.get("z") or {"kind": "raw"}
     code = code_from(z_spec, desc["z_dim"], z, handles, pose)
+    for line in outside_training(desc, extras, code) if note else ():
+        note(line)
     regions = regions_on(desc, extras, V, mesh_hash(V, F), str(mesh_path))  # refuse before preprocessing
     mesh = prepare_for(desc, V, F)
     predictor = live_predictor(model, desc, mesh, str(mesh_path))
@@ -573,7 +633,7 @@ def _cmd_eval(args) -> int:
 def _cmd_predict(args) -> int:
     t = time.perf_counter()
     X = predict(args.model, args.mesh, args.out, _json_arg(args.z, "--z"), _json_arg(args.handles, "--handles"),
-                _json_arg(args.pose, "--pose"))
+                _json_arg(args.pose, "--pose"), note=lambda line: print(f"note: {line}", file=sys.stderr))
     print(f"wrote {args.out} ({len(X)} vertices, {1000 * (time.perf_counter() - t):.0f} ms)")
     return 0
 

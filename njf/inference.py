@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from .errors import NJFError
 from .model import JacobianMLP
@@ -107,8 +108,75 @@ class _ChunkNet(nn.Module):
         for gamma, beta, lin in zip(self.gammas, self.betas, self.linears):
             hf = h.float().view(c, self.groups, width // self.groups)
             hf = hf * torch.rsqrt((hf * hf).mean(-1, keepdim=True) + self.eps)
-            h = lin(torch.relu(hf.view(c, width).to(h.dtype) * gamma + beta))
+            # F.linear, not lin(...): the eager frames run beside a background compilation, and torch.fx's
+            # tracer (Inductor uses it) patches nn.Module.__call__ process-wide while it traces.
+            h = F.linear(torch.relu(hf.view(c, width).to(h.dtype) * gamma + beta), lin.weight, lin.bias)
         return h
+
+
+def finite_prediction(X: np.ndarray) -> np.ndarray:
+    """``X`` itself if every entry is finite, else a one-line :class:`NJFError` (a code so far outside the
+    training range that the network overflowed). Two reductions, no temporary: NaN propagates through both."""
+    if not (np.isfinite(X.max()) and np.isfinite(X.min())):
+        raise NJFError("the prediction is not finite: the code is far outside what the model was trained on")
+    return X
+
+
+class _CompileGate:
+    """Keeps module calls and torch.compile apart across threads.
+
+    While torch.fx traces (Inductor does, inside every compilation), it patches
+    ``nn.Module.__call__`` for the whole process and sets a process-wide flag that
+    makes any compiled function refuse to run: a module or compiled call in another
+    thread then fails ("module is not installed as a submodule"; seen in the viewer's
+    test of a triangulation swap while the new live path compiled). So a compilation
+    waits for the module calls in flight and holds the gate until it ends; meanwhile
+    the live frames take their eager forward (no ``Module.__call__``), and other
+    model calls (:func:`outside_compilation`) wait.
+    """
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._compiling = 0
+        self._calls = 0
+
+    @contextlib.contextmanager
+    def compiling(self):
+        """Held around a compilation."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._calls == 0)
+            self._compiling += 1
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._compiling -= 1
+                self._cond.notify_all()
+
+    @contextlib.contextmanager
+    def calls(self, wait: bool = True):
+        """Held around module calls; yields ``False`` (and holds nothing) if a compilation runs and not ``wait``."""
+        with self._cond:
+            if wait:
+                self._cond.wait_for(lambda: self._compiling == 0)
+            free = self._compiling == 0
+            self._calls += free
+        try:
+            yield free
+        finally:
+            if free:
+                with self._cond:
+                    self._calls -= 1
+                    self._cond.notify_all()
+
+
+_GATE = _CompileGate()
+
+
+def outside_compilation():
+    """Context manager for calls of torch modules from a thread beside the live path: waits while a
+    :class:`Predictor` compiles (see :class:`_CompileGate`), and keeps a compilation from starting meanwhile."""
+    return _GATE.calls()
 
 
 def _freezing():
@@ -164,14 +232,17 @@ class Predictor:
             self._center = group_centering(net.hidden, net.groups).float()
             H0[:m] = (feats @ Wc.T @ self._center).to(dt)  # the centering projector is symmetric
             self._H0, self._Wz, self._b = H0, Wz, b
-        chunk_net = self._eager = _ChunkNet(net, dt)
+        chunk_net = _ChunkNet(net, dt)
+        # The frames call forward itself, not the module: a call through nn.Module.__call__ fails with
+        # "module is not installed as a submodule" while torch.fx traces in another thread (tested).
+        self._eager = chunk_net.forward
         if opts.compile:
             # Dynamo guards on the module instance: every Predictor (a new mesh, a new model) is a new
             # graph, and past the default limit of 8 it would silently fall back to eager.
             import torch._dynamo as dynamo
 
             dynamo.config.recompile_limit = max(dynamo.config.recompile_limit, 256)
-        self._run = chunk_net  # what the frames call: the eager module until a compiled one replaces it
+        self._run = self._eager  # what the frames call: the eager forward until a compiled one replaces it
         self._out = torch.empty(self._m_pad, 9, dtype=torch.float64)  # what the sparse right-hand side product takes
         self._dt = dt
         self.timings: dict[str, float] = {}
@@ -196,7 +267,7 @@ class Predictor:
         (Dynamo's frame hook is per thread) and swaps it in with one assignment.
         """
         try:
-            with torch.no_grad(), _freezing():
+            with _GATE.compiling(), torch.no_grad(), _freezing():
                 compiled(self._H0[: self._chunk], self._b.to(self._dt))
         except Exception as e:  # noqa: BLE001 - any backend failure means "no compilation"
             self.compile_error = " ".join(str(e).split())[:300] or type(e).__name__
@@ -230,12 +301,16 @@ class Predictor:
 
     def matrices(self, z) -> np.ndarray:
         """The predicted ``P_i`` as the right-hand side's layout ``(m, 3, 3)`` with ``[i, j, d] = P_i[d, j]``."""
-        z = torch.as_tensor(np.asarray(z, dtype=np.float32).reshape(-1))
+        with np.errstate(over="ignore"):  # an overflowing code is refused just below
+            z = torch.as_tensor(np.asarray(z, dtype=np.float32).reshape(-1))
         if z.shape[0] != self.net.z_dim:
             raise NJFError(f"the model expects a code of length {self.net.z_dim}, got {z.shape[0]}")
-        with torch.no_grad():
+        if not bool(torch.isfinite(z).all()):
+            raise NJFError("the code is not finite in float32 (NaN, infinite, or beyond +-3.4e38)")
+        with torch.no_grad(), _GATE.calls(wait=False) as free:
             zb = (self._center @ (self._Wz @ z + self._b)).to(self._dt)
-            c, run = self._chunk, self._run  # one module for the whole frame, even if a compilation lands now
+            # One function for the whole frame, even if a compilation lands now; eager while any compiles.
+            c, run = self._chunk, self._run if free else self._eager
             for s in range(0, self._m_pad, c):
                 self._out[s:s + c] = run(self._H0[s:s + c], zb)
         return self.last_matrices
@@ -247,11 +322,18 @@ class Predictor:
         return self._out[: self._m].numpy().reshape(self._m, 3, 3)
 
     def predict(self, z) -> np.ndarray:
-        """Vertex positions ``(n, 3)`` for the code ``z`` ``(z_dim,)``; stage times in :attr:`timings`."""
+        """Vertex positions ``(n, 3)`` for the code ``z`` ``(z_dim,)``; stage times in :attr:`timings`.
+
+        Raises
+        ------
+        NJFError
+            A code of the wrong length or not finite in float32, or a prediction that is not finite
+            (a code so far outside the training range that the network overflows).
+        """
         t0 = time.perf_counter()
         self.matrices(z)
         t1 = time.perf_counter()
-        X = self.mesh.solver.solve_stacked(self._out[: self._m].view(-1, 3), 3)
+        X = finite_prediction(self.mesh.solver.solve_stacked(self._out[: self._m].view(-1, 3), 3))
         t2 = time.perf_counter()
         self.timings = {"mlp": t1 - t0, "solve": t2 - t1, "total": t2 - t0}
         return X

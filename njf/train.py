@@ -176,7 +176,7 @@ class TrainOptions:
                                ("compile", isinstance(self.compile, bool) and (not self.compile or self.arch == "njf"),
                                 "a bool (true only for the njf arch)"),
                                ("epochs", self.epochs >= 1, "at least 1"), ("batch", self.batch >= 1, "at least 1"),
-                               ("lr", self.lr > 0, "positive"), ("min_lr", 0 < self.min_lr <= self.lr, "in (0, lr]"),
+                               ("lr", 0 < self.lr < math.inf, "positive and finite"), ("min_lr", 0 < self.min_lr <= self.lr, "in (0, lr]"),
                                ("patience", self.patience >= 0, "at least 0"), ("val", 0 <= self.val < 1, "in [0, 1)"),
                                ("hidden", self.hidden >= GROUPS and self.hidden % GROUPS == 0,
                                 f"a positive multiple of {GROUPS}"),
@@ -872,9 +872,13 @@ class _Run:
             for s in range(0, len(mine), step):
                 b = mine[s:s + step]
                 loss, parts = self._step(data, net, b)
-                sums += len(b) * np.array([loss.item(), parts["vertex"], parts["jacobian"], 1.0])
+                value = loss.item()
+                if not math.isfinite(value):  # at once: a diverged run would otherwise finish its epoch on NaNs
+                    raise NJFError(f"training diverged (loss {value} after {s + len(b)} of this process's "
+                                   f"{len(mine)} samples of epoch {epoch + 1}); try a lower --lr")
+                sums += len(b) * np.array([value, parts["vertex"], parts["jacobian"], 1.0])
                 bar.update(len(b) * procs.world)
-                bar.set_postfix(loss=f"{loss.item():.4g}", vertex=f"{parts['vertex']:.3g}",
+                bar.set_postfix(loss=f"{value:.4g}", vertex=f"{parts['vertex']:.3g}",
                                 jacobian=f"{parts['jacobian']:.3g}")
         loss, vertex, jacobian, count = procs.sum(sums.tolist())
         return {"loss": loss / count, "vertex": vertex / count, "jacobian": jacobian / count}

@@ -38,6 +38,7 @@ import torch
 
 from .errors import ModelFileError, NJFError
 from .features import FeatureOptions, sample_surface, vertex_wks
+from .inference import outside_compilation
 from .metrics import distortion_stats, l2_j, l2_v
 from .model import NJF
 from .operators import bbox_diagonal
@@ -161,7 +162,7 @@ class UVPredictor:
         """The predicted UV map ``(n, 2)`` float64 of the patch (in its plane's coordinates and the patch's
         units, centered)."""
         t = time.perf_counter()
-        with torch.no_grad():
+        with torch.no_grad(), outside_compilation():
             X, _ = self.model(self.mesh, torch.as_tensor(self.points)[None])
         self.timings = {"total": time.perf_counter() - t}
         return uv_of(X[0].double().numpy()) / self.scale

@@ -378,6 +378,19 @@ def test_shipped_default_model_opens_on_the_medium_critter():
     assert not scene.untrained and scene.mesh.ops.n_faces > 15_000
     assert [h.name for h in scene.handles] == ["foot_fl", "foot_fr", "foot_bl", "foot_br", "head", "tail"]
     assert all(len(r) > 0 for r in scene.regions.values())
+    # The panel shows each move as a share of the farthest training move (0.25 of the diagonal), past 100% in colour.
+    from njf.checkpoint import load_model
+    from njf.operators import bbox_diagonal
+
+    _, _, extras = load_model(DEFAULT_MODEL)
+    assert scene.handle_reach == pytest.approx(0.25 * bbox_diagonal(extras["source_vertices"]), rel=1e-12)
+    state = ViewerState(scene, threaded=False)
+    assert state.handle_move(4) == (0.0, 0.0)
+    state.move_handle(4, [0.0, 1.5 * scene.handle_reach, 0.0])
+    distance, fraction = state.handle_move(4)
+    assert distance == pytest.approx(1.5 * scene.handle_reach) and fraction == pytest.approx(1.5)
+    assert state.handle_move(0) == (0.0, 0.0)
+    state.close()
 
 
 def test_default_scene_is_the_critter_arap_preset_at_rest(monkeypatch):

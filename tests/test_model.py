@@ -1,5 +1,6 @@
 """The MLP, PointNet, NJF module and the live predictor."""
 import sys
+import threading
 
 import numpy as np
 import pytest
@@ -7,7 +8,8 @@ import torch
 
 from njf.errors import NJFError
 from njf.features import FeatureOptions
-from njf.inference import InferenceOptions, Predictor
+from njf import inference
+from njf.inference import InferenceOptions, Predictor, outside_compilation
 from njf.model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder, group_norm_rows, restrict
 from njf.preprocess import prepare
 from njf.runtime import cpu_flags, native_bf16
@@ -104,6 +106,71 @@ def test_predictor_matches_the_model(spot, opts, tol):
     assert set(pred.timings) == {"mlp", "solve", "total"}
     with pytest.raises(NJFError, match="length 18"):
         pred.predict(np.zeros(5))
+
+
+def test_predictor_refuses_codes_that_are_not_finite(spot):
+    """A code beyond float32, or one so large that the network overflows, is an error, never a NaN mesh."""
+    net = random_net(spot.features.shape[1], 18).float()
+    with torch.no_grad():
+        net.first.weight[:, :18] = 1.0  # every unit sums the whole code
+    pred = Predictor(net, spot, InferenceOptions())
+    for z in (np.full(18, np.nan), np.r_[np.zeros(17), 1e39]):
+        with pytest.raises(NJFError, match="not finite in float32"):
+            pred.predict(z)
+    with pytest.raises(NJFError, match="the prediction is not finite"):
+        pred.predict(np.full(18, 3e38))  # finite in float32; the first layer's sums overflow
+    assert np.isfinite(pred.predict(np.zeros(18))).all()  # and the predictor still works
+
+
+def test_frames_and_model_calls_keep_clear_of_a_compilation_in_another_thread():
+    """While torch.fx traces (inside every Inductor compilation) it patches nn.Module.__call__ for the whole
+    process and compiled functions refuse to run; a frame through a module then failed ("module is not
+    installed as a submodule"). Beside a compilation the frames take the eager forward; other model calls wait."""
+    from njf.shapes import critter
+
+    mesh = prepare(*critter("coarse"), FEATS, cache_dir=False)
+    net = random_net(mesh.features.shape[1], 18)
+    z = np.random.default_rng(1).standard_normal(18)
+    pred = Predictor(net, mesh, InferenceOptions())
+    ref = pred.predict(z)
+    inside, release = threading.Event(), threading.Event()
+
+    class Slow(torch.nn.Module):
+        def forward(self, x):
+            inside.set()
+            release.wait(30)
+            return x + 1
+
+    def compilation():  # as a Predictor's compilation runs: holding the gate, tracing with torch.fx
+        with inference._GATE.compiling():
+            torch.fx.symbolic_trace(Slow())
+
+    def compiled(*args):
+        raise AssertionError("a compiled function ran during a compilation")
+
+    tracer = threading.Thread(target=compilation)
+    tracer.start()
+    try:
+        assert inside.wait(30)
+        np.testing.assert_array_equal(pred.predict(z), ref)  # the eager forward works under the tracer's patch
+        pred._run = compiled  # as if this predictor had compiled earlier: still eager while another compiles
+        np.testing.assert_array_equal(pred.predict(z), ref)
+        entered = threading.Event()
+
+        def model_call():
+            with outside_compilation():
+                entered.set()
+
+        caller = threading.Thread(target=model_call)
+        caller.start()
+        assert not entered.wait(0.5)  # waits for the compilation
+    finally:
+        release.set()
+        tracer.join(30)
+    assert entered.wait(30)
+    caller.join(30)
+    with pytest.raises(AssertionError, match="a compiled function ran"):  # and after it, the compiled one again
+        pred.predict(z)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the CPU's flags from /proc/cpuinfo")

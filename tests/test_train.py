@@ -10,8 +10,10 @@ import dataclasses
 import hashlib
 import io
 import json
+import math
 import multiprocessing
 import os
+import re
 import shutil
 import socket
 
@@ -23,8 +25,8 @@ from njf.checkpoint import load_model, read_description
 from njf.dataset import Dataset, sample_path, write_json, write_sample
 from njf.errors import ModelFileError, NJFError, OptionsError
 from njf.features import FeatureOptions
-from njf.evaluate import (SurfaceTransfer, add_parser as add_eval_parsers, code_from, evaluate,
-                          place, predict, prepare_for, regions_on, transfer_to)
+from njf.evaluate import (SurfaceTransfer, add_parser as add_eval_parsers, code_from, evaluate, handle_reach,
+                          outside_training, place, predict, prepare_for, regions_on, transfer_to)
 from njf.inference import Predictor
 from njf.mesh import load_mesh, mesh_hash
 from njf.model import JacobianMLP
@@ -411,6 +413,19 @@ def test_options_are_typed():
         TrainOptions(arch="global-mlp", precision="bfloat16")
     with pytest.raises(OptionsError, match=r"'compile' must be a bool \(true only for the njf arch\)"):
         TrainOptions(arch="global-mlp", compile=True)
+    with pytest.raises(OptionsError, match="'lr' must be positive and finite, got inf"):
+        TrainOptions(lr=math.inf)
+
+
+def test_a_diverging_run_stops_at_the_first_non_finite_step(work, handles_data):
+    """Not at the end of an epoch of NaN steps: the first step with a non-finite loss ends the run."""
+    with pytest.raises(NJFError, match=r"training diverged \(loss (nan|inf) after (\d+) of this process's (\d+) "
+                                       r"samples of epoch 1\); try a lower --lr") as e:
+        train(handles_data, work / "diverged.safetensors", {**FAST, "batch": 2, "lr": 1e30, "min_lr": 1e30},
+              progress=False)
+    done, total = map(int, re.search(r"after (\d+) of this process's (\d+)", str(e.value)).groups())
+    assert done < total
+    assert not (work / "diverged.safetensors").exists()
 
 
 def test_global_mlp_trains_and_refuses_another_triangulation(work, handles_data, other_sphere):
@@ -624,6 +639,28 @@ def test_codes_from_named_handles_and_pose():
         code_from(pose, 2, pose={"bent": 0.3})
     with pytest.raises(NJFError, match="must be a number"):
         code_from(pose, 2, pose={"bend": "a lot"})
+    with pytest.raises(NJFError, match=r"must be a number of magnitude at most 3.4e\+38, got 1000"):  # beyond any float
+        code_from(pose, 2, pose={"bend": 10**400})
+    with pytest.raises(NJFError, match="of magnitude at most 3.4e"):  # beyond float32: the model's precision
+        code_from(spec, 6, handles={"left": [0, 1e39, 0]})
+
+
+def test_codes_outside_the_training_range_are_named():
+    pose = {"z": {"kind": "pose", "parameters": POSE}}
+    assert outside_training(pose, {}, [POSE[0]["max"], POSE[1]["min"]]) == []  # the range's ends are inside
+    lines = outside_training(pose, {}, [POSE[0]["max"] + 0.01, 0.1])
+    assert len(lines) == 1 and lines[0].startswith(f"pose 'bend' = {POSE[0]['max'] + 0.01:.4g} is outside")
+    V = np.array([[0.0, 0, 0], [3, 0, 0], [0, 4, 0]])  # bounding-box diagonal 5
+    handles = {"z": {"kind": "handles", "handles": [{"name": "a", "rest": [0, 0, 0]}, {"name": "b", "rest": [3, 0, 0]}]},
+               "training": {"dataset": {"kind": "arap", "params": {"max_displacement": 0.2}}}}
+    extras = {"source_vertices": V}
+    assert handle_reach(handles, extras) == pytest.approx(1.0)
+    assert outside_training(handles, extras, [0.6, 0.8, 0, 3, 0, 0]) == []  # moved exactly the reach
+    assert outside_training(handles, extras, [0, 0, 0, 3, 0, 1.5]) == [
+        "handle 'b' moved 1.5, 150% of the farthest move it was trained on (1)"]
+    # no range recorded: nothing to say
+    assert handle_reach({**handles, "training": {}}, extras) is None and handle_reach(handles, {}) is None
+    assert outside_training({**handles, "training": {}}, extras, [9] * 6) == []
 
 
 def test_predict_handles_places_regions_on_their_targets(trained, work, handles_data):
