@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from njf.errors import OptionsError
+from njf.runtime import MAX_THREADS
 from njf.shapes import CRITTER_RESOLUTIONS
 
 #: Where the ground truth is drawn: beside the prediction (offset by the bounding-box width) or on it.
@@ -58,7 +59,7 @@ class ViewerOptions:
         checks = [
             (self.resolution in CRITTER_RESOLUTIONS,
              f"resolution must be one of {', '.join(CRITTER_RESOLUTIONS)}, got {self.resolution!r}"),
-            (self.threads >= 0, f"threads must be >= 0, got {self.threads!r}"),
+            (0 <= self.threads <= MAX_THREADS, f"threads must be from 0 to {MAX_THREADS}, got {self.threads!r}"),
             (self.distortion_threshold > 1.0, f"distortion_threshold must be > 1, got {self.distortion_threshold!r}"),
             (0.0 < self.handle_radius < 1.0, f"handle_radius must be in (0, 1), got {self.handle_radius!r}"),
             (self.pick_pixels >= 0.0, f"pick_pixels must be >= 0, got {self.pick_pixels!r}"),

@@ -12,7 +12,7 @@ import json
 import sys
 import time
 
-from .errors import NJFError
+from .errors import NJFError, OptionsError
 
 
 def _cmd_check(args) -> int:
@@ -53,6 +53,8 @@ def _cmd_bench(args) -> int:
     from .runtime import set_threads
 
     set_threads(args.threads)
+    if args.repeat < 1:
+        raise OptionsError(f"bench: --repeat must be at least 1, got {args.repeat}")
     if args.soak:
         record = bench.soak(args.soak, args.sizes[0] if args.sizes else 20_000, compile_modes=not args.no_compile)
     elif args.memory:

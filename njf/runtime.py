@@ -34,16 +34,29 @@ def tune_malloc() -> bool:
                 and mallopt(_M_TOP_PAD, 256 << 20))
 
 
+#: The most torch threads a command accepts (more than any machine's cores; torch itself overflows past 2**63).
+MAX_THREADS = 1024
+
+
 def set_threads(n: int | None) -> int:
     """Set torch's intra-op threads (``None`` or 0 keeps the default); returns the count in force.
 
     Two threads give up to 2x on a quiet machine but are several times slower than one when
     another process holds a core, so the viewer exposes this as a setting.
+
+    Raises
+    ------
+    OptionsError
+        ``n`` is not an integer from 0 to :data:`MAX_THREADS`.
     """
     import torch
 
+    from .errors import OptionsError
+
+    if n is not None and (isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_THREADS):
+        raise OptionsError(f"--threads must be 0 (torch's choice) or a thread count up to {MAX_THREADS}, got {n!r}")
     if n:
-        torch.set_num_threads(int(n))
+        torch.set_num_threads(n)
     return torch.get_num_threads()
 
 

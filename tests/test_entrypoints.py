@@ -415,6 +415,19 @@ def test_a_broken_training_state_is_one_line(edit, trained, data, tmp_path, caps
     assert rc == 2
 
 
+def test_thread_counts_and_repeats_out_of_range_are_one_line(model, data, tmp_path, capsys):
+    """torch.set_num_threads overflowed with a traceback past 2**63 and refused 0 > n with one of its own."""
+    commands = (["eval", "--model", model, "--data", data], ["train", "--data", data, "--out", tmp_path / "m.st"],
+                ["bench", "--sizes", "2000"], ["view"], ["render", "critter-pose", "--out", tmp_path / "r"])
+    for command in commands:
+        for bad in ("-1", "1025", str(10**20)):
+            rc, err = run_main([*command, "--threads", bad], capsys)
+            line = assert_clean(rc, err, "threads", f"{command[0]} --threads {bad}")
+            assert rc == 2 and bad in line and "1024" in line
+    rc, err = run_main(["bench", "--sizes", "2000", "--repeat", "0"], capsys)
+    assert assert_clean(rc, err, "--repeat", "bench --repeat 0") == "error: bench: --repeat must be at least 1, got 0"
+
+
 def test_codes_of_the_wrong_size(model, data, tmp_path, capsys):
     for flag, value, expected in (("--z", "[1, 2]", "--z must be a list of 6 numbers"),
                                   ("--z", "[1, 2, 3, 4, 5, 1e999]", "--z must be a list of 6 numbers"),
