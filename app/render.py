@@ -245,7 +245,7 @@ def _uv_shapes(preset: Preset, models: dict, V: np.ndarray, F: np.ndarray, say) 
     for m in preset.models:
         model, desc, _ = models[m.name]
         say(f"{m.name}: preparing the patch and predicting its UV map")
-        predictor = UVPredictor(model, desc, V, F)
+        predictor = UVPredictor(model, desc, V, F, name=preset.mesh.label)
         uvs[m.name], meshes[m.name], scales[m.name] = predictor.predict(), predictor.mesh, predictor.scale
     first = preset.models[0].name  # every model sees the same patch on the same plane
     mesh = meshes[first]

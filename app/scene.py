@@ -341,7 +341,7 @@ def _uv_model(model_path, source: _Mesh, say):
     say("reading model")
     model, desc, _ = load_model(model_path)
     say("preparing the UV model's input")
-    return UVPredictor(model, desc, source.V, source.F)
+    return UVPredictor(model, desc, source.V, source.F, name=source.name)
 
 
 def _uv_scene(model_path, source: _Mesh | None, uv: str | None, say) -> Scene:

@@ -573,7 +573,7 @@ def predict(model_path, mesh_path, out, z=None, handles: dict | None = None, pos
     if is_uv_model(desc):
         if z is not None or handles is not None or pose is not None:
             raise NJFError(f"{model_path}: a UV model takes no --z, --handles or --pose (its code is the mesh's own)")
-        UV = UVPredictor(model, desc, V, F).predict()
+        UV = UVPredictor(model, desc, V, F, name=str(mesh_path)).predict()
         save_mesh(out, V, F, UV)
         return UV
     z_spec = desc.get("z") or {"kind": "raw"}

@@ -44,7 +44,7 @@ from .model import NJF
 from .operators import bbox_diagonal
 from .options import options_from_dict
 from .preprocess import PreparedMesh
-from .uvdata import align_to_plane
+from .uvdata import align_to_plane, disk_problems
 
 DISTORTION_THRESHOLD = 10.0
 
@@ -119,6 +119,8 @@ class UVPredictor:
         The PointNet input itself instead (a data set's sample: what training saw).
     progress : callable(str), optional
         Called with each preprocessing stage's name.
+    name : str
+        What errors call the mesh (its file).
 
     Attributes
     ----------
@@ -132,10 +134,15 @@ class UVPredictor:
     points : (P, 6 + wks_dim) float32
     timings : dict of str to float
         Seconds of the last :meth:`predict`.
+
+    Raises
+    ------
+    NJFError
+        The mesh is not a topological disk (:func:`njf.uvdata.disk_problems`), or the model is no UV model.
     """
 
     def __init__(self, model: NJF, description: dict, V: np.ndarray, F: np.ndarray, align: bool = True,
-                 seed: int = 0, points: np.ndarray | None = None, progress=None):
+                 seed: int = 0, points: np.ndarray | None = None, progress=None, name: str = "the patch"):
         from .evaluate import prepare_for
 
         if not is_uv_model(description) or model.encoder is None:
@@ -143,6 +150,9 @@ class UVPredictor:
                                  f"model's PointNet code")
         spec = description["z"]
         V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+        problems = disk_problems(F, len(V))
+        if problems:  # a closed or holed surface has no flat map without folds; the model saw disks only
+            raise NJFError(f"{name}: a UV model maps disk-like patches, this mesh has {', '.join(problems)}")
         Va, self.rotation, self.translation = align_to_plane(V, F) if align else (V, np.eye(3), np.zeros(3))
         self.scale = unit_scale(Va)
         self.model, self.mesh = model, prepare_for(description, self.scale * Va, F, progress)

@@ -267,9 +267,9 @@ def test_a_repaired_file_keeps_the_texture_coordinates_of_its_kept_faces(tmp_pat
 class _StubPredictor:
     """Stands in for ``njf.uvmodel.UVPredictor`` (the lead's module): SLIM's map, scaled by 1.1."""
 
-    def __init__(self, model, description, V, F):
-        assert description["z"]["kind"] == "pointnet"
-        self.V, self.F = V, F
+    def __init__(self, model, description, V, F, name):
+        assert description["z"]["kind"] == "pointnet" and name.endswith("p.obj")  # errors name the file
+        self.V, self.F, self.name = V, F, name
 
     def predict(self):
         return 1.1 * slim_uv(self.V, self.F)[0]

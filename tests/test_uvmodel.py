@@ -101,6 +101,14 @@ def test_uv_predict_writes_texture_coordinates(uv_work, tmp_path):
     assert np.allclose(big, 3.0 * UV, atol=1e-4 * np.abs(UV).max())
     with pytest.raises(NJFError, match="takes no --z"):
         predict(result.path, tmp_path / "patch.obj", tmp_path / "o.obj", handles={})
+    # A closed surface has no flat map without folds (the model saw disks only): refused like SLIM and LSCM.
+    from njf.shapes import critter
+
+    save_mesh(tmp_path / "closed.obj", *critter("coarse"))
+    with pytest.raises(NJFError, match=r"closed.obj: a UV model maps disk-like patches, this mesh has "
+                                       r"0 boundary loops, Euler characteristic 2"):
+        predict(result.path, tmp_path / "closed.obj", tmp_path / "o.obj")
+    assert not (tmp_path / "o.obj").exists()
 
 
 def test_uv_models_and_data_sets_do_not_mix(uv_work, tmp_path):
