@@ -367,6 +367,10 @@ def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: boo
     if desc["z_dim"] != dataset.z_dim:
         raise ModelFileError(f"{model_path}: the model takes codes of length {desc['z_dim']}, the samples of {data} "
                              f"have codes of length {dataset.z_dim}")
+    mine, theirs = _code_meaning(desc.get("z") or {}), _code_meaning(dataset.z_spec)
+    if mine[0] in ("handles", "pose") and mine != theirs:  # e.g. 18 handle coordinates against 18 joint angles
+        raise ModelFileError(f"{model_path}: the model's code is {mine[0]} ({', '.join(mine[1])}), the samples of "
+                             f"{data} have {theirs[0]} codes ({', '.join(theirs[1])})")
     V, F, transfer = other_mesh(dataset, mesh_path)
     mesh = prepare_for(desc, V, F)
     predictor = live_predictor(model, desc, mesh, str(mesh_path or Path(data) / "source"))
@@ -388,6 +392,12 @@ def other_mesh(dataset, mesh_path=None) -> tuple[np.ndarray, np.ndarray, Surface
 
 # ---------------------------------------------------------------------------
 # Codes from names, placement, predict
+
+
+def _code_meaning(z_spec: dict) -> tuple[str, tuple[str, ...]]:
+    """What a code means: its kind and its handle or pose parameter names, in order."""
+    items = z_spec.get("handles") or z_spec.get("parameters") or ()
+    return z_spec.get("kind", "raw"), tuple(str(item.get("name")) for item in items if isinstance(item, dict))
 
 
 def _numbers(value, count: int, what: str) -> np.ndarray:

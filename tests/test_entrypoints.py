@@ -524,6 +524,18 @@ def test_eval_refuses_a_model_for_another_code(model, data, tmp_path, capsys):
     rc, err = run_main(["eval", "--model", model, "--data", other, "--json"], capsys)
     line = assert_clean(rc, err, model.name, "eval")
     assert "takes codes of length 6" in line and "codes of length 9" in line
+    # Codes of the right length that mean something else: six joint angles, or other handles. The shipped
+    # ARAP and pose models both take 18 numbers, and eval used to score one on the other's data.
+    for name, z in (("angles", {"kind": "pose", "parameters": [{"name": f"angle{i}", "min": -1.0, "max": 1.0,
+                                                               "default": 0.0} for i in range(6)]}),
+                    ("renamed", {**spec["z"], "handles": [h[0], {**h[1], "name": "elbow"}]})):
+        shutil.copytree(data, tmp_path / name)
+        (tmp_path / name / "dataset.json").write_text(json.dumps({**spec, "kind": z["kind"].replace("handles", "arap"),
+                                                                   "z": z}))
+        rc, err = run_main(["eval", "--model", model, "--data", tmp_path / name, "--json"], capsys)
+        line = assert_clean(rc, err, model.name, f"eval on {name}")
+        expected = "pose codes (angle0, angle1" if name == "angles" else "handles codes (left, elbow)"
+        assert "the model's code is handles (left, right)" in line and expected in line, line
 
 
 # ---------------------------------------------------------------------------
