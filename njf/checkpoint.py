@@ -37,7 +37,7 @@ from .atomic import write_bytes_atomic
 from .errors import ModelFileError, OptionsError
 from .features import FeatureOptions
 from .model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder
-from .options import is_finite_number, is_integer, options_from_dict
+from .options import is_finite_number, is_integer, is_number_list, options_from_dict
 
 FORMAT = "njf-model"
 FORMAT_VERSION = 1
@@ -175,8 +175,8 @@ def _check_code(path: Path, z, z_dim: int) -> None:
     key, what = ("handles", "handles") if kind == "handles" else ("parameters", "pose parameters")
     items = z.get(key) if isinstance(z.get(key), list) else []
     if kind == "handles":
-        ok = all(isinstance(h, dict) and isinstance(h.get("name"), str) and isinstance(h.get("rest"), list)
-                 and len(h["rest"]) == 3 and all(map(is_finite_number, h["rest"])) for h in items)
+        ok = all(isinstance(h, dict) and isinstance(h.get("name"), str) and is_number_list(h.get("rest"), 3)
+                 for h in items)
         size, shape = 3 * len(items), "{name, rest: [x, y, z]}"
     else:
         ok = all(isinstance(p, dict) and isinstance(p.get("name"), str)

@@ -70,7 +70,7 @@ import numpy as np
 
 from .atomic import atomic_path, write_bytes_atomic
 from .errors import NJFError, OptionsError
-from .options import is_finite_number, is_integer
+from .options import is_integer, is_number_list
 
 FORMAT = "njf-dataset"
 VERSION = 1
@@ -344,20 +344,15 @@ def _check_z_spec(path: Path, z, kind: str) -> None:
                                                           for i in items):
         raise DatasetError(f"{path}: corrupt 'z' entry ({key!r} must be a non-empty list of {{{', '.join(fields)}}})")
     if z["kind"] == "handles":
-        ok = all(_numbers(h["rest"], 3) and isinstance(h["region"], list) and h["region"]
+        ok = all(is_number_list(h["rest"], 3) and isinstance(h["region"], list) and h["region"]
                  and all(is_integer(i) and i >= 0 for i in h["region"]) for h in items)
         what = "each handle needs a 3D 'rest' and a non-empty 'region' of vertex indices"
     else:
-        ok = all(_numbers([p["min"], p["default"], p["max"]], 3) and p["min"] <= p["default"] <= p["max"]
+        ok = all(is_number_list([p["min"], p["default"], p["max"]], 3) and p["min"] <= p["default"] <= p["max"]
                  for p in items)
         what = "each parameter needs numbers min <= default <= max"
     if not ok or not all(isinstance(i["name"], str) for i in items) or len({i["name"] for i in items}) != len(items):
         raise DatasetError(f"{path}: corrupt 'z' entry ({what}, and distinct names)")
-
-
-def _numbers(values, count: int) -> bool:
-    """``values`` is a list of ``count`` finite JSON numbers."""
-    return isinstance(values, list) and len(values) == count and all(map(is_finite_number, values))
 
 
 def read_spec(path: str | os.PathLike) -> dict:

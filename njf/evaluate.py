@@ -397,7 +397,7 @@ def other_mesh(dataset, mesh_path=None) -> tuple[np.ndarray, np.ndarray, Surface
 def _code_meaning(z_spec: dict) -> tuple[str, tuple[str, ...]]:
     """What a code means: its kind and its handle or pose parameter names, in order."""
     items = z_spec.get("handles") or z_spec.get("parameters") or ()
-    return z_spec.get("kind", "raw"), tuple(str(item.get("name")) for item in items if isinstance(item, dict))
+    return z_spec.get("kind", "raw"), tuple(item["name"] for item in items)  # validated when the file was read
 
 
 def _numbers(value, count: int, what: str) -> np.ndarray:

@@ -302,11 +302,12 @@ class Predictor:
     def matrices(self, z) -> np.ndarray:
         """The predicted ``P_i`` as the right-hand side's layout ``(m, 3, 3)`` with ``[i, j, d] = P_i[d, j]``."""
         with np.errstate(over="ignore"):  # an overflowing code is refused just below
-            z = torch.as_tensor(np.asarray(z, dtype=np.float32).reshape(-1))
+            z = np.asarray(z, dtype=np.float32).reshape(-1)
         if z.shape[0] != self.net.z_dim:
             raise NJFError(f"the model expects a code of length {self.net.z_dim}, got {z.shape[0]}")
-        if not bool(torch.isfinite(z).all()):
+        if not np.isfinite(z).all():  # in numpy: 4 us on 18 numbers, torch's reduction 24 us
             raise NJFError("the code is not finite in float32 (NaN, infinite, or beyond +-3.4e38)")
+        z = torch.from_numpy(z)
         with torch.no_grad(), _GATE.calls(wait=False) as free:
             zb = (self._center @ (self._Wz @ z + self._b)).to(self._dt)
             # One function for the whole frame, even if a compilation lands now; eager while any compiles.

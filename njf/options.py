@@ -80,6 +80,11 @@ def is_finite_number(value, limit: float = math.inf) -> bool:
         return False
 
 
+def is_number_list(value, count: int, limit: float = math.inf) -> bool:
+    """A JSON list of ``count`` finite numbers of magnitude at most ``limit``."""
+    return isinstance(value, list) and len(value) == count and all(is_finite_number(v, limit) for v in value)
+
+
 def finite_number(value, what: str, limit: float = math.inf) -> float:
     """``value`` as a float if it is a finite JSON number of magnitude at most ``limit``.
 
@@ -101,7 +106,7 @@ def finite_numbers(value, count: int, what: str, limit: float = math.inf) -> tup
     OptionsError
         Naming ``what`` and the value.
     """
-    if not (isinstance(value, list) and len(value) == count and all(is_finite_number(v, limit) for v in value)):
+    if not is_number_list(value, count, limit):
         raise OptionsError(f"{what} must be a list of {count} numbers{_within(limit)}, got {value!r}")
     return tuple(float(v) for v in value)
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 
+from .errors import OptionsError
+
 # glibc mallopt parameters (malloc.h).
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
 
@@ -50,8 +52,6 @@ def set_threads(n: int | None) -> int:
         ``n`` is not an integer from 0 to :data:`MAX_THREADS`.
     """
     import torch
-
-    from .errors import OptionsError
 
     if n is not None and (isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_THREADS):
         raise OptionsError(f"--threads must be 0 (torch's choice) or a thread count up to {MAX_THREADS}, got {n!r}")
