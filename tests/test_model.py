@@ -19,6 +19,14 @@ FEATS = FeatureOptions(wks_dim=16, n_eigen=24)
 
 
 @pytest.fixture(scope="module")
+def critter_mesh():
+    """The coarse procedural critter: for tests that need no shared mesh."""
+    from njf.shapes import critter
+
+    return prepare(*critter("coarse"), FEATS, cache_dir=False)
+
+
+@pytest.fixture(scope="module")
 def spot():
     V, F = shared_mesh("deform/common-3d-test-models/spot.obj")
     return prepare(V, F, FEATS, cache_dir=False)
@@ -108,12 +116,12 @@ def test_predictor_matches_the_model(spot, opts, tol):
         pred.predict(np.zeros(5))
 
 
-def test_predictor_refuses_codes_that_are_not_finite(spot):
+def test_predictor_refuses_codes_that_are_not_finite(critter_mesh):
     """A code beyond float32, or one so large that the network overflows, is an error, never a NaN mesh."""
-    net = random_net(spot.features.shape[1], 18).float()
+    net = random_net(critter_mesh.features.shape[1], 18).float()
     with torch.no_grad():
         net.first.weight[:, :18] = 1.0  # every unit sums the whole code
-    pred = Predictor(net, spot, InferenceOptions())
+    pred = Predictor(net, critter_mesh, InferenceOptions())
     for z in (np.full(18, np.nan), np.r_[np.zeros(17), 1e39]):
         with pytest.raises(NJFError, match="not finite in float32"):
             pred.predict(z)
@@ -122,13 +130,11 @@ def test_predictor_refuses_codes_that_are_not_finite(spot):
     assert np.isfinite(pred.predict(np.zeros(18))).all()  # and the predictor still works
 
 
-def test_frames_and_model_calls_keep_clear_of_a_compilation_in_another_thread():
+def test_frames_and_model_calls_keep_clear_of_a_compilation_in_another_thread(critter_mesh):
     """While torch.fx traces (inside every Inductor compilation) it patches nn.Module.__call__ for the whole
     process and compiled functions refuse to run; a frame through a module then failed ("module is not
     installed as a submodule"). Beside a compilation the frames take the eager forward; other model calls wait."""
-    from njf.shapes import critter
-
-    mesh = prepare(*critter("coarse"), FEATS, cache_dir=False)
+    mesh = critter_mesh
     net = random_net(mesh.features.shape[1], 18)
     z = np.random.default_rng(1).standard_normal(18)
     pred = Predictor(net, mesh, InferenceOptions())
