@@ -84,6 +84,7 @@ from . import dataset as ds
 from . import uvdata
 from .errors import MeshError, OptionsError
 from .features import FeatureOptions
+from .files import NotARegularFile, read_regular
 from .mesh import load_checked, mesh_hash
 from .metrics import inverted_3d
 from .operators import bbox_diagonal
@@ -395,9 +396,11 @@ def parse_handles(text: str, n: int) -> dict[str, np.ndarray]:
     inline = text.lstrip().startswith("{")
     what = "--handles" if inline else f"--handles {text}"
     try:
-        regions = json.loads(text if inline else Path(text).read_bytes())
+        regions = json.loads(text if inline else read_regular(text))
     except FileNotFoundError:
         raise OptionsError(f"{what}: no such file") from None
+    except NotARegularFile as err:
+        raise OptionsError(f"{what}: {err}") from None
     except (OSError, ValueError) as err:
         raise OptionsError(f"{what}: not readable JSON ({' '.join(str(err).split())})") from None
     return check_regions(regions, n, what)

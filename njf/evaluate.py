@@ -34,6 +34,7 @@ component's mass centroid stays where the source's is.
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import sys
 import time
@@ -46,6 +47,7 @@ import torch
 from .checkpoint import load_model
 from .errors import ModelFileError, NJFError
 from .features import FeatureOptions
+from .files import NotARegularFile, read_regular
 from .inference import Predictor, finite_prediction, outside_compilation
 from .metrics import distortion_stats, inverted_3d, l2_j, l2_n, l2_v
 from .model import NJF, JacobianMLP
@@ -607,14 +609,20 @@ def _json_arg(text: str | None, flag: str):
     if text is None:
         return None
     try:
-        is_file = Path(text).is_file()
-    except OSError:  # e.g. an inline value too long to be a file name
-        is_file = False
-    source = Path(text).read_text() if is_file else text
+        source = read_regular(text)
+    except (FileNotFoundError, NotADirectoryError):
+        source = text  # not a file name: inline JSON
+    except OSError as err:
+        if err.errno == errno.ENAMETOOLONG:  # an inline value too long to be a file name
+            source = text
+        else:
+            raise NJFError(f"{flag} {text}: {err if isinstance(err, NotARegularFile) else err.strerror}") from None
     try:
         return json.loads(source)
     except json.JSONDecodeError as e:
         raise NJFError(f"{flag}: neither a JSON file nor valid JSON ({e.msg} at character {e.pos})") from None
+    except UnicodeDecodeError:
+        raise NJFError(f"{flag} {text}: not a JSON file (not UTF-8 text)") from None
 
 
 def _table(results: dict) -> str:

@@ -54,6 +54,7 @@ import scipy.sparse
 from scipy.sparse.csgraph import connected_components
 
 from .errors import MeshError
+from .files import NotARegularFile, read_regular, regular_size
 
 #: Faces with area at most this times the squared bounding-box diagonal are zero-area.
 ZERO_AREA_REL = 1e-14
@@ -671,18 +672,18 @@ def read_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, int]:
     p = Path(path)
     ext = p.suffix.lower()
     try:
-        size = p.stat().st_size
+        size = regular_size(p)
+    except NotARegularFile as err:
+        raise MeshError(f"{path}: {err}") from None
     except OSError as err:
         raise MeshError(f"{path}: {'no such file' if isinstance(err, FileNotFoundError) else _one_line(err)}") from None
-    if p.is_dir():
-        raise MeshError(f"{path}: is a directory")
     if ext not in SUPPORTED_EXTENSIONS:
         raise MeshError(f"{path}: unsupported file type {ext or '(no extension)'!r} "
                         f"(supported: {', '.join(SUPPORTED_EXTENSIONS)})")
     if size == 0:
         raise MeshError(f"{path}: empty file")
     try:
-        V, F, n_poly = _READERS[ext](p.read_bytes()) if ext in _READERS else _read_with_trimesh(p)
+        V, F, n_poly = _READERS[ext](read_regular(p)) if ext in _READERS else _read_with_trimesh(p)
     except Exception as err:  # any parser failure, ours or trimesh's, becomes one line
         raise MeshError(f"{path}: cannot read {ext[1:].upper()} file: {_one_line(err)}") from None
     if len(F) == 0:

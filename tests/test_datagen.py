@@ -1,6 +1,7 @@
 """Tests of the ground-truth generators (njf/datagen.py) and the data set reader (njf/dataset.py)."""
 import argparse
 import json
+import os
 import shutil
 
 import numpy as np
@@ -184,8 +185,17 @@ def test_custom_handles_inline_and_file(tiny, tmp_path, source):
     ('{"a": [0,', "not readable JSON"),
     ("[1, 2]", "no such file"),
     ("missing.json", "no such file"),
+    ("/dev/zero", "not a regular file \\(a device\\)"),  # read to its end, it would fill the memory
+    ("pipe", "not a regular file \\(a named pipe\\)"),  # with no writer, reading it would block forever
+    ("folder", "is a directory"),
 ])
 def test_bad_handles_are_one_line_errors(tiny, tmp_path, handles, message):
+    if handles == "pipe":
+        os.mkfifo(tmp_path / "pipe")
+    elif handles == "folder":
+        (tmp_path / "folder").mkdir()
+    if handles in ("pipe", "folder"):
+        handles = str(tmp_path / handles)
     with pytest.raises(OptionsError, match=message) as err:
         datagen.generate("arap", tmp_path / "out", 1, mesh=tiny, handles=handles, progress=False)
     assert "\n" not in str(err.value)

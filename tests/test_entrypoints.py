@@ -103,17 +103,22 @@ def generated_meshes(folder: Path) -> list[Path]:
     for name, blob in cases.items():
         (folder / name).write_bytes(blob)
     save_mesh(folder / "tri.ply", np.eye(3), np.array([[0, 1, 2]]))
+    # Not regular files: reading /dev/zero to its end fills the memory, a pipe with no writer blocks forever.
+    os.symlink("/dev/zero", folder / "device.obj")
+    os.symlink("/dev/urandom", folder / "device.ply")
+    os.mkfifo(folder / "pipe.obj")
     import trimesh
 
     stl = trimesh.exchange.stl.export_stl_ascii(trimesh.Trimesh(*sphere(1), process=False))
     (folder / "bad_normals.stl").write_text(stl.replace("facet normal", "facet normal x", 1))
-    return sorted(folder / name for name in [*cases, "tri.ply", "bad_normals.stl"])
+    return sorted(folder / name for name in [*cases, "tri.ply", "device.obj", "device.ply", "pipe.obj",
+                                             "bad_normals.stl"])
 
 
 SHARED_BAD = sorted(p for p in BAD.rglob("*") if p.is_file()) if BAD.is_dir() else []
 GENERATED = ["empty.obj", "empty.ply", "empty.stl", "garbage.obj", "garbage.off", "garbage.ply", "garbage.stl",
              "garbage.glb", "truncated.obj", "truncated_faces.obj", "past.obj", "huge_index.obj", "nan.obj", "inf.off",
-             "tri.obj", "tri.ply", "bad_normals.stl"]
+             "tri.obj", "tri.ply", "device.obj", "device.ply", "pipe.obj", "bad_normals.stl"]
 
 
 @pytest.fixture(scope="module")
@@ -220,6 +225,7 @@ def test_generated_bad_meshes_through_every_command(name, generated, model, data
     expected = {"empty": "empty file", "garbage": "", "truncated.obj": "",
                 "truncated_faces": "truncated or malformed file", "past": "out-of-range", "huge_index": "",
                 "nan": "non-finite", "inf": "non-finite", "tri": "not a triangulation of the training surface",
+                "device": "not a regular file (a device)", "pipe": "not a regular file (a named pipe)",
                 "bad_normals": ""}
     key = next(k for k in expected if name.startswith(k))
     assert expected[key] in results["predict"], results["predict"]
@@ -429,6 +435,8 @@ def test_thread_counts_and_repeats_out_of_range_are_one_line(model, data, tmp_pa
 
 
 def test_codes_of_the_wrong_size(model, data, tmp_path, capsys):
+    os.mkfifo(tmp_path / "pipe.json")  # with no writer, reading it would block forever
+    (tmp_path / "z.bin").write_bytes(b"[1, 2, \xff]")
     for flag, value, expected in (("--z", "[1, 2]", "--z must be a list of 6 numbers"),
                                   ("--z", "[1, 2, 3, 4, 5, 1e999]", "--z must be a list of 6 numbers"),
                                   ("--z", f"[1, 2, 3, 4, 5, 1{'0' * 400}]", "--z must be a list of 6 numbers"),
@@ -436,7 +444,11 @@ def test_codes_of_the_wrong_size(model, data, tmp_path, capsys):
                                   ("--handles", '{"left": [1, 2]}', "--handles 'left' must be a list of 3 numbers"),
                                   ("--handles", '{"elbow": [0, 0, 0]}', "valid options are left, right"),
                                   ("--pose", '{"bend": 1}', "this model's code is 'handles'"),
-                                  ("--z", "{not json", "--z: neither a JSON file nor valid JSON")):
+                                  ("--z", "{not json", "--z: neither a JSON file nor valid JSON"),
+                                  ("--z", "/dev/zero", "--z /dev/zero: not a regular file (a device)"),
+                                  ("--z", tmp_path / "pipe.json", "pipe.json: not a regular file (a named pipe)"),
+                                  ("--handles", tmp_path, f"--handles {tmp_path}: is a directory"),
+                                  ("--z", tmp_path / "z.bin", "z.bin: not a JSON file (not UTF-8 text)")):
         rc, err = run_main(["predict", "--model", model, "--mesh", data / "source.obj", "--out", tmp_path / "p.obj",
                             flag, value], capsys)
         assert "Traceback" not in err and rc == 2 and problem_lines(err) == [f"error: {problem_lines(err)[0][7:]}"]
@@ -467,6 +479,8 @@ def _dataset_variants(data: Path, root: Path) -> dict[str, tuple[Path, str, str]
         "other_format": ({**spec, "format": "njf-model"}, "dataset.json", "not an NJF data set"),
         "hand_edited_json": (lambda p: (p / "dataset.json").write_text("{\"format\": \"njf-dataset\", "),
                              "dataset.json", "unreadable"),
+        "description_a_pipe": (lambda p: (p / "dataset.json").unlink() or os.mkfifo(p / "dataset.json"),
+                               "dataset.json", "not a regular file (a named pipe)"),
         "rest_not_3d": ({**spec, "z": {"kind": "handles", "handles": [{**handles[0], "rest": [0, 0]}, handles[1]]}},
                         "dataset.json", "corrupt 'z' entry"),
         "region_past_the_mesh": ({**spec, "z": {"kind": "handles", "handles": [{**handles[0], "region": [500]},

@@ -1,0 +1,69 @@
+"""Reading files a user names: only regular files are read.
+
+A path that names a device (``/dev/zero``, ``/dev/urandom``), a named pipe or a
+socket, directly or through a symbolic link, is refused before a byte is read:
+reading ``/dev/zero`` to its end fills the memory, and a pipe with no writer
+blocks forever.
+"""
+from __future__ import annotations
+
+import os
+import stat
+
+
+class NotARegularFile(OSError):
+    """The path exists but names a directory, a device, a pipe or a socket (``str()`` is the reason)."""
+
+
+def _kind(mode: int) -> str | None:
+    """What a non-regular file is, or ``None`` for a regular file."""
+    if stat.S_ISREG(mode):
+        return None
+    if stat.S_ISDIR(mode):
+        return "is a directory"
+    what = ("a named pipe" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else
+            "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "not a file")
+    return f"not a regular file ({what})"
+
+
+def regular_size(path: str | os.PathLike) -> int:
+    """The size in bytes of the regular file ``path`` (symbolic links followed).
+
+    Raises
+    ------
+    FileNotFoundError, PermissionError, OSError
+        As :func:`os.stat`.
+    NotARegularFile
+        ``path`` names a directory, a device, a pipe or a socket.
+    """
+    st = os.stat(path)
+    kind = _kind(st.st_mode)
+    if kind:
+        raise NotARegularFile(kind)
+    return st.st_size
+
+
+def read_regular(path: str | os.PathLike) -> bytes:
+    """The bytes of the regular file ``path``.
+
+    The file is opened without blocking and checked on the open descriptor, so a
+    path swapped for a pipe between a check and the read cannot hang the reader.
+
+    Raises
+    ------
+    FileNotFoundError, PermissionError, OSError
+        As :func:`os.open` and :func:`os.read`.
+    NotARegularFile
+        ``path`` names a directory, a device, a pipe or a socket.
+    """
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        kind = _kind(os.fstat(fd).st_mode)
+        if kind:
+            raise NotARegularFile(kind)
+        fh = open(fd, "rb")  # owns the descriptor from here on
+    except BaseException:
+        os.close(fd)
+        raise
+    with fh:
+        return fh.read()
