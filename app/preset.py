@@ -81,6 +81,9 @@ COMPOSITE = "composite"
 #: Overlays of UV maps (drawn on the 3D patch and its 2D layout).
 UV_OVERLAYS = ("distortion", "inverted")
 MAX_RESOLUTION = 8192
+#: A turntable is a figure's orbit, not a film: a minute at 60 frames a second at most.
+MAX_TURNTABLE_FRAMES = 3600
+MAX_FPS = 240
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 _TOP_KEYS = ("format", "version", "description", "mesh", "methods", "configurations", "views", "overlay",
              "material", "color", "smooth", "edge_width", "ground", "background", "resolution", "supersample",
@@ -376,6 +379,22 @@ def _overlay(d) -> Overlay | None:
     return Overlay(d["name"], colormap, rng)
 
 
+def check_turntable(turntable: Turntable) -> Turntable:
+    """``turntable`` if its numbers are in range (a preset's, or one with ``render``'s overrides).
+
+    Raises
+    ------
+    OptionsError
+        Frames outside 0..3,600 (fewer than 2 for an MP4), fps outside 1..240, non-finite degrees.
+    """
+    if (not 0 <= turntable.frames <= MAX_TURNTABLE_FRAMES or not 1 <= turntable.fps <= MAX_FPS
+            or (turntable.mp4 and turntable.frames < 2)):
+        raise OptionsError(f"turntable: frames must be 0 to {MAX_TURNTABLE_FRAMES:,} (at least 2 for an mp4; "
+                           f"render --turntable N sets them) and fps 1 to {MAX_FPS}, got {turntable}")
+    finite_number(turntable.degrees, "turntable.degrees")
+    return turntable
+
+
 def parse_resolution(value, what: str = "resolution") -> tuple[int, int]:
     if (not isinstance(value, list) or len(value) != 2
             or not all(isinstance(v, int) and not isinstance(v, bool) and 16 <= v <= MAX_RESOLUTION for v in value)):
@@ -424,8 +443,7 @@ def from_dict(d: dict, folder: Path) -> Preset:
     if isinstance(supersample, bool) or not isinstance(supersample, int) or not 1 <= supersample <= 4:
         raise OptionsError(f"supersample must be an integer from 1 to 4, got {supersample!r}")
     turntable = options_from_dict(Turntable, _object(d.get("turntable", {}), "turntable"), "turntable")
-    if turntable.frames < 0 or turntable.fps < 1 or (turntable.mp4 and turntable.frames < 2):
-        raise OptionsError(f"turntable: frames must be >= 0 (>= 2 for an mp4) and fps >= 1, got {turntable}")
+    check_turntable(turntable)
     smooth = d.get("smooth", True)
     if not isinstance(smooth, bool):
         raise OptionsError(f"smooth must be true or false, got {smooth!r}")

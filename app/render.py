@@ -576,7 +576,7 @@ def with_overrides(preset: Preset, width=None, height=None, supersample=None, tr
     NJFError
         A size out of range (including after supersampling), ``--mp4`` without turntable frames.
     """
-    from .preset import parse_resolution
+    from .preset import check_turntable, parse_resolution
 
     w, h = preset.resolution
     if width is not None and height is None:
@@ -597,6 +597,7 @@ def with_overrides(preset: Preset, width=None, height=None, supersample=None, tr
         tt = replace(tt, mp4=True)
     if tt.mp4 and tt.frames < 2:
         raise NJFError("--mp4 needs turntable frames: add --turntable N (N >= 2)")
+    check_turntable(tt)
     return replace(preset, resolution=resolution, supersample=ss, turntable=tt,
                    background=TRANSPARENT if transparent else preset.background)
 

@@ -29,6 +29,8 @@ from njf.options import check_keys, finite_numbers
 
 #: Polyscope view-JSON keys that are not part of a view (restoring them would resize the window).
 _WINDOW_KEYS = ("windowWidth", "windowHeight")
+#: polyscope's camera is float32: larger coordinates would become infinite there.
+_LIMIT = float(np.finfo(np.float32).max)
 _VIEW_KEYS = ("polyscope", "eye", "target", "direction", "fov")
 DEFAULT_FOV = 45.0
 #: From the scene's centre towards the camera, for views framed automatically.
@@ -64,8 +66,10 @@ class View:
             raise OptionsError("a view is one of: polyscope's view JSON, an eye and a target, or a direction")
         if not 1.0 <= self.fov <= 170.0:
             raise OptionsError(f"a view's fov must be between 1 and 170 degrees, got {self.fov!r}")
-        if self.direction is not None and np.hypot(self.direction[0], self.direction[2]) < 1e-6:
-            raise OptionsError(f"a view's direction cannot be vertical, got {list(self.direction)}")
+        if self.direction is not None:
+            _check_horizontal(self.direction, f"a view's direction, {list(self.direction)}")
+        if self.eye is not None:
+            _check_horizontal(np.subtract(self.eye, self.target), f"a view's eye {list(self.eye)} seen from its target {list(self.target)}")
 
     @classmethod
     def from_dict(cls, d, what: str = "view") -> "View":
@@ -89,9 +93,9 @@ class View:
             return cls(float(fov), {k: v for k, v in d["polyscope"].items() if k not in _WINDOW_KEYS})
         try:
             if "direction" in d:
-                return cls(float(fov), direction=finite_numbers(d["direction"], 3, f"{what}.direction"))
-            return cls(float(fov), eye=finite_numbers(d.get("eye"), 3, f"{what}.eye"),
-                       target=finite_numbers(d.get("target"), 3, f"{what}.target"))
+                return cls(float(fov), direction=finite_numbers(d["direction"], 3, f"{what}.direction", _LIMIT))
+            return cls(float(fov), eye=finite_numbers(d.get("eye"), 3, f"{what}.eye", _LIMIT),
+                       target=finite_numbers(d.get("target"), 3, f"{what}.target", _LIMIT))
         except OptionsError as e:
             raise OptionsError(str(e) if str(e).startswith(what) else f"{what}: {e}") from None
 
@@ -128,6 +132,16 @@ class View:
         R, t = M[:3, :3], M[:3, 3]
         eye = -R.T @ t
         return eye, eye - R[2]  # the camera looks down its -z axis
+
+
+def _check_horizontal(v, what: str) -> None:
+    """Refuse a zero or vertical line of sight: polyscope keeps +y up, and looking along it has no image plane."""
+    horizontal = float(np.hypot(v[0], v[2]))
+    length = float(np.hypot(horizontal, v[1]))  # hypot does not overflow where a sum of squares would
+    if length == 0.0:
+        raise OptionsError(f"{what}: no line of sight (zero length)")
+    if horizontal < 1e-6 * length:
+        raise OptionsError(f"{what}: the line of sight cannot be vertical (the camera keeps +y up; tilt it a little)")
 
 
 def capture() -> View:

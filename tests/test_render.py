@@ -228,3 +228,7 @@ def test_sizes_beyond_the_renderer_are_refused(tiny, tmp_path):
         render.with_overrides(preset, width=9000, height=100)
     with pytest.raises(NJFError, match="--mp4 needs turntable frames"):
         render.with_overrides(preset, mp4=True)
+    assert render.with_overrides(preset, turntable=3600).turntable.frames == 3600
+    for frames in (-5, 3601):  # -5 used to say 'wrote -5 frames' and render none; 10**6, for days
+        with pytest.raises(NJFError, match="frames must be 0 to 3,600"):
+            render.with_overrides(preset, turntable=frames)
