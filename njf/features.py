@@ -14,8 +14,13 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from .errors import NJFError
+from .errors import NJFError, OptionsError
 from .operators import MeshOperators
+from .options import is_finite_number, is_integer
+
+#: Largest accepted :class:`FeatureOptions` sizes.
+MAX_WKS_DIM = 1024
+MAX_EIGEN = 1024
 
 
 @dataclass(frozen=True)
@@ -35,6 +40,17 @@ class FeatureOptions:
     wks_dim: int = 50
     n_eigen: int = 64
     wks_variance: float = 6.0
+
+    def __post_init__(self):
+        # Bounds: 1,024 WKS energies already make each triangle's feature vector 20x the paper's, and
+        # n_eigen eigenpairs cost shift-invert Lanczos O(n_eigen) solves and an (n, n_eigen) basis: 10^5 of
+        # them on a 20K-vertex mesh would not finish (a model file or data set edited to ask for them is refused).
+        for name, low, high in (("wks_dim", 0, MAX_WKS_DIM), ("n_eigen", 1, MAX_EIGEN)):
+            value = getattr(self, name)
+            if not is_integer(value) or not low <= value <= high:
+                raise OptionsError(f"{name} must be an integer from {low} to {high:,}, got {value!r}")
+        if not is_finite_number(self.wks_variance) or self.wks_variance <= 0:
+            raise OptionsError(f"wks_variance must be a positive number, got {self.wks_variance!r}")
 
     @property
     def dim(self) -> int:

@@ -320,6 +320,11 @@ MODEL_CASES = {
     "features_edited": ("the network takes 14 features per triangle, its feature settings make 18",
                         dict(description=lambda d: {**d, "features": {**d["features"], "wks_dim": 12}})),
     "unknown_feature": ("unknown option(s) 'wks'", dict(description=lambda d: {**d, "features": {"wks": 3}})),
+    # 10**6 eigenpairs would not finish on any mesh the model is applied to
+    "huge_eigen": ("n_eigen must be an integer from 1 to 1,024, got 1000000",
+                   dict(description=lambda d: {**d, "features": {**d["features"], "n_eigen": 10**6}})),
+    "negative_variance": ("wks_variance must be a positive number",
+                          dict(description=lambda d: {**d, "features": {**d["features"], "wks_variance": -6}})),
     "z_not_an_object": ("'z' must be an object", dict(description=lambda d: {**d, "z": "handles"})),
     "huge_hidden": ("has shape", dict(description=lambda d: {**d, "hidden": 400_000})),
     "huge_depth": ("n_layers 1000000000, but the file holds",

@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from njf import metrics
+from njf.errors import OptionsError
 from njf.features import FeatureOptions, centroid_features, sample_surface, vertex_wks
 from njf.losses import center, jacobian_loss, total_loss, vertex_loss
 from njf.operators import MeshOperators
@@ -128,3 +129,18 @@ def test_centroid_features_and_samples(knight):
     np.testing.assert_array_equal(S, sample_surface(ops, wks, 1024))  # reproducible
     lo, hi = V.min(0) - 1e-9, V.max(0) + 1e-9
     assert ((S[:, :3] >= lo) & (S[:, :3] <= hi)).all()
+
+
+@pytest.mark.parametrize("settings, message", [
+    ({"wks_dim": 1025}, "wks_dim must be an integer from 0 to 1,024, got 1025"),
+    ({"wks_dim": -1}, "wks_dim must be"),
+    ({"wks_dim": 8.0}, "wks_dim must be"),
+    ({"n_eigen": 0}, "n_eigen must be an integer from 1 to 1,024, got 0"),
+    ({"n_eigen": 10**8}, "n_eigen must be"),
+    ({"wks_variance": float("nan")}, "wks_variance must be a positive number"),
+    ({"wks_variance": 0}, "wks_variance must be a positive number"),
+])
+def test_feature_settings_out_of_range_are_refused(settings, message):
+    with pytest.raises(OptionsError, match=message):
+        FeatureOptions(**settings)
+    assert FeatureOptions(wks_dim=0, n_eigen=1).dim == 6 and FeatureOptions(wks_dim=1024, n_eigen=1024).dim == 1030
