@@ -108,6 +108,12 @@ STATE_VERSION = 1
 RESUMABLE = ("epochs", "time_limit", "device", "precision", "compile")
 #: Held-out samples whose own numbers a model file records (``metrics["check"]``).
 CHECK_SAMPLES = 3
+#: Largest networks ``train`` builds: at 16 bytes a parameter in training (weights, gradients, Adam's
+#: two moments) 500M parameters take 7.5 GiB; the 70K-triangle global MLP of §4.4 has 81M.
+MAX_HIDDEN = 4096
+MAX_LAYERS = 64
+MAX_PARAMETERS = 500_000_000
+
 #: Length of the PointNet code of ``uv`` models.
 CODE_DIM = 256
 
@@ -179,9 +185,9 @@ class TrainOptions:
                                ("lr", 0 < self.lr < math.inf, "positive and finite"),
                                ("min_lr", 0 < self.min_lr <= self.lr, "in (0, lr]"),
                                ("patience", self.patience >= 0, "at least 0"), ("val", 0 <= self.val < 1, "in [0, 1)"),
-                               ("hidden", self.hidden >= GROUPS and self.hidden % GROUPS == 0,
-                                f"a positive multiple of {GROUPS}"),
-                               ("layers", self.layers >= 2, "at least 2"),
+                               ("hidden", GROUPS <= self.hidden <= MAX_HIDDEN and self.hidden % GROUPS == 0,
+                                f"a multiple of {GROUPS} from {GROUPS} to {MAX_HIDDEN:,}"),
+                               ("layers", 2 <= self.layers <= MAX_LAYERS, f"from 2 to {MAX_LAYERS}"),
                                ("time_limit", self.time_limit >= 0, "at least 0")):
             if not ok:
                 raise OptionsError(f"train: option {name!r} must be {want}, got {getattr(self, name)!r}")
@@ -529,6 +535,13 @@ def untrained_model(arch: str, feature_dim: int, z_dim: int, n_faces: int, hidde
     ``encoder`` (``{"in_dim", "code_dim"}``) adds a PointNet whose code is ``z``."""
     desc = {"arch": "njf-mlp" if arch == "njf" else "global-mlp", "feature_dim": feature_dim, "z_dim": z_dim,
             "n_faces": n_faces, "hidden": hidden, "n_layers": layers, "groups": GROUPS, "encoder": encoder}
+    with torch.device("meta"):  # sized before a byte is allocated
+        size = sum(p.numel() for p in build_model(desc).parameters())
+    if size > MAX_PARAMETERS:
+        raise OptionsError(f"train: the {desc['arch']} network (hidden {hidden}, {layers} layers"
+                           f"{f', {n_faces:,} faces' if arch == 'global-mlp' else ''}) has {size:,} parameters "
+                           f"({16 * size / 2**30:.0f} GiB with its gradients and Adam's moments); at most "
+                           f"{MAX_PARAMETERS:,}")
     return build_model(desc)
 
 

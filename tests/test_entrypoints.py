@@ -439,6 +439,18 @@ def test_thread_counts_and_repeats_out_of_range_are_one_line(model, data, tmp_pa
     assert assert_clean(rc, err, "--repeat", "bench --repeat 0") == "error: bench: --repeat must be at least 1, got 0"
 
 
+def test_network_sizes_beyond_the_machine_are_one_line(data, tmp_path, capsys):
+    """--hidden 1000000 was a traceback (torch asked for 4 TB); --layers 100000 built layers for minutes."""
+    for flags, expected in ((["--hidden", 10**6], "'hidden' must be a multiple of 4 from 4 to 4,096, got 1000000"),
+                            (["--layers", 10**5], "'layers' must be from 2 to 64, got 100000"),
+                            # (14 features + 6 code) x 4096 + 62 x 4096^2 + 9 x 4096 weights, biases, 63 norms
+                            (["--hidden", 4096, "--layers", 64], "has 1,041,080,329 parameters")):
+        rc, err = run_main(["train", "--data", data, "--out", tmp_path / "m.st", "--wks-dim", 8, "--n-eigen", 16,
+                            *flags], capsys)
+        assert expected in assert_clean(rc, err, "train", f"train {flags}") and rc == 2
+        assert not (tmp_path / "m.st").exists()
+
+
 def test_codes_of_the_wrong_size(model, data, tmp_path, capsys):
     os.mkfifo(tmp_path / "pipe.json")  # with no writer, reading it would block forever
     (tmp_path / "z.bin").write_bytes(b"[1, 2, \xff]")
