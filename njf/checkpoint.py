@@ -35,7 +35,7 @@ from safetensors.torch import save
 
 from .atomic import write_bytes_atomic
 from .errors import ModelFileError, OptionsError
-from .features import FeatureOptions
+from .features import FeatureOptions, point_code_problem
 from .model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder
 from .options import is_finite_number, is_integer, is_number_list, options_from_dict
 
@@ -170,6 +170,8 @@ def _check_code(path: Path, z, z_dim: int) -> None:
     if kind not in CODE_KINDS:
         raise ModelFileError(f"{path}: broken model description ('z' must be an object with kind "
                              f"{', '.join(map(repr, CODE_KINDS))})")
+    if kind == "pointnet" and point_code_problem(z):
+        raise ModelFileError(f"{path}: broken pointnet description in the model file ({point_code_problem(z)})")
     if kind in ("pointnet", "raw"):
         return
     key, what = ("handles", "handles") if kind == "handles" else ("parameters", "pose parameters")

@@ -83,7 +83,7 @@ import scipy.sparse as sp
 from . import dataset as ds
 from . import uvdata
 from .errors import MeshError, OptionsError
-from .features import FeatureOptions
+from .features import MAX_POINTS, FeatureOptions
 from .files import NotARegularFile, read_regular
 from .mesh import load_checked, mesh_hash
 from .metrics import inverted_3d
@@ -161,6 +161,11 @@ class SolverOptions:
         _require(0.0 < self.tolerance < 1.0, what, f"tolerance must be in (0, 1), got {self.tolerance!r}")
 
 
+#: Largest ``max_displacement``: on the coarse critter, 0.5 diagonals dropped 16 of 20 samples for inverted
+#: triangles and 1 dropped all 20 (1e300 overflowed the energy), so a larger radius only wastes the run.
+MAX_DISPLACEMENT = 1.0
+
+
 @dataclass(frozen=True)
 class ArapOptions(SolverOptions):
     """Options of the ``arap`` generator.
@@ -169,15 +174,16 @@ class ArapOptions(SolverOptions):
     ----------
     max_displacement : float
         Each handle moves by a vector drawn uniformly from the ball of this
-        radius times the bounding-box diagonal.
+        radius times the bounding-box diagonal, 0 to :data:`MAX_DISPLACEMENT`.
     """
 
     max_displacement: float = 0.25
 
     def __post_init__(self):
         super().__post_init__()
-        _require(0.0 <= self.max_displacement < np.inf, "ArapOptions",
-                 f"max_displacement must be finite and >= 0, got {self.max_displacement!r}")
+        _require(0.0 <= self.max_displacement <= MAX_DISPLACEMENT, "ArapOptions",
+                 f"max_displacement must be from 0 to {MAX_DISPLACEMENT:g} bounding-box diagonals, "
+                 f"got {self.max_displacement!r}")
 
 
 @dataclass(frozen=True)
@@ -239,7 +245,8 @@ class UvOptions(SolverOptions):
         super().__post_init__()
         _require(0.0 < self.min_radius <= self.max_radius < np.inf, "UvOptions",
                  f"need 0 < min_radius <= max_radius, got {self.min_radius!r} and {self.max_radius!r}")
-        for name, low, high in (("target_faces", 1000, 250_000), ("min_faces", 1, np.inf), ("points", 1, np.inf)):
+        for name, low, high in (("target_faces", 1000, 250_000), ("min_faces", 1, np.inf),
+                                ("points", 1, MAX_POINTS)):
             value = getattr(self, name)
             _require(isinstance(value, int) and low <= value <= high, "UvOptions",
                      f"{name} must be an integer in [{low}, {high}], got {value!r}")

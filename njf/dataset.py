@@ -318,17 +318,11 @@ def point_shape(z_spec: dict) -> tuple[int, int]:
 
 def _check_pointnet_spec(path: Path, z: dict) -> None:
     """Raise :class:`DatasetError` unless ``z`` is a valid ``pointnet`` entry."""
-    from .features import FeatureOptions
-    from .options import options_from_dict
+    from .features import point_code_problem
 
-    points = z.get("points")
-    positive = isinstance(points, int) and not isinstance(points, bool) and points >= 1
-    if not positive or not isinstance(z.get("features"), dict):
-        raise DatasetError(f"{path}: corrupt 'z' entry (pointnet needs a positive 'points' and a 'features' object)")
-    try:
-        options_from_dict(FeatureOptions, z["features"], "features")
-    except OptionsError as err:
-        raise DatasetError(f"{path}: corrupt 'z' entry ({err})") from None
+    problem = point_code_problem(z)
+    if problem:
+        raise DatasetError(f"{path}: corrupt 'z' entry ({problem})")
 
 
 def _check_z_spec(path: Path, z, kind: str) -> None:

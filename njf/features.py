@@ -16,11 +16,13 @@ import scipy.sparse.linalg as sla
 
 from .errors import NJFError, OptionsError
 from .operators import MeshOperators
-from .options import is_finite_number, is_integer
+from .options import is_finite_number, is_integer, options_from_dict
 
 #: Largest accepted :class:`FeatureOptions` sizes.
 MAX_WKS_DIM = 1024
 MAX_EIGEN = 1024
+#: Most PointNet input points per sample (the paper uses 1,024; 10^8 ran out of memory after 20 s here).
+MAX_POINTS = 65_536
 
 
 @dataclass(frozen=True)
@@ -56,6 +58,32 @@ class FeatureOptions:
     def dim(self) -> int:
         """Length of one centroid feature vector: 3 (position) + 3 (normal) + ``wks_dim``."""
         return 6 + self.wks_dim
+
+
+def point_code_problem(z: dict) -> str | None:
+    """What is wrong with a PointNet code entry ``{"kind": "pointnet", "points": P, "features": {...}}``.
+
+    Parameters
+    ----------
+    z : dict
+        The ``"z"`` entry of a data set's ``dataset.json`` or a model file's description.
+
+    Returns
+    -------
+    str or None
+        One clause naming the problem, or None when ``points`` is an integer from 1 to
+        :data:`MAX_POINTS` and ``features`` valid :class:`FeatureOptions`.
+    """
+    points = z.get("points")
+    if not is_integer(points) or not 1 <= points <= MAX_POINTS:
+        return f"'points' must be an integer from 1 to {MAX_POINTS:,}, got {points!r}"
+    if not isinstance(z.get("features"), dict):
+        return "'features' must be an object of feature settings"
+    try:
+        options_from_dict(FeatureOptions, z["features"], "features")
+    except OptionsError as err:
+        return str(err)
+    return None
 
 
 def laplacian_eigenpairs(ops: MeshOperators, k: int) -> tuple[np.ndarray, np.ndarray]:

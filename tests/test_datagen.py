@@ -239,6 +239,8 @@ def test_a_folder_refuses_other_settings(arap_set, tiny, tmp_path):
     ({"count": 0}, "count"), ({"count": 10**8}, "count must be an integer from 1 to 10,000,000"), ({"seed": -1}, "seed"),
     ({"options": {"max_iteration": 5}}, "unknown option"), ({"options": {"tolerance": 0.0}}, "tolerance"),
     ({"options": {"max_displacement": -1.0}}, "max_displacement"), ({"resolution": "coarse"}, "not both"),
+    # 1e300 diagonals overflowed the ARAP energy and dropped every sample
+    ({"options": {"max_displacement": 1e300}}, "max_displacement must be from 0 to 1 bounding-box diagonals, got 1e"),
 ])
 def test_bad_options_are_one_line_errors(tiny, tmp_path, kwargs, message):
     with pytest.raises(OptionsError, match=message):

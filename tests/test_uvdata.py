@@ -342,6 +342,8 @@ def test_command_line_with_param_meshes(tmp_path, capsys):
     ({"options": {"min_radius": 0.4, "max_radius": 0.2}}, "min_radius <= max_radius"),
     ({"options": {"target_faces": 10}}, "target_faces"), ({"options": {"radius": 1.0}}, "unknown option"),
     ({"options": {"points": 0}}, "points"), ({"resolution": "coarse"}, "arap and pose only"),
+    # 10**8 points ran out of memory after 20 s
+    ({"options": {"points": 10**8}}, r"points must be an integer in \[1, 65536\], got 100000000"),
     ({"options": {"max_projection_folds": 1.5}}, "max_projection_folds must be in"),
     ({"mesh": ["missing.obj"]}, "missing.obj"),
 ])

@@ -175,3 +175,29 @@ def test_uv_loss_sees_two_coordinates(uv_work):
     assert float(loss) == pytest.approx(10 * vertex + jac, rel=1e-4)
 
 
+
+
+@pytest.mark.parametrize("edit, message", [
+    # a missing or textual count was a KeyError / ValueError traceback; 10**9 points ran out of memory
+    (lambda z: {k: v for k, v in z.items() if k != "points"}, "'points' must be an integer from 1 to 65,536, got None"),
+    (lambda z: {**z, "points": "many"}, "'points' must be an integer from 1 to 65,536, got 'many'"),
+    (lambda z: {**z, "points": 10**9}, "'points' must be an integer from 1 to 65,536, got 1000000000"),
+    (lambda z: {k: v for k, v in z.items() if k != "features"}, "'features' must be an object"),
+    (lambda z: {**z, "features": {**z["features"], "n_eigen": 10**7}}, "n_eigen must be an integer from 1 to 1,024"),
+])
+def test_edited_point_code_descriptions_are_refused_on_load(uv_work, tmp_path, edit, message):
+    import json
+
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    with safe_open(str(uv_work[2].path), "pt") as f:
+        meta = f.metadata()
+    desc = json.loads(meta["description"])
+    path = tmp_path / "edited.safetensors"
+    save_file(load_file(str(uv_work[2].path)), str(path),
+              metadata={**meta, "description": json.dumps({**desc, "z": edit(desc["z"])})})
+    with pytest.raises(NJFError, match=f"edited.safetensors: broken pointnet description in the model file "
+                                       f"\\({message}") as err:
+        load_model(path)
+    assert "\n" not in str(err.value)
