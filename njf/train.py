@@ -113,6 +113,9 @@ CHECK_SAMPLES = 3
 MAX_HIDDEN = 4096
 MAX_LAYERS = 64
 MAX_PARAMETERS = 500_000_000
+#: Largest learning rate (Adam's step is about the rate: above 1 no weight stays meaningful; 1e300 ended in
+#: torch's "value cannot be converted to type float without overflow" traceback).
+MAX_LR = 1.0
 
 #: Length of the PointNet code of ``uv`` models.
 CODE_DIM = 256
@@ -182,13 +185,14 @@ class TrainOptions:
                                ("compile", isinstance(self.compile, bool) and (not self.compile or self.arch == "njf"),
                                 "a bool (true only for the njf arch)"),
                                ("epochs", self.epochs >= 1, "at least 1"), ("batch", self.batch >= 1, "at least 1"),
-                               ("lr", 0 < self.lr < math.inf, "positive and finite"),
+                               ("lr", 0 < self.lr <= MAX_LR, f"in (0, {MAX_LR:g}]"),
                                ("min_lr", 0 < self.min_lr <= self.lr, "in (0, lr]"),
                                ("patience", self.patience >= 0, "at least 0"), ("val", 0 <= self.val < 1, "in [0, 1)"),
                                ("hidden", GROUPS <= self.hidden <= MAX_HIDDEN and self.hidden % GROUPS == 0,
                                 f"a multiple of {GROUPS} from {GROUPS} to {MAX_HIDDEN:,}"),
                                ("layers", 2 <= self.layers <= MAX_LAYERS, f"from 2 to {MAX_LAYERS}"),
-                               ("time_limit", self.time_limit >= 0, "at least 0")):
+                               ("time_limit", self.time_limit >= 0, "at least 0"),
+                               ("seed", 0 <= self.seed < 2**64, "an integer from 0 to 2**64 - 1 (torch's seed range)")):
             if not ok:
                 raise OptionsError(f"train: option {name!r} must be {want}, got {getattr(self, name)!r}")
 
@@ -1035,8 +1039,8 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
     info, tensors = read_state(state_path(out)) if resume else ({}, {})
     opts = (resumed_options(info["options"], options) if resume else
             options if isinstance(options, TrainOptions) else options_from_dict(TrainOptions, options, "train"))
-    if set_lr is not None and not (resume and math.isfinite(set_lr) and set_lr > 0):
-        raise OptionsError(f"--set-lr {set_lr}: needs --resume and a positive rate")
+    if set_lr is not None and not (resume and 0 < set_lr <= MAX_LR):
+        raise OptionsError(f"--set-lr {set_lr}: needs --resume and a rate in (0, {MAX_LR:g}]")
     if set_lr is not None and opts.schedule != "plateau":
         raise OptionsError(f"--set-lr {set_lr}: the {opts.schedule} schedule sets every epoch's rate itself")
     if opts.arch == "global-mlp" and apply_mesh is not None:

@@ -413,18 +413,35 @@ def test_options_are_typed():
         TrainOptions(arch="global-mlp", precision="bfloat16")
     with pytest.raises(OptionsError, match=r"'compile' must be a bool \(true only for the njf arch\)"):
         TrainOptions(arch="global-mlp", compile=True)
-    with pytest.raises(OptionsError, match="'lr' must be positive and finite, got inf"):
+    with pytest.raises(OptionsError, match=r"'lr' must be in \(0, 1\], got inf"):
         TrainOptions(lr=math.inf)
+    # 1e300 was torch's overflow traceback, -1 numpy's "expected non-negative integer"
+    with pytest.raises(OptionsError, match=r"'lr' must be in \(0, 1\], got 1e\+300"):
+        TrainOptions(lr=1e300)
+    for seed in (-1, 2**64):
+        with pytest.raises(OptionsError, match=rf"'seed' must be an integer from 0 to 2\*\*64 - 1 .*, got {seed}"):
+            TrainOptions(seed=seed)
 
 
-def test_a_diverging_run_stops_at_the_first_non_finite_step(work, handles_data):
-    """Not at the end of an epoch of NaN steps: the first step with a non-finite loss ends the run."""
-    with pytest.raises(NJFError, match=r"training diverged \(loss (nan|inf) after (\d+) of this process's (\d+) "
+def test_a_diverging_run_stops_at_the_first_non_finite_step(work, handles_data, monkeypatch):
+    """Not at the end of an epoch of NaN steps: the first step with a non-finite loss ends the run.
+
+    The rates that diverge for real on these tiny sets (1e30) are out of --lr's range, so the loss of the
+    third step is made NaN here, as an overflowing network's would be."""
+    from njf import train as train_module
+
+    step, calls = train_module._Run._step, []
+
+    def diverging(self, *args):
+        loss, parts = step(self, *args)
+        calls.append(1)
+        return (loss * float("nan"), parts) if len(calls) == 3 else (loss, parts)
+
+    monkeypatch.setattr(train_module._Run, "_step", diverging)
+    with pytest.raises(NJFError, match=r"training diverged \(loss nan after 6 of this process's (\d+) "
                                        r"samples of epoch 1\); try a lower --lr") as e:
-        train(handles_data, work / "diverged.safetensors", {**FAST, "batch": 2, "lr": 1e30, "min_lr": 1e30},
-              progress=False)
-    done, total = map(int, re.search(r"after (\d+) of this process's (\d+)", str(e.value)).groups())
-    assert done < total
+        train(handles_data, work / "diverged.safetensors", {**FAST, "batch": 2}, progress=False)
+    assert len(calls) == 3 and 6 < int(re.search(r"after 6 of this process's (\d+)", str(e.value))[1])
     assert not (work / "diverged.safetensors").exists()
 
 
