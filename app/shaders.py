@@ -39,8 +39,9 @@ from njf.errors import NJFError
 
 #: Where the generated files live (committed).
 SHADERS = Path(__file__).resolve().parents[1] / "shaders"
-#: Matcap edge length in pixels.
+#: Matcap edge length in pixels, and the largest accepted (16 MiB of RGBA per image; 10^6 ran out of memory).
 SIZE = 256
+MAX_SIZE = 2048
 #: Colormap name (as polyscope knows it, ``njf-<key>``) -> matplotlib colormap it is sampled from.
 COLORMAPS = {"reds": "Reds", "blues": "Blues", "viridis": "viridis", "coolwarm": "coolwarm"}
 #: Our materials: polyscope name -> kind.
@@ -177,9 +178,11 @@ def _figure_base(folder) -> Path:
 
 def generate(folder=SHADERS, size: int = SIZE) -> list[Path]:
     """Write every matcap and colormap file into ``folder`` (atomically); returns the paths written."""
-    if size < 16:
-        raise NJFError(f"matcaps need at least 16 pixels, got --size {size}")
+    if not 16 <= size <= MAX_SIZE:
+        raise NJFError(f"matcaps need 16 to {MAX_SIZE:,} pixels, got --size {size}")
     folder = Path(folder)
+    if folder.exists() and not folder.is_dir():  # writing into it said "cannot write (File exists)"
+        raise NJFError(f"{folder}: not a folder")
     written = [write_png(folder / "njf_clay.png", clay_matcap(size))]
     base = _figure_base(folder)
     written += [write_png(f"{base}_{c}.png", img) for c, img in blendable_matcaps(size).items()]

@@ -41,6 +41,12 @@ SIZES = (5_000, 20_000, 100_000, 400_000)
 TARGET_MS = {20_000: 16.0, 100_000: 50.0}  # issue targets for a whole frame on 2 cores
 MEMORY_SIZES = (100_000, 1_000_000)
 _CRITTER_MAX = 400_000  # larger benchmark meshes are subdivided critters
+#: ``--sizes`` accepted: below 1,700 triangles the critter's thin tail may have no vertex near its handle
+#: anchor (1,000 and 1,500 have none), and a subdivided 1M-face critter tops out at 4M.
+SIZE_RANGE = (2_000, 4_000_000)
+#: Largest ``--repeat`` (10 is the default; 10^11 would never finish) and ``--soak`` (a week, in seconds).
+MAX_REPEAT = 1_000
+MAX_SOAK = 604_800
 
 
 def _best_of(fn, repeat: int, warmup: int = 2) -> float:

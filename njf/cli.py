@@ -53,8 +53,14 @@ def _cmd_bench(args) -> int:
     from .runtime import set_threads
 
     set_threads(args.threads)
-    if args.repeat < 1:
-        raise OptionsError(f"bench: --repeat must be at least 1, got {args.repeat}")
+    if not 1 <= args.repeat <= bench.MAX_REPEAT:
+        raise OptionsError(f"bench: --repeat must be 1 to {bench.MAX_REPEAT:,}, got {args.repeat}")
+    if args.soak is not None and not 0 < args.soak <= bench.MAX_SOAK:
+        raise OptionsError(f"bench: --soak must be 0 to {bench.MAX_SOAK:,} seconds (a week), got {args.soak}")
+    low, high = bench.SIZE_RANGE
+    for size in args.sizes or ():
+        if not low <= size <= high:
+            raise OptionsError(f"bench: --sizes must be triangle counts from {low:,} to {high:,}, got {size}")
     if args.soak:
         record = bench.soak(args.soak, args.sizes[0] if args.sizes else 20_000, compile_modes=not args.no_compile)
     elif args.memory:

@@ -435,8 +435,17 @@ def test_thread_counts_and_repeats_out_of_range_are_one_line(model, data, tmp_pa
             rc, err = run_main([*command, "--threads", bad], capsys)
             line = assert_clean(rc, err, "threads", f"{command[0]} --threads {bad}")
             assert rc == 2 and bad in line and "1024" in line
-    rc, err = run_main(["bench", "--sizes", "2000", "--repeat", "0"], capsys)
-    assert assert_clean(rc, err, "--repeat", "bench --repeat 0") == "error: bench: --repeat must be at least 1, got 0"
+    # --soak -1 and nan were a ValueError traceback, --repeat 10**11 ran forever, --sizes 1000 blamed
+    # "critter_handle_regions" (the 1,000-triangle critter's tail has no vertex near its anchor)
+    for flags, expected in ((["--repeat", "0"], "--repeat must be 1 to 1,000, got 0"),
+                            (["--repeat", str(10**11)], "--repeat must be 1 to 1,000, got 100000000000"),
+                            (["--soak", "-1"], "--soak must be 0 to 604,800 seconds (a week), got -1.0"),
+                            (["--soak", "nan"], "--soak must be 0 to 604,800 seconds (a week), got nan"),
+                            (["--sizes", "1000"], "--sizes must be triangle counts from 2,000 to 4,000,000, got 1000"),
+                            (["--sizes", "2000", "-5"], "--sizes must be triangle counts from 2,000 to 4,000,000, "
+                                                        "got -5")):
+        rc, err = run_main(["bench", "--sizes", "2000", *flags], capsys)
+        assert assert_clean(rc, err, flags[0], f"bench {flags}") == f"error: bench: {expected}"
 
 
 def test_network_sizes_beyond_the_machine_are_one_line(data, tmp_path, capsys):

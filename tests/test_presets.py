@@ -365,6 +365,17 @@ def test_the_committed_shaders_are_what_the_generator_writes(tmp_path):
         assert path.stat().st_size < 40_000
 
 
+def test_shader_sizes_and_folders_are_checked(tmp_path):
+    """--size 10**6 ran out of memory; an existing file as --out said "cannot write (File exists)"."""
+    for size in (15, 2049, 10**6):
+        with pytest.raises(NJFError, match=f"matcaps need 16 to 2,048 pixels, got --size {size}$"):
+            shaders.generate(tmp_path, size)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(NJFError, match="file: not a folder$"):
+        shaders.generate(tmp_path / "file")
+    assert (tmp_path / "file").read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
 def test_the_blendable_matcap_keeps_colours():
     """polyscope shades c as c_r R + c_g G + c_b B + (1 - c_r - c_g - c_b) K: with our four images that is d c + s."""
     imgs = {c: shaders.read_png(shaders.SHADERS / f"njf_figure_{c}.png").astype(np.int64) for c in "rgbk"}
