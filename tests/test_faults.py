@@ -282,6 +282,16 @@ def test_every_writer_fails_cleanly_and_keeps_the_previous_file(small, tmp_path,
     assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p, _ in writers.values())  # no temporaries
 
 
+def test_a_file_where_a_folder_should_be_is_named(tmp_path):
+    """mkdir's own words were "File exists" (a file as the parent) or "Not a directory" (deeper)."""
+    (tmp_path / "file").write_text("x")
+    for path in (tmp_path / "file" / "m.obj", tmp_path / "file" / "a" / "b" / "m.obj"):
+        with pytest.raises(atomic.WriteError) as err:
+            atomic.write_bytes_atomic(path, b"new")
+        assert str(err.value) == f"{path}: cannot write ({tmp_path / 'file'} is a file, not a folder)"
+    assert (tmp_path / "file").read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
 @pytest.mark.parametrize("fault", ["disk full", "read-only folder"])
 def test_commands_report_a_failed_write_in_one_line(small, tmp_path, monkeypatch, capsys, fault):
     """predict --out and generate: exit 2, one line naming the file; the cache only costs a recomputation."""
