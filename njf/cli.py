@@ -123,6 +123,25 @@ def build_parser(extra=()) -> argparse.ArgumentParser:
     return p
 
 
+def _refuse_empty_strings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """An empty (or blank) argument is a mistake, usually an unset shell variable: ``--out "$DIR"``.
+
+    Left alone, ``Path("")`` is the current folder: ``generate --out ''`` wrote its samples there
+    and ``train --data ''`` trained on whatever it found.
+    """
+    words = []  # the command's words, e.g. ["generate", "uv"], walking down to the parser that took them
+    while parser is not None:
+        for action in parser._actions:
+            value = getattr(args, action.dest, None)
+            if isinstance(value, str) and not value.strip() and not isinstance(action, argparse._SubParsersAction):
+                name = action.option_strings[-1] if action.option_strings else action.dest
+                raise OptionsError(f"{' '.join(words)}: {name} is empty")
+        sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+        word = getattr(args, sub.dest, None) if sub is not None else None
+        parser = sub.choices.get(word) if word else None
+        words.append(word)
+
+
 def main(argv=None, extra=(), default=None) -> int:
     """Run one command; with none, run ``default()`` (the viewer, from ``main.py``) or print the help."""
     parser = build_parser(extra)
@@ -131,6 +150,7 @@ def main(argv=None, extra=(), default=None) -> int:
         parser.print_help()
         return 0
     try:
+        _refuse_empty_strings(parser, args)
         return args.func(args) if getattr(args, "func", None) else default()
     except NJFError as e:
         print(f"error: {e}", file=sys.stderr)

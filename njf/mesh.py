@@ -676,7 +676,8 @@ def read_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, int]:
     except NotARegularFile as err:
         raise MeshError(f"{path}: {err}") from None
     except OSError as err:
-        raise MeshError(f"{path}: {'no such file' if isinstance(err, FileNotFoundError) else _one_line(err)}") from None
+        reason = "no such file" if isinstance(err, FileNotFoundError) else (err.strerror or _one_line(err)).lower()
+        raise MeshError(f"{path}: {reason}") from None
     if ext not in SUPPORTED_EXTENSIONS:
         raise MeshError(f"{path}: unsupported file type {ext or '(no extension)'!r} "
                         f"(supported: {', '.join(SUPPORTED_EXTENSIONS)})")

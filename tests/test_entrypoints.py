@@ -448,6 +448,21 @@ def test_thread_counts_and_repeats_out_of_range_are_one_line(model, data, tmp_pa
         assert assert_clean(rc, err, flags[0], f"bench {flags}") == f"error: bench: {expected}"
 
 
+def test_empty_arguments_are_refused_before_anything_runs(model, tmp_path, monkeypatch, capsys):
+    """Path("") is the current folder: generate --out '' wrote samples there, train --data '' trained on it."""
+    monkeypatch.chdir(tmp_path)
+    for command, expected in ((["generate", "uv", "--out", "", "--count", "1"], "generate uv: --out is empty"),
+                              (["generate", "arap", "--out", "d", "--mesh", " "], "generate arap: --mesh is empty"),
+                              (["train", "--data", "", "--out", "m.st"], "train: --data is empty"),
+                              (["predict", "--model", model, "--mesh", "", "--out", "o.obj"], "predict: --mesh is empty"),
+                              (["prepare", ""], "prepare: mesh is empty"),
+                              (["render", "", "--out", "r"], "render: preset is empty"),
+                              (["view", "--model", ""], "view: --model is empty")):
+        rc, err = run_main(command, capsys)
+        assert assert_clean(rc, err, expected.split()[-3], " ".join(map(str, command))) == f"error: {expected}"
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_network_sizes_beyond_the_machine_are_one_line(data, tmp_path, capsys):
     """--hidden 1000000 was a traceback (torch asked for 4 TB); --layers 100000 built layers for minutes."""
     for flags, expected in ((["--hidden", 10**6], "'hidden' must be a multiple of 4 from 4 to 4,096, got 1000000"),

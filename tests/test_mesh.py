@@ -248,6 +248,11 @@ def test_missing_file_and_directory(tmp_path):
     (tmp_path / "folder.obj").mkdir()
     with pytest.raises(MeshError, match="folder.obj: is a directory"):
         load_mesh(tmp_path / "folder.obj")
+    (tmp_path / "a.obj").symlink_to(tmp_path / "b.obj")
+    (tmp_path / "b.obj").symlink_to(tmp_path / "a.obj")
+    with pytest.raises(MeshError) as excinfo:  # was "OSError: [Errno 40] Too many levels of symbolic links: '...'"
+        load_mesh(tmp_path / "a.obj")
+    assert str(excinfo.value) == f"{tmp_path / 'a.obj'}: too many levels of symbolic links"
 
 
 @needs_meshes
