@@ -61,7 +61,7 @@ import numpy as np
 
 from njf.atomic import write_bytes_atomic
 from njf.errors import NJFError, OptionsError
-from njf.options import check_keys, finite_number, finite_numbers, options_from_dict
+from njf.options import check_keys, finite_number, finite_numbers, one_of, options_from_dict
 
 from . import overlays
 from .shaders import colormap_names, material_kinds
@@ -298,9 +298,7 @@ def _mesh(d, folder: Path) -> MeshSource:
         raise OptionsError("mesh: 'repair' applies to a mesh file only")
     kind = kinds[0]
     if kind == "critter":
-        if d["critter"] not in CRITTER_RESOLUTIONS:
-            raise OptionsError(f"mesh.critter must be one of {', '.join(CRITTER_RESOLUTIONS)}, got {d['critter']!r}")
-        return MeshSource(critter=d["critter"])
+        return MeshSource(critter=one_of(d["critter"], CRITTER_RESOLUTIONS, "mesh.critter"))
     if kind == "file":
         repair = d.get("repair", False)
         if not isinstance(repair, bool):
@@ -364,19 +362,15 @@ def _overlay(d) -> Overlay | None:
         return None
     d = _object(d, "overlay")
     check_keys(d, ("name", "colormap", "range"), "overlay")
-    names = (*overlays.OVERLAYS,)
-    if d.get("name") not in names:
-        raise OptionsError(f"overlay.name must be one of {', '.join(names)}, got {d.get('name')!r}")
-    colormap = d.get("colormap", Overlay.colormap)
-    if colormap not in colormap_names():
-        raise OptionsError(f"overlay.colormap must be one of {', '.join(colormap_names())} (the colorbar reads "
-                           f"the same file), got {colormap!r}")
+    name = one_of(d.get("name"), overlays.OVERLAYS, "overlay.name")
+    colormap = one_of(d.get("colormap", Overlay.colormap), colormap_names(), "overlay.colormap",
+                      " (the colorbar reads the same file)")
     rng = None
     if d.get("range") is not None:
         rng = finite_numbers(d["range"], 2, "overlay.range")
         if not rng[0] < rng[1]:
             raise OptionsError(f"overlay.range must be [low, high] with low < high, got {d['range']!r}")
-    return Overlay(d["name"], colormap, rng)
+    return Overlay(name, colormap, rng)
 
 
 def check_turntable(turntable: Turntable) -> Turntable:
@@ -431,12 +425,8 @@ def from_dict(d: dict, folder: Path) -> Preset:
         if key not in d:
             raise OptionsError(f"preset: {key!r} is required")
     kinds = material_kinds()
-    material = d.get("material", Preset.material)
-    if material not in kinds:
-        raise OptionsError(f"material must be one of {', '.join(kinds)}, got {material!r}")
-    ground = d.get("ground", Preset.ground)
-    if ground not in GROUNDS:
-        raise OptionsError(f"ground must be one of {', '.join(GROUNDS)}, got {ground!r}")
+    material = one_of(d.get("material", Preset.material), kinds, "material")
+    ground = one_of(d.get("ground", Preset.ground), GROUNDS, "ground")
     background = d.get("background", list(Preset.background))
     background = TRANSPARENT if background == TRANSPARENT else _color(background, "background (or \"transparent\")")
     supersample = d.get("supersample", Preset.supersample)

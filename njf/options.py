@@ -67,6 +67,19 @@ def options_from_dict(cls: type[T], values: Mapping[str, Any] | None, what: str 
     return cls(**out)
 
 
+def one_of(value, choices, what: str, note: str = "") -> str:
+    """``value`` if it is one of the names ``choices`` (a JSON list or object there is not a name, not a TypeError).
+
+    Raises
+    ------
+    OptionsError
+        ``{what} must be one of a, b, c{note}, got {value!r}``.
+    """
+    if not isinstance(value, str) or value not in choices:
+        raise OptionsError(f"{what} must be one of {', '.join(choices)}{note}, got {value!r}")
+    return value
+
+
 def is_integer(value) -> bool:
     """A JSON integer (not a bool)."""
     return isinstance(value, int) and not isinstance(value, bool)

@@ -9,6 +9,8 @@
 * File formats: data set samples and ``dataset.json``, model files (safetensors weights and
   their JSON description) and operator cache entries, mutated at random, are refused with
   their own error type or read back exactly; nothing else is ever raised.
+* Presets: any value of a shipped ``preset.json`` replaced by random JSON is refused with one
+  line or loads with models that fit.
 """
 from __future__ import annotations
 
@@ -426,3 +428,32 @@ def test_mutated_cache_entries_are_rebuilt_never_trusted(tmp_path, n, seed):
     got = load_entry(path, "key")
     if got is not None:
         assert got.keys() == arrays.keys() and all(np.array_equal(got[k], arrays[k]) for k in arrays)
+
+
+# ---------------------------------------------------------------------------
+# Presets
+
+
+_PRESETS = Path(__file__).resolve().parents[1] / "presets"
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.data())
+def test_hand_edited_presets_are_refused_with_one_line(data):
+    """Any value of a shipped preset.json replaced: an NJFError of one line, or a preset whose models fit.
+    (A list where the material or the critter's resolution belongs was "unhashable type: 'list'".)"""
+    from app.preset import check_models, load_preset
+
+    name = data.draw(st.sampled_from(sorted(p.name for p in _PRESETS.iterdir() if (p / "preset.json").is_file())))
+    spec = json.loads((_PRESETS / name / "preset.json").read_text())
+    edited = _replaced(spec, data.draw(st.sampled_from(list(_paths(spec)))), data.draw(json_values))
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        for f in (_PRESETS / name).iterdir():
+            if f.name != "preset.json":
+                os.symlink(f, folder / f.name)
+        (folder / "preset.json").write_text(json.dumps(edited))
+        try:
+            check_models(load_preset(folder))
+        except NJFError as err:
+            assert "\n" not in str(err), str(err)

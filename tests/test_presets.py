@@ -162,6 +162,12 @@ def test_unknown_keys_are_refused_with_the_valid_ones(tmp_path, tiny, edit, key,
     (lambda d: d.update(turntable={"frames": 10, "fps": 10**9}), "fps 1 to 240"),
     (lambda d: d.update(views={"v": {"eye": [0, 0, 1]}}), "views.v.target must be a list of 3 numbers"),
     (lambda d: d["methods"].append({"name": "l", "model": "lscm"}), "UV models only"),
+    # a list or object where a name belongs was "TypeError: unhashable type: 'list'" (found by fuzzing presets)
+    (lambda d: d.update(material=[1, 2, 3]), "material must be one of "),
+    (lambda d: d.update(mesh={"critter": ["coarse"]}), "mesh.critter must be one of coarse, medium, fine, huge, "
+                                                        "got ['coarse']"),
+    (lambda d: d.update(overlay={"name": {"a": 1}}), "overlay.name must be one of"),
+    (lambda d: d.update(ground=[]), "ground must be one of none, tile"),
 ])
 def test_bad_values_give_one_line(tmp_path, tiny, edit, expected):
     d = minimal(tiny["handles"])
