@@ -61,6 +61,7 @@ import numpy as np
 
 from njf.atomic import write_bytes_atomic
 from njf.errors import NJFError, OptionsError
+from njf.files import parse_json, read_regular
 from njf.options import check_keys, finite_number, finite_numbers, one_of, options_from_dict
 
 from . import overlays
@@ -513,7 +514,7 @@ def load_preset(path_or_name) -> Preset:
         shipped = sorted(p.name for p in PRESETS.iterdir() if (p / FILE_NAME).is_file()) if PRESETS.is_dir() else []
         raise NJFError(f"{path}: no such preset (shipped presets: {', '.join(shipped) or 'none'})")
     try:
-        d = json.loads(path.read_text())
+        d = parse_json(read_regular(path))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise NJFError(f"{path}: not readable JSON ({' '.join(str(e).split())})") from None
     try:

@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 
 from njf.atomic import write_bytes_atomic
+from njf.files import parse_json, read_regular
 
 FORMAT, VERSION = "njf-viewer-recent", 1
 
@@ -34,7 +35,7 @@ def load(path) -> tuple[list[str], str | None]:
     if not path.exists():
         return [], None
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = parse_json(read_regular(path).decode("utf-8"))
         files = data.get("files") if isinstance(data, dict) else None
         if not isinstance(data, dict) or data.get("format") != FORMAT or not isinstance(files, list) \
                 or not all(isinstance(f, str) for f in files):

@@ -20,6 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .atomic import atomic_path
+from .files import parse_json
 
 FORMAT_VERSION = 2  # 2: pinned vertex is the highest index of each component
 
@@ -54,7 +55,7 @@ def load_entry(path: Path, key: str) -> dict[str, np.ndarray] | None:
     except Exception:  # noqa: BLE001 - a corrupt archive raises anything from zipfile, zlib or numpy: a miss
         return None
     try:
-        header = json.loads(bytes(arrays.pop("__header__")).decode())
+        header = parse_json(bytes(arrays.pop("__header__")).decode())
     except (KeyError, ValueError, UnicodeDecodeError):
         return None
     if header.get("key") != key or header.get("checksum") != _checksum(arrays):

@@ -36,6 +36,7 @@ from safetensors.torch import save
 from .atomic import write_bytes_atomic
 from .errors import ModelFileError, OptionsError
 from .features import FeatureOptions, point_code_problem
+from .files import parse_json
 from .model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder
 from .options import is_finite_number, is_integer, is_number_list, options_from_dict
 
@@ -138,7 +139,7 @@ def _describe(path: Path, f) -> tuple[dict, list[str]]:
         raise ModelFileError(f"{path}: model format version {meta.get('format_version')!r} is not supported "
                              f"(this version reads {FORMAT_VERSION})")
     try:
-        desc = json.loads(meta["description"])
+        desc = parse_json(meta["description"])
         if not isinstance(desc, dict):
             raise ValueError(f"a JSON {type(desc).__name__}, not an object")
         if desc.get("arch") not in ARCHS:

@@ -84,7 +84,7 @@ from . import dataset as ds
 from . import uvdata
 from .errors import MeshError, OptionsError
 from .features import MAX_POINTS, FeatureOptions
-from .files import NotARegularFile, read_regular
+from .files import NotARegularFile, parse_json, read_regular
 from .mesh import load_checked, mesh_hash
 from .metrics import inverted_3d
 from .operators import bbox_diagonal
@@ -403,7 +403,7 @@ def parse_handles(text: str, n: int) -> dict[str, np.ndarray]:
     inline = text.lstrip().startswith("{")
     what = "--handles" if inline else f"--handles {text}"
     try:
-        regions = json.loads(text if inline else read_regular(text))
+        regions = parse_json(text if inline else read_regular(text))
     except FileNotFoundError:
         raise OptionsError(f"{what}: no such file") from None
     except NotARegularFile as err:

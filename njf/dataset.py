@@ -70,7 +70,7 @@ import numpy as np
 
 from .atomic import atomic_path, write_bytes_atomic
 from .errors import NJFError, OptionsError
-from .files import NotARegularFile, read_regular
+from .files import NotARegularFile, parse_json, read_regular
 from .options import is_integer, is_number_list
 
 FORMAT = "njf-dataset"
@@ -125,13 +125,13 @@ def write_json(path: str | os.PathLike, obj) -> None:
 def read_json(path: str | os.PathLike, what: str):
     """Parse a JSON file, raising :class:`DatasetError` naming it when missing or corrupt."""
     try:
-        return json.loads(read_regular(path))
+        return parse_json(read_regular(path))
     except FileNotFoundError:
         raise DatasetError(f"{path}: no such file ({what})") from None
     except NotARegularFile as err:
         raise DatasetError(f"{path}: {err} ({what})") from None
     except (OSError, ValueError) as err:
-        raise DatasetError(f"{path}: unreadable {what} ({' '.join(str(err).split())})") from None
+        raise DatasetError(f"{path}: not readable JSON ({' '.join(str(err).split())})") from None
 
 
 # --------------------------------------------------------------------------

@@ -47,7 +47,7 @@ import torch
 from .checkpoint import load_model
 from .errors import ModelFileError, NJFError
 from .features import FeatureOptions
-from .files import NotARegularFile, read_regular
+from .files import NotARegularFile, parse_json, read_regular
 from .inference import Predictor, finite_prediction, outside_compilation
 from .metrics import distortion_stats, inverted_3d, l2_j, l2_n, l2_v
 from .model import NJF, JacobianMLP
@@ -618,7 +618,7 @@ def _json_arg(text: str | None, flag: str):
         else:
             raise NJFError(f"{flag} {text}: {err if isinstance(err, NotARegularFile) else err.strerror}") from None
     try:
-        return json.loads(source)
+        return parse_json(source)
     except json.JSONDecodeError as e:
         raise NJFError(f"{flag}: neither a JSON file nor valid JSON ({e.msg} at character {e.pos})") from None
     except UnicodeDecodeError:

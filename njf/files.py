@@ -7,8 +7,26 @@ blocks forever.
 """
 from __future__ import annotations
 
+import json
 import os
 import stat
+
+
+def parse_json(text: str | bytes):
+    """:func:`json.loads`, where nesting too deep for Python's parser is malformed JSON like any other.
+
+    ``json.loads("[" * 100_000)`` raises :class:`RecursionError`, which every reader's
+    ``except ValueError`` let through as a traceback (``--z``, ``--handles``, presets, data sets).
+
+    Raises
+    ------
+    json.JSONDecodeError
+        Malformed, or nested more deeply than the interpreter's recursion limit.
+    """
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise json.JSONDecodeError("nested too deeply", text if isinstance(text, str) else "", 0) from None
 
 
 class NotARegularFile(OSError):

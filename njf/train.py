@@ -92,6 +92,7 @@ from .checkpoint import build_model, describe, load_model, save_model, write_saf
 from .errors import NJFError, OptionsError
 from .evaluate import dataset_identity, evaluate_model, live_predictor, map_metrics, other_mesh, prepare_for
 from .features import FeatureOptions
+from .files import parse_json
 from .losses import total_loss
 from .model import GROUPS, NJF, JacobianMLP
 from .options import options_from_dict
@@ -610,7 +611,7 @@ def read_state(path) -> tuple[dict, dict[str, torch.Tensor]]:
             tensors = {k: torch.from_numpy(f.get_tensor(k)) for k in f.keys()}
         if meta.get("format") != STATE_FORMAT or meta.get("format_version") != str(STATE_VERSION):
             raise ValueError(f"format {meta.get('format')!r} version {meta.get('format_version')!r}")
-        info = json.loads(meta["state"])
+        info = parse_json(meta["state"])
         _check_state(info)
         return info, tensors
     except (SafetensorError, OSError, ValueError, KeyError, TypeError) as e:

@@ -3,6 +3,7 @@ files and dropped files: the state without a window, the window under openGL_moc
 from __future__ import annotations
 
 import json
+import dataclasses
 import os
 import subprocess
 import sys
@@ -26,7 +27,7 @@ from njf.shapes import critter, patch, save_mesh, sphere
 from njf.uvdata import slim_uv
 from njf.uvmap import UVMap, corner_jacobians, equal_area, read_uv, reference_uv, uv_stats
 from test_app_state import EAGER, _one_torch_thread, write_model  # noqa: F401 - the fixture applies here too
-from conftest import EGL_WINDOW, module_folder
+from conftest import EGL_WINDOW, module_folder, time_limit
 
 ROOT = Path(__file__).resolve().parents[1]
 SPOT = ROOT.parent / "shared" / "meshes" / "deform" / "common-3d-test-models" / "spot.obj"
@@ -283,7 +284,8 @@ def test_uv_model_scene_compares_the_prediction_with_slim(tmp_path, monkeypatch,
     from njf.model import NJF, JacobianMLP
 
     model = NJF(JacobianMLP(FeatureOptions().dim, 4))
-    save_model(tmp_path / "uv.safetensors", model, describe(model, FeatureOptions(), z={"kind": "pointnet"}))
+    z = {"kind": "pointnet", "points": 64, "features": dataclasses.asdict(FeatureOptions(wks_dim=0))}
+    save_model(tmp_path / "uv.safetensors", model, describe(model, FeatureOptions(), z=z))
     save_mesh(tmp_path / "p.obj", *small_patch)
     with pytest.raises(NJFError, match="needs a disk-like mesh to parameterize: open a mesh file with it"):
         open_scene(model_path=tmp_path / "uv.safetensors")
@@ -415,13 +417,18 @@ def test_recent_files_persist_and_a_corrupt_list_is_ignored(tmp_path, monkeypatc
     again = ViewerState(scene, ViewerOptions(recent=2), threaded=False, recent_file=path)
     assert again.recent == [expected[1], expected[0]]  # read back, then the scene opened goes first
     again.close()
-    for text in ("{not json", '{"format": "njf-viewer-recent", "files": [1, 2]}', "[]"):
+    for text in ("{not json", '{"format": "njf-viewer-recent", "files": [1, 2]}', "[]", "[" * 100_000):
         path.write_text(text)
         broken = ViewerState(scene, threaded=False, recent_file=path)
         assert broken.messages[0].level == WARNING and "recent files: ignored" in broken.messages[0].text
         assert broken.recent == [expected[1]] and recent.load(path) == ([expected[1]], None)  # rewritten whole
         broken.close()
     assert not list(path.parent.glob(".recent.json.*"))  # no temporary file left behind
+    path.unlink()
+    os.mkfifo(path)  # read_text() blocked here forever, before the window opened
+    with time_limit(10):
+        assert recent.load(path) == ([], f"recent files: ignored {path} (not a regular file (a named pipe)); "
+                                         "a new list starts")
 
 
 def test_dropped_files_open_a_model_on_a_mesh(tmp_path, files_models):

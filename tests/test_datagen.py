@@ -380,7 +380,7 @@ def test_reader_errors_name_the_file(arap_set, tmp_path):
         Dataset(out, kind="pose")
     with pytest.raises(DatasetError, match=r"missing\.json|no such file"):
         Dataset(tmp_path / "nothing")
-    cases = [(b"{not json", "unreadable"), (json.dumps({**spec, "format": "zip"}).encode(), "not an NJF data set"),
+    cases = [(b"{not json", "not readable JSON"), (json.dumps({**spec, "format": "zip"}).encode(), "not an NJF data set"),
              (json.dumps({**spec, "version": 7}).encode(), "version 7"),
              (json.dumps({**spec, "kind": "morph"}).encode(), "unknown data set kind"),
              (json.dumps({**spec, "seed": "x"}).encode(), "seed"),

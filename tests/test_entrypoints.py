@@ -463,6 +463,33 @@ def test_empty_arguments_are_refused_before_anything_runs(model, tmp_path, monke
     assert list(tmp_path.iterdir()) == []
 
 
+def test_json_nested_too_deeply_is_one_line(model, data, tmp_path, capsys):
+    """json.loads("[" * 100000) raises RecursionError, which every reader's `except ValueError` let through."""
+    deep = "[" * 100_000
+    (tmp_path / "deep.json").write_text(deep)
+    preset = tmp_path / "preset"
+    preset.mkdir()
+    (preset / "preset.json").write_text(deep)
+    dataset = tmp_path / "set"
+    dataset.mkdir()
+    (dataset / "dataset.json").write_text(deep)
+    out = ["--out", tmp_path / "o.obj"]
+    for command, expected in (
+            (["predict", "--model", model, "--mesh", data / "source.obj", "--z", deep, *out],
+             "error: --z: neither a JSON file nor valid JSON (nested too deeply at character 0)"),
+            (["predict", "--model", model, "--mesh", data / "source.obj", "--handles", tmp_path / "deep.json", *out],
+             "error: --handles: neither a JSON file nor valid JSON (nested too deeply at character 0)"),
+            (["generate", "arap", "--mesh", data / "source.obj", "--handles", tmp_path / "deep.json",
+              "--out", tmp_path / "g"],
+             f"error: --handles {tmp_path / 'deep.json'}: not readable JSON (nested too deeply: line 1 column 1 (char 0))"),
+            (["render", preset, "--out", tmp_path / "r"],
+             f"error: {preset / 'preset.json'}: not readable JSON (nested too deeply: line 1 column 1 (char 0))"),
+            (["eval", "--model", model, "--data", dataset],
+             f"error: {dataset / 'dataset.json'}: not readable JSON (nested too deeply: line 1 column 1 (char 0))")):
+        rc, err = run_main(command, capsys)
+        assert assert_clean(rc, err, "nested", str(command[:2])) == expected
+
+
 def test_network_sizes_beyond_the_machine_are_one_line(data, tmp_path, capsys):
     """--hidden 1000000 was a traceback (torch asked for 4 TB); --layers 100000 built layers for minutes."""
     for flags, expected in ((["--hidden", 10**6], "'hidden' must be a multiple of 4 from 4 to 4,096, got 1000000"),
@@ -519,7 +546,7 @@ def _dataset_variants(data: Path, root: Path) -> dict[str, tuple[Path, str, str]
         "other_version": ({**spec, "version": 2}, "dataset.json", "unsupported data set version 2"),
         "other_format": ({**spec, "format": "njf-model"}, "dataset.json", "not an NJF data set"),
         "hand_edited_json": (lambda p: (p / "dataset.json").write_text("{\"format\": \"njf-dataset\", "),
-                             "dataset.json", "unreadable"),
+                             "dataset.json", "not readable JSON"),
         "description_a_pipe": (lambda p: (p / "dataset.json").unlink() or os.mkfifo(p / "dataset.json"),
                                "dataset.json", "not a regular file (a named pipe)"),
         "rest_not_3d": ({**spec, "z": {"kind": "handles", "handles": [{**handles[0], "rest": [0, 0]}, handles[1]]}},
