@@ -3,12 +3,16 @@
 Every failure the user can cause (a bad mesh, a wrong model file, a bad
 option, a full disk or a read-only folder) ends as one line on stderr and exit
 status 2, never a traceback; an interrupt (Ctrl+C, SIGINT) ends with
-``interrupted`` and status 130, leaving every file written so far complete.
+``interrupted`` and status 130, SIGTERM (``kill``, a cluster scheduler's time limit)
+with ``terminated`` and status 143, leaving every file written so far complete and
+no temporary file behind.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import signal
 import sys
 import time
 
@@ -142,6 +146,34 @@ def _refuse_empty_strings(parser: argparse.ArgumentParser, args: argparse.Namesp
         words.append(word)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl+C so that the files being written are finished or removed.
+
+    Python's default for SIGTERM ends the process at once: nothing is corrupted (every file is
+    written atomically) but the temporary file of a write in progress stays behind.
+    """
+
+
+@contextlib.contextmanager
+def _terminate_as_interrupt():
+    """Raise :class:`Terminated` on SIGTERM while the command runs (main thread, default handler only)."""
+    def terminate(signum, frame):
+        raise Terminated
+
+    if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        yield  # someone else's handler (a test runner, an embedding program) stays
+        return
+    try:
+        signal.signal(signal.SIGTERM, terminate)
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def main(argv=None, extra=(), default=None) -> int:
     """Run one command; with none, run ``default()`` (the viewer, from ``main.py``) or print the help."""
     parser = build_parser(extra)
@@ -151,10 +183,14 @@ def main(argv=None, extra=(), default=None) -> int:
         return 0
     try:
         _refuse_empty_strings(parser, args)
-        return args.func(args) if getattr(args, "func", None) else default()
+        with _terminate_as_interrupt():
+            return args.func(args) if getattr(args, "func", None) else default()
     except NJFError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except Terminated:
+        print("terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

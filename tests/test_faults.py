@@ -81,10 +81,22 @@ def _interrupt(proc: subprocess.Popen, sig: int) -> tuple[int, str]:
     return proc.returncode, err
 
 
-def _assert_interrupted_cleanly(rc: int, err: str, sig: int) -> None:
-    """SIGKILL: nothing to say. SIGINT: ``interrupted``, status 130, no traceback (or the job had finished)."""
-    if sig == signal.SIGINT and rc != 0:
-        assert rc == 130 and err.strip().splitlines()[-1:] == ["interrupted"] and "Traceback" not in err, err[-2000:]
+def _clear_temporaries_before(sig: int, folder: Path) -> None:
+    """Before a SIGINT or SIGTERM run: remove what an earlier SIGKILLed run left, so what remains is its own."""
+    if sig != signal.SIGKILL:
+        for stale in folder.rglob(".*"):
+            stale.unlink()
+
+
+def _assert_interrupted_cleanly(rc: int, err: str, sig: int, folder: Path) -> None:
+    """SIGKILL: nothing to say. SIGINT: ``interrupted``, status 130, no traceback (or the job had finished).
+    SIGTERM: ``terminated``, status 143 (Python's default ended at once, leaving the temporary file of a write).
+    Either: no temporary file left in ``folder``."""
+    if sig in (signal.SIGINT, signal.SIGTERM) and rc != 0:
+        word, status = ("interrupted", 130) if sig == signal.SIGINT else ("terminated", 143)
+        assert rc == status and err.strip().splitlines()[-1:] == [word] and "Traceback" not in err, err[-2000:]
+    if sig != signal.SIGKILL:
+        assert not [p.name for p in folder.rglob(".*")], sorted(folder.rglob(".*"))
     if sig == signal.SIGKILL:
         assert rc in (0, -signal.SIGKILL), (rc, err[-2000:])
 
@@ -113,13 +125,14 @@ def test_generate_killed_and_interrupted_then_resumed_equals_one_run(tmp_path):
     argv = ["generate", "arap", "--mesh", mesh, "--out", out, *GENERATE]
     rng = random.Random(6)
     kills = []
-    for sig in (signal.SIGKILL, signal.SIGINT, signal.SIGKILL):
+    for sig in (signal.SIGKILL, signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        _clear_temporaries_before(sig, out)
         before = _check_finished_samples(out)
         proc = _start(argv, env)
         if _wait_for(lambda: _check_finished_samples(out) > before, proc):
             time.sleep(rng.uniform(0.0, 0.4))  # somewhere inside a later sample's solve or write
         rc, err = _interrupt(proc, sig)
-        _assert_interrupted_cleanly(rc, err, sig)
+        _assert_interrupted_cleanly(rc, err, sig, out)
         kills.append((sig.name, rc, _check_finished_samples(out)))
     print(f"generate: (signal, exit status, finished samples) after each run: {kills}")
     assert any(rc != 0 for _, rc, _ in kills), f"no job was interrupted before it finished: {kills}"
@@ -178,13 +191,14 @@ def test_train_killed_and_interrupted_then_resumed_equals_one_run(tmp_path):
     model = tmp_path / "killed.safetensors"
     rng = random.Random(7)
     kills = []
-    for sig in (signal.SIGKILL, signal.SIGINT, signal.SIGKILL):
+    for sig in (signal.SIGKILL, signal.SIGTERM, signal.SIGINT, signal.SIGKILL):
+        _clear_temporaries_before(sig, tmp_path)
         epoch = _check_train_files(model)
         proc = _start(["train", "--data", data, "--out", model, *TRAIN, *(["--resume"] if epoch else [])], env)
         if _wait_for(lambda: _state_file(model).exists() and _check_train_files(model) > epoch, proc):
             time.sleep(rng.uniform(0.0, 0.5))  # inside a later epoch, or while it writes its files
         rc, err = _interrupt(proc, sig)
-        _assert_interrupted_cleanly(rc, err, sig)
+        _assert_interrupted_cleanly(rc, err, sig, tmp_path)
         kills.append((sig.name, rc, _check_train_files(model)))
     print(f"train: (signal, exit status, epochs in the state) after each run: {kills}")
     assert any(rc != 0 for _, rc, _ in kills), f"no job was interrupted before it finished: {kills}"
