@@ -86,7 +86,13 @@ def save_model(path, model: NJF, description: dict, extras: dict[str, np.ndarray
         From :func:`describe`, possibly with ``metrics`` etc. added.
     extras : dict of str to array, optional
         Arrays stored beside the weights (``extra.<name>``).
+
+    Raises
+    ------
+    ModelFileError
+        The description is one :func:`load_model` would refuse (nothing is written).
     """
+    _check_description(Path(path), description)
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     for k, v in (extras or {}).items():
         tensors[f"extra.{k}"] = torch.as_tensor(np.ascontiguousarray(v))

@@ -1,6 +1,7 @@
 """The viewer's state without a window: handles, poses, undo, coalescing, ground truth, overlays, bad files."""
 from __future__ import annotations
 
+import json
 import threading
 import time
 from pathlib import Path
@@ -16,8 +17,8 @@ from app.scene import inference_options, open_scene
 from app.state import ERROR, WARNING, ViewerState
 from app.worker import LatestWorker
 from njf import metrics
-from njf.checkpoint import describe, save_model
-from njf.errors import NJFError, OptionsError
+from njf.checkpoint import FORMAT, FORMAT_VERSION, describe, save_model, write_safetensors
+from njf.errors import ModelFileError, NJFError, OptionsError
 from njf.evaluate import place
 from njf.features import FeatureOptions
 from njf.model import NJF, JacobianMLP
@@ -329,7 +330,13 @@ def test_bad_files_leave_a_message_and_the_scene(tmp_path, files):
     (tmp_path / "broken.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n")
     wrong_z = tmp_path / "wrong_z.safetensors"
     model = NJF(JacobianMLP(scene.mesh.features.shape[1], 9))
-    save_model(wrong_z, model, describe(model, FeatureOptions(), z=scene.z_spec))  # 6 handles, 9 inputs
+    # 6 handles, 9 inputs: save_model refuses to write this, so it is written as an edited file would be
+    write_safetensors(wrong_z, {f"model.{k}": v for k, v in model.state_dict().items()},
+                      {"format": FORMAT, "format_version": str(FORMAT_VERSION),
+                       "description": json.dumps(describe(model, FeatureOptions(), z=scene.z_spec))})
+    with pytest.raises(ModelFileError, match="6 handles make a code of length 18, but the network takes 9"):
+        save_model(tmp_path / "refused.safetensors", model, describe(model, FeatureOptions(), z=scene.z_spec))
+    assert not (tmp_path / "refused.safetensors").exists()
     attempts = [(state.open_path, (str(tmp_path / "missing.obj"),), "missing.obj"),
                 (state.open_path, (str(tmp_path / "junk.safetensors"),), "not a model file"),
                 (state.open_path, (str(tmp_path / "broken.obj"),), "broken.obj"),
