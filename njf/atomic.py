@@ -3,6 +3,10 @@
 A write that fails (a full disk, a read-only or missing folder, a quota) leaves
 the destination as it was, removes its temporary file and raises
 :class:`WriteError`, one line naming the destination and the reason.
+
+A symbolic link is written through (its target is replaced, the link stays), and
+a destination that is not a regular file is refused: renaming onto ``/dev/null``
+as root replaces the device itself with a regular file, for every program.
 """
 from __future__ import annotations
 
@@ -12,6 +16,7 @@ import tempfile
 from pathlib import Path
 
 from .errors import NJFError
+from .files import what_it_is
 
 
 class WriteError(NJFError, OSError):
@@ -44,11 +49,16 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
     WriteError
     """
     path = Path(path)
+    target = Path(os.path.realpath(path)) if path.is_symlink() else path  # the link stays, its target is written
     tmp = None
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.",
-                                   suffix=suffix if suffix is not None else path.suffix + ".tmp", dir=path.parent)
+        with contextlib.suppress(FileNotFoundError, NotADirectoryError):
+            kind = what_it_is(os.stat(target).st_mode)
+            if kind is not None:
+                raise WriteError(f"{path}: cannot write (it is {kind}, not a regular file)")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.",
+                                   suffix=suffix if suffix is not None else target.suffix + ".tmp", dir=target.parent)
         os.close(fd)
         umask = os.umask(0)
         os.umask(umask)
@@ -56,7 +66,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
         yield Path(tmp)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        os.replace(tmp, target)
     except BaseException as err:
         if tmp is not None:
             with contextlib.suppress(OSError):
@@ -64,7 +74,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
         if isinstance(err, OSError) and not isinstance(err, WriteError):
             reason = err.strerror or " ".join(str(err).split()) or type(err).__name__
             in_the_way = isinstance(err, (FileExistsError, NotADirectoryError)) and tmp is None
-            blocker = _file_in_the_way(path.parent) if in_the_way else None
+            blocker = _file_in_the_way(target.parent) if in_the_way else None
             if blocker is not None:  # mkdir says "File exists" or "Not a directory", naming neither
                 reason = f"{blocker} is a file, not a folder"
             raise WriteError(f"{path}: cannot write ({reason})") from None

@@ -33,15 +33,25 @@ class NotARegularFile(OSError):
     """The path exists but names a directory, a device, a pipe or a socket (``str()`` is the reason)."""
 
 
-def _kind(mode: int) -> str | None:
-    """What a non-regular file is, or ``None`` for a regular file."""
+def what_it_is(mode: int) -> str | None:
+    """What a non-regular file is (``"a directory"``, ``"a named pipe"``, ...), or ``None`` for a regular file.
+
+    Parameters
+    ----------
+    mode : int
+        ``st_mode`` of :func:`os.stat`.
+    """
     if stat.S_ISREG(mode):
         return None
-    if stat.S_ISDIR(mode):
-        return "is a directory"
-    what = ("a named pipe" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else
-            "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "not a file")
-    return f"not a regular file ({what})"
+    return ("a directory" if stat.S_ISDIR(mode) else "a named pipe" if stat.S_ISFIFO(mode) else
+            "a socket" if stat.S_ISSOCK(mode) else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else
+            "not a file")
+
+
+def _kind(mode: int) -> str | None:
+    """Why a non-regular file cannot be read, or ``None`` for a regular file."""
+    what = what_it_is(mode)
+    return None if what is None else "is a directory" if what == "a directory" else f"not a regular file ({what})"
 
 
 def regular_size(path: str | os.PathLike) -> int:

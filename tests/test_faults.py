@@ -15,11 +15,13 @@ folder read-only (not as root) the real thing is tested too.
 """
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import os
 import random
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -304,6 +306,31 @@ def test_a_file_where_a_folder_should_be_is_named(tmp_path):
             atomic.write_bytes_atomic(path, b"new")
         assert str(err.value) == f"{path}: cannot write ({tmp_path / 'file'} is a file, not a folder)"
     assert (tmp_path / "file").read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+def test_a_destination_that_is_not_a_regular_file_is_refused_and_links_are_written_through(tmp_path):
+    """os.replace onto a device or pipe replaced it with a regular file: as root, --out /dev/null broke /dev/null."""
+    os.mkfifo(tmp_path / "pipe.obj")
+    (tmp_path / "folder.obj").mkdir()
+    targets = {"pipe.obj": "a named pipe", "folder.obj": "a directory"}
+    with contextlib.suppress(PermissionError):  # a device node needs root (CI and this machine run as root)
+        os.mknod(tmp_path / "null.obj", 0o666 | stat.S_IFCHR, os.makedev(1, 3))
+        targets["null.obj"] = "a device"
+    for name, kind in targets.items():
+        with pytest.raises(atomic.WriteError) as err:
+            atomic.write_bytes_atomic(tmp_path / name, b"new")
+        assert str(err.value) == f"{tmp_path / name}: cannot write (it is {kind}, not a regular file)"
+    assert stat.S_ISFIFO(os.stat(tmp_path / "pipe.obj").st_mode) and (tmp_path / "folder.obj").is_dir()
+    if "null.obj" in targets:
+        assert stat.S_ISCHR(os.stat(tmp_path / "null.obj").st_mode)
+    (tmp_path / "real.obj").write_bytes(b"old")
+    (tmp_path / "link.obj").symlink_to("real.obj")
+    (tmp_path / "dangling.obj").symlink_to(tmp_path / "new" / "made.obj")
+    atomic.write_bytes_atomic(tmp_path / "link.obj", b"new")  # the link stays, its target changes
+    atomic.write_bytes_atomic(tmp_path / "dangling.obj", b"made")
+    assert (tmp_path / "link.obj").is_symlink() and (tmp_path / "real.obj").read_bytes() == b"new"
+    assert (tmp_path / "dangling.obj").is_symlink() and (tmp_path / "new" / "made.obj").read_bytes() == b"made"
+    assert not [p for p in tmp_path.rglob(".*")]
 
 
 @pytest.mark.parametrize("fault", ["disk full", "read-only folder"])
