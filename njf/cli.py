@@ -146,6 +146,12 @@ def _refuse_empty_strings(parser: argparse.ArgumentParser, args: argparse.Namesp
         words.append(word)
 
 
+def _printable(text: str) -> str:
+    """``text`` with control characters escaped (``\\n``, ``\\x1b``): a file named ``a<newline>b.obj`` made
+    the one-line error two lines, and escape sequences in a name recoloured the terminal."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM, raised like Ctrl+C so that the files being written are finished or removed.
 
@@ -186,7 +192,7 @@ def main(argv=None, extra=(), default=None) -> int:
         with _terminate_as_interrupt():
             return args.func(args) if getattr(args, "func", None) else default()
     except NJFError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {_printable(str(e))}", file=sys.stderr)
         return 2
     except Terminated:
         print("terminated", file=sys.stderr)
@@ -199,7 +205,7 @@ def main(argv=None, extra=(), default=None) -> int:
         return 2
     except OSError as e:  # a file or folder the OS refuses (permissions, a full disk): it names the file
         where = f"{e.filename}: " if e.filename else ""
-        print(f"error: {where}{e.strerror or ' '.join(str(e).split())}", file=sys.stderr)
+        print(f"error: {_printable(where + (e.strerror or ' '.join(str(e).split())))}", file=sys.stderr)
         return 2
 
 

@@ -463,6 +463,14 @@ def test_empty_arguments_are_refused_before_anything_runs(model, tmp_path, monke
     assert list(tmp_path.iterdir()) == []
 
 
+def test_control_characters_in_names_stay_on_one_line(tmp_path, capsys):
+    """A file name holding a newline split the one-line error in two; an escape sequence recoloured the terminal."""
+    for name, shown in (("bad\nname.obj", "bad\\nname.obj"), ("red\x1b[31m.obj", "red\\x1b[31m.obj"),
+                        ("ünï ☃.obj", "ünï ☃.obj")):
+        rc, err = run_main(["check", tmp_path / name], capsys)
+        assert err.splitlines() == [f"error: {tmp_path}/{shown}: no such file"] and rc == 2
+
+
 def test_json_nested_too_deeply_is_one_line(model, data, tmp_path, capsys):
     """json.loads("[" * 100000) raises RecursionError, which every reader's `except ValueError` let through."""
     deep = "[" * 100_000
