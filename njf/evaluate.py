@@ -331,7 +331,7 @@ def evaluate_model(mesh: PreparedMesh, predictor, dataset, indices, transfer: Su
             "no_deformation": summarize(reference), "per_sample": per_sample}
 
 
-def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: bool = False) -> dict:
+def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: bool = False, note=None) -> dict:
     """``eval``: load a model and a dataset, optionally another triangulation, and evaluate.
 
     Parameters
@@ -343,6 +343,8 @@ def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: boo
         Another triangulation of the dataset's source surface (ground truth is transferred).
     split : {"all", "val", "train"}
     progress : bool
+    note : callable(str), optional
+        Called with :meth:`njf.dataset.Dataset.unfinished_note` when the set is not finished.
 
     Returns
     -------
@@ -355,6 +357,8 @@ def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: boo
 
     model, desc, _ = load_model(model_path)
     dataset = Dataset(data)
+    if note is not None and dataset.unfinished_note():
+        note(dataset.unfinished_note())
     indices = split_indices(dataset, desc, split)
     if not indices:
         raise NJFError(f"{data}: no finished samples" + ("" if split == "all" else f" in the {split} split"))
@@ -643,7 +647,8 @@ def _cmd_eval(args) -> int:
     from .runtime import set_threads
 
     set_threads(args.threads)
-    results = evaluate(args.model, args.data, args.mesh, args.split, progress=not args.json)
+    results = evaluate(args.model, args.data, args.mesh, args.split, progress=not args.json,
+                       note=lambda line: print(f"note: {line}", file=sys.stderr))
     print(json.dumps(results) if args.json else _table(results))
     return 0
 

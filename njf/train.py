@@ -81,6 +81,7 @@ import hashlib
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -759,6 +760,8 @@ class _Run:
                            f"slower than float32); use --precision float32")
         self.t_start = time.perf_counter()
         self.dataset = Dataset(data)
+        if procs.main and self.dataset.unfinished_note():
+            print(f"note: {self.dataset.unfinished_note()}", file=sys.stderr)
         identity = dataset_identity(self.dataset)
         if info and info["dataset"] != identity:
             raise NJFError(f"--resume: {data} is not the dataset the interrupted run trained on")

@@ -26,7 +26,7 @@ from app import shaders as app_shaders
 from app.cli import add_parser as add_view_parser
 from njf import cli
 from njf.checkpoint import describe, save_model
-from njf.dataset import sample_path, write_json, write_sample
+from njf.dataset import dropped_path, sample_path, write_dropped, write_json, write_sample
 from njf.errors import NJFError
 from njf.features import FeatureOptions
 from njf.mesh import load_mesh, mesh_hash
@@ -461,6 +461,25 @@ def test_empty_arguments_are_refused_before_anything_runs(model, tmp_path, monke
         rc, err = run_main(command, capsys)
         assert assert_clean(rc, err, expected.split()[-3], " ".join(map(str, command))) == f"error: {expected}"
     assert list(tmp_path.iterdir()) == []
+
+
+def test_an_unfinished_data_set_is_noted_by_train_and_eval(model, data, tmp_path, capsys):
+    """A generator stopped early (or one shard of several) left a set that trained and evaluated silently."""
+    import shutil
+
+    part = shutil.copytree(data, tmp_path / "part")
+    sample_path(part, 1).unlink()
+    write_dropped(dropped_path(part, 1), "did not converge")  # dropped counts as finished
+    for k in (2, 4):
+        sample_path(part, k).unlink()
+    line = (f"note: {part}: 4 of its 6 samples are finished, 2 not generated yet (rerun generate to finish them); "
+            "using the 3 there")
+    for command in (["eval", "--model", model, "--data", part, "--json"],
+                    ["train", "--data", part, "--out", tmp_path / "m.safetensors", *TRAIN]):
+        rc, err = run_main(command, capsys)
+        assert rc == 0 and line in err.splitlines(), err[-2000:]
+    rc, err = run_main(["eval", "--model", model, "--data", data, "--json"], capsys)
+    assert rc == 0 and "note:" not in err
 
 
 def test_control_characters_in_names_stay_on_one_line(tmp_path, capsys):
