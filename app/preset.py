@@ -533,7 +533,6 @@ def save_preset(path, preset: Preset) -> Path:
     path = Path(path)
     if path.suffix.lower() != ".json":
         path = path / FILE_NAME
-    path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(to_dict(preset, path.parent), indent=2) + "\n"
     write_bytes_atomic(path, text.encode())
     return path

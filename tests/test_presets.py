@@ -21,6 +21,7 @@ from app.preset import (GROUND_TRUTH, PRESETS, MeshSource, Method, Overlay, Patc
 from app.scene import inference_options, open_scene
 from app.state import ViewerState
 from app.views import View
+from njf.atomic import WriteError
 from njf.checkpoint import describe, load_model, save_model
 from njf.errors import NJFError
 from njf.features import FeatureOptions
@@ -227,6 +228,9 @@ def test_save_and_load_round_trip_every_field(tmp_path, tiny):
     assert loaded == preset and loaded.path == written.resolve()
     again = save_preset(tmp_path / "again.json", loaded)
     assert load_preset(again) == preset
+    with pytest.raises(WriteError) as err:  # its own mkdir said "[Errno 17] File exists: ..." as an OSError
+        save_preset(again / "inside", loaded)
+    assert str(err.value) == f"{again / 'inside' / 'preset.json'}: cannot write ({again} is a file, not a folder)"
 
 
 @pytest.mark.parametrize("name", SHIPPED)
