@@ -74,14 +74,14 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
         if isinstance(err, OSError) and not isinstance(err, WriteError):
             reason = err.strerror or " ".join(str(err).split()) or type(err).__name__
             in_the_way = isinstance(err, (FileExistsError, NotADirectoryError)) and tmp is None
-            blocker = _file_in_the_way(target.parent) if in_the_way else None
+            blocker = file_in_the_way(target.parent) if in_the_way else None
             if blocker is not None:  # mkdir says "File exists" or "Not a directory", naming neither
                 reason = f"{blocker} is a file, not a folder"
             raise WriteError(f"{path}: cannot write ({reason})") from None
         raise
 
 
-def _file_in_the_way(folder: Path) -> Path | None:
+def file_in_the_way(folder: Path) -> Path | None:
     """The existing non-folder among ``folder`` and its ancestors that stops ``mkdir(parents=True)``, if any."""
     for candidate in (folder, *folder.parents):
         if candidate.exists():

@@ -82,6 +82,7 @@ import scipy.sparse as sp
 
 from . import dataset as ds
 from . import uvdata
+from .atomic import file_in_the_way
 from .errors import MeshError, OptionsError
 from .features import MAX_POINTS, FeatureOptions
 from .files import NotARegularFile, parse_json, read_regular
@@ -677,7 +678,9 @@ def _make_folder(out: Path) -> None:
     try:
         (out / ds.SAMPLES_DIR).mkdir(parents=True, exist_ok=True)
     except OSError as err:  # a read-only parent, a file where a folder should be
-        raise ds.DatasetError(f"{out}: cannot create the data set folder ({err.strerror or err})") from None
+        blocker = file_in_the_way(out / ds.SAMPLES_DIR)
+        reason = f"{blocker} is a file, not a folder" if blocker is not None else err.strerror or err
+        raise ds.DatasetError(f"{out}: cannot create the data set folder ({reason})") from None
 
 
 def _remove_stale_temporaries(samples: Path, shard: tuple[int, int]) -> None:

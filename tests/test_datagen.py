@@ -234,6 +234,20 @@ def test_a_folder_refuses_other_settings(arap_set, tiny, tmp_path):
         datagen.generate("arap", out, 4, seed=3, resolution="coarse", progress=False)
 
 
+def test_a_file_in_the_way_of_the_folder_is_named(tiny, tmp_path):
+    """mkdir said only "Not a directory" or "File exists"."""
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "set").mkdir()
+    (tmp_path / "set" / "samples").write_text("x")
+    for out, blocker in ((tmp_path / "file" / "a" / "b", tmp_path / "file"),
+                         (tmp_path / "set", tmp_path / "set" / "samples")):
+        with pytest.raises(DatasetError) as err:
+            datagen.generate("arap", out, 1, mesh=tiny, progress=False)
+        assert str(err.value) == f"{out}: cannot create the data set folder ({blocker} is a file, not a folder)"
+    with pytest.raises(DatasetError, match="file: exists and is not a folder"):
+        datagen.generate("arap", tmp_path / "file", 1, mesh=tiny, progress=False)
+
+
 @pytest.mark.parametrize("kwargs, message", [
     ({"shard": "0/2"}, "--shard"), ({"shard": "3/2"}, "--shard"), ({"shard": "1-2"}, "--shard"),
     ({"count": 0}, "count"), ({"count": 10**8}, "count must be an integer from 1 to 10,000,000"), ({"seed": -1}, "seed"),
