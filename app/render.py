@@ -29,7 +29,6 @@ machine with the 20K-triangle critter, per 4096 x 3072 image: 3 s at 1x, 23 s at
 """
 from __future__ import annotations
 
-import argparse
 import io
 import json
 import time
@@ -38,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from njf.cli import DefaultsHelpFormatter
 from njf.errors import NJFError
 
 from . import overlays, views
@@ -616,14 +616,15 @@ def add_parser(subparsers) -> None:
     """Register the ``render`` command on an ``argparse`` subparsers object."""
     r = subparsers.add_parser("render", help="render a preset's figure headless: every view x configuration x "
                                              "method, composites, colorbar, turntable",
-                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                              formatter_class=DefaultsHelpFormatter)
     r.add_argument("preset", help="a shipped preset's name (presets/NAME), a preset folder or its preset.json")
     r.add_argument("--out", required=True, help="folder for the images")
     r.add_argument("--width", type=int, help="image width in pixels (default: the preset's)")
     r.add_argument("--height", type=int, help="image height in pixels (default: the preset's)")
-    r.add_argument("--supersample", type=int, help="render at this many times the size per axis, then downsample")
+    r.add_argument("--supersample", type=int,
+                   help="render at this many times the size per axis, then downsample (default: the preset's)")
     r.add_argument("--transparent", action="store_true", help="transparent background (PNG alpha)")
-    r.add_argument("--turntable", type=int, help="frames of a turntable of the first view")
+    r.add_argument("--turntable", type=int, help="frames of a turntable of the first view (default: the preset's)")
     r.add_argument("--mp4", action="store_true", help="also encode the turntable as MP4 (needs imageio-ffmpeg)")
     r.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's choice)")
     r.set_defaults(func=_cmd_render)

@@ -27,7 +27,6 @@ against the committed files).
 """
 from __future__ import annotations
 
-import argparse
 import io
 import sys
 from pathlib import Path
@@ -35,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from njf.atomic import write_bytes_atomic
+from njf.cli import DefaultsHelpFormatter
 from njf.errors import NJFError
 
 #: Where the generated files live (committed).
@@ -242,7 +242,7 @@ def _cmd_shaders(args) -> int:
 def add_parser(subparsers) -> None:
     """Register the ``shaders`` command on an ``argparse`` subparsers object."""
     s = subparsers.add_parser("shaders", help="generate the matcap materials and colormaps in shaders/",
-                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                              formatter_class=DefaultsHelpFormatter)
     s.add_argument("--out", default=str(SHADERS), help="folder to write into")
     s.add_argument("--size", type=int, default=SIZE, help="matcap edge length in pixels")
     s.set_defaults(func=_cmd_shaders)

@@ -19,6 +19,18 @@ import time
 from .errors import NJFError, OptionsError
 
 
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """Help that ends with ``(default: X)`` where there is a default to state: not for required
+    options, flags, unset options (``None``) or help that already names its default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.required or action.default is None or action.default is False or action.default == argparse.SUPPRESS \
+                or "default" in text:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
 def _cmd_check(args) -> int:
     from .mesh import load_checked
 

@@ -33,7 +33,6 @@ component's mass centroid stays where the source's is.
 """
 from __future__ import annotations
 
-import argparse
 import errno
 import json
 import sys
@@ -45,6 +44,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_model
+from .cli import DefaultsHelpFormatter
 from .errors import ModelFileError, NJFError
 from .features import FeatureOptions
 from .files import NotARegularFile, parse_json, read_regular
@@ -664,7 +664,7 @@ def _cmd_predict(args) -> int:
 def add_parser(subparsers) -> None:
     """Register the ``eval`` and ``predict`` commands on an ``argparse`` subparsers object."""
     e = subparsers.add_parser("eval", help="L2-V/J/N, fold-overs, distortion and live Hz of a model on a dataset",
-                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                              formatter_class=DefaultsHelpFormatter)
     e.add_argument("--model", required=True, help="model file from train")
     e.add_argument("--data", required=True, help="dataset folder")
     e.add_argument("--mesh", help="another triangulation of the source surface (ground truth is transferred)")

@@ -8,6 +8,7 @@ is reported as such. A few cases run as real ``python main.py`` processes.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import re
@@ -480,6 +481,20 @@ def test_an_unfinished_data_set_is_noted_by_train_and_eval(model, data, tmp_path
         assert rc == 0 and line in err.splitlines(), err[-2000:]
     rc, err = run_main(["eval", "--model", model, "--data", data, "--json"], capsys)
     assert rc == 0 and "note:" not in err
+
+
+def test_every_help_states_real_defaults_only(capsys):
+    """eval and render said "(default: None)" for required and unset options and "(default: False)" for flags."""
+    sub = next(a for a in cli.build_parser(COMMANDS)._actions if isinstance(a, argparse._SubParsersAction))
+    parsers = dict(sub.choices)
+    for name, parser in list(parsers.items()):
+        nested = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        parsers |= {f"{name} {k}": p for a in nested for k, p in a.choices.items()}
+    for name, parser in parsers.items():
+        text = parser.format_help()
+        assert "(default: None)" not in text and "(default: False)" not in text, name
+    assert "--split {all,val,train}" in parsers["eval"].format_help()
+    assert "(default: all)" in " ".join(parsers["eval"].format_help().split())
 
 
 def test_control_characters_in_names_stay_on_one_line(tmp_path, capsys):
