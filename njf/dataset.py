@@ -495,16 +495,18 @@ class Dataset:
         return self._listed(_SAMPLE_NAME)
 
     def unfinished_note(self) -> str | None:
-        """A line saying how many of the ``count`` samples are neither written nor dropped, or ``None`` if none.
+        """A line saying how many of the ``count`` samples are neither written nor dropped, or ``None`` if none
+        are (or if none is written: then there is nothing to use, and the caller says that).
 
         A generator stopped early (or a shard of several not run yet) leaves a set that trains and
         evaluates on what is there; the line says so, so a partial set is not mistaken for a whole one.
         """
-        done = len(self.indices()) + len(self._listed(_DROPPED_NAME))
-        if done >= self.count:
+        written = len(self.indices())
+        done = written + len(self._listed(_DROPPED_NAME))
+        if done >= self.count or not written:
             return None
         return (f"{self.path}: {done:,} of its {self.count:,} samples are finished, {self.count - done:,} not generated "
-                f"yet (rerun generate to finish them); using the {len(self.indices()):,} there")
+                f"yet (rerun generate to finish them); using the {written:,} there")
 
     def sample(self, k: int) -> dict[str, np.ndarray]:
         """Sample ``k``; :class:`DatasetError` names a missing or corrupt file.
