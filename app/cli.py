@@ -1,8 +1,9 @@
 """The ``view`` command: ``python main.py view [--mesh FILE] [--model FILE] [--resolution R] ...``.
 
 ``add_parser`` registers it on the project's command line (:mod:`njf.cli`);
-``run_default`` is what a bare ``python main.py`` opens: the default scene (the
-critter with an untrained model, or whatever the options name). Failures while
+``run_default`` is what a bare ``python main.py`` and a bare ``view`` open: the default
+scene (the ``critter-arap`` preset; the critter with an untrained model where the shipped
+model file is missing). Failures while
 starting (a missing file, no display) raise :class:`njf.NJFError` with one line for
 the caller to print; once the window is open, they become lines in its messages panel.
 """
@@ -64,6 +65,11 @@ def _cmd_view(args) -> int:
         scene = scene_arguments(preset)
         return start(options, scene["mesh_path"], scene["model_path"], scene["resolution"], scene["repair"],
                      preset=preset)
+    if args.mesh is None and args.model is None and args.uv is None:
+        if args.resolution is None:
+            return run_default(options)  # what a bare `python main.py` opens, with these options
+        if DEFAULT_MODEL.exists():  # the shipped model is triangulation-agnostic: any resolution of the critter
+            return start(options, None, DEFAULT_MODEL, args.resolution)
     return start(options, args.mesh, args.model, args.resolution, args.repair, uv=args.uv)
 
 
@@ -71,7 +77,8 @@ def add_parser(subparsers) -> None:
     """Register the ``view`` command on an ``argparse`` subparsers object."""
     v = subparsers.add_parser("view", help="the interactive viewer: drag handles or pose sliders, see the prediction")
     v.add_argument("--mesh", help="mesh file to deform (default: the model's training mesh, or the critter)")
-    v.add_argument("--model", help="model file from train (default: an untrained model, the identity map)")
+    v.add_argument("--model", help="model file from train (default: the shipped critter-arap model on the critter, "
+                                   "an untrained model, the identity map, on a mesh file)")
     v.add_argument("--resolution", choices=RESOLUTIONS,
                    help=f"use the procedural critter at this resolution (without a model: "
                         f"{ViewerOptions.resolution})")
@@ -94,13 +101,13 @@ DEFAULT_PRESET = Path(__file__).resolve().parents[1] / "presets" / "critter-arap
 DEFAULT_MODEL = DEFAULT_PRESET / "model.safetensors"
 
 
-def run_default() -> int:
-    """Open the default scene (what a bare ``python main.py`` does): the ``critter-arap`` preset, the shipped
-    ARAP model on the medium (20K-triangle) critter at rest, in the preset's first view; the critter with
+def run_default(options: ViewerOptions | None = None) -> int:
+    """Open the default scene (what a bare ``python main.py`` or ``view`` does): the ``critter-arap`` preset, the
+    shipped ARAP model on the medium (20K-triangle) critter at rest, in the preset's first view; the critter with
     the untrained model if the model file is missing."""
     from .preset import load_preset, scene_arguments
 
-    options = ViewerOptions()
+    options = options or ViewerOptions()
     if not DEFAULT_MODEL.exists():
         return start(options)
     preset = load_preset(DEFAULT_PRESET)

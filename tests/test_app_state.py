@@ -1,6 +1,7 @@
 """The viewer's state without a window: handles, poses, undo, coalescing, ground truth, overlays, bad files."""
 from __future__ import annotations
 
+import argparse
 import json
 import threading
 import time
@@ -405,12 +406,26 @@ def test_default_scene_is_the_critter_arap_preset_at_rest(monkeypatch):
     import app.cli as cli
 
     seen = {}
-    monkeypatch.setattr(cli, "start", lambda options, *args, **kw: seen.update(args=args, kw=kw) or 0)
+    monkeypatch.setattr(cli, "start", lambda options, *args, **kw: seen.update(options=options, args=args, kw=kw) or 0)
     assert cli.run_default() == 0
     mesh, model, resolution, repair = seen["args"]
     assert mesh is None and Path(model) == cli.DEFAULT_MODEL and resolution == "medium" and not repair
     preset = seen["kw"]["preset"]
     assert next(iter(preset.configurations)) == "rest" and next(iter(preset.views)) == "three-quarter"
+    # a bare `view` opened the critter with an untrained model; now it is the same scene, with its options
+    parser = argparse.ArgumentParser()
+    cli.add_parser(parser.add_subparsers())
+    views = {}
+    for argv in ([], ["--threads", "1", "--no-compile"], ["--resolution", "fine"], ["--mesh", "m.obj"]):
+        args = parser.parse_args(["view", *argv])
+        assert args.func(args) == 0
+        views[tuple(argv)] = (seen["options"], seen["args"], seen["kw"])
+    assert Path(views[()][1][1]) == cli.DEFAULT_MODEL and views[()][2]["preset"] == preset
+    options, _, kw = views[("--threads", "1", "--no-compile")]
+    assert options.threads == 1 and not options.compile and kw["preset"] == preset
+    _, (mesh, model, resolution), kw = views[("--resolution", "fine")]
+    assert mesh is None and Path(model) == cli.DEFAULT_MODEL and resolution == "fine" and "preset" not in kw
+    assert views[("--mesh", "m.obj")][1][:2] == ("m.obj", None)  # a mesh file: the identity map
     monkeypatch.setattr(cli, "DEFAULT_MODEL", cli.DEFAULT_PRESET / "missing.safetensors")
     assert cli.run_default() == 0 and seen["args"] == () and "preset" not in seen["kw"]
 
