@@ -35,6 +35,7 @@ from . import overlays
 from .camera import Camera, Drag, pick
 from .options import GROUND_TRUTH_LAYOUTS
 from .scene import UV_CHOICES, triangulations
+from .screenshots import ScreenshotSettings, save_screenshot
 from .state import ERROR, WARNING, ViewerState
 from .uvstate import SOURCE_LABELS
 from .uvview import UVView
@@ -100,6 +101,19 @@ class Viewer:
         self._press: tuple[float, float] | None = None  # where a click in a UV scene started
         self._open_uv: str | None = None  # open meshes as UV scenes showing this map
         self._triangulation = 0
+        self.screenshots = ScreenshotSettings()
+
+    def screenshot(self) -> Path | None:
+        """Write the 3D view (no interface) as the next PNG of :attr:`screenshots`; says where, or why not."""
+        settings = self.screenshots
+        try:
+            pixels = ps.screenshot_to_buffer(transparent_bg=settings.transparent, vertical_flip=True)
+            path = save_screenshot(settings, self.state.scene.label, pixels)
+        except (NJFError, OSError) as e:
+            self.state.say(str(e), ERROR)
+            return None
+        self.state.say(f"saved {path}")
+        return path
 
     def files_dropped(self, paths) -> None:
         """Polyscope's files-dropped callback: open the mesh and/or model files dropped onto the window."""
@@ -486,6 +500,12 @@ class Viewer:
             psim.SameLine()
             if psim.SmallButton(f"forget##view{k}"):
                 del session.views[name]
+        shots = self.screenshots
+        _, shots.folder = psim.InputText("screenshot folder", shots.folder)
+        if psim.Button("Screenshot"):
+            self.screenshot()
+        psim.SameLine()
+        _, shots.transparent = psim.Checkbox("transparent background", shots.transparent)
 
     def _stats_section(self) -> None:
         state = self.state

@@ -169,6 +169,30 @@ def test_overlays_ground_truth_and_a_bad_file_in_the_window(app, tmp_path):
     assert not ps.has_surface_mesh(viewer.TRUTH)
 
 
+def test_the_screenshot_button_writes_numbered_pngs_atomically(app, tmp_path):
+    """polyscope's own button writes screenshot_000000.png into the working folder with a plain write."""
+    from app.screenshots import file_stem, next_path
+    from app.shaders import read_png
+
+    state, v = app
+    v.screenshots.folder = str(tmp_path / "shots")
+    first = v.screenshot()
+    v.screenshots.transparent = True
+    second = v.screenshot()
+    stem = file_stem(state.scene.label)
+    assert stem == "handles.safetensors" and state.messages[-1].text == f"saved {second}"
+    assert (first.name, second.name) == (f"{stem}-0001.png", f"{stem}-0002.png")
+    assert read_png(first).shape == (800, 1280, 3) and read_png(second).shape == (800, 1280, 4)
+    (tmp_path / "shots" / f"{stem}-0041.png").write_bytes(b"")  # numbering goes on past the highest
+    assert next_path(tmp_path / "shots", state.scene.label).name == f"{stem}-0042.png"
+    assert sorted(p.name for p in (tmp_path / "shots").iterdir()) == [f"{stem}-0001.png", f"{stem}-0002.png",
+                                                                      f"{stem}-0041.png"]  # no temporaries
+    assert file_stem("  ..//  ") == "njf" and file_stem("A b (C)") == "a-b-c"
+    v.screenshots.folder = str(first)  # a file: one message, no file, the viewer goes on
+    assert v.screenshot() is None and state.messages[-1].level == ERROR
+    assert state.messages[-1].text == f"{first}/{stem}-0001.png: cannot write ({first} is a file, not a folder)"
+
+
 SCREENSHOT = EGL_WINDOW + textwrap.dedent("""
     import torch
     from app.scene import inference_options, open_scene

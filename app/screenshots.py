@@ -1,0 +1,65 @@
+"""The viewer's screenshots: numbered PNGs of the 3D view (without the interface), written atomically.
+
+polyscope's own "Screenshot" button (in its panel) writes ``screenshot_000000.png`` into the
+working folder with a plain write; the viewer's button writes ``FOLDER/<scene>-0001.png``
+through :mod:`njf.atomic`, opaque or with a transparent background. Figures for a paper
+(several views, supersampled, composites) come from ``python main.py render`` instead.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .shaders import write_png
+
+_UNSAFE = re.compile(r"[^a-z0-9._]+")
+
+
+@dataclass
+class ScreenshotSettings:
+    """What the screenshot button writes (edited in the viewer's "Presets and views" panel).
+
+    Attributes
+    ----------
+    folder : str
+        Folder of the PNGs, created when needed (relative: to the working folder).
+    transparent : bool
+        Transparent background (PNG alpha) instead of the window's background.
+    """
+
+    folder: str = "screenshots"
+    transparent: bool = False
+
+
+def file_stem(label: str) -> str:
+    """A file-name-safe stem of a scene label: ``"model.safetensors on the critter (medium)"`` ->
+    ``"model.safetensors-on-the-critter-medium"`` (at most 60 characters; ``"njf"`` if nothing is left)."""
+    return _UNSAFE.sub("-", label.lower()).strip("-.")[:60].rstrip("-.") or "njf"
+
+
+def next_path(folder: str | Path, label: str) -> Path:
+    """``folder/<stem>-NNNN.png`` numbered one past the highest such file there (``-0001`` in a new folder)."""
+    folder, stem = Path(folder), file_stem(label)
+    pattern = re.compile(re.escape(stem) + r"-(\d{4,})\.png")
+    taken = [int(m[1]) for m in map(pattern.fullmatch, (p.name for p in folder.glob(f"{stem}-*.png"))) if m] \
+        if folder.is_dir() else []
+    return folder / f"{stem}-{max(taken, default=0) + 1:04d}.png"
+
+
+def save_screenshot(settings: ScreenshotSettings, label: str, pixels: np.ndarray) -> Path:
+    """Write ``pixels`` (h, w, 4) uint8, as polyscope's ``screenshot_to_buffer`` returns them, to the next path.
+
+    The alpha channel is kept only for a transparent screenshot.
+
+    Raises
+    ------
+    njf.atomic.WriteError
+        The folder or file cannot be written (one line naming the file).
+    """
+    if not settings.folder.strip():
+        settings.folder = ScreenshotSettings.folder
+    image = pixels if settings.transparent else np.ascontiguousarray(pixels[..., :3])
+    return write_png(next_path(settings.folder, label), image)
