@@ -259,6 +259,11 @@ def _predictor(net, mesh: PreparedMesh, inference: InferenceOptions, say) -> Pre
     return Predictor(net, mesh, inference)
 
 
+def cache_note(mesh: PreparedMesh) -> tuple[str, ...]:
+    """The warning for preprocessing that could not be stored in the on-disk cache (so reopening recomputes it)."""
+    return () if mesh.cache_note is None else (mesh.cache_note,)
+
+
 def compile_note(predictor: Predictor) -> tuple[str, ...]:
     """The warning for a live path whose compilation failed (none while it is still compiling)."""
     if predictor.compile_error is None:
@@ -299,7 +304,7 @@ def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
     predictor = _predictor(model.net, mesh, inference, say)
     parameters = _parameters(z_spec) if z_spec["kind"] == "pose" else ()
     return Scene(label, mesh, predictor, z_spec, handles, parameters, False, source and source.path,
-                 str(model_path), (source.notes if source else ()) + compile_note(predictor),
+                 str(model_path), (source.notes if source else ()) + cache_note(mesh) + compile_note(predictor),
                  resolution=source and source.resolution,
                  mesh_label=source.label if source else f"the training mesh of {Path(model_path).name}",
                  handle_reach=handle_reach(desc, extras))
@@ -325,7 +330,8 @@ def _untrained_scene(source: _Mesh, inference, say) -> Scene:
     mesh = prepare(V, F, progress=say)
     predictor = _predictor(JacobianMLP(mesh.features.shape[1], 3 * len(regions)), mesh, inference, say)
     return Scene(label, mesh, predictor, z_spec, _handles(z_spec, regions, len(V), label), (), True,
-                 source.path, None, source.notes + compile_note(predictor), resolution=source.resolution,
+                 source.path, None, source.notes + cache_note(mesh) + compile_note(predictor),
+                 resolution=source.resolution,
                  mesh_label=source.label)
 
 
@@ -370,7 +376,7 @@ def _uv_scene(model_path, source: _Mesh | None, uv: str | None, say) -> Scene:
     inputs = UVInputs(file_map, predictor, uv or "model")
     label = f"{Path(model_path).name} on {source.label}" if model_path is not None else source.label
     return Scene(f"{label}: UV inspection", mesh, None, {"kind": "uv"}, (), (), False, source.path,
-                 None if model_path is None else str(model_path), source.notes, uv=inputs,
+                 None if model_path is None else str(model_path), source.notes + cache_note(mesh), uv=inputs,
                  resolution=source.resolution, mesh_label=source.label)
 
 

@@ -71,7 +71,7 @@ def save_entry(path: Path, key: str, arrays: dict[str, np.ndarray]) -> None:
 
 
 def cached(key: str, build: Callable[[], dict[str, np.ndarray]], cache_dir: Path | str | None | bool = None,
-           ) -> tuple[dict[str, np.ndarray], bool]:
+           not_stored: Callable[[str], None] | None = None) -> tuple[dict[str, np.ndarray], bool]:
     """Return the arrays stored under ``key``, building and storing them if needed.
 
     Parameters
@@ -82,6 +82,9 @@ def cached(key: str, build: Callable[[], dict[str, np.ndarray]], cache_dir: Path
         Computes the arrays on a miss.
     cache_dir : path, None or False
         ``None`` uses :func:`default_cache_dir`; ``False`` disables the cache.
+    not_stored : callable(str), optional
+        Called with the one-line reason when built arrays could not be stored (a full or
+        read-only cache folder, a file where it should be); the arrays are returned all the same.
 
     Returns
     -------
@@ -98,8 +101,9 @@ def cached(key: str, build: Callable[[], dict[str, np.ndarray]], cache_dir: Path
     arrays = build()
     try:
         save_entry(path, key, arrays)
-    except OSError:
-        pass  # a read-only or full cache folder only costs the next open a recomputation
+    except OSError as err:  # a read-only or full cache folder only costs the next open a recomputation
+        if not_stored is not None:
+            not_stored(str(err))
     return arrays, False
 
 

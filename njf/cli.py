@@ -59,8 +59,10 @@ def _cmd_prepare(args) -> int:
                    progress=lambda stage: print(f"  {stage}...", flush=True))
     stages = ", ".join(f"{k} {1000 * v:.0f} ms" for k, v in mesh.timings.items())
     print(f"{args.mesh}: {len(V)} vertices, {len(F)} faces, {mesh.ops.n_components} component(s); "
-          f"{'cache hit' if mesh.cache_hit else 'computed and cached'} ({stages}; "
+          f"{'cache hit' if mesh.cache_hit else 'computed' if mesh.cache_error else 'computed and cached'} ({stages}; "
           f"total {1000 * (time.perf_counter() - t):.0f} ms, backend {mesh.solver.backend})")
+    if mesh.cache_note:
+        print(f"note: {_printable(mesh.cache_note)}", file=sys.stderr)
     return 0
 
 

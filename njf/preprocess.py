@@ -31,6 +31,8 @@ class PreparedMesh:
         :func:`njf.mesh.mesh_hash` of ``(V, F)``.
     cache_hit : bool
         Whether operators and WKS came from the on-disk cache.
+    cache_error : str or None
+        Why freshly computed operators and WKS could not be stored in the cache (one line), if so.
     timings : dict of str to float
         Seconds spent in each preprocessing stage.
     """
@@ -43,6 +45,14 @@ class PreparedMesh:
     hash: str
     cache_hit: bool
     timings: dict = field(default_factory=dict)
+    cache_error: str | None = None
+
+    @property
+    def cache_note(self) -> str | None:
+        """One line for the user when the preprocessing could not be stored in the cache, else ``None``."""
+        if self.cache_error is None:
+            return None
+        return f"not cached, so the next open computes it again: {self.cache_error}"
 
     @property
     def V(self) -> np.ndarray:
@@ -91,7 +101,8 @@ def prepare(V: np.ndarray, F: np.ndarray, options: FeatureOptions | None = None,
         return {**ops.to_arrays(), "wks": wks}
 
     t = time.perf_counter()
-    arrays, hit = cached(cache_key("prepared", h, dataclasses.asdict(options)), build, cache_dir)
+    errors = []
+    arrays, hit = cached(cache_key("prepared", h, dataclasses.asdict(options)), build, cache_dir, errors.append)
     if hit:
         timings["cache_read"] = time.perf_counter() - t
     ops = MeshOperators.from_arrays(V, F, arrays)
@@ -101,4 +112,4 @@ def prepare(V: np.ndarray, F: np.ndarray, options: FeatureOptions | None = None,
     solver = PoissonSolver(V, F, backend=backend, operators=ops)
     timings["factorization"] = time.perf_counter() - t
     return PreparedMesh(ops=ops, wks=wks, features=centroid_features(ops, wks), solver=solver, options=options,
-                        hash=h, cache_hit=hit, timings=timings)
+                        hash=h, cache_hit=hit, timings=timings, cache_error=errors[0] if errors else None)

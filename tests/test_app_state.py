@@ -401,6 +401,17 @@ def test_shipped_default_model_opens_on_the_medium_critter():
     state.close()
 
 
+def test_a_cache_that_cannot_be_written_is_a_warning(tmp_path, monkeypatch):
+    """A cache folder that is a file: every open recomputes the WKS, and the messages panel says why."""
+    (tmp_path / "file").write_text("x")
+    monkeypatch.setenv("NJF_CACHE_DIR", str(tmp_path / "file"))
+    state = ViewerState(open_scene(resolution="coarse", inference=inference_options(False)), threaded=False)
+    warning, = [m for m in state.messages if m.level == WARNING]
+    assert warning.text.startswith("not cached, so the next open computes it again: ")
+    assert warning.text.endswith(f"cannot write ({tmp_path / 'file'} is a file, not a folder)")
+    state.close()
+
+
 def test_default_scene_is_the_critter_arap_preset_at_rest(monkeypatch):
     """A bare ``python main.py`` opens the shipped model on the medium critter, at rest, in the preset's view."""
     import app.cli as cli

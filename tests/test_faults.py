@@ -414,10 +414,26 @@ def test_a_full_cache_folder_costs_only_a_recomputation(tmp_path, monkeypatch):
     previous = (tmp_path / f"{key}.npz").read_bytes()
     other = cache_key("other")
     _disk_full(monkeypatch)
-    arrays, hit = cached(other, build, tmp_path)
+    reasons = []
+    arrays, hit = cached(other, build, tmp_path, reasons.append)
     assert not hit and calls == [1] and np.array_equal(arrays["x"], np.arange(4.0))
+    assert reasons == [f"{tmp_path / other}.npz: cannot write (No space left on device)"]
     assert (tmp_path / f"{key}.npz").read_bytes() == previous and load_entry(tmp_path / f"{key}.npz", key)
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"{key}.npz"]
+
+
+def test_prepare_says_when_the_cache_cannot_be_written(tmp_path, monkeypatch, capsys):
+    """NJF_CACHE_DIR naming a file: prepare said "computed and cached" though nothing was stored."""
+    from njf import cli
+
+    (tmp_path / "file").write_text("x")
+    monkeypatch.setenv("NJF_CACHE_DIR", str(tmp_path / "file"))
+    save_mesh(tmp_path / "m.obj", *sphere(1))
+    assert cli.main(["prepare", str(tmp_path / "m.obj"), "--wks-dim", "4", "--n-eigen", "8"]) == 0
+    out, err = capsys.readouterr()
+    assert "; computed (operators" in out and "cached" not in out
+    assert err.startswith("note: not cached, so the next open computes it again: ") and err.count("\n") == 1
+    assert err.rstrip().endswith(f"cannot write ({tmp_path / 'file'} is a file, not a folder)")
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
