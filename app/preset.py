@@ -61,7 +61,7 @@ import numpy as np
 
 from njf.atomic import write_bytes_atomic
 from njf.errors import NJFError, OptionsError
-from njf.files import parse_json, read_regular
+from njf.files import read_json
 from njf.options import check_keys, finite_number, finite_numbers, one_of, options_from_dict
 
 from . import overlays
@@ -513,10 +513,7 @@ def load_preset(path_or_name) -> Preset:
     if not path.is_file():
         shipped = sorted(p.name for p in PRESETS.iterdir() if (p / FILE_NAME).is_file()) if PRESETS.is_dir() else []
         raise NJFError(f"{path}: no such preset (shipped presets: {', '.join(shipped) or 'none'})")
-    try:
-        d = parse_json(read_regular(path))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise NJFError(f"{path}: not readable JSON ({' '.join(str(e).split())})") from None
+    d = read_json(path, NJFError)
     try:
         preset = replace(from_dict(d, path.parent.resolve()), path=path.resolve())
         check_models(preset)

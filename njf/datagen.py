@@ -85,7 +85,7 @@ from . import uvdata
 from .atomic import file_in_the_way
 from .errors import MeshError, OptionsError
 from .features import MAX_POINTS, FeatureOptions
-from .files import NotARegularFile, parse_json, read_regular
+from .files import parse_json, read_json
 from .mesh import load_checked, mesh_hash
 from .metrics import inverted_3d
 from .operators import bbox_diagonal
@@ -401,17 +401,13 @@ def check_regions(regions, n: int, what: str) -> dict[str, np.ndarray]:
 
 def parse_handles(text: str, n: int) -> dict[str, np.ndarray]:
     """``--handles``: a JSON file, or an inline JSON object, mapping handle names to vertex index lists."""
-    inline = text.lstrip().startswith("{")
-    what = "--handles" if inline else f"--handles {text}"
+    if not text.lstrip().startswith("{"):
+        return check_regions(read_json(text, OptionsError, f"--handles {text}"), n, f"--handles {text}")
     try:
-        regions = parse_json(text if inline else read_regular(text))
-    except FileNotFoundError:
-        raise OptionsError(f"{what}: no such file") from None
-    except NotARegularFile as err:
-        raise OptionsError(f"{what}: {err}") from None
-    except (OSError, ValueError) as err:
-        raise OptionsError(f"{what}: not readable JSON ({' '.join(str(err).split())})") from None
-    return check_regions(regions, n, what)
+        regions = parse_json(text)
+    except ValueError as err:
+        raise OptionsError(f"--handles: not readable JSON ({' '.join(str(err).split())})") from None
+    return check_regions(regions, n, "--handles")
 
 
 class HandleProblem:

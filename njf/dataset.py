@@ -68,9 +68,9 @@ from pathlib import Path
 
 import numpy as np
 
+from . import files
 from .atomic import atomic_path, write_bytes_atomic
 from .errors import NJFError, OptionsError
-from .files import NotARegularFile, parse_json, read_regular
 from .options import is_integer, is_number_list
 
 FORMAT = "njf-dataset"
@@ -124,14 +124,7 @@ def write_json(path: str | os.PathLike, obj) -> None:
 
 def read_json(path: str | os.PathLike, what: str):
     """Parse a JSON file, raising :class:`DatasetError` naming it when missing or corrupt."""
-    try:
-        return parse_json(read_regular(path))
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: no such file ({what})") from None
-    except NotARegularFile as err:
-        raise DatasetError(f"{path}: {err} ({what})") from None
-    except (OSError, ValueError) as err:
-        raise DatasetError(f"{path}: not readable JSON ({' '.join(str(err).split())})") from None
+    return files.read_json(path, DatasetError, missing=f" ({what})")
 
 
 # --------------------------------------------------------------------------

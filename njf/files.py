@@ -29,6 +29,23 @@ def parse_json(text: str | bytes):
         raise json.JSONDecodeError("nested too deeply", text if isinstance(text, str) else "", 0) from None
 
 
+def read_json(path: str | os.PathLike, error: type[Exception], name: str | None = None, missing: str = ""):
+    """The parsed JSON file ``path``, or ``error`` raised with one line starting with ``name`` (default: the path).
+
+    The lines: ``{name}: no such file{missing}``, ``{name}: not a regular file (a named pipe){missing}``
+    (see :func:`read_regular`), ``{name}: not readable JSON (reason)``.
+    """
+    name = str(path) if name is None else name
+    try:
+        return parse_json(read_regular(path))
+    except FileNotFoundError:
+        raise error(f"{name}: no such file{missing}") from None
+    except NotARegularFile as err:
+        raise error(f"{name}: {err}{missing}") from None
+    except (OSError, ValueError) as err:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
+        raise error(f"{name}: not readable JSON ({' '.join(str(err).split())})") from None
+
+
 class NotARegularFile(OSError):
     """The path exists but names a directory, a device, a pipe or a socket (``str()`` is the reason)."""
 
