@@ -344,7 +344,8 @@ def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: boo
     split : {"all", "val", "train"}
     progress : bool
     note : callable(str), optional
-        Called with :meth:`njf.dataset.Dataset.unfinished_note` when the set is not finished.
+        Called with :meth:`njf.dataset.Dataset.unfinished_note` when the set is not finished, and with
+        :attr:`PreparedMesh.cache_note` when the mesh's preprocessing could not be cached.
 
     Returns
     -------
@@ -379,6 +380,8 @@ def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: boo
                              f"{data} have {theirs[0]} codes ({', '.join(theirs[1])})")
     V, F, transfer = other_mesh(dataset, mesh_path)
     mesh = prepare_for(desc, V, F)
+    if note is not None and mesh.cache_note:
+        note(mesh.cache_note)
     predictor = live_predictor(model, desc, mesh, str(mesh_path or Path(data) / "source"))
     result = evaluate_model(mesh, predictor, dataset, indices, transfer, progress)
     return {"model": str(model_path), "data": str(data), "mesh": None if mesh_path is None else str(mesh_path),
@@ -571,7 +574,8 @@ def predict(model_path, mesh_path, out, z=None, handles: dict | None = None, pos
     z, handles, pose
         See :func:`code_from` (none of them: the rest/default code).
     note : callable(str), optional
-        Called with each line of :func:`outside_training` for the code.
+        Called with each line of :func:`outside_training` for the code, and with
+        :attr:`PreparedMesh.cache_note` when the mesh's preprocessing could not be cached.
 
     Returns
     -------
@@ -598,6 +602,8 @@ def predict(model_path, mesh_path, out, z=None, handles: dict | None = None, pos
         note(line)
     regions = regions_on(desc, extras, V, mesh_hash(V, F), str(mesh_path))  # refuse before preprocessing
     mesh = prepare_for(desc, V, F)
+    if note is not None and mesh.cache_note:
+        note(mesh.cache_note)
     predictor = live_predictor(model, desc, mesh, str(mesh_path))
     X = place(predictor.predict(code), mesh, z_spec, code, regions)
     save_mesh(out, X, F)

@@ -777,6 +777,8 @@ class _Run:
             raise NJFError(f"--mesh {mesh}: a uv data set has a mesh per sample; there is no source surface")
         V, F, self.transfer = (None, None, None) if self.patches else other_mesh(self.dataset, mesh)
         self.mesh = None if self.patches else prepare(V, F, opts.features)
+        if procs.main and self.mesh is not None and self.mesh.cache_note:
+            print(f"note: {self.mesh.cache_note}", file=sys.stderr)
         self.other_mesh_hash = None if self.transfer is None else self.mesh.hash  # None: the source (older states)
         if info and info.get("other_mesh_hash") != self.other_mesh_hash:
             raise NJFError(f"--resume: the interrupted run trained on another mesh than {mesh or 'the source'}")

@@ -497,6 +497,19 @@ def test_every_help_states_real_defaults_only(capsys):
     assert "(default: all)" in " ".join(parsers["eval"].format_help().split())
 
 
+def test_a_cache_that_cannot_be_written_is_noted_by_every_command(model, data, tmp_path, monkeypatch, capsys):
+    """Each run recomputes the WKS when the cache cannot be written; the commands used to say nothing."""
+    (tmp_path / "file").write_text("x")
+    monkeypatch.setenv("NJF_CACHE_DIR", str(tmp_path / "file"))
+    for command in (["eval", "--model", model, "--data", data, "--json"],
+                    ["predict", "--model", model, "--mesh", data / "source.obj", "--out", tmp_path / "o.obj"],
+                    ["train", "--data", data, "--out", tmp_path / "m.safetensors", *TRAIN]):
+        rc, err = run_main(command, capsys)
+        notes = [line for line in err.splitlines() if line.startswith("note: not cached")]
+        assert rc == 0 and len(notes) == 1, (command[0], err[-2000:])
+        assert notes[0].endswith(f"cannot write ({tmp_path / 'file'} is a file, not a folder)")
+
+
 def test_control_characters_in_names_stay_on_one_line(tmp_path, capsys):
     """A file name holding a newline split the one-line error in two; an escape sequence recoloured the terminal."""
     for name, shown in (("bad\nname.obj", "bad\\nname.obj"), ("red\x1b[31m.obj", "red\\x1b[31m.obj"),
