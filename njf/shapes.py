@@ -28,7 +28,7 @@ from scipy.ndimage import binary_dilation
 from scipy.sparse.csgraph import connected_components
 from skimage.measure import marching_cubes
 
-from .atomic import atomic_path
+from .atomic import atomic_path, write_bytes_atomic
 from .errors import MeshError, OptionsError
 
 # --------------------------------------------------------------------------
@@ -650,7 +650,11 @@ def two_spheres(subdivisions: int = 2) -> tuple[np.ndarray, np.ndarray]:
 def save_mesh(path: str | os.PathLike, V: np.ndarray, F: np.ndarray, UV: np.ndarray | None = None) -> None:
     """Write a triangle mesh to an ``.obj`` or ``.ply`` file, atomically.
 
-    Vertices and faces are written as given (no merging or reordering).
+    Vertices and faces are written as given (no merging or reordering), every coordinate exactly:
+    PLY as binary little-endian doubles, OBJ with each number's shortest exact decimal form. Both
+    are written here, deliberately not with trimesh's exporters: its OBJ rounds to 8 decimals (a mesh
+    1e-8 across came back as zero-area faces, a millimetre part in metres kept 5 digits) and its PLY
+    stores float32.
 
     Parameters
     ----------
@@ -670,15 +674,21 @@ def save_mesh(path: str | os.PathLike, V: np.ndarray, F: np.ndarray, UV: np.ndar
     if file_type not in ("obj", "ply"):
         raise MeshError(f"{path}: cannot write this mesh format; use .obj or .ply")
     V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
-    if UV is None:
-        mesh = trimesh.Trimesh(V, F, process=False)
-        with atomic_path(path) as tmp:
-            mesh.export(tmp, file_type=file_type)
+    if file_type == "ply":
+        if UV is not None:
+            raise MeshError(f"{path}: UV coordinates are written to .obj files, not .ply")
+        header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(V)}\nproperty double x\n"
+                  f"property double y\nproperty double z\nelement face {len(F)}\n"
+                  "property list uchar int vertex_indices\nend_header\n")
+        faces = np.empty(len(F), dtype=[("n", "u1"), ("vertex_indices", "<i4", (3,))])
+        faces["n"], faces["vertex_indices"] = 3, F
+        write_bytes_atomic(path, header.encode("ascii") + V.astype("<f8").tobytes() + faces.tobytes())
         return
-    if file_type != "obj":
-        raise MeshError(f"{path}: UV coordinates are written to .obj files, not .{file_type}")
-    # trimesh's OBJ export of texture coordinates names a material file it does not write.
-    rows = ([f"v {x!r} {y!r} {z!r}" for x, y, z in V.tolist()] + [f"vt {u!r} {v!r}" for u, v in
-            np.asarray(UV, dtype=np.float64).tolist()] + [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in (F + 1).tolist()])
+    rows = [f"v {x!r} {y!r} {z!r}" for x, y, z in V.tolist()]
+    if UV is None:
+        rows += [f"f {a} {b} {c}" for a, b, c in (F + 1).tolist()]
+    else:  # trimesh's OBJ export of texture coordinates names a material file it does not write
+        rows += [f"vt {u!r} {v!r}" for u, v in np.asarray(UV, dtype=np.float64).tolist()]
+        rows += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in (F + 1).tolist()]
     with atomic_path(path) as tmp:
         Path(tmp).write_text("\n".join(rows) + "\n")

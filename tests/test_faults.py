@@ -348,7 +348,10 @@ def test_commands_report_a_failed_write_in_one_line(small, tmp_path, monkeypatch
     assert cli.main(list(map(str, argv))) == 2
     err = capsys.readouterr().err
     reason = "No space left on device" if fault == "disk full" else "Permission denied"
-    assert err == f"error: {out / 'p.obj'}: cannot write ({reason})\n"
+    *notes, line = err.splitlines()  # the full disk also keeps the cache from storing the mesh: said first
+    assert line == f"error: {out / 'p.obj'}: cannot write ({reason})"
+    assert [n.startswith("note: not cached") and n.endswith(f"({reason})") for n in notes] == \
+        ([True] if fault == "disk full" else [])
     assert (out / "p.obj").read_bytes() == b"previous"
     argv = ["generate", "arap", "--mesh", small / "data" / "source.obj", "--handles", '{"a": [0], "b": [1]}',
             "--out", out / "set", "--count", "2", "--quiet"]

@@ -237,16 +237,18 @@ def test_validation_does_not_depend_on_element_order(mesh, random):
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(st.integers(0, 2), st.floats(-1e3, 1e3), st.sampled_from([".obj", ".ply"]), st.integers(0, 2**31))
-def test_saved_meshes_load_back(tmp_path, subdivisions, offset, suffix, seed):
-    """save_mesh then load: faces exactly, vertices to the written precision, same report."""
+@given(st.integers(0, 2), st.floats(-1e3, 1e3), st.sampled_from([".obj", ".ply"]), st.integers(0, 2**31),
+       st.integers(-15, 15))
+def test_saved_meshes_load_back(tmp_path, subdivisions, offset, suffix, seed, exponent):
+    """save_mesh then load: faces and vertices exactly, at any scale, same report. (trimesh's OBJ export
+    rounded to 8 decimals: a sphere 1e-8 across came back as zero-area faces.)"""
     V, F = sphere(subdivisions)
-    V = V * np.random.default_rng(seed).uniform(0.1, 10.0) + offset
+    V = (V * np.random.default_rng(seed).uniform(0.1, 10.0) + offset) * 10.0 ** exponent
     path = tmp_path / f"m{suffix}"
     save_mesh(path, V, F)
     V2, F2, report, _ = load_checked(path)
     np.testing.assert_array_equal(F2, F)
-    np.testing.assert_allclose(V2, V, rtol=1e-7, atol=1e-7 * (1 + abs(offset)))
+    np.testing.assert_array_equal(V2, V)
     assert report.ok and report.components == 1 and report.boundary_loops == 0
 
 
