@@ -617,7 +617,11 @@ def _input_mesh(mesh: str | None, resolution: str | None) -> tuple[np.ndarray, n
     from .shapes import critter
 
     resolution = resolution or "coarse"
-    return (*critter(resolution), f"critter:{resolution}")
+    V, F = critter(resolution)
+    # Deliberately rounded to 8 decimals, as trimesh's OBJ export wrote source.obj before the mesh writer was
+    # made exact: every shipped model's data set still regenerates bit for bit (samples, mesh hash) from its
+    # recorded identity, so `eval --split val` and `train --init` on a regenerated set work as documented.
+    return np.char.mod("%.8f", V).astype(np.float64), F, f"critter:{resolution}"
 
 
 def _write_source(out: Path, V0: np.ndarray, F0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
