@@ -36,7 +36,7 @@ from safetensors.torch import save
 from .atomic import write_bytes_atomic
 from .errors import ModelFileError, OptionsError
 from .features import FeatureOptions, point_code_problem
-from .files import parse_json
+from .files import NotARegularFile, parse_json, regular_size
 from .model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder
 from .options import is_finite_number, is_integer, is_number_list, options_from_dict
 
@@ -127,8 +127,12 @@ def open_safetensors(path: Path, error: type, noun: str):
     meshes in a test that reads a model while it is being trained). The numpy framework reads every
     tensor from the one open file.
     """
-    if not path.is_file():
-        raise error(f"{path}: no such {noun}")
+    try:
+        regular_size(path)
+    except NotARegularFile as e:  # a pipe, a device, a folder: "no such model file" was not true
+        raise error(f"{path}: {e}, not a {noun}") from None
+    except OSError:
+        raise error(f"{path}: no such {noun}") from None
     try:
         return safe_open(str(path), framework="numpy")
     except (SafetensorError, OSError, ValueError) as e:

@@ -57,6 +57,12 @@ def test_model_file_errors(tmp_path):
         load_model(png)
     with pytest.raises(ModelFileError, match="no such model file"):
         load_model(tmp_path / "missing.safetensors")
+    os.mkfifo(tmp_path / "pipe.safetensors")  # was "no such model file" (it exists) for a pipe and a folder
+    for other, kind in ((tmp_path / "pipe.safetensors", "not a regular file (a named pipe)"),
+                        (tmp_path, "is a directory")):
+        with pytest.raises(ModelFileError) as err:
+            load_model(other)
+        assert str(err.value) == f"{other}: {kind}, not a model file"
     pickle_file = tmp_path / "model.pt"
     torch.save(model.state_dict(), pickle_file)  # a pickle: refused, never unpickled
     with pytest.raises(ModelFileError):
