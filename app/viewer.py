@@ -116,8 +116,25 @@ class Viewer:
         return path
 
     def files_dropped(self, paths) -> None:
-        """Polyscope's files-dropped callback: open the mesh and/or model files dropped onto the window."""
-        self.state.open_dropped([str(p) for p in paths], self._repair)
+        """Polyscope's files-dropped callback: open the mesh and/or model files dropped onto the window,
+        or one preset (its ``preset.json`` or its folder)."""
+        paths = [str(p) for p in paths]
+        if len(paths) == 1 and self._open_preset(paths[0]):
+            return
+        self.state.open_dropped(paths, self._repair)
+
+    def _open_preset(self, path: str) -> bool:
+        """Open ``path`` as a preset if it is one (a ``.json`` file, or a folder holding ``preset.json``)."""
+        from . import preset
+
+        p = Path(path.strip())
+        if p.suffix.lower() != ".json" and not (p / preset.FILE_NAME).is_file():
+            return False
+        try:
+            preset.session(self.state).open(self.state, p)
+        except NJFError as e:
+            self.state.say(str(e), ERROR)
+        return True
 
     # ------------------------------------------------------------------ frame
 
@@ -335,7 +352,7 @@ class Viewer:
                     if psim.Selectable(label, self._open_uv == choice):
                         self._open_uv = choice
                 psim.EndCombo()
-            if psim.Button("Open"):
+            if psim.Button("Open") and not self._open_preset(self._path):
                 state.open_path(self._path, self._repair, self._open_uv)
             psim.SameLine()
             if psim.Button("Default critter"):
@@ -346,7 +363,7 @@ class Viewer:
                     state.open_path(path, self._repair, self._open_uv)
                 if psim.IsItemHovered():
                     psim.SetTooltip(path)
-            psim.TextDisabled("or drop mesh and model files onto the window")
+            psim.TextDisabled("or drop mesh and model files, or a preset, onto the window")
 
     def _triangulation_section(self) -> None:
         """Swap the mesh for another triangulation of its surface, keeping the model and the handles or pose."""

@@ -444,6 +444,33 @@ def test_the_window_shows_a_preset_with_its_view(mock_polyscope, tmp_path, tiny)
     state.close()
 
 
+def test_a_preset_dropped_on_the_window_or_typed_in_open_opens(mock_polyscope, tmp_path, tiny):
+    """A dropped preset.json (or its folder) was opened as a mesh: "unsupported file type '.json'"."""
+    ps = mock_polyscope
+    from app import viewer
+
+    d = minimal(tiny["handles"], configurations={"up": {"head": [0.36, 0.42, 0.0]}})
+    path = write_json(tmp_path / "p" / "preset.json", d)
+    (tmp_path / "broken.json").write_text("{")
+    state = ViewerState(open_scene(resolution="coarse", inference=inference_options(False)), threaded=False)
+    window = viewer.Viewer(state)
+    ps.set_user_callback(window.callback)
+    head = [h.name for h in state.scene.handles].index("head")
+    for dropped in (path, path.parent):
+        state.move_handle(head, state.scene.handles[head].rest)
+        window.files_dropped([dropped])
+        for _ in range(3):
+            ps.frame_tick()
+        assert state.scene.model_path is not None and not state.scene.untrained, dropped
+        np.testing.assert_allclose(state.targets[head], [0.36, 0.42, 0.0])
+    scene = state.scene
+    window.files_dropped([tmp_path / "broken.json"])
+    assert state.scene is scene and state.messages[-1].level == "error"
+    assert state.messages[-1].text.startswith(f"{tmp_path / 'broken.json'}: not readable JSON")
+    ps.clear_user_callback()
+    state.close()
+
+
 def test_a_uv_figure_draws_every_map_in_the_patch_units(tmp_path, tiny):
     """The UV figure's patch, its SLIM and LSCM references and the model's prediction share the patch's own
     units (the prediction comes back from the unit-size patch the model saw): the drawn patch is the input
