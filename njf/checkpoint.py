@@ -38,7 +38,7 @@ from .errors import ModelFileError, OptionsError
 from .features import FeatureOptions, point_code_problem
 from .files import NotARegularFile, parse_json, regular_size
 from .model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder
-from .options import is_finite_number, is_integer, is_number_list, options_from_dict
+from .options import MAX_NAME, is_finite_number, is_integer, is_name, is_number_list, options_from_dict
 
 FORMAT = "njf-model"
 FORMAT_VERSION = 1
@@ -188,17 +188,17 @@ def _check_code(path: Path, z, z_dim: int) -> None:
     key, what = ("handles", "handles") if kind == "handles" else ("parameters", "pose parameters")
     items = z.get(key) if isinstance(z.get(key), list) else []
     if kind == "handles":
-        ok = all(isinstance(h, dict) and isinstance(h.get("name"), str) and is_number_list(h.get("rest"), 3)
+        ok = all(isinstance(h, dict) and is_name(h.get("name")) and is_number_list(h.get("rest"), 3)
                  for h in items)
         size, shape = 3 * len(items), "{name, rest: [x, y, z]}"
     else:
-        ok = all(isinstance(p, dict) and isinstance(p.get("name"), str)
+        ok = all(isinstance(p, dict) and is_name(p.get("name"))
                  and all(is_finite_number(p.get(k)) for k in ("min", "max", "default"))
                  and p["min"] <= p["default"] <= p["max"] for p in items)
         size, shape = len(items), "{name, min <= default <= max}"
     if not (items and ok) or len({item["name"] for item in items}) != len(items):
         raise ModelFileError(f"{path}: broken {kind} description in the model file ('z.{key}' must be a non-empty "
-                             f"list of {shape} with distinct names)")
+                             f"list of {shape} with distinct names of 1 to {MAX_NAME} printable characters)")
     if size != z_dim:
         raise ModelFileError(f"{path}: the model's {len(items)} {what} make a code of length {size}, "
                              f"but the network takes {z_dim}")

@@ -89,7 +89,7 @@ from .files import parse_json, read_json
 from .mesh import load_checked, mesh_hash
 from .metrics import inverted_3d
 from .operators import bbox_diagonal
-from .options import options_from_dict
+from .options import MAX_NAME, is_name, options_from_dict
 
 # --------------------------------------------------------------------------
 # Pose parameters: plain data
@@ -385,6 +385,8 @@ def check_regions(regions, n: int, what: str) -> dict[str, np.ndarray]:
         raise OptionsError(f"{what}: expected a non-empty mapping of handle names to vertex index lists")
     out = {}
     for name, idx in regions.items():
+        if not is_name(name):
+            raise OptionsError(f"{what}: handle names must be 1 to {MAX_NAME} printable characters, got {name!r}")
         ok = (isinstance(idx, (list, tuple, np.ndarray)) and len(idx) > 0
               and all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) for i in idx))
         if not ok:

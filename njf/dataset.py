@@ -71,7 +71,7 @@ import numpy as np
 from . import files
 from .atomic import atomic_path, write_bytes_atomic
 from .errors import NJFError, OptionsError
-from .options import is_integer, is_number_list
+from .options import MAX_NAME, is_integer, is_name, is_number_list
 
 FORMAT = "njf-dataset"
 VERSION = 1
@@ -341,8 +341,9 @@ def _check_z_spec(path: Path, z, kind: str) -> None:
         ok = all(is_number_list([p["min"], p["default"], p["max"]], 3) and p["min"] <= p["default"] <= p["max"]
                  for p in items)
         what = "each parameter needs numbers min <= default <= max"
-    if not ok or not all(isinstance(i["name"], str) for i in items) or len({i["name"] for i in items}) != len(items):
-        raise DatasetError(f"{path}: corrupt 'z' entry ({what}, and distinct names)")
+    if not ok or not all(is_name(i["name"]) for i in items) or len({i["name"] for i in items}) != len(items):
+        raise DatasetError(f"{path}: corrupt 'z' entry ({what}, and distinct printable names of 1 to {MAX_NAME} "
+                           "characters)")
 
 
 def read_spec(path: str | os.PathLike) -> dict:

@@ -80,6 +80,18 @@ def one_of(value, choices, what: str, note: str = "") -> str:
     return value
 
 
+#: Longest handle or pose parameter name.
+MAX_NAME = 64
+
+
+def is_name(value) -> bool:
+    """A handle or pose parameter name: a string of 1 to :data:`MAX_NAME` printable characters, not all blank.
+
+    Names end up in messages, the viewer's panels and preset files; a newline in one split a one-line error.
+    """
+    return isinstance(value, str) and 0 < len(value) <= MAX_NAME and value.isprintable() and bool(value.strip())
+
+
 def is_integer(value) -> bool:
     """A JSON integer (not a bool)."""
     return isinstance(value, int) and not isinstance(value, bool)

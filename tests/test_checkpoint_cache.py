@@ -69,6 +69,15 @@ def test_model_file_errors(tmp_path):
         load_model(pickle_file)
 
 
+def test_names_that_are_not_printable_are_refused(tmp_path):
+    """A handle or pose parameter named "a\\nb" split the one-line errors that name them (found by fuzzing)."""
+    model = make_model()
+    z = {"kind": "handles", "handles": [{"name": "a\nb", "rest": [0, 0, 0]}, {"name": "c", "rest": [1, 0, 0]}]}
+    with pytest.raises(ModelFileError) as err:
+        save_model(tmp_path / "m.safetensors", model, describe(model, FeatureOptions(wks_dim=16), z))
+    assert "\n" not in str(err.value) and "distinct names of 1 to 64 printable characters" in str(err.value)
+
+
 def test_hand_edited_description_is_refused(tmp_path):
     from safetensors.torch import load_file, save_file
     model = make_model()

@@ -188,6 +188,10 @@ def test_custom_handles_inline_and_file(tiny, tmp_path, source):
     ("/dev/zero", "not a regular file \\(a device\\)"),  # read to its end, it would fill the memory
     ("pipe", "not a regular file \\(a named pipe\\)"),  # with no writer, reading it would block forever
     ("folder", "is a directory"),
+    # names end up in messages, panels and presets: a newline in one split a one-line error (found by fuzzing)
+    ('{"a\\nb": [0]}', "handle names must be 1 to 64 printable characters, got 'a\\\\nb'"),
+    ('{" ": [0]}', "handle names must be 1 to 64 printable characters"),
+    ('{"%s": [0]}' % ("x" * 65), "handle names must be 1 to 64 printable characters"),
 ])
 def test_bad_handles_are_one_line_errors(tiny, tmp_path, handles, message):
     if handles == "pipe":
