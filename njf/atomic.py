@@ -57,7 +57,8 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
             if kind is not None:
                 raise WriteError(f"{path}: cannot write (it is {kind}, not a regular file)")
         target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.",
+        # The temporary name is shortened: a destination name near the 255-byte limit is valid, ".name.XXXX.tmp" not.
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name[:100]}.",
                                    suffix=suffix if suffix is not None else target.suffix + ".tmp", dir=target.parent)
         os.close(fd)
         umask = os.umask(0)

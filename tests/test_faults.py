@@ -308,6 +308,13 @@ def test_a_file_where_a_folder_should_be_is_named(tmp_path):
     assert (tmp_path / "file").read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["file"]
 
 
+def test_a_name_near_the_length_limit_is_written(tmp_path):
+    """A 250-byte name is valid, its temporary ".name.XXXXXXXX.obj.tmp" was not ("File name too long")."""
+    path = tmp_path / ("a" * 246 + ".obj")
+    atomic.write_bytes_atomic(path, b"new")
+    assert path.read_bytes() == b"new" and [p.name for p in tmp_path.iterdir()] == [path.name]
+
+
 def test_a_destination_that_is_not_a_regular_file_is_refused_and_links_are_written_through(tmp_path):
     """os.replace onto a device or pipe replaced it with a regular file: as root, --out /dev/null broke /dev/null."""
     os.mkfifo(tmp_path / "pipe.obj")
