@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from njf.cli import DefaultsHelpFormatter
-from njf.errors import NJFError
+from njf.errors import NJFError, OptionsError
 
 from . import overlays, views
 from .preset import COMPOSITE, GROUND_TRUTH, TRANSPARENT, Method, Preset, load_preset, model_kind
@@ -514,6 +514,21 @@ def figure_views(preset: Preset, figure: Figure) -> dict[str, views.View]:
     return {name: view.resolved(figure.low, figure.high, w / h) for name, view in named.items()}
 
 
+def _orbit(turntable, first: views.View, figure) -> list[views.View]:
+    """The turntable's views: ``first`` turned about the vertical through the scene's centre, one per frame.
+
+    Raises
+    ------
+    NJFError
+        A frame would look straight down or up (its eye above the centre): polyscope has no image plane there.
+    """
+    center = (figure.low + figure.high) / 2.0
+    try:
+        return [first.orbit(turntable.degrees * k / turntable.frames, center) for k in range(turntable.frames)]
+    except OptionsError as e:
+        raise NJFError(f"turntable of the first view: {e}") from None
+
+
 def render(preset: Preset, out, say=print) -> list[Path]:
     """Render every view x configuration x method of ``preset`` into ``out`` (see the module docstring).
 
@@ -535,7 +550,9 @@ def render(preset: Preset, out, say=print) -> list[Path]:
         written.append(path)
         say(f"wrote {path}" + (f" ({note})" if note else ""))
 
-    for view_name, view in figure_views(preset, figure).items():
+    shown = figure_views(preset, figure)
+    orbit = _orbit(preset.turntable, next(iter(shown.values())), figure)  # before any still: a bad orbit fails first
+    for view_name, view in shown.items():
         for config in preset.configurations:
             images = []
             for m in preset.methods:
@@ -551,14 +568,11 @@ def render(preset: Preset, out, say=print) -> list[Path]:
                        preset.transparent)[0])
     turntable = preset.turntable
     if turntable.frames:
-        first = next(iter(figure_views(preset, figure).values()))
-        center = (figure.low + figure.high) / 2.0
         for config in preset.configurations:
             for m in preset.methods:
                 folder, frames = out / "turntable" / f"{config}_{m.name}", []
-                for k in range(turntable.frames):
-                    frames.append(shoot(figure.shape(config, m), preset,
-                                        first.orbit(turntable.degrees * k / turntable.frames, center)))
+                for k, view in enumerate(orbit):
+                    frames.append(shoot(figure.shape(config, m), preset, view))
                     written.append(write_png(folder / f"{k:04d}.png", frames[-1]))
                 say(f"wrote {turntable.frames} frames to {folder}/")
                 if turntable.mp4:

@@ -232,3 +232,18 @@ def test_sizes_beyond_the_renderer_are_refused(tiny, tmp_path):
     for frames in (-5, 3601):  # -5 used to say 'wrote -5 frames' and render none; 10**6, for days
         with pytest.raises(NJFError, match="frames must be 0 to 3,600"):
             render.with_overrides(preset, turntable=frames)
+
+
+def test_a_turntable_that_would_look_straight_down_is_refused_before_any_still():
+    """A first view whose eye is above the scene's centre (looking elsewhere) is valid, its orbit is not: the
+    error came after every still had been rendered; render() computes the orbit first."""
+    from types import SimpleNamespace
+
+    from app.preset import Turntable
+    from app.views import View
+
+    box = SimpleNamespace(low=np.array([-1.0, -1.0, -1.0]), high=np.array([1.0, 1.0, 1.0]))
+    orbit = render._orbit(Turntable(4, False, 24, 360.0), View(30.0, eye=(0.0, 0.0, 3.0), target=(0.5, 0.0, 0.0)), box)
+    np.testing.assert_allclose([v.eye for v in orbit], [[0, 0, 3], [3, 0, 0], [0, 0, -3], [-3, 0, 0]], atol=1e-12)
+    with pytest.raises(NJFError, match="turntable of the first view: .* cannot be vertical"):
+        render._orbit(Turntable(4, False, 24, 360.0), View(30.0, eye=(0.0, 3.0, 0.0), target=(0.5, 0.0, 0.0)), box)
