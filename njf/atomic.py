@@ -77,16 +77,18 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
             in_the_way = isinstance(err, (FileExistsError, NotADirectoryError)) and tmp is None
             blocker = file_in_the_way(target.parent) if in_the_way else None
             if blocker is not None:  # mkdir says "File exists" or "Not a directory", naming neither
-                reason = f"{blocker} is a file, not a folder"
+                reason = blocker
             raise WriteError(f"{path}: cannot write ({reason})") from None
         raise
 
 
-def file_in_the_way(folder: Path) -> Path | None:
-    """The existing non-folder among ``folder`` and its ancestors that stops ``mkdir(parents=True)``, if any."""
+def file_in_the_way(folder: Path) -> str | None:
+    """Why ``mkdir(parents=True)`` of ``folder`` fails, if an existing non-folder among it and its ancestors
+    stops it: ``"out/notes.txt is a file, not a folder"`` (or ``is a device``, ``is a named pipe``, ...)."""
     for candidate in (folder, *folder.parents):
         if candidate.exists():
-            return None if candidate.is_dir() else candidate
+            return None if candidate.is_dir() else \
+                f"{candidate} is {what_it_is(os.stat(candidate).st_mode) or 'a file'}, not a folder"
     return None
 
 

@@ -680,8 +680,7 @@ def _make_folder(out: Path) -> None:
     try:
         (out / ds.SAMPLES_DIR).mkdir(parents=True, exist_ok=True)
     except OSError as err:  # a read-only parent, a file where a folder should be
-        blocker = file_in_the_way(out / ds.SAMPLES_DIR)
-        reason = f"{blocker} is a file, not a folder" if blocker is not None else err.strerror or err
+        reason = file_in_the_way(out / ds.SAMPLES_DIR) or err.strerror or err
         raise ds.DatasetError(f"{out}: cannot create the data set folder ({reason})") from None
 
 

@@ -306,6 +306,11 @@ def test_a_file_where_a_folder_should_be_is_named(tmp_path):
             atomic.write_bytes_atomic(path, b"new")
         assert str(err.value) == f"{path}: cannot write ({tmp_path / 'file'} is a file, not a folder)"
     assert (tmp_path / "file").read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+    os.mkfifo(tmp_path / "pipe")
+    with pytest.raises(atomic.WriteError) as err:  # a device or pipe is named as such, not as "a file"
+        atomic.write_bytes_atomic(tmp_path / "pipe" / "m.obj", b"new")
+    pipe = tmp_path / "pipe"
+    assert str(err.value) == f"{pipe / 'm.obj'}: cannot write ({pipe} is a named pipe, not a folder)"
 
 
 def test_a_name_near_the_length_limit_is_written(tmp_path):
