@@ -42,7 +42,7 @@ def file_stem(label: str) -> str:
 
 def next_path(folder: str | Path, label: str) -> Path:
     """``folder/<stem>-NNNN.png`` numbered one past the highest such file there (``-0001`` in a new folder)."""
-    folder, stem = Path(folder), file_stem(label)
+    folder, stem = Path(folder).expanduser(), file_stem(label)  # typed into the panel: no shell expanded "~"
     pattern = re.compile(re.escape(stem) + r"-(\d{4,})\.png")
     taken = [int(m[1]) for m in map(pattern.fullmatch, (p.name for p in folder.glob(f"{stem}-*.png"))) if m] \
         if folder.is_dir() else []

@@ -271,6 +271,7 @@ class ViewerState:
         if not path:
             self.say("type a mesh or model file to open", WARNING)
             return
+        path = str(Path(path).expanduser())  # typed into the panel: no shell expanded "~" (dropped files are absolute)
         if Path(path).suffix.lower() == ".safetensors":
             self.open(model=path)
         elif uv is None and self.uv is not None:

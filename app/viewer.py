@@ -127,7 +127,7 @@ class Viewer:
         """Open ``path`` as a preset if it is one (a ``.json`` file, or a folder holding ``preset.json``)."""
         from . import preset
 
-        p = Path(path.strip())
+        p = Path(path.strip()).expanduser()
         if p.suffix.lower() != ".json" and not (p / preset.FILE_NAME).is_file():
             return False
         try:

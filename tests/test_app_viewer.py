@@ -169,19 +169,24 @@ def test_overlays_ground_truth_and_a_bad_file_in_the_window(app, tmp_path):
     assert not ps.has_surface_mesh(viewer.TRUTH)
 
 
-def test_the_screenshot_button_writes_numbered_pngs_atomically(app, tmp_path):
+def test_the_screenshot_button_writes_numbered_pngs_atomically(app, tmp_path, monkeypatch):
     """polyscope's own button writes screenshot_000000.png into the working folder with a plain write."""
     from app.screenshots import file_stem, next_path
     from app.shaders import read_png
 
     state, v = app
-    v.screenshots.folder = str(tmp_path / "shots")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    v.screenshots.folder = "~/shots"  # typed into the panel: no shell expands "~" (it made a folder named "~")
     first = v.screenshot()
     v.screenshots.transparent = True
     second = v.screenshot()
     stem = file_stem(state.scene.label)
     assert stem == "handles.safetensors" and state.messages[-1].text == f"saved {second}"
-    assert (first.name, second.name) == (f"{stem}-0001.png", f"{stem}-0002.png")
+    assert (first.parent, first.name, second.name) == (tmp_path / "shots", f"{stem}-0001.png", f"{stem}-0002.png")
+    scene = state.scene
+    state.open_path("~/nowhere.obj")  # the Open field too
+    state.wait()
+    assert state.scene is scene and state.messages[-1].text == f"{tmp_path / 'nowhere.obj'}: no such file"
     assert read_png(first).shape == (800, 1280, 3) and read_png(second).shape == (800, 1280, 4)
     (tmp_path / "shots" / f"{stem}-0041.png").write_bytes(b"")  # numbering goes on past the highest
     assert next_path(tmp_path / "shots", state.scene.label).name == f"{stem}-0042.png"

@@ -444,7 +444,7 @@ def test_the_window_shows_a_preset_with_its_view(mock_polyscope, tmp_path, tiny)
     state.close()
 
 
-def test_a_preset_dropped_on_the_window_or_typed_in_open_opens(mock_polyscope, tmp_path, tiny):
+def test_a_preset_dropped_on_the_window_or_typed_in_open_opens(mock_polyscope, tmp_path, tiny, monkeypatch):
     """A dropped preset.json (or its folder) was opened as a mesh: "unsupported file type '.json'"."""
     ps = mock_polyscope
     from app import viewer
@@ -456,7 +456,8 @@ def test_a_preset_dropped_on_the_window_or_typed_in_open_opens(mock_polyscope, t
     window = viewer.Viewer(state)
     ps.set_user_callback(window.callback)
     head = [h.name for h in state.scene.handles].index("head")
-    for dropped in (path, path.parent):
+    monkeypatch.setenv("HOME", str(tmp_path))
+    for dropped in (path, path.parent, "~/p"):  # "~/p" typed into Open: no shell expands it
         state.move_handle(head, state.scene.handles[head].rest)
         window.files_dropped([dropped])
         for _ in range(3):
