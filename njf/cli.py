@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import re
 import signal
 import sys
 import time
@@ -141,23 +142,45 @@ def build_parser(extra=()) -> argparse.ArgumentParser:
     return p
 
 
+def _command(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[str, list[argparse.Action]]:
+    """The words of the command ``args`` ran (``"generate uv"``) and the actions of the parsers that took them."""
+    words, actions = [], []
+    while parser is not None:
+        actions += [a for a in parser._actions if not isinstance(a, argparse._SubParsersAction)]
+        sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+        word = getattr(args, sub.dest, None) if sub is not None else None
+        parser = sub.choices.get(word) if word else None
+        words += [word] if word else []
+    return " ".join(words), actions
+
+
 def _refuse_empty_strings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """An empty (or blank) argument is a mistake, usually an unset shell variable: ``--out "$DIR"``.
 
     Left alone, ``Path("")`` is the current folder: ``generate --out ''`` wrote its samples there
     and ``train --data ''`` trained on whatever it found.
     """
-    words = []  # the command's words, e.g. ["generate", "uv"], walking down to the parser that took them
-    while parser is not None:
-        for action in parser._actions:
-            value = getattr(args, action.dest, None)
-            if isinstance(value, str) and not value.strip() and not isinstance(action, argparse._SubParsersAction):
-                name = action.option_strings[-1] if action.option_strings else action.dest
-                raise OptionsError(f"{' '.join(words)}: {name} is empty")
-        sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
-        word = getattr(args, sub.dest, None) if sub is not None else None
-        parser = sub.choices.get(word) if word else None
-        words.append(word)
+    command, actions = _command(parser, args)
+    for action in actions:
+        value = getattr(args, action.dest, None)
+        if isinstance(value, str) and not value.strip():
+            name = action.option_strings[-1] if action.option_strings else action.dest
+            raise OptionsError(f"{command}: {name} is empty")
+
+
+def _in_flags(message: str, parser: argparse.ArgumentParser, args: argparse.Namespace) -> str:
+    """An option error in the words of the command line: fields as the flags that set them.
+
+    The option classes name their fields (``wks_dim must be ...``, ``UvOptions: need 0 < min_radius``,
+    ``option 'hidden' must be``), which is right for the library; a command's user typed ``--wks-dim``.
+    Replaced: ``option 'name'`` and names with an underscore (a bare ``data`` may be an English word, a
+    quoted ``'seed'`` elsewhere a handle's name).
+    """
+    command, actions = _command(parser, args)
+    flags = {a.dest: a.option_strings[-1] for a in actions if a.option_strings and a.option_strings[-1][:2] == "--"}
+    message = re.sub(r"^[A-Z]\w*Options: ", f"{command}: ", message)
+    message = re.sub(r"option '(\w+)'", lambda m: f"option {flags[m[1]]}" if m[1] in flags else m[0], message)
+    return re.sub(r"\b[a-z]\w*_\w+\b", lambda m: flags.get(m[0], m[0]), message)
 
 
 def _printable(text: str) -> str:
@@ -205,6 +228,9 @@ def main(argv=None, extra=(), default=None) -> int:
         _refuse_empty_strings(parser, args)
         with _terminate_as_interrupt():
             return args.func(args) if getattr(args, "func", None) else default()
+    except OptionsError as e:
+        print(f"error: {_printable(_in_flags(str(e), parser, args))}", file=sys.stderr)
+        return 2
     except NJFError as e:
         print(f"error: {_printable(str(e))}", file=sys.stderr)
         return 2

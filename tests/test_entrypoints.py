@@ -510,6 +510,20 @@ def test_a_cache_that_cannot_be_written_is_noted_by_every_command(model, data, t
         assert notes[0].endswith(f"cannot write ({tmp_path / 'file'} is a file, not a folder)")
 
 
+def test_option_errors_name_the_flags_the_user_typed(tmp_path, capsys):
+    """The option classes name their fields: `wks_dim must be`, `UvOptions: need 0 < min_radius`."""
+    (tmp_path / "m.obj").write_text(TRI_OBJ)
+    for command, expected in (
+            (["prepare", tmp_path / "m.obj", "--wks-dim", "5000"],
+             "--wks-dim must be an integer from 0 to 1,024, got 5000"),
+            (["generate", "uv", "--out", tmp_path / "g", "--min-radius", "-1"],
+             "generate uv: need 0 < --min-radius <= --max-radius, got -1.0 and 0.3"),
+            (["generate", "arap", "--out", tmp_path / "g", "--mesh", tmp_path / "m.obj", "--handles", '{"seed": [7]}'],
+             "--handles: handle 'seed' has vertex indices outside 0..2")):  # a handle's name is left alone
+        rc, err = run_main(command, capsys)
+        assert assert_clean(rc, err, expected.split()[0], str(command[:2])) == f"error: {expected}"
+
+
 def test_control_characters_in_names_stay_on_one_line(tmp_path, capsys):
     """A file name holding a newline split the one-line error in two; an escape sequence recoloured the terminal."""
     for name, shown in (("bad\nname.obj", "bad\\nname.obj"), ("red\x1b[31m.obj", "red\\x1b[31m.obj"),
@@ -547,8 +561,9 @@ def test_json_nested_too_deeply_is_one_line(model, data, tmp_path, capsys):
 
 def test_network_sizes_beyond_the_machine_are_one_line(data, tmp_path, capsys):
     """--hidden 1000000 was a traceback (torch asked for 4 TB); --layers 100000 built layers for minutes."""
-    for flags, expected in ((["--hidden", 10**6], "'hidden' must be a multiple of 4 from 4 to 4,096, got 1000000"),
-                            (["--layers", 10**5], "'layers' must be from 2 to 64, got 100000"),
+    for flags, expected in ((["--hidden", 10**6],
+                             "option --hidden must be a multiple of 4 from 4 to 4,096, got 1000000"),
+                            (["--layers", 10**5], "option --layers must be from 2 to 64, got 100000"),
                             # (14 features + 6 code) x 4096 + 62 x 4096^2 + 9 x 4096 weights, biases, 63 norms
                             (["--hidden", 4096, "--layers", 64], "has 1,041,080,329 parameters")):
         rc, err = run_main(["train", "--data", data, "--out", tmp_path / "m.st", "--wks-dim", 8, "--n-eigen", 16,
