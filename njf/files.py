@@ -30,10 +30,23 @@ def parse_json(text: str | bytes):
 
 
 def read_json(path: str | os.PathLike, error: type[Exception], name: str | None = None, missing: str = ""):
-    """The parsed JSON file ``path``, or ``error`` raised with one line starting with ``name`` (default: the path).
+    """The parsed JSON file ``path``.
 
-    The lines: ``{name}: no such file{missing}``, ``{name}: not a regular file (a named pipe){missing}``
-    (see :func:`read_regular`), ``{name}: not readable JSON (reason)``.
+    Parameters
+    ----------
+    path : path-like
+    error : exception class
+        Raised with one line starting with ``name``.
+    name : str, optional
+        How the line names the file (default: the path), e.g. ``"--handles FILE"``.
+    missing : str
+        Appended to the lines of a missing or non-regular file, e.g. ``" (not an NJF data set folder)"``.
+
+    Raises
+    ------
+    error
+        ``{name}: no such file{missing}``, ``{name}: not a regular file (a named pipe){missing}`` (see
+        :func:`read_regular`) or ``{name}: not readable JSON (reason)``.
     """
     name = str(path) if name is None else name
     try:
