@@ -38,6 +38,7 @@ def start(options: ViewerOptions, mesh=None, model=None, resolution: str | None 
 
     # The interface thread needs a core of its own: torch's threads spin-wait for each other, and one that
     # shares a core with the render loop slows every MLP call several times over.
+    viewer.check_display(backend)  # in a moment, not after preparing the scene
     set_threads(options.threads or max(1, (os.cpu_count() or 2) - 1))
     tune_malloc()
     if mesh is None and model is None and resolution is None and uv is None:

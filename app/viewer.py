@@ -20,6 +20,8 @@ rasterized once, with the predicted vertices, not once at rest and again when th
 """
 from __future__ import annotations
 
+import os
+import sys
 import time
 from pathlib import Path
 from typing import Callable
@@ -549,6 +551,23 @@ class Viewer:
         psim.PushTextWrapPos(0.0)
         psim.TextColored(_MESSAGE_COLORS.get(m.level, _INFO_COLOR), m.text)
         psim.PopTextWrapPos()
+
+
+def check_display(backend: str = "auto") -> None:
+    """Fail at once where no window can open: on Linux without ``DISPLAY`` or ``WAYLAND_DISPLAY``.
+
+    Called before the scene is prepared, so that a session without a display (ssh without X
+    forwarding) is told in a moment, not after the mesh's preprocessing and compilation.
+
+    Raises
+    ------
+    NJFError
+        No display to open a window on.
+    """
+    if backend == "auto" and sys.platform.startswith("linux") and \
+            not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise NJFError("cannot open the viewer window (no display: neither DISPLAY nor WAYLAND_DISPLAY is set; "
+                       "run it in a desktop session or under xvfb-run)")
 
 
 def init(backend: str = "auto") -> None:

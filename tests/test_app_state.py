@@ -360,7 +360,7 @@ def test_options_reject_unknown_keys_and_bad_values():
     assert options_from_dict(ViewerOptions, {"distortion_threshold": 5}).distortion_threshold == 5.0
 
 
-def test_view_command_parses_and_refuses_a_missing_mesh_before_opening_a_window(tmp_path):
+def test_view_command_parses_and_refuses_a_missing_mesh_before_opening_a_window(tmp_path, monkeypatch):
     import argparse
 
     from app.cli import add_parser, start
@@ -372,6 +372,7 @@ def test_view_command_parses_and_refuses_a_missing_mesh_before_opening_a_window(
     assert (args.mesh, args.model, args.resolution, args.threads, args.no_compile) == ("m.obj", None, "fine", 1, True)
     with pytest.raises(SystemExit):
         parser.parse_args(["view", "--resolution", "huge"])
+    monkeypatch.setenv("DISPLAY", ":nowhere")  # a display is claimed: the files are checked before the window
     with pytest.raises(MeshError, match="missing.obj: no such file"):
         start(ViewerOptions(compile=False), mesh=tmp_path / "missing.obj")
 
@@ -399,6 +400,29 @@ def test_shipped_default_model_opens_on_the_medium_critter():
     assert distance == pytest.approx(1.5 * scene.handle_reach) and fraction == pytest.approx(1.5)
     assert state.handle_move(0) == (0.0, 0.0)
     state.close()
+
+
+def test_no_display_is_said_before_the_scene_is_prepared(monkeypatch):
+    """Over ssh without X forwarding the viewer prepared the mesh (seconds at 100K triangles) and only then
+    found it had no window to open."""
+    import sys as _sys
+
+    import app.cli as cli
+    import app.scene as scene_module
+    from app import viewer
+
+    def never(*args, **kw):
+        raise AssertionError("the scene was prepared before the display was checked")
+
+    monkeypatch.setattr(scene_module, "open_scene", never)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(_sys, "platform", "linux")
+    with pytest.raises(NJFError, match=r"no display: neither DISPLAY nor WAYLAND_DISPLAY is set; .* xvfb-run\)$"):
+        cli.start(ViewerOptions(), resolution="fine")
+    viewer.check_display("openGL_mock")  # a named backend is the caller's choice
+    monkeypatch.setenv("WAYLAND_DISPLAY", "wayland-0")
+    viewer.check_display()
 
 
 def test_a_cache_that_cannot_be_written_is_a_warning(tmp_path, monkeypatch):

@@ -137,6 +137,7 @@ def no_window(monkeypatch):
         raise NJFError(NO_WINDOW)
 
     monkeypatch.setattr(viewer, "init", refuse)
+    monkeypatch.setattr(viewer, "check_display", lambda backend="auto": None)  # the files are checked first here
     monkeypatch.setattr(app_render, "start_headless", refuse)
 
 
@@ -701,7 +702,8 @@ def _main_py(*argv, timeout=60, **env) -> subprocess.CompletedProcess:
 
 def test_real_processes_exit_with_one_line(generated, bad_models, data, work, tmp_path):
     """The same contract end to end: imports, argument parsing, exit status, nothing but the line."""
-    env = {"NJF_CACHE_DIR": str(work / "cache"), "DISPLAY": "", "WAYLAND_DISPLAY": ""}
+    # DISPLAY names a display that does not exist: the files are checked first, then the window cannot open
+    env = {"NJF_CACHE_DIR": str(work / "cache"), "DISPLAY": ":nowhere", "WAYLAND_DISPLAY": ""}
     runs = {  # (argv, file the error names, exit status)
         "predict": (["predict", "--model", bad_models["z_wrong_size"], "--mesh", data / "source.obj", "--out",
                      tmp_path / "p.obj"], "z_wrong_size.safetensors", 2),
@@ -712,3 +714,8 @@ def test_real_processes_exit_with_one_line(generated, bad_models, data, work, tm
         run = _main_py(*argv, **env)
         assert_clean(run.returncode, run.stderr, name, what)
         assert run.returncode == status and (run.stdout == "") == (status == 2)
+    # no display at all: said before the scene is prepared (the 100K critter used to be prepared first)
+    run = _main_py("view", "--resolution", "fine", "--no-compile", **{**env, "DISPLAY": ""})
+    assert run.returncode == 2 and run.stderr.strip().splitlines() == [
+        "error: cannot open the viewer window (no display: neither DISPLAY nor WAYLAND_DISPLAY is set; run it in a "
+        "desktop session or under xvfb-run)"], run.stderr
