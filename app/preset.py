@@ -61,7 +61,7 @@ import numpy as np
 
 from njf.atomic import write_bytes_atomic
 from njf.errors import NJFError, OptionsError
-from njf.files import read_json
+from njf.files import read_json, typed_path
 from njf.options import check_keys, finite_number, finite_numbers, one_of, options_from_dict
 
 from . import overlays
@@ -757,7 +757,7 @@ class PresetSession:
         NJFError
             The preset does not load, or names a scene the viewer cannot open.
         """
-        preset = load_preset(Path(path).expanduser())  # typed into the panel: no shell expanded "~"
+        preset = load_preset(typed_path(path))
         args = scene_arguments(preset)
         state.open(args["mesh_path"], args["model_path"], args["resolution"], args["repair"])
         self._pending = (preset, state.scene)
@@ -790,7 +790,7 @@ class PresetSession:
         """Save the scene as a preset at ``path`` (folder or ``.json``) with the session's views, or
         ``current`` (named ``current``) if none was saved; returns the file written."""
         preset = preset_from_state(state, self.views or {"current": current}, self.preset)
-        written = save_preset(Path(path).expanduser(), preset)
+        written = save_preset(typed_path(path), preset)
         self.preset, self.path = replace(preset, path=written.resolve()), str(written.parent)
         return written
 

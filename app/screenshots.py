@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from njf.files import typed_path
+
 from .shaders import write_png
 
 _UNSAFE = re.compile(r"[^a-z0-9._]+")
@@ -42,7 +44,7 @@ def file_stem(label: str) -> str:
 
 def next_path(folder: str | Path, label: str) -> Path:
     """``folder/<stem>-NNNN.png`` numbered one past the highest such file there (``-0001`` in a new folder)."""
-    folder, stem = Path(folder).expanduser(), file_stem(label)  # typed into the panel: no shell expanded "~"
+    folder, stem = typed_path(folder), file_stem(label)
     pattern = re.compile(re.escape(stem) + r"-(\d{4,})\.png")
     taken = [int(m[1]) for m in map(pattern.fullmatch, (p.name for p in folder.glob(f"{stem}-*.png"))) if m] \
         if folder.is_dir() else []
@@ -59,7 +61,5 @@ def save_screenshot(settings: ScreenshotSettings, label: str, pixels: np.ndarray
     njf.atomic.WriteError
         The folder or file cannot be written (one line naming the file).
     """
-    if not settings.folder.strip():
-        settings.folder = ScreenshotSettings.folder
     image = pixels if settings.transparent else np.ascontiguousarray(pixels[..., :3])
-    return write_png(next_path(settings.folder, label), image)
+    return write_png(next_path(settings.folder.strip() or ScreenshotSettings.folder, label), image)

@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from njf.files import typed_path
+
 from . import overlays, recent as recent_files
 from .groundtruth import GroundTruth, GroundTruthProcess, GroundTruthSolver, Problem
 from .options import ViewerOptions
@@ -271,7 +273,7 @@ class ViewerState:
         if not path:
             self.say("type a mesh or model file to open", WARNING)
             return
-        path = str(Path(path).expanduser())  # typed into the panel: no shell expanded "~" (dropped files are absolute)
+        path = str(typed_path(path))
         if Path(path).suffix.lower() == ".safetensors":
             self.open(model=path)
         elif uv is None and self.uv is not None:

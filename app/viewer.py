@@ -32,6 +32,7 @@ import polyscope.imgui as psim
 import torch
 
 from njf.errors import NJFError
+from njf.files import typed_path
 
 from . import overlays
 from .camera import Camera, Drag, pick
@@ -121,22 +122,19 @@ class Viewer:
         """Polyscope's files-dropped callback: open the mesh and/or model files dropped onto the window,
         or one preset (its ``preset.json`` or its folder)."""
         paths = [str(p) for p in paths]
-        if len(paths) == 1 and self._open_preset(paths[0]):
-            return
-        self.state.open_dropped(paths, self._repair)
+        if len(paths) == 1 and _is_preset(paths[0]):
+            self._open_preset(paths[0])
+        else:
+            self.state.open_dropped(paths, self._repair)
 
-    def _open_preset(self, path: str) -> bool:
-        """Open ``path`` as a preset if it is one (a ``.json`` file, or a folder holding ``preset.json``)."""
+    def _open_preset(self, path: str) -> None:
+        """Open the preset ``path`` (a shipped name, a folder or its ``preset.json``); a failure is a message."""
         from . import preset
 
-        p = Path(path.strip()).expanduser()
-        if p.suffix.lower() != ".json" and not (p / preset.FILE_NAME).is_file():
-            return False
         try:
-            preset.session(self.state).open(self.state, p)
+            preset.session(self.state).open(self.state, path)
         except NJFError as e:
             self.state.say(str(e), ERROR)
-        return True
 
     # ------------------------------------------------------------------ frame
 
@@ -354,8 +352,11 @@ class Viewer:
                     if psim.Selectable(label, self._open_uv == choice):
                         self._open_uv = choice
                 psim.EndCombo()
-            if psim.Button("Open") and not self._open_preset(self._path):
-                state.open_path(self._path, self._repair, self._open_uv)
+            if psim.Button("Open"):
+                if _is_preset(self._path):
+                    self._open_preset(self._path)
+                else:
+                    state.open_path(self._path, self._repair, self._open_uv)
             psim.SameLine()
             if psim.Button("Default critter"):
                 state.open(resolution=state.options.resolution)
@@ -495,10 +496,7 @@ class Viewer:
         _, session.path = psim.InputText("preset##path", session.path)
         psim.BeginDisabled(session.opening)
         if psim.Button("Open preset"):
-            try:
-                session.open(state, session.path)
-            except NJFError as e:
-                state.say(str(e), ERROR)
+            self._open_preset(session.path)
         psim.EndDisabled()
         psim.SameLine()
         if psim.Button("Save scene as preset"):
@@ -551,6 +549,14 @@ class Viewer:
         psim.PushTextWrapPos(0.0)
         psim.TextColored(_MESSAGE_COLORS.get(m.level, _INFO_COLOR), m.text)
         psim.PopTextWrapPos()
+
+
+def _is_preset(path: str) -> bool:
+    """Whether a dropped or typed path names a preset: a ``.json`` file, or a folder holding ``preset.json``."""
+    from .preset import FILE_NAME
+
+    p = typed_path(path)
+    return p.suffix.lower() == ".json" or (p / FILE_NAME).is_file()
 
 
 def check_display(backend: str = "auto") -> None:

@@ -198,11 +198,14 @@ class _ForwardPredictor:
         return finite_prediction(X[0].double().numpy())
 
 
-def prepare_for(description: dict, V: np.ndarray, F: np.ndarray, progress=None) -> PreparedMesh:
+def prepare_for(description: dict, V: np.ndarray, F: np.ndarray, progress=None, note=None) -> PreparedMesh:
     """``(V, F)`` prepared (:func:`njf.prepare`, ``progress`` as there) with the feature settings of a model's
-    description."""
-    return prepare(V, F, options_from_dict(FeatureOptions, description["features"], "model features"),
+    description; ``note`` (callable(str), optional) hears :attr:`PreparedMesh.cache_note` if there is one."""
+    mesh = prepare(V, F, options_from_dict(FeatureOptions, description["features"], "model features"),
                    progress=progress)
+    if note is not None and mesh.cache_note:
+        note(mesh.cache_note)
+    return mesh
 
 
 def live_predictor(model: NJF, description: dict, mesh: PreparedMesh, name: str):
@@ -358,8 +361,9 @@ def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: boo
 
     model, desc, _ = load_model(model_path)
     dataset = Dataset(data)
-    if note is not None and dataset.unfinished_note():
-        note(dataset.unfinished_note())
+    unfinished = dataset.unfinished_note() if note is not None else None
+    if unfinished:
+        note(unfinished)
     indices = split_indices(dataset, desc, split)
     if not indices:
         raise NJFError(f"{data}: no finished samples" + ("" if split == "all" else f" in the {split} split"))
@@ -379,9 +383,7 @@ def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: boo
         raise ModelFileError(f"{model_path}: the model's code is {mine[0]} ({', '.join(mine[1])}), the samples of "
                              f"{data} have {theirs[0]} codes ({', '.join(theirs[1])})")
     V, F, transfer = other_mesh(dataset, mesh_path)
-    mesh = prepare_for(desc, V, F)
-    if note is not None and mesh.cache_note:
-        note(mesh.cache_note)
+    mesh = prepare_for(desc, V, F, note=note)
     predictor = live_predictor(model, desc, mesh, str(mesh_path or Path(data) / "source"))
     result = evaluate_model(mesh, predictor, dataset, indices, transfer, progress)
     return {"model": str(model_path), "data": str(data), "mesh": None if mesh_path is None else str(mesh_path),
@@ -601,9 +603,7 @@ def predict(model_path, mesh_path, out, z=None, handles: dict | None = None, pos
     for line in outside_training(desc, extras, code) if note else ():
         note(line)
     regions = regions_on(desc, extras, V, mesh_hash(V, F), str(mesh_path))  # refuse before preprocessing
-    mesh = prepare_for(desc, V, F)
-    if note is not None and mesh.cache_note:
-        note(mesh.cache_note)
+    mesh = prepare_for(desc, V, F, note=note)
     predictor = live_predictor(model, desc, mesh, str(mesh_path))
     X = place(predictor.predict(code), mesh, z_spec, code, regions)
     save_mesh(out, X, F)

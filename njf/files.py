@@ -10,6 +10,12 @@ from __future__ import annotations
 import json
 import os
 import stat
+from pathlib import Path
+
+
+def typed_path(text: str | os.PathLike) -> Path:
+    """A path a person typed into a text field: stripped, ``~`` expanded (no shell did it there)."""
+    return Path(str(text).strip()).expanduser()
 
 
 def parse_json(text: str | bytes):

@@ -760,8 +760,7 @@ class _Run:
                            f"slower than float32); use --precision float32")
         self.t_start = time.perf_counter()
         self.dataset = Dataset(data)
-        if procs.main and self.dataset.unfinished_note():
-            print(f"note: {self.dataset.unfinished_note()}", file=sys.stderr)
+        self._note(self.dataset.unfinished_note())
         identity = dataset_identity(self.dataset)
         if info and info["dataset"] != identity:
             raise NJFError(f"--resume: {data} is not the dataset the interrupted run trained on")
@@ -777,8 +776,7 @@ class _Run:
             raise NJFError(f"--mesh {mesh}: a uv data set has a mesh per sample; there is no source surface")
         V, F, self.transfer = (None, None, None) if self.patches else other_mesh(self.dataset, mesh)
         self.mesh = None if self.patches else prepare(V, F, opts.features)
-        if procs.main and self.mesh is not None and self.mesh.cache_note:
-            print(f"note: {self.mesh.cache_note}", file=sys.stderr)
+        self._note(None if self.mesh is None else self.mesh.cache_note)
         self.other_mesh_hash = None if self.transfer is None else self.mesh.hash  # None: the source (older states)
         if info and info.get("other_mesh_hash") != self.other_mesh_hash:
             raise NJFError(f"--resume: the interrupted run trained on another mesh than {mesh or 'the source'}")
@@ -836,6 +834,11 @@ class _Run:
             if set_lr is not None:  # a manual drop: the plateau rule goes on from this rate
                 self._set_rate(set_lr)
                 self.plateau.bad_epochs = 0
+
+    def _note(self, line: str | None) -> None:
+        """A ``note:`` line on stderr, from the main process only (nothing for ``None``)."""
+        if line and self.procs.main:
+            print(f"note: {line}", file=sys.stderr)
 
     def _describe(self, model: NJF, extra: dict) -> dict:
         return describe(model, self.opts.features, self.z_spec, mesh_hash=self.mesh and self.mesh.hash, **extra)
