@@ -1,4 +1,4 @@
-"""Screen-space picking and dragging of handles, as plain camera math (no polyscope import).
+"""Screen-space picking and dragging of handles, and framing a mesh, as plain camera math (no polyscope import).
 
 :class:`Camera` is a snapshot of polyscope's perspective view: the 4x4 world-to-view
 matrix (``ps.get_camera_view_matrix()``, the camera looking down its ``-z``), the
@@ -6,7 +6,8 @@ vertical field of view and the window size in pixels, with ``(0, 0)`` the top-le
 corner as in ImGui's mouse position. :func:`pick` finds what is under the mouse on
 screen (a sphere within a few pixels of its outline, the one nearest to the camera
 first); :class:`Drag` moves a grabbed handle in the plane through it facing the
-camera, or, with the depth modifier, towards or away from the camera.
+camera, or, with the depth modifier, towards or away from the camera. :func:`fit_view` places
+the camera so that a point set fills the part of the window that the panels leave free.
 """
 from __future__ import annotations
 
@@ -157,3 +158,74 @@ class Drag:
             if hit is not None:
                 self.last = hit + self.offset
         return self.last.copy()
+
+
+def fit_view(points: np.ndarray, direction, fov_deg: float, width: int, height: int, left_px: float = 0.0,
+             right_px: float = 0.0, margin: float = 0.06, up=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """A camera looking along ``-direction`` that shows every point inside the window's free band.
+
+    The free band is the window less ``left_px`` and ``right_px`` pixels at its sides (the panels),
+    shrunk by ``margin`` of its size on every side. The camera is shifted sideways (and up or down)
+    so that the points' projection is centred in the band, and placed as close as perspective
+    allows, found by bisection on the exact projection of every point (a bounding-box fit
+    centred on the window put the critter's nose under the right panel).
+
+    Parameters
+    ----------
+    points : (k, 3) float
+    direction : (3,) float
+        From the points towards the camera (normalized here).
+    fov_deg : float
+        Vertical field of view.
+    width, height : int
+        Window size in pixels.
+    left_px, right_px : float
+        Pixels covered at the left and right edges; ignored if they leave less than 30% of the width.
+    margin : float
+        Share of the band's width and height kept empty on each side.
+    up : (3,) float
+        The camera's up direction.
+
+    Returns
+    -------
+    eye, target : (3,) float64
+        For ``look_at(eye, target)``; ``target`` projects to the window's centre.
+    """
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    right = np.cross(-d, up)
+    right /= np.linalg.norm(right)
+    cam_up = np.cross(right, -d)
+    center = (P.min(axis=0) + P.max(axis=0)) / 2.0
+    Q = P - center
+    x, y, w = Q @ right, Q @ cam_up, Q @ d
+    focal = 0.5 * height / np.tan(np.radians(fov_deg) / 2.0)
+    if width - left_px - right_px < 0.3 * width:
+        left_px = right_px = 0.0
+    band_w, band_h = width - left_px - right_px, float(height)
+    # Pixel bounds relative to the window's centre, x to the right and y up.
+    x_lo, x_hi = left_px - width / 2.0 + margin * band_w, width / 2.0 - right_px - margin * band_w
+    y_lo, y_hi = -(0.5 - margin) * band_h, (0.5 - margin) * band_h
+
+    def shifts(D: float):
+        """The camera's sideways and vertical shift at distance ``D``, or None if no shift shows every point."""
+        depth = D - w
+        if depth.min() <= 0:
+            return None
+        sx = (x - x_hi * depth / focal).max(), (x - x_lo * depth / focal).min()
+        sy = (y - y_hi * depth / focal).max(), (y - y_lo * depth / focal).min()
+        if sx[0] > sx[1] or sy[0] > sy[1]:
+            return None
+        return (sx[0] + sx[1]) / 2.0, (sy[0] + sy[1]) / 2.0
+
+    extent = max(float(np.abs(Q).max()), 1e-12)
+    near, far = float(w.max()), float(w.max()) + extent
+    while shifts(far) is None:
+        near, far = far, far + 2.0 * (far - float(w.max()))
+    for _ in range(50):
+        mid = (near + far) / 2.0
+        near, far = (near, mid) if shifts(mid) is not None else (mid, far)
+    sx, sy = shifts(far)
+    target = center + sx * right + sy * cam_up
+    return target + far * d, target

@@ -35,7 +35,7 @@ from njf.errors import NJFError
 from njf.files import typed_path
 
 from . import overlays
-from .camera import Camera, Drag, pick
+from .camera import Camera, Drag, fit_view, pick
 from .options import GROUND_TRUTH_LAYOUTS
 from .scene import UV_CHOICES, triangulations
 from .screenshots import ScreenshotSettings, save_screenshot
@@ -46,6 +46,7 @@ from .uvview import UVView
 MESH, HANDLES, TRUTH = "prediction", "handles", "ground truth"
 REGIONS = "handle regions"
 PANEL_WIDTH = 380
+_PANEL_MARGIN = 10  # pixels between the NJF panel and the window's right edge
 _POLYSCOPE_PANEL_WIDTH = 320
 _SURFACE_COLOR, _REGION_COLOR, _TRUTH_COLOR = (0.86, 0.82, 0.75), (0.55, 0.7, 0.95), (0.6, 0.85, 0.6)
 _HANDLE_COLOR, _SELECTED_COLOR = (0.15, 0.45, 0.95), (1.0, 0.55, 0.05)
@@ -58,16 +59,17 @@ MAX_FPS = 60
 YIELD_SECONDS = 0.002
 
 
-def frame_view(meshes: list[np.ndarray]) -> None:
-    """Look at the vertex sets ``meshes`` from the front (+z), fitting them between the two panels."""
-    P = np.concatenate(meshes)
-    lo, hi = P.min(axis=0), P.max(axis=0)
-    center, half = (lo + hi) / 2.0, (hi - lo) / 2.0
+#: From the scene's centre towards the camera: the front, a little above.
+FRONT = (0.0, 0.25, 1.0)
+
+
+def frame_view(meshes: list[np.ndarray], direction=FRONT) -> None:
+    """Look at the vertex sets ``meshes`` from ``direction`` (towards the camera) with the current field of
+    view, fitting them between the two panels (:func:`app.camera.fit_view`)."""
     w, h = ps.get_window_size()
-    free = max(0.3, (w - PANEL_WIDTH - _POLYSCOPE_PANEL_WIDTH) / w)  # the share of the width the panels leave
-    t = np.tan(np.radians(ps.get_vertical_fov_degrees()) / 2.0)
-    distance = half[2] + 1.25 * max(half[0] / (t * w / h * free), half[1] / t)
-    ps.look_at(center + distance * np.array([0.0, 0.25, 1.0]) / np.hypot(0.25, 1.0), center)
+    eye, target = fit_view(np.concatenate(meshes), direction, ps.get_vertical_fov_degrees(), w, h,
+                           left_px=_POLYSCOPE_PANEL_WIDTH, right_px=PANEL_WIDTH + _PANEL_MARGIN)
+    ps.look_at(eye, target)
 
 
 def camera() -> Camera:
@@ -101,6 +103,7 @@ class Viewer:
         self._region_vertices: np.ndarray | None = None
         self._region_owners: np.ndarray | None = None
         self._uv = UVView()
+        self._framed: list[np.ndarray] = []  # what the camera was last fitted to
         self._press: tuple[float, float] | None = None  # where a click in a UV scene started
         self._open_uv: str | None = None  # open meshes as UV scenes showing this map
         self._triangulation = 0
@@ -156,7 +159,7 @@ class Viewer:
             self._register(state.scene)
         if state.mode == "uv":
             if self._uv.sync(state.uv, state.threshold):
-                frame_view(self._uv.extent())
+                self._frame_view(self._uv.extent())
             return
         if state.frame is not None and state.frame is not self._frame:
             t = time.perf_counter()
@@ -170,6 +173,11 @@ class Viewer:
             self._sync_handles()
         self._sync_truth()
 
+    def _frame_view(self, meshes: list[np.ndarray]) -> None:
+        """:func:`frame_view` from the front, remembering ``meshes`` for a preset's view."""
+        self._framed = meshes
+        frame_view(meshes)
+
     def _register(self, scene) -> None:
         """A new scene: replace every structure and frame the camera on it."""
         self._end_drag()
@@ -178,7 +186,7 @@ class Viewer:
         ps.set_ground_plane_mode("shadow_only" if shadow else "none")
         if scene.mode == "uv":
             self._scene, self._frame, self._truth, self._overlay_shown = scene, None, None, None
-            frame_view(self._uv.register(self.state.uv))
+            self._frame_view(self._uv.register(self.state.uv))
             return
         V, F = scene.mesh.V, scene.mesh.F
         # Hidden until its first prediction: drawing the rest shape first would build and render the
@@ -195,7 +203,7 @@ class Viewer:
             cloud.set_radius(self.state.options.handle_radius * scene.diagonal, relative=False)
         self._scene, self._frame, self._truth, self._targets, self._selected = scene, None, None, None, -1
         self._overlay_shown = None
-        frame_view([V])
+        self._frame_view([V])
 
     def _show_overlay(self, mesh, overlay: overlays.Overlay | None) -> None:
         """Draw the frame's overlay with its fixed range, or go back to the handle-region colours."""
@@ -244,7 +252,7 @@ class Viewer:
         else:
             truth = ps.register_surface_mesh(TRUTH, X, self._scene.mesh.F, color=_TRUTH_COLOR, smooth_shade=True)
             if layout == "beside":
-                frame_view([self._scene.mesh.V, X])
+                self._frame_view([self._scene.mesh.V, X])
         truth.set_transparency(1.0 if layout == "beside" else 0.45)
         self._truth = key
 
@@ -313,7 +321,7 @@ class Viewer:
 
     def _panel(self) -> None:
         w, _ = ps.get_window_size()
-        psim.SetNextWindowPos((w - PANEL_WIDTH - 10, 10), psim.ImGuiCond_Always)  # docked at the right edge
+        psim.SetNextWindowPos((w - PANEL_WIDTH - _PANEL_MARGIN, 10), psim.ImGuiCond_Always)  # docked at the right edge
         psim.SetNextWindowSize((PANEL_WIDTH, 0), psim.ImGuiCond_Always)
         if psim.Begin("NJF Viewer"):
             self._scene_section()
@@ -490,7 +498,10 @@ class Viewer:
 
         state, session = self.state, preset.session(self.state)
         session.poll(state)  # a preset opened from here: apply it once its scene is shown
-        views.take_request()  # after _sync framed a new scene, so the preset's view wins
+        if views.take_request() and self._framed and ps.get_view_projection_mode() == "perspective":  # after _sync framed a new scene
+            # A preset's view is made for its renders (their size, no panels): keep its direction and field of
+            # view, fitted to the band between the panels. The view buttons below restore views exactly.
+            frame_view(self._framed, direction=-camera().look)
         if not psim.CollapsingHeader("Presets and views"):
             return
         _, session.path = psim.InputText("preset##path", session.path)

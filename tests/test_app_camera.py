@@ -3,7 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.camera import Camera, Drag, pick
+import pytest
+
+from app.camera import Camera, Drag, fit_view, pick
+from njf.shapes import critter
 
 
 def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
@@ -59,3 +62,26 @@ def test_drag_follows_the_mouse_in_the_plane_and_in_depth():
     r = drag.move(x + 160, y + 28)  # back to the plane (through q) without a jump
     np.testing.assert_allclose((r - q) @ CAM.look, 0.0, atol=1e-12)
     assert np.linalg.norm(r - q) < 12 * CAM.pixel_size(depth)
+
+
+@pytest.mark.parametrize("size, panels", [((1280, 720), (320, 390)), ((1920, 1080), (320, 390)), ((800, 800), (0, 0)),
+                                          ((600, 700), (320, 390))])
+def test_fit_view_fills_the_band_between_the_panels(size, panels):
+    """Every vertex projects inside the free band less its margin, some touch its bounds (as close as it
+    goes), and the points are centred in the band: the viewer's default framing of the critter."""
+    V, _ = critter("coarse")
+    w, h = size
+    left, right = panels if w - sum(panels) >= 0.3 * w else (0, 0)  # a window too narrow ignores the panels
+    eye, target = fit_view(V, (0.0, 0.25, 1.0), 30.0, w, h, *panels, margin=0.05)
+    cam = Camera(look_at(eye, target), 30.0, w, h)
+    np.testing.assert_allclose(cam.look, -np.array([0.0, 0.25, 1.0]) / np.hypot(0.25, 1.0), atol=1e-12)
+    px, depth = cam.project(V)
+    assert (depth > 0).all()
+    band = w - left - right
+    lo, hi = px.min(axis=0), px.max(axis=0)
+    bounds_lo, bounds_hi = np.array([left + 0.05 * band, 0.05 * h]), np.array([w - right - 0.05 * band, 0.95 * h])
+    assert (lo >= bounds_lo - 1e-6).all() and (hi <= bounds_hi + 1e-6).all()
+    assert np.isclose(lo, bounds_lo, atol=0.5).any() or np.isclose(hi, bounds_hi, atol=0.5).any()  # tight
+    # centred: the empty space before and after the points along each axis is the same, but for perspective
+    before, after = lo - bounds_lo, bounds_hi - hi
+    assert (np.abs(before - after) < 0.01 * np.array([band, h]) + 1e-6).all(), (before, after)

@@ -88,6 +88,48 @@ def drag(x0, y0, x1, y1, steps: int = 8, shift: bool = False) -> None:
     ticks(1)
 
 
+@pytest.mark.parametrize("size", [(1280, 720), (1920, 1080), (1280, 800)])
+def test_a_new_scene_is_framed_between_the_panels(app, size):
+    """The whole mesh is in view and clear of both panels, at polyscope's default window size too (the fit
+    centred on the window put the critter's nose under the NJF panel there)."""
+    state, v = app
+    V = state.scene.mesh.V  # the rest mesh (this model's weights are random)
+    ps.set_window_size(*size)
+    try:
+        viewer.frame_view([V])
+        px, depth = viewer.camera().project(V)
+    finally:
+        ps.set_window_size(1280, 800)
+        viewer.frame_view([V])  # the camera the other tests start from
+    assert (depth > 0).all()
+    assert px[:, 0].min() > viewer._POLYSCOPE_PANEL_WIDTH + 10 and px[:, 0].max() < size[0] - viewer.PANEL_WIDTH - 20
+    assert px[:, 1].min() > 0 and px[:, 1].max() < size[1]
+
+
+def test_a_presets_view_keeps_its_direction_and_is_fitted_between_the_panels(app):
+    """The default preset's view (made for 1600x1200 renders) put the critter's nose under the NJF panel."""
+    from app import views
+
+    state, v = app
+    V = state.scene.mesh.V
+    view = views.View(30.0, eye=(0.83, 0.74, 2.33), target=(0.02, 0.035, 0.0))  # presets/critter-arap's first
+    ps.set_window_size(1280, 720)
+    try:
+        views.request(view)
+        ticks(1)
+        cam = viewer.camera()
+        px, depth = cam.project(V)
+    finally:
+        ps.set_window_size(1280, 800)
+        viewer.frame_view([V])  # the camera the other tests start from
+    direction = np.subtract(view.target, view.eye)
+    np.testing.assert_allclose(cam.look, direction / np.linalg.norm(direction), atol=1e-6)
+    assert ps.get_vertical_fov_degrees() == 30.0
+    assert (depth > 0).all()
+    assert px[:, 0].min() > viewer._POLYSCOPE_PANEL_WIDTH + 10 and px[:, 0].max() < 1280 - viewer.PANEL_WIDTH - 20
+    assert px[:, 1].min() > 0 and px[:, 1].max() < 720
+
+
 def test_drag_a_handle_moves_the_mesh(app):
     state, v = app
     before = uploaded()
@@ -136,7 +178,10 @@ def test_a_click_on_a_handle_region_grabs_its_handle(app):
     region = state.scene.handles[5].region
     px = cam.project(state.frame.X[region])[0]
     (cx, cy), = cam.project(state.targets[5])[0]
-    x, y = px[np.argmax(np.hypot(*(px - [cx, cy]).T))]  # the region's vertex farthest from the sphere on screen
+    w, _ = ps.get_window_size()
+    free = (px[:, 0] > viewer._POLYSCOPE_PANEL_WIDTH + 5) & (px[:, 0] < w - viewer.PANEL_WIDTH - 15)  # not under a panel
+    far = np.where(free, np.hypot(*(px - [cx, cy]).T), -1.0)
+    x, y = px[np.argmax(far)]  # the region's vertex farthest from the sphere on screen
     assert np.hypot(x - cx, y - cy) > 20
     drag(x, y, x - 30, y - 30)
     assert state.selected == 5 and state.can_undo

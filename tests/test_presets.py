@@ -414,7 +414,8 @@ def test_shipped_preset_folders_hold_what_they_name():
 
 
 def test_the_window_shows_a_preset_with_its_view(mock_polyscope, tmp_path, tiny):
-    """``view --preset``: the handles are set before the first frame; the view wins over the viewer's own framing."""
+    """``view --preset``: the handles are set before the first frame; the view's direction and field of view win
+    over the viewer's own framing, fitted between the panels; the view itself is restored exactly on request."""
     ps = mock_polyscope
     from app import viewer, views
 
@@ -426,17 +427,23 @@ def test_the_window_shows_a_preset_with_its_view(mock_polyscope, tmp_path, tiny)
     session(state).adopt(state, preset)
     window = viewer.Viewer(state)
     ps.set_user_callback(window.callback)
+    size = ps.get_window_size()
+    ps.set_window_size(1280, 720)
     for _ in range(3):
         ps.frame_tick()
     ps.clear_user_callback()
     head = [h.name for h in state.scene.handles].index("head")
     np.testing.assert_allclose(state.targets[head], [0.36, 0.42, 0.0])
     assert state.overlay == "distortion" and state.threshold == 4.0
-    shown = np.array(ps.get_camera_view_matrix())
+    shown = viewer.camera()
     assert ps.get_vertical_fov_degrees() == 24.0
-    ps.look_at((3.0, 3.0, 3.0), (0.0, 0.0, 0.0))
+    np.testing.assert_allclose(shown.look, -np.array(view.eye) / np.linalg.norm(view.eye), atol=1e-6)
+    px, _ = shown.project(state.scene.mesh.V)
+    w, _ = ps.get_window_size()
+    assert viewer._POLYSCOPE_PANEL_WIDTH < px[:, 0].min() and px[:, 0].max() < w - viewer.PANEL_WIDTH
     views.restore(view)
-    np.testing.assert_allclose(shown, np.array(ps.get_camera_view_matrix()), atol=1e-6)
+    np.testing.assert_allclose(viewer.camera().position, view.eye, atol=1e-6)
+    ps.set_window_size(*size)
     saved = load_preset(session(state).save(state, tmp_path / "again", views.capture()))
     assert saved.configurations == {"current": {h.name: state.targets[i].tolist()
                                                 for i, h in enumerate(state.scene.handles)}}
