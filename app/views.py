@@ -27,6 +27,8 @@ import polyscope as ps
 from njf.errors import OptionsError
 from njf.options import check_keys, finite_numbers
 
+from .camera import fit_view
+
 #: Polyscope view-JSON keys that are not part of a view (restoring them would resize the window).
 _WINDOW_KEYS = ("windowWidth", "windowHeight")
 #: polyscope's camera is float32: larger coordinates would become infinite there.
@@ -165,7 +167,8 @@ def restore(view: View) -> None:
 
 def framing(low, high, fov: float = 30.0, aspect: float = 4.0 / 3.0, direction=DEFAULT_DIRECTION,
             fill: float = 0.85) -> View:
-    """A view of the box ``[low, high]`` from ``direction`` that fits its eight corners in the image.
+    """A view of the box ``[low, high]`` from ``direction`` that fits its eight corners in the image
+    (:func:`app.camera.fit_view` with the whole image free).
 
     Parameters
     ----------
@@ -177,19 +180,11 @@ def framing(low, high, fov: float = 30.0, aspect: float = 4.0 / 3.0, direction=D
     direction : (3,) float
         From the box centre towards the camera (not vertical).
     fill : float
-        The corners stay within this fraction of the half-width and half-height.
+        The corners stay within this fraction of the image's width and height, centred.
     """
-    low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
-    center = (low + high) / 2.0
-    back = np.asarray(direction, dtype=np.float64) / np.linalg.norm(direction)
-    right = np.cross([0.0, 1.0, 0.0], back)
-    right /= np.linalg.norm(right)
-    up = np.cross(back, right)
-    corners = np.array(np.meshgrid(*zip(low, high))).reshape(3, -1).T - center  # (8, 3)
-    ty = fill * np.tan(np.radians(fov) / 2.0)
-    tx = ty * aspect
-    distance = np.max(corners @ back + np.maximum(np.abs(corners @ right) / tx, np.abs(corners @ up) / ty))
-    return View(float(fov), eye=tuple((center + distance * back).tolist()), target=tuple(center.tolist()))
+    corners = np.array(np.meshgrid(*zip(low, high))).reshape(3, -1).T  # (8, 3)
+    eye, target = fit_view(corners, direction, fov, aspect, 1.0, margin=(1.0 - fill) / 2.0)
+    return View(float(fov), eye=tuple(eye.tolist()), target=tuple(target.tolist()))
 
 
 def fix_extents(low, high) -> None:

@@ -341,21 +341,25 @@ def test_a_direction_view_frames_the_box(mock_polyscope):
     low, high = np.array([-0.5, -0.4, -0.2]), np.array([0.5, 0.4, 0.2])
     view = View(30.0, direction=(0.35, 0.3, 1.0)).resolved(low, high, 4 / 3)
     eye, target = view.eye_and_target()
-    np.testing.assert_allclose(target, 0.0, atol=1e-12)
     d = (eye - target) / np.linalg.norm(eye - target)
     np.testing.assert_allclose(d, np.array([0.35, 0.3, 1.0]) / np.linalg.norm([0.35, 0.3, 1.0]))
-    # Every corner projects inside the image, the outermost at 85% of the half-height or half-width.
+    # Every corner projects inside the image's central 85%, centred, the outermost on its border.
+    from app.camera import Camera
+
+    M = np.eye(4)
     right = np.cross([0, 1, 0], d)
     right /= np.linalg.norm(right)
-    up = np.cross(d, right)
+    M[0, :3], M[1, :3], M[2, :3] = right, np.cross(d, right), d
+    M[:3, 3] = -M[:3, :3] @ eye
     corners = np.array(np.meshgrid(*zip(low, high))).reshape(3, -1).T
-    depth = (eye - corners) @ d
-    ty = np.tan(np.radians(15.0))
-    extent = np.maximum(np.abs((corners - target) @ right) / (depth * ty * 4 / 3),
-                        np.abs((corners - target) @ up) / (depth * ty))
-    assert extent.max() == pytest.approx(0.85)
+    px, depth = Camera(M, 30.0, 400, 300).project(corners)
+    lo, hi = px.min(axis=0) / [400, 300], px.max(axis=0) / [400, 300]
+    assert (depth > 0).all() and (lo >= 0.075 - 1e-9).all() and (hi <= 0.925 + 1e-9).all()
+    assert np.isclose(lo, 0.075).any() and np.isclose(hi, 0.925).any()
+    np.testing.assert_allclose(lo + hi, 1.0, atol=0.01)
     turned = view.orbit(90.0, target)
-    np.testing.assert_allclose(np.linalg.norm(turned.eye_and_target()[0]), np.linalg.norm(eye))
+    np.testing.assert_allclose(np.linalg.norm(turned.eye_and_target()[0] - target), np.linalg.norm(eye - target))
+    np.testing.assert_allclose(turned.eye_and_target()[1], target)
     views.fix_extents(low, high)
     import polyscope as ps
 
