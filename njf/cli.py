@@ -173,13 +173,15 @@ def _in_flags(message: str, parser: argparse.ArgumentParser, args: argparse.Name
 
     The option classes name their fields (``wks_dim must be ...``, ``UvOptions: need 0 < min_radius``,
     ``option 'hidden' must be``), which is right for the library; a command's user typed ``--wks-dim``.
-    Replaced: ``option 'name'`` and names with an underscore (a bare ``data`` may be an English word, a
-    quoted ``'seed'`` elsewhere a handle's name).
+    Replaced: ``option 'name'``, names with an underscore, and a bare flag's name that opens a clause
+    ``NAME must`` (``generate: count must be ...``); a bare ``data`` elsewhere may be an English word, a
+    quoted ``'seed'`` a handle's name.
     """
     command, actions = _command(parser, args)
     flags = {a.dest: a.option_strings[-1] for a in actions if a.option_strings and a.option_strings[-1][:2] == "--"}
     message = re.sub(r"^[A-Z]\w*Options: ", f"{command}: ", message)
     message = re.sub(r"option '(\w+)'", lambda m: f"option {flags[m[1]]}" if m[1] in flags else m[0], message)
+    message = re.sub(r"(?:^|(?<=: ))([a-z]\w*)(?= must\b)", lambda m: flags.get(m[1], m[1]), message)
     return re.sub(r"\b[a-z]\w*_\w+\b", lambda m: flags.get(m[0], m[0]), message)
 
 

@@ -512,13 +512,17 @@ def test_a_cache_that_cannot_be_written_is_noted_by_every_command(model, data, t
 
 
 def test_option_errors_name_the_flags_the_user_typed(tmp_path, capsys):
-    """The option classes name their fields: `wks_dim must be`, `UvOptions: need 0 < min_radius`."""
+    """The option classes name their fields: `wks_dim must be`, `UvOptions: need 0 < min_radius`, `tolerance must`."""
     (tmp_path / "m.obj").write_text(TRI_OBJ)
     for command, expected in (
             (["prepare", tmp_path / "m.obj", "--wks-dim", "5000"],
              "--wks-dim must be an integer from 0 to 1,024, got 5000"),
             (["generate", "uv", "--out", tmp_path / "g", "--min-radius", "-1"],
              "generate uv: need 0 < --min-radius <= --max-radius, got -1.0 and 0.3"),
+            (["generate", "pose", "--out", tmp_path / "g", "--tolerance", "5"],
+             "generate pose: --tolerance must be in (0, 1), got 5.0"),  # a bare field opening a clause
+            (["generate", "arap", "--out", tmp_path / "g", "--count", "0"],
+             "generate: --count must be an integer from 1 to 10,000,000, got 0"),
             (["generate", "arap", "--out", tmp_path / "g", "--mesh", tmp_path / "m.obj", "--handles", '{"seed": [7]}'],
              "--handles: handle 'seed' has vertex indices outside 0..2")):  # a handle's name is left alone
         rc, err = run_main(command, capsys)
