@@ -89,7 +89,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checkpoint import build_model, describe, load_model, save_model, write_safetensors
+from .checkpoint import build_model, describe, load_model, read_description, save_model, write_safetensors
 from .errors import NJFError, OptionsError
 from .evaluate import dataset_identity, evaluate_model, live_predictor, map_metrics, other_mesh, prepare_for
 from .features import FeatureOptions
@@ -686,6 +686,16 @@ def _shown(value, width: int = 60) -> str:
     return text if len(text) <= width else text[:width - 3] + "..."
 
 
+def check_fits(path, desc: dict, description: dict, keys) -> None:
+    """Refuse the ``--init`` file ``path`` (description ``desc``) if it differs from the run's ``description`` in
+    any of ``keys``; every differing entry is named."""
+    mine = json.loads(json.dumps(description))
+    differ = [k for k in keys if desc.get(k) != mine.get(k)]
+    if differ:
+        raise NJFError(f"--init {path}: the model does not fit this run: "
+                       + "; ".join(f"{k} is {_shown(desc.get(k))} there, {_shown(mine.get(k))} here" for k in differ))
+
+
 def initial_weights(path, description: dict, norm: Standardization | None) -> tuple[NJF, dict]:
     """The model in the file ``path``, to train on from there (``--init``: fine-tuning, or more epochs after a
     run whose training state is gone).
@@ -715,11 +725,7 @@ def initial_weights(path, description: dict, norm: Standardization | None) -> tu
         It does not fit the run; every differing entry is named.
     """
     loaded, desc, _ = load_model(path)
-    mine = json.loads(json.dumps(description))
-    differ = [k for k in INIT_MUST_MATCH if desc.get(k) != mine.get(k)]
-    if differ:
-        raise NJFError(f"--init {path}: the model does not fit this run: "
-                       + "; ".join(f"{k} is {_shown(desc.get(k))} there, {_shown(mine.get(k))} here" for k in differ))
+    check_fits(path, desc, description, INIT_MUST_MATCH)
     training = desc.get("training") or {}
     record = {"model": str(path), "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
               "epochs": len(training.get("history") or []),
@@ -774,6 +780,13 @@ class _Run:
             raise NJFError(f"{data}: a uv data set has a mesh per sample; the global-MLP baseline needs one mesh")
         if self.patches and mesh is not None:
             raise NJFError(f"--mesh {mesh}: a uv data set has a mesh per sample; there is no source surface")
+        if init is not None:  # what the options and the data set's kind decide, before any mesh is prepared
+            encoder = {"in_dim": self.dataset.point_shape[1], "code_dim": CODE_DIM} if self.patches else None
+            check_fits(init, read_description(init), {
+                "arch": "njf-mlp" if opts.arch == "njf" else "global-mlp", "hidden": opts.hidden,
+                "n_layers": opts.layers, "groups": GROUPS, "encoder": encoder,
+                "features": dataclasses.asdict(opts.features)}, ("arch", "hidden", "n_layers", "groups", "encoder",
+                                                                 "features"))
         V, F, self.transfer = (None, None, None) if self.patches else other_mesh(self.dataset, mesh)
         self.mesh = None if self.patches else prepare(V, F, opts.features)
         self._note(None if self.mesh is None else self.mesh.cache_note)

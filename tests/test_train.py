@@ -220,9 +220,14 @@ def test_training_from_a_model_file_starts_where_it_ended(work, trained, handles
     assert resumed.description["training"]["init"] == record and len(resumed.history) == 2
 
 
-def test_training_from_a_model_file_refuses_what_does_not_fit(work, trained, handles_data, pose_data):
-    with pytest.raises(NJFError, match=r"hidden is 32 there, 16 here"):
-        train(handles_data, work / "narrow.safetensors", {**FAST, "hidden": 16}, init=trained.path, progress=False)
+def test_training_from_a_model_file_refuses_what_does_not_fit(work, trained, handles_data, pose_data, monkeypatch):
+    with monkeypatch.context() as m:  # what the options decide is refused before a sample is read
+        m.setattr("njf.train.read_samples", lambda *a: pytest.fail("read the samples before checking --init"))
+        with pytest.raises(NJFError, match=r"hidden is 32 there, 16 here$"):
+            train(handles_data, work / "narrow.safetensors", {**FAST, "hidden": 16}, init=trained.path, progress=False)
+        with pytest.raises(NJFError, match=r"arch is \"njf-mlp\" there, \"global-mlp\" here$"):
+            train(handles_data, work / "g.safetensors", {**FAST, "arch": "global-mlp"}, init=trained.path,
+                  progress=False)
     with pytest.raises(NJFError, match=r"--init .*: the model does not fit this run: z_dim is 6 there, 2 here; "
                                        r"z is \{\"kind\": \"handles\""):
         train(pose_data, work / "pose.safetensors", FAST, init=trained.path, progress=False)
