@@ -133,6 +133,9 @@ _REACH = 0.14  # a primitive counts within this distance of its bounding box
 #: Face counts of the named resolutions.
 CRITTER_RESOLUTIONS: dict[str, int] = {"coarse": 3_000, "medium": 20_000, "fine": 100_000, "huge": 400_000}
 _MIN_FACES, _MAX_FACES = 1_000, 1_000_000
+#: Below about 1,640 faces the marching-cubes grid is coarser than the tail is thick: the tail loses its tip
+#: (and the nose shortens), so the tail's handle region is empty; measured from 1,000 to 6,000 faces.
+MIN_FACES_WHOLE = 2_000
 _FACES_H2 = 2.88  # measured: the cleaned critter mesh has about _FACES_H2 / h**2 faces
 _BLOCK_EDGE = 0.06  # narrow-band blocks are at most this wide (unless one cell is wider)
 _CLAMP = 0.25  # grid values are kept at least this many spacings from zero
@@ -433,7 +436,8 @@ def critter(resolution: str = "coarse", target_faces: int | None = None) -> tupl
         About 3K, 20K, 100K or 400K triangles (see :data:`CRITTER_RESOLUTIONS`).
     target_faces : int, optional
         Ask for about this many triangles instead (1,000 to 1,000,000; within
-        a few percent). Overrides ``resolution``.
+        a few percent). Overrides ``resolution``. Below :data:`MIN_FACES_WHOLE` the
+        tail may lose its tip: fine for UV patches, not for the critter's handles.
 
     Raises
     ------
@@ -492,8 +496,8 @@ def critter_handle_regions(V: np.ndarray, radius: float = 0.1) -> dict[str, np.n
     regions = {name: np.flatnonzero(inside & (nearest == i)).astype(np.int64) for i, name in enumerate(names)}
     empty = [name for name, idx in regions.items() if idx.size == 0]
     if empty:
-        raise MeshError(f"critter_handle_regions: no vertex within {radius} of {', '.join(empty)}; "
-                        "is this the critter mesh?")
+        raise MeshError(f"critter_handle_regions: no vertex within {radius} of {', '.join(empty)}; is this the "
+                        f"critter mesh, of at least {MIN_FACES_WHOLE:,} triangles (fewer lose the tail's tip)?")
     return regions
 
 

@@ -154,6 +154,18 @@ def test_target_faces():
     assert_closed_genus0(V, F)
 
 
+def test_the_critter_from_its_whole_size_on_has_every_part(fine_extent=(-0.462, 0.495)):
+    """At 1,000-1,620 faces the tail's tip is cut off (no vertex within 0.1 of the tail's anchor) and the nose
+    shortened; from MIN_FACES_WHOLE on both stay within 0.04 of the 100K critter's extent (2,020 is a bad case)."""
+    for n in (shapes.MIN_FACES_WHOLE, 2_020, 2_100):
+        V, F = shapes.critter(target_faces=n)
+        assert min(len(r) for r in shapes.critter_handle_regions(V).values()) >= 5
+        assert V[:, 0].min() < fine_extent[0] + 0.04 and V[:, 0].max() > fine_extent[1] - 0.04
+    with pytest.raises(MeshError, match=r"no vertex within 0.1 of tail; is this the critter mesh, of at least 2,000 "
+                                        r"triangles \(fewer lose the tail's tip\)\?$"):
+        shapes.critter_handle_regions(shapes.critter(target_faces=1_000)[0])
+
+
 def test_critter_rejects_bad_requests():
     with pytest.raises(OptionsError, match="coarse"):
         shapes.critter("tiny")
