@@ -185,9 +185,15 @@ def _in_flags(message: str, parser: argparse.ArgumentParser, args: argparse.Name
     return re.sub(r"\b[a-z]\w*_\w+\b", lambda m: flags.get(m[0], m[0]), message)
 
 
+#: Runs of this many digits or more are shortened in messages (``--count`` given 400 nines echoed them all).
+_LONG_NUMBER = 32
+
+
 def _printable(text: str) -> str:
     """``text`` with control characters escaped (``\\n``, ``\\x1b``): a file named ``a<newline>b.obj`` made
-    the one-line error two lines, and escape sequences in a name recoloured the terminal."""
+    the one-line error two lines, and escape sequences in a name recoloured the terminal; and numbers of
+    :data:`_LONG_NUMBER` digits or more shortened to their first digits and their length."""
+    text = re.sub(rf"\d{{{_LONG_NUMBER},}}", lambda m: f"{m[0][:8]}... ({len(m[0]):,} digits)", text)
     return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 

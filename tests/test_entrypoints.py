@@ -529,6 +529,14 @@ def test_option_errors_name_the_flags_the_user_typed(tmp_path, capsys):
         assert assert_clean(rc, err, expected.split()[0], str(command[:2])) == f"error: {expected}"
 
 
+def test_a_huge_number_is_shortened_in_its_error(tmp_path, capsys):
+    """`--count` given 400 nines echoed all 400 digits; a number of up to 31 digits is shown whole."""
+    for count, shown in (("9" * 400, "99999999... (400 digits)"), ("9" * 31, "9" * 31)):
+        rc, err = run_main(["generate", "arap", "--out", tmp_path / "g", "--count", count], capsys)
+        assert err.splitlines() == [f"error: generate: --count must be an integer from 1 to 10,000,000, got {shown}"]
+        assert rc == 2
+
+
 def test_control_characters_in_names_stay_on_one_line(tmp_path, capsys):
     """A file name holding a newline split the one-line error in two; an escape sequence recoloured the terminal."""
     for name, shown in (("bad\nname.obj", "bad\\nname.obj"), ("red\x1b[31m.obj", "red\\x1b[31m.obj"),
