@@ -3,7 +3,7 @@
 The mesh is drawn on its least-squares plane (``UVInspection.display``) with the shown map as a
 checkerboard (``add_parameterization_quantity``, per corner so seams show) or its distortion
 (``max(σ1, 1/σ2)`` with :mod:`app.overlays`' colormap and range ``[1, threshold]``); each shown
-map's layout is a flat surface mesh to its right, coloured the same way in the distortion style.
+map's layout is a flat surface mesh to its right, with the same checkerboard or distortion colours.
 Flipped triangles are drawn over both views in :data:`FLIP_COLOR` (the shown map's flips on the
 mesh, each layout's own on it), the selected triangle in :data:`SELECTED_COLOR` in every view.
 
@@ -92,10 +92,7 @@ class UVView:
         surface.remove_all_quantities()
         main = uv.maps.get(uv.source)
         if main is not None and uv.style == "checker":
-            corners = main.uv.corners.reshape(-1, 2)
-            size = float(np.linalg.norm(np.ptp(corners, axis=0))) / _CHECKERS  # in the map's own units
-            surface.add_parameterization_quantity("uv", corners, defined_on="corners", coords_type="unit",
-                                                  viz_style="checker", checker_size=size, enabled=True)
+            self._checker(surface, main)
         elif main is not None:
             self._distortion(surface, distortion_overlay(main, threshold))
         self._layouts = uv.layouts()
@@ -110,10 +107,20 @@ class UVView:
                                             edge_color=(0.72, 0.72, 0.72), back_face_policy="identical")
             if uv.style == "distortion":
                 self._distortion(mesh, distortion_overlay(uv.maps[source], threshold))
+            else:  # the same squares as on the mesh (its face i is the mesh's face i), so the two can be compared
+                self._checker(mesh, uv.maps[source])
             lift = np.tile([0.0, 0.0, _LIFT * self._diag], (len(layout.faces), 1))
             self._flips(layout_name(source), layout.points, layout.faces, uv.maps[source].stats.flipped, lift)
         self._flips(SURFACE, uv.display, uv.ops.F, None if main is None else main.stats.flipped,
                     _LIFT * self._diag * self._normals)
+
+    @staticmethod
+    def _checker(mesh, shown) -> None:
+        """A checkerboard of the map ``shown`` (per corner, so seams show) on ``mesh``, whose faces are the map's."""
+        corners = shown.uv.corners.reshape(-1, 2)
+        size = float(np.linalg.norm(np.ptp(corners, axis=0))) / _CHECKERS  # in the map's own units
+        mesh.add_parameterization_quantity("uv", corners, defined_on="corners", coords_type="unit",
+                                           viz_style="checker", checker_size=size, enabled=True)
 
     @staticmethod
     def _distortion(mesh, overlay) -> None:

@@ -464,6 +464,13 @@ def test_uv_scene_in_the_window_mock(flipped_file, monkeypatch):
     ps.set_frame_tick_limit_fps_mode("ignore_limits")
     grounds, set_ground = [], ps.set_ground_plane_mode
     monkeypatch.setattr(ps, "set_ground_plane_mode", lambda mode: (grounds.append(mode), set_ground(mode)))
+    checkers, add_checker = [], ps.SurfaceMesh.add_parameterization_quantity
+
+    def record(mesh, name, values, **kw):
+        checkers.append((mesh.get_name(), np.array(values)))
+        return add_checker(mesh, name, values, **kw)
+
+    monkeypatch.setattr(ps.SurfaceMesh, "add_parameterization_quantity", record)
     state = ViewerState(open_scene(flipped_file[0], uv="file"), ViewerOptions(shadow_faces=500), threaded=False)
     v = viewer.Viewer(state)
     ps.set_user_callback(v.callback)
@@ -483,6 +490,12 @@ def test_uv_scene_in_the_window_mock(flipped_file, monkeypatch):
         ps.frame_tick()
         assert ps.has_surface_mesh(uvview.layout_name("slim"))
         assert not ps.has_surface_mesh(uvview.layout_name("slim") + uvview.FLIPPED)  # SLIM flips nothing
+        # the mesh and each layout carry their map's checkerboard (a layout used to be plain grey)
+        shown = {name: values for name, values in checkers}
+        assert set(shown) == {uvview.SURFACE, layout, uvview.layout_name("slim")}
+        np.testing.assert_array_equal(shown[layout], shown[uvview.SURFACE])
+        np.testing.assert_array_equal(shown[uvview.layout_name("slim")],
+                                      state.uv.maps["slim"].uv.corners.reshape(-1, 2))
         state.uv.select_face(7)
         ps.frame_tick()
         for name in (uvview.SURFACE, layout, uvview.layout_name("slim")):
