@@ -970,9 +970,10 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
         Bad options or handles, unusable mesh, or a folder holding another data set.
     """
     options = _options(kind, options)
-    _require(isinstance(count, (int, np.integer)) and 1 <= count <= ds.MAX_COUNT, "generate",
+    _require(isinstance(count, (int, np.integer)) and 1 <= count <= ds.MAX_COUNT, f"generate {kind}",
              f"count must be an integer from 1 to {ds.MAX_COUNT:,}, got {count!r}")
-    _require(isinstance(seed, (int, np.integer)) and seed >= 0, "generate", f"seed must be an integer >= 0, got {seed!r}")
+    _require(isinstance(seed, (int, np.integer)) and seed >= 0, f"generate {kind}",
+             f"seed must be an integer >= 0, got {seed!r}")
     part = parse_shard(shard)
     meshes = _mesh_list(mesh)
     if kind == "uv" and (handles is not None or resolution is not None):

@@ -522,7 +522,7 @@ def test_option_errors_name_the_flags_the_user_typed(tmp_path, capsys):
             (["generate", "pose", "--out", tmp_path / "g", "--tolerance", "5"],
              "generate pose: --tolerance must be in (0, 1), got 5.0"),  # a bare field opening a clause
             (["generate", "arap", "--out", tmp_path / "g", "--count", "0"],
-             "generate: --count must be an integer from 1 to 10,000,000, got 0"),
+             "generate arap: --count must be an integer from 1 to 10,000,000, got 0"),
             (["generate", "arap", "--out", tmp_path / "g", "--mesh", tmp_path / "m.obj", "--handles", '{"seed": [7]}'],
              "--handles: handle 'seed' has vertex indices outside 0..2")):  # a handle's name is left alone
         rc, err = run_main(command, capsys)
@@ -533,7 +533,7 @@ def test_a_huge_number_is_shortened_in_its_error(tmp_path, capsys):
     """`--count` given 400 nines echoed all 400 digits; a number of up to 31 digits is shown whole."""
     for count, shown in (("9" * 400, "99999999... (400 digits)"), ("9" * 31, "9" * 31)):
         rc, err = run_main(["generate", "arap", "--out", tmp_path / "g", "--count", count], capsys)
-        assert err.splitlines() == [f"error: generate: --count must be an integer from 1 to 10,000,000, got {shown}"]
+        assert err.splitlines() == [f"error: generate arap: --count must be an integer from 1 to 10,000,000, got {shown}"]
         assert rc == 2
 
 
