@@ -1,4 +1,5 @@
-"""The viewer's screenshots: numbered PNGs of the 3D view (without the interface), written atomically.
+"""The viewer's screenshots: numbered PNGs of the 3D view (without the interface), written atomically
+(and the numbering the viewer's mesh files share, :func:`next_path`).
 
 polyscope's own "Screenshot" button (in its panel) writes ``screenshot_000000.png`` into the
 working folder with a plain write; the viewer's button writes ``FOLDER/<scene>-0001.png``
@@ -42,13 +43,13 @@ def file_stem(label: str) -> str:
     return _UNSAFE.sub("-", label.lower()).strip("-.")[:60].rstrip("-.") or "njf"
 
 
-def next_path(folder: str | Path, label: str) -> Path:
-    """``folder/<stem>-NNNN.png`` numbered one past the highest such file there (``-0001`` in a new folder)."""
+def next_path(folder: str | Path, label: str, suffix: str = ".png") -> Path:
+    """``folder/<stem>-NNNN<suffix>`` numbered one past the highest such file there (``-0001`` in a new folder)."""
     folder, stem = typed_path(folder), file_stem(label)
-    pattern = re.compile(re.escape(stem) + r"-(\d{4,})\.png")
-    taken = [int(m[1]) for m in map(pattern.fullmatch, (p.name for p in folder.glob(f"{stem}-*.png"))) if m] \
+    pattern = re.compile(re.escape(stem) + r"-(\d{4,})" + re.escape(suffix))
+    taken = [int(m[1]) for m in map(pattern.fullmatch, (p.name for p in folder.glob(f"{stem}-*{suffix}"))) if m] \
         if folder.is_dir() else []
-    return folder / f"{stem}-{max(taken, default=0) + 1:04d}.png"
+    return folder / f"{stem}-{max(taken, default=0) + 1:04d}{suffix}"
 
 
 def save_screenshot(settings: ScreenshotSettings, label: str, pixels: np.ndarray) -> Path:

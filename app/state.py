@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from njf.errors import NJFError
 from njf.files import typed_path
 
 from . import overlays, recent as recent_files
@@ -41,6 +42,9 @@ from .scene import Scene, compile_note, inference_options, open_scene, retriangu
 from .stats import Stats
 from .uvstate import UVInspection
 from .worker import LatestWorker, error_line
+
+#: What :meth:`ViewerState.save_mesh` writes.
+MESH_FILE_TYPES = ("obj", "ply")
 
 #: Message levels.
 INFO, WARNING, ERROR = "info", "warning", "error"
@@ -299,6 +303,59 @@ class ViewerState:
         """Add a line to the messages panel."""
         self.messages.append(Message(level, text, time.time()))
         del self.messages[:-_MAX_MESSAGES]
+
+    # -------------------------------------------------------------- saving
+
+    def save_mesh(self, folder: str, file_type: str = "obj") -> Path:
+        """Write what the 3D view shows as the next numbered mesh file of ``folder`` (:func:`app.screenshots.next_path`).
+
+        A deformation scene writes its current prediction, placed as drawn, with the mesh's faces (what
+        ``predict`` writes); a UV scene writes the mesh with the shown map as the ``vt`` of an ``.obj``
+        (per vertex, or per face corner where the map has seams): a file's own texture coordinates as read,
+        SLIM and a model's map as computed, LSCM at the surface's area. Coordinates are written exactly
+        (:func:`njf.shapes.save_mesh`), atomically.
+
+        Parameters
+        ----------
+        folder : str
+            Created when needed; ``~`` is expanded.
+        file_type : {"obj", "ply"}
+
+        Returns
+        -------
+        Path
+            The file written.
+
+        Raises
+        ------
+        NJFError
+            Nothing to write yet (no prediction, the shown map not computed), a UV map asked for as ``.ply``,
+            or the file cannot be written (one line naming it).
+        """
+        from njf.shapes import save_mesh
+
+        from .screenshots import next_path
+
+        if file_type not in MESH_FILE_TYPES:
+            raise NJFError(f"mesh files are {' or '.join(MESH_FILE_TYPES)}, got {file_type!r}")
+        scene, UV = self.scene, None
+        if self.uv is not None:
+            shown = self.uv.maps.get(self.uv.source)
+            if shown is None:
+                raise NJFError(f"the {self.uv.source} UV map is not computed yet; save it when it is shown")
+            if file_type != "obj":
+                raise NJFError("a UV map is written as the texture coordinates of an .obj, not a .ply")
+            V = scene.mesh.V
+            uv = self.uv.inputs.file if self.uv.source == "file" else shown.uv  # the file's own scale, not the measured
+            UV = uv.vertices if uv.vertices is not None else uv.corners
+            label = f"{scene.mesh_label} {self.uv.source}"
+        elif self.frame is None or self.frame.scene is not scene:
+            raise NJFError("no prediction to save yet")
+        else:
+            V, label = self.frame.X, scene.label
+        path = next_path(folder.strip() or "meshes", label, f".{file_type}")
+        save_mesh(path, V, scene.mesh.F, UV)
+        return path
 
     # ------------------------------------------------------------------ code
 

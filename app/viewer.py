@@ -39,7 +39,7 @@ from .camera import Camera, Drag, fit_view, pick
 from .options import GROUND_TRUTH_LAYOUTS
 from .scene import UV_CHOICES, triangulations
 from .screenshots import ScreenshotSettings, save_screenshot
-from .state import ERROR, WARNING, ViewerState
+from .state import ERROR, MESH_FILE_TYPES, WARNING, ViewerState
 from .uvstate import SOURCE_LABELS
 from .uvview import UVView
 
@@ -108,6 +108,17 @@ class Viewer:
         self._open_uv: str | None = None  # open meshes as UV scenes showing this map
         self._triangulation = 0
         self.screenshots = ScreenshotSettings()
+        self.mesh_folder, self.mesh_type = "meshes", MESH_FILE_TYPES[0]  # what "Save mesh" writes
+
+    def save_mesh(self) -> Path | None:
+        """Write the shown prediction (or UV map) as the next mesh file of :attr:`mesh_folder`; says where, or why not."""
+        try:
+            path = self.state.save_mesh(self.mesh_folder, "obj" if self.state.uv is not None else self.mesh_type)
+        except (NJFError, OSError) as e:
+            self.state.say(str(e), ERROR)
+            return None
+        self.state.say(f"saved {path}")
+        return path
 
     def screenshot(self) -> Path | None:
         """Write the 3D view (no interface) as the next PNG of :attr:`screenshots`; says where, or why not."""
@@ -534,6 +545,14 @@ class Viewer:
             self.screenshot()
         psim.SameLine()
         _, shots.transparent = psim.Checkbox("transparent background", shots.transparent)
+        _, self.mesh_folder = psim.InputText("mesh folder", self.mesh_folder)
+        if psim.Button("Save mesh"):
+            self.save_mesh()
+        if state.uv is None:  # a UV map goes into an .obj's texture coordinates
+            for file_type in MESH_FILE_TYPES:
+                psim.SameLine()
+                if psim.RadioButton(f".{file_type}", self.mesh_type == file_type):
+                    self.mesh_type = file_type
 
     def _stats_section(self) -> None:
         state = self.state

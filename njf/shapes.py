@@ -666,8 +666,9 @@ def save_mesh(path: str | os.PathLike, V: np.ndarray, F: np.ndarray, UV: np.ndar
         Destination; its suffix picks the format.
     V : (n, 3) float ndarray
     F : (m, 3) int ndarray
-    UV : (n, 2) float ndarray, optional
-        Per-vertex texture coordinates, written as the ``vt`` of an ``.obj`` (``f a/a b/b c/c``).
+    UV : (n, 2) or (m, 3, 2) float ndarray, optional
+        Texture coordinates per vertex (``f a/a b/b c/c``) or per face corner, seams included (``vt`` ``3i+1..3i+3``
+        for face ``i``), written as the ``vt`` of an ``.obj``.
 
     Raises
     ------
@@ -692,7 +693,9 @@ def save_mesh(path: str | os.PathLike, V: np.ndarray, F: np.ndarray, UV: np.ndar
     if UV is None:
         rows += [f"f {a} {b} {c}" for a, b, c in (F + 1).tolist()]
     else:  # trimesh's OBJ export of texture coordinates names a material file it does not write
-        rows += [f"vt {u!r} {v!r}" for u, v in np.asarray(UV, dtype=np.float64).tolist()]
-        rows += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in (F + 1).tolist()]
+        UV = np.asarray(UV, dtype=np.float64)
+        rows += [f"vt {u!r} {v!r}" for u, v in UV.reshape(-1, 2).tolist()]
+        T = np.arange(1, 3 * len(F) + 1).reshape(-1, 3) if UV.ndim == 3 else F + 1
+        rows += [f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip((F + 1).tolist(), T.tolist())]
     with atomic_path(path) as tmp:
         Path(tmp).write_text("\n".join(rows) + "\n")

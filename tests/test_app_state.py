@@ -130,6 +130,33 @@ def test_drag_changes_z_and_prediction_as_the_model_says(files):
                                atol=1e-12)
 
 
+def test_save_mesh_writes_the_shown_prediction_exactly(files, tmp_path):
+    """The viewer's "Save mesh": numbered files holding the prediction as drawn, bit for bit, in OBJ and PLY."""
+    from njf.mesh import load_checked
+
+    scene = files["handles"][2]
+    state = ViewerState(scene, threaded=False)
+    state.frame = None  # as before the first prediction arrives
+    with pytest.raises(NJFError, match="^no prediction to save yet$"):
+        state.save_mesh(str(tmp_path))
+    state.move_handle(4, [0.0, 0.1, 0.0])
+    state.wait()
+    first = state.save_mesh(str(tmp_path / "out"))
+    second = state.save_mesh(str(tmp_path / "out"), "ply")
+    assert first.name == "handles.safetensors-0001.obj" and second.suffix == ".ply"  # numbered per file type
+    assert second.name.endswith("-0001.ply") and state.save_mesh(str(tmp_path / "out")).name.endswith("-0002.obj")
+    for path in (first, second):
+        V, F = load_checked(path)[:2]
+        np.testing.assert_array_equal(V, state.frame.X)
+        np.testing.assert_array_equal(F, scene.mesh.F)
+    with pytest.raises(NJFError, match=r"^mesh files are obj or ply, got 'stl'$"):
+        state.save_mesh(str(tmp_path), "stl")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(NJFError, match="file"):
+        state.save_mesh(str(tmp_path / "file"))
+    state.close()
+
+
 def test_undo_redo_reset_one_step_per_gesture(files):
     scene = files["handles"][2]
     state = ViewerState(scene, threaded=False)

@@ -22,6 +22,7 @@ from app.uvstate import distortion_overlay
 from njf import metrics
 from njf.errors import MeshError, NJFError, OptionsError
 from njf.evaluate import transfer_to
+from njf.mesh import load_checked
 from njf.operators import MeshOperators, jacobians
 from njf.shapes import critter, patch, save_mesh, sphere
 from njf.uvdata import slim_uv
@@ -179,6 +180,26 @@ def test_uv_scene_switches_source_and_compares(flipped_file, small_patch):
         state.uv.set_source("model")
     state.set_ground_truth(True)  # no ground truth in UV scenes
     assert not state.show_ground_truth
+    state.close()
+
+
+def test_save_mesh_writes_the_shown_uv_map_as_texture_coordinates(flipped_file, small_patch, tmp_path):
+    """A UV scene's "Save mesh": the mesh with the shown map as its vt, exactly (the file's own scale, not the
+    equal-area one it is measured at); the geometry as the file holds it."""
+    path, UV = flipped_file
+    state = ViewerState(open_scene(path, uv="file"), threaded=False)
+    state.wait()
+    written = state.save_mesh(str(tmp_path))
+    assert written.name == "flipped.obj-file-0001.obj"
+    np.testing.assert_array_equal(read_uv(written).vertices, UV)
+    np.testing.assert_array_equal(load_checked(written)[0], small_patch[0])
+    state.uv.set_source("slim")
+    with pytest.raises(NJFError, match="^the slim UV map is not computed yet; save it when it is shown$"):
+        state.save_mesh(str(tmp_path))
+    state.wait()
+    np.testing.assert_array_equal(read_uv(state.save_mesh(str(tmp_path))).vertices, state.uv.maps["slim"].uv.vertices)
+    with pytest.raises(NJFError, match=r"^a UV map is written as the texture coordinates of an \.obj, not a \.ply$"):
+        state.save_mesh(str(tmp_path), "ply")
     state.close()
 
 

@@ -243,6 +243,19 @@ def test_the_screenshot_button_writes_numbered_pngs_atomically(app, tmp_path, mo
     assert state.messages[-1].text == f"{first}/{stem}-0001.png: cannot write ({first} is a file, not a folder)"
 
 
+def test_the_save_mesh_button_writes_the_prediction(app, tmp_path, monkeypatch):
+    from njf.mesh import load_checked
+
+    state, v = app
+    monkeypatch.setenv("HOME", str(tmp_path))
+    v.mesh_folder, v.mesh_type = "~/meshes", "ply"
+    path = v.save_mesh()
+    assert path == tmp_path / "meshes" / "handles.safetensors-0001.ply" and state.messages[-1].text == f"saved {path}"
+    np.testing.assert_array_equal(load_checked(path)[0], state.frame.X)
+    v.mesh_folder = str(path)  # a file: one message, the viewer goes on
+    assert v.save_mesh() is None and state.messages[-1].level == ERROR and str(path) in state.messages[-1].text
+
+
 SCREENSHOT = EGL_WINDOW + textwrap.dedent("""
     import torch
     from app.scene import inference_options, open_scene

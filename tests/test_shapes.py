@@ -266,6 +266,24 @@ def test_save_mesh_round_trip(tmp_path, suffix):
     assert sorted(p.name for p in path.parent.iterdir()) == [path.name]  # no temporary left
 
 
+def test_save_mesh_writes_texture_coordinates_per_vertex_or_per_corner(tmp_path):
+    """Per-corner coordinates keep their seams (the viewer saves a file map that has some); both read back exactly,
+    by ours and by libigl's reader."""
+    from njf.uvmap import read_uv
+
+    V, F = shapes.patch("cap", n=200)
+    UV = V[:, :2] / 3.0
+    corners = UV[F] + np.arange(len(F))[:, None, None] * 1e-3  # every face apart: a seam on every edge
+    for name, given in (("vertex.obj", UV), ("corner.obj", corners)):
+        shapes.save_mesh(tmp_path / name, V, F, given)
+        uv = read_uv(tmp_path / name)
+        np.testing.assert_array_equal(uv.corners, given[F] if given.ndim == 2 else given)
+        _, TC, _, F2, FTC, _ = igl.readOBJ(str(tmp_path / name))
+        np.testing.assert_array_equal(F2, F)
+        np.testing.assert_array_equal(TC[FTC], uv.corners)
+    assert read_uv(tmp_path / "corner.obj").seams and not read_uv(tmp_path / "vertex.obj").seams
+
+
 def test_save_mesh_rejects_unknown_format(tmp_path):
     with pytest.raises(MeshError, match="obj"):
         shapes.save_mesh(tmp_path / "mesh.stl", *shapes.sphere(1))
