@@ -133,10 +133,9 @@ def source_mesh(preset: Preset, first_model: tuple) -> tuple[np.ndarray, np.ndar
 
         V, F, _, _ = load_checked(m.file, repair=m.repair)
         return V, F
-    extras = first_model[2]
-    if "source_vertices" not in extras or "source_faces" not in extras:
-        raise NJFError(f"{preset.models[0].model}: the model file holds no training mesh (mesh: training)")
-    return extras["source_vertices"].astype(np.float64), extras["source_faces"].astype(np.int64)
+    from njf.checkpoint import training_mesh
+
+    return training_mesh(preset.models[0].model, first_model[2], "give the preset another mesh than training")
 
 
 def _styled(overlay: overlays.Overlay, preset: Preset) -> overlays.Overlay:

@@ -272,7 +272,7 @@ def compile_note(predictor: Predictor) -> tuple[str, ...]:
 
 
 def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
-    from njf.checkpoint import load_model
+    from njf.checkpoint import load_model, training_mesh
     from njf.evaluate import handle_reach, prepare_for, regions_on
     from njf.mesh import mesh_hash
 
@@ -283,11 +283,9 @@ def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
     if source is not None:
         V, F, name = source.V, source.F, source.name
         label = f"{Path(model_path).name} on {source.label}"
-    elif "source_vertices" in extras and "source_faces" in extras:
-        V, F = extras["source_vertices"].astype(np.float64), extras["source_faces"].astype(np.int64)
-        label = name = Path(model_path).name
     else:
-        raise ModelFileError(f"{model_path}: the model file holds no training mesh; open a mesh with it")
+        V, F = training_mesh(model_path, extras, "open a mesh with it")
+        label = name = Path(model_path).name
     if z_spec["kind"] == "handles":
         # Regions are extra arrays of the model file, or (dataset-style descriptions) lists inside the handles.
         extras = {**{f"region.{h['name']}": np.asarray(h["region"], dtype=np.int64)

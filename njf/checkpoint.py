@@ -252,6 +252,33 @@ def _first_line(e: BaseException) -> str:
     return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
 
 
+def training_mesh(path, extras: dict[str, np.ndarray], remedy: str) -> tuple[np.ndarray, np.ndarray]:
+    """The training mesh a model file stores (``extra.source_vertices``, ``extra.source_faces``).
+
+    Parameters
+    ----------
+    path : path-like
+        The model file, for the message.
+    extras : dict
+        Its extra arrays (:func:`load_model`).
+    remedy : str
+        What the user can do instead, ending the message.
+
+    Returns
+    -------
+    V : (n, 3) float64 ndarray
+    F : (m, 3) int64 ndarray
+
+    Raises
+    ------
+    ModelFileError
+        ``"<path>: the model file holds no training mesh; <remedy>"`` (UV models hold none).
+    """
+    if "source_vertices" not in extras or "source_faces" not in extras:
+        raise ModelFileError(f"{path}: the model file holds no training mesh; {remedy}")
+    return extras["source_vertices"].astype(np.float64), extras["source_faces"].astype(np.int64)
+
+
 def load_model(path, z_dim: int | None = None, device: str = "cpu") -> tuple[NJF, dict, dict[str, np.ndarray]]:
     """Load a model file.
 

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checkpoint import load_model
+from .checkpoint import load_model, training_mesh
 from .cli import DefaultsHelpFormatter
 from .errors import ModelFileError, NJFError
 from .features import FeatureOptions
@@ -572,7 +572,7 @@ def predict(model_path, mesh_path, out, z=None, handles: dict | None = None, pos
     Parameters
     ----------
     model_path, mesh_path, out : path-like
-        ``out`` is an ``.obj`` or ``.ply`` file.
+        ``mesh_path`` None: the model's training mesh (stored in the file); ``out`` is an ``.obj`` or ``.ply`` file.
     z, handles, pose
         See :func:`code_from` (none of them: the rest/default code).
     note : callable(str), optional
@@ -591,7 +591,11 @@ def predict(model_path, mesh_path, out, z=None, handles: dict | None = None, pos
     from .uvmodel import UVPredictor, is_uv_model
 
     model, desc, extras = load_model(model_path)
-    V, F, _, _ = load_checked(mesh_path)
+    if mesh_path is None:  # as the viewer opens a model alone
+        V, F = training_mesh(model_path, extras, "give --mesh")
+        mesh_path = f"the training mesh of {model_path}"
+    else:
+        V, F, _, _ = load_checked(mesh_path)
     if is_uv_model(desc):
         if z is not None or handles is not None or pose is not None:
             raise NJFError(f"{model_path}: a UV model takes no --z, --handles or --pose (its code is the mesh's own)")
@@ -683,7 +687,8 @@ def add_parser(subparsers) -> None:
 
     p = subparsers.add_parser("predict", help="apply a model to a mesh for one code and write the mesh")
     p.add_argument("--model", required=True, help="model file from train")
-    p.add_argument("--mesh", required=True, help="mesh to deform (the training source or another triangulation)")
+    p.add_argument("--mesh", help="mesh to deform: another triangulation of the training surface, or any mesh "
+                                  "(default: the training mesh the model file holds)")
     p.add_argument("--z", help="raw code: JSON list (inline or a file)")
     p.add_argument("--handles", help='JSON object (inline or a file) {"name": [x, y, z]}; unnamed handles stay at rest')
     p.add_argument("--pose", help='JSON object (inline or a file) {"name": value}; unnamed parameters keep default')

@@ -243,6 +243,10 @@ def test_a_good_mesh_works_where_a_bad_one_fails(model, data, tmp_path, capsys):
     assert (rc, problem_lines(err)) == (0, [])
     V, F = load_mesh(tmp_path / "p.obj")
     assert V.shape == (162, 3) and np.isfinite(V).all()
+    # without --mesh: the training mesh the model file holds, as the viewer opens a model alone
+    rc, err = run_main(["predict", "--model", model, "--out", tmp_path / "q.obj"], capsys)
+    assert (rc, problem_lines(err)) == (0, [])
+    assert (tmp_path / "q.obj").read_bytes() == (tmp_path / "p.obj").read_bytes()
     rc, err = run_main(["eval", "--model", model, "--data", data, "--mesh", data / "source.obj", "--json"], capsys)
     assert (rc, problem_lines(err)) == (0, [])
 

@@ -101,6 +101,8 @@ def test_uv_predict_writes_texture_coordinates(uv_work, tmp_path):
     assert np.allclose(big, 3.0 * UV, atol=1e-4 * np.abs(UV).max())
     with pytest.raises(NJFError, match="takes no --z"):
         predict(result.path, tmp_path / "patch.obj", tmp_path / "o.obj", handles={})
+    with pytest.raises(NJFError, match=r"the model file holds no training mesh; give --mesh$"):  # a patch per sample
+        predict(result.path, None, tmp_path / "o.obj")
     # A closed surface has no flat map without folds (the model saw disks only): refused like SLIM and LSCM.
     from njf.shapes import critter
 
