@@ -200,6 +200,7 @@ def fit_view(points: np.ndarray, direction, fov_deg: float, width: int, height: 
     center = (P.min(axis=0) + P.max(axis=0)) / 2.0
     Q = P - center
     x, y, w = Q @ right, Q @ cam_up, Q @ d
+    width, height = max(float(width), 1.0), max(float(height), 1.0)  # a minimized window reports 0 x 0
     focal = 0.5 * height / np.tan(np.radians(fov_deg) / 2.0)
     if width - left_px - right_px < 0.3 * width:
         left_px = right_px = 0.0
@@ -221,11 +222,13 @@ def fit_view(points: np.ndarray, direction, fov_deg: float, width: int, height: 
 
     extent = max(float(np.abs(Q).max()), 1e-12)
     near, far = float(w.max()), float(w.max()) + extent
-    while shifts(far) is None:
+    for _ in range(64):  # the band is never empty, so some distance fits: 2**64 extents is far past it
+        if shifts(far) is not None:
+            break
         near, far = far, far + 2.0 * (far - float(w.max()))
     for _ in range(50):
         mid = (near + far) / 2.0
         near, far = (near, mid) if shifts(mid) is not None else (mid, far)
-    sx, sy = shifts(far)
+    sx, sy = shifts(far) or (0.0, 0.0)
     target = center + sx * right + sy * cam_up
     return target + far * d, target

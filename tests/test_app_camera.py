@@ -85,3 +85,12 @@ def test_fit_view_fills_the_band_between_the_panels(size, panels):
     # centred: the empty space before and after the points along each axis is the same, but for perspective
     before, after = lo - bounds_lo, bounds_hi - hi
     assert (np.abs(before - after) < 0.01 * np.array([band, h]) + 1e-6).all(), (before, after)
+
+
+def test_fit_view_of_a_minimized_window_returns():
+    """A minimized window reports 0 x 0 pixels: no band to fit into, and the fit used to search forever."""
+    V, _ = critter("coarse")
+    for size in ((0, 0), (0, 720), (1, 1)):
+        eye, target = fit_view(V, (0.0, 0.25, 1.0), 30.0, *size, 320, 390)
+        assert np.isfinite(eye).all() and np.isfinite(target).all()
+        assert np.linalg.norm(eye - target) > np.ptp(V, axis=0).max()  # behind the whole mesh
