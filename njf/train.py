@@ -77,6 +77,7 @@ import argparse
 import contextlib
 import copy
 import dataclasses
+import gc
 import hashlib
 import json
 import math
@@ -377,6 +378,12 @@ def processes(device: str):
     dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
     try:
         yield Processes(dist.get_rank(), dist.get_world_size(), dev)
+        # A gloo worker of the two-process test aborted at exit twice ("terminate called without an active
+        # exception": once in CI, once in 9 local runs; not reproduced in 62 runs since, cause unconfirmed).
+        # Defensive: free what still holds the group (a DistributedDataParallel wrapper caught in a reference
+        # cycle) while it is alive, and let no process tear down while another may still talk to it.
+        gc.collect()
+        dist.barrier()
     finally:
         dist.destroy_process_group()
 
