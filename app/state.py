@@ -306,11 +306,12 @@ class ViewerState:
 
     # -------------------------------------------------------------- saving
 
-    def save_mesh(self, folder: str, file_type: str = "obj") -> Path:
+    def save_mesh(self, folder: str, file_type: str = "obj") -> list[Path]:
         """Write what the 3D view shows as the next numbered mesh file of ``folder`` (:func:`app.screenshots.next_path`).
 
         A deformation scene writes its current prediction, placed as drawn, with the mesh's faces (what
-        ``predict`` writes); a UV scene writes the mesh with the shown map as the ``vt`` of an ``.obj``
+        ``predict`` writes), and, while the ARAP ground truth of the same handles or pose is shown, that too
+        (``<stem>-NNNN-ground-truth.obj``, where it is drawn overlaid); a UV scene writes the mesh with the shown map as the ``vt`` of an ``.obj``
         (per vertex, or per face corner where the map has seams): a file's own texture coordinates as read,
         SLIM and a model's map as computed, LSCM at the surface's area. Coordinates are written exactly
         (:func:`njf.shapes.save_mesh`), atomically.
@@ -323,8 +324,8 @@ class ViewerState:
 
         Returns
         -------
-        Path
-            The file written.
+        list of Path
+            The files written: the prediction or UV map, then the ground truth if there is one.
 
         Raises
         ------
@@ -355,7 +356,11 @@ class ViewerState:
             V, label = self.frame.X, scene.label
         path = next_path(folder.strip() or "meshes", label, f".{file_type}")
         save_mesh(path, V, scene.mesh.F, UV)
-        return path
+        if self.uv is not None or not (self.show_ground_truth and self.ground_truth_current):
+            return [path]
+        truth = path.with_name(f"{path.stem}-ground-truth{path.suffix}")
+        save_mesh(truth, self.ground_truth.X, scene.mesh.F)
+        return [path, truth]
 
     # ------------------------------------------------------------------ code
 

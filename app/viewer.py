@@ -110,15 +110,16 @@ class Viewer:
         self.screenshots = ScreenshotSettings()
         self.mesh_folder, self.mesh_type = "meshes", MESH_FILE_TYPES[0]  # what "Save mesh" writes
 
-    def save_mesh(self) -> Path | None:
-        """Write the shown prediction (or UV map) as the next mesh file of :attr:`mesh_folder`; says where, or why not."""
+    def save_mesh(self) -> list[Path]:
+        """Write the shown prediction (and ground truth) or UV map as the next mesh file of :attr:`mesh_folder`;
+        says where, or why not."""
         try:
-            path = self.state.save_mesh(self.mesh_folder, "obj" if self.state.uv is not None else self.mesh_type)
+            paths = self.state.save_mesh(self.mesh_folder, "obj" if self.state.uv is not None else self.mesh_type)
         except (NJFError, OSError) as e:
             self.state.say(str(e), ERROR)
-            return None
-        self.state.say(f"saved {path}")
-        return path
+            return []
+        self.state.say(f"saved {', '.join(map(str, paths))}")
+        return paths
 
     def screenshot(self) -> Path | None:
         """Write the 3D view (no interface) as the next PNG of :attr:`screenshots`; says where, or why not."""

@@ -141,14 +141,21 @@ def test_save_mesh_writes_the_shown_prediction_exactly(files, tmp_path):
         state.save_mesh(str(tmp_path))
     state.move_handle(4, [0.0, 0.1, 0.0])
     state.wait()
-    first = state.save_mesh(str(tmp_path / "out"))
-    second = state.save_mesh(str(tmp_path / "out"), "ply")
+    [first] = state.save_mesh(str(tmp_path / "out"))
+    [second] = state.save_mesh(str(tmp_path / "out"), "ply")
     assert first.name == "handles.safetensors-0001.obj" and second.suffix == ".ply"  # numbered per file type
-    assert second.name.endswith("-0001.ply") and state.save_mesh(str(tmp_path / "out")).name.endswith("-0002.obj")
+    assert second.name.endswith("-0001.ply") and state.save_mesh(str(tmp_path / "out"))[0].name.endswith("-0002.obj")
     for path in (first, second):
         V, F = load_checked(path)[:2]
         np.testing.assert_array_equal(V, state.frame.X)
         np.testing.assert_array_equal(F, scene.mesh.F)
+    state.set_ground_truth(True)  # shown for these handles: written beside the prediction, same number
+    state.wait()
+    assert state.ground_truth_current
+    prediction, truth = state.save_mesh(str(tmp_path / "out"))
+    assert (prediction.name, truth.name) == ("handles.safetensors-0003.obj", "handles.safetensors-0003-ground-truth.obj")
+    np.testing.assert_array_equal(load_checked(truth)[0], state.ground_truth.X)
+    assert state.save_mesh(str(tmp_path / "out"))[0].name.endswith("-0004.obj")
     with pytest.raises(NJFError, match=r"^mesh files are obj or ply, got 'stl'$"):
         state.save_mesh(str(tmp_path), "stl")
     (tmp_path / "file").write_text("x")

@@ -189,7 +189,7 @@ def test_save_mesh_writes_the_shown_uv_map_as_texture_coordinates(flipped_file, 
     path, UV = flipped_file
     state = ViewerState(open_scene(path, uv="file"), threaded=False)
     state.wait()
-    written = state.save_mesh(str(tmp_path))
+    [written] = state.save_mesh(str(tmp_path))
     assert written.name == "flipped.obj-file-0001.obj"
     np.testing.assert_array_equal(read_uv(written).vertices, UV)
     np.testing.assert_array_equal(load_checked(written)[0], small_patch[0])
@@ -197,7 +197,8 @@ def test_save_mesh_writes_the_shown_uv_map_as_texture_coordinates(flipped_file, 
     with pytest.raises(NJFError, match="^the slim UV map is not computed yet; save it when it is shown$"):
         state.save_mesh(str(tmp_path))
     state.wait()
-    np.testing.assert_array_equal(read_uv(state.save_mesh(str(tmp_path))).vertices, state.uv.maps["slim"].uv.vertices)
+    np.testing.assert_array_equal(read_uv(state.save_mesh(str(tmp_path))[0]).vertices,
+                                  state.uv.maps["slim"].uv.vertices)
     with pytest.raises(NJFError, match=r"^a UV map is written as the texture coordinates of an \.obj, not a \.ply$"):
         state.save_mesh(str(tmp_path), "ply")
     state.close()

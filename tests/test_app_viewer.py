@@ -249,11 +249,11 @@ def test_the_save_mesh_button_writes_the_prediction(app, tmp_path, monkeypatch):
     state, v = app
     monkeypatch.setenv("HOME", str(tmp_path))
     v.mesh_folder, v.mesh_type = "~/meshes", "ply"
-    path = v.save_mesh()
+    [path] = v.save_mesh()
     assert path == tmp_path / "meshes" / "handles.safetensors-0001.ply" and state.messages[-1].text == f"saved {path}"
     np.testing.assert_array_equal(load_checked(path)[0], state.frame.X)
     v.mesh_folder = str(path)  # a file: one message, the viewer goes on
-    assert v.save_mesh() is None and state.messages[-1].level == ERROR and str(path) in state.messages[-1].text
+    assert v.save_mesh() == [] and state.messages[-1].level == ERROR and str(path) in state.messages[-1].text
 
 
 SCREENSHOT = EGL_WINDOW + textwrap.dedent("""
