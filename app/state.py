@@ -307,12 +307,14 @@ class ViewerState:
     # -------------------------------------------------------------- saving
 
     def save_mesh(self, folder: str, file_type: str = "obj") -> list[Path]:
-        """Write what the 3D view shows as the next numbered mesh file of ``folder`` (:func:`app.screenshots.next_path`).
+        """Write what the 3D view shows as the next numbered mesh file of ``folder``
+        (:func:`app.screenshots.next_path`).
 
         A deformation scene writes its current prediction, placed as drawn, with the mesh's faces (what
         ``predict`` writes), and, while the ARAP ground truth of the same handles or pose is shown, that too
-        (``<stem>-NNNN-ground-truth.obj``, where it is drawn overlaid); a UV scene writes the mesh with the shown map as the ``vt`` of an ``.obj``
-        (per vertex, or per face corner where the map has seams): a file's own texture coordinates as read,
+        (``<stem>-NNNN-ground-truth.obj``, placed where it is drawn overlaid). A UV scene writes the mesh with
+        the shown map as the ``vt`` of an ``.obj`` (per vertex, or per face corner where the map has seams):
+        a file's own texture coordinates as read,
         SLIM and a model's map as computed, LSCM at the surface's area. Coordinates are written exactly
         (:func:`njf.shapes.save_mesh`), atomically.
 

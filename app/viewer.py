@@ -510,9 +510,9 @@ class Viewer:
 
         state, session = self.state, preset.session(self.state)
         session.poll(state)  # a preset opened from here: apply it once its scene is shown
-        if views.take_request() and self._framed and ps.get_view_projection_mode() == "perspective":  # after _sync framed a new scene
-            # A preset's view is made for its renders (their size, no panels): keep its direction and field of
-            # view, fitted to the band between the panels. The view buttons below restore views exactly.
+        # After _sync framed a new scene. A preset's view is made for its renders (their size, no panels): keep
+        # its direction and field of view, fitted to the band between the panels. The view buttons restore exactly.
+        if views.take_request() and self._framed and ps.get_view_projection_mode() == "perspective":
             frame_view(self._framed, direction=-camera().look)
         if not psim.CollapsingHeader("Presets and views"):
             return

@@ -153,7 +153,8 @@ def test_save_mesh_writes_the_shown_prediction_exactly(files, tmp_path):
     state.wait()
     assert state.ground_truth_current
     prediction, truth = state.save_mesh(str(tmp_path / "out"))
-    assert (prediction.name, truth.name) == ("handles.safetensors-0003.obj", "handles.safetensors-0003-ground-truth.obj")
+    assert prediction.name == "handles.safetensors-0003.obj"
+    assert truth.name == "handles.safetensors-0003-ground-truth.obj"
     np.testing.assert_array_equal(load_checked(truth)[0], state.ground_truth.X)
     assert state.save_mesh(str(tmp_path / "out"))[0].name.endswith("-0004.obj")
     with pytest.raises(NJFError, match=r"^mesh files are obj or ply, got 'stl'$"):

@@ -179,7 +179,7 @@ def test_a_click_on_a_handle_region_grabs_its_handle(app):
     px = cam.project(state.frame.X[region])[0]
     (cx, cy), = cam.project(state.targets[5])[0]
     w, _ = ps.get_window_size()
-    free = (px[:, 0] > viewer._POLYSCOPE_PANEL_WIDTH + 5) & (px[:, 0] < w - viewer.PANEL_WIDTH - 15)  # not under a panel
+    free = (px[:, 0] > viewer._POLYSCOPE_PANEL_WIDTH + 5) & (px[:, 0] < w - viewer.PANEL_WIDTH - 15)  # not under panels
     far = np.where(free, np.hypot(*(px - [cx, cy]).T), -1.0)
     x, y = px[np.argmax(far)]  # the region's vertex farthest from the sphere on screen
     assert np.hypot(x - cx, y - cy) > 20

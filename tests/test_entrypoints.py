@@ -537,7 +537,8 @@ def test_a_huge_number_is_shortened_in_its_error(tmp_path, capsys):
     """`--count` given 400 nines echoed all 400 digits; a number of up to 31 digits is shown whole."""
     for count, shown in (("9" * 400, "99999999... (400 digits)"), ("9" * 31, "9" * 31)):
         rc, err = run_main(["generate", "arap", "--out", tmp_path / "g", "--count", count], capsys)
-        assert err.splitlines() == [f"error: generate arap: --count must be an integer from 1 to 10,000,000, got {shown}"]
+        assert err.splitlines() == [f"error: generate arap: --count must be an integer from 1 to 10,000,000, "
+                                    f"got {shown}"]
         assert rc == 2
 
 
