@@ -526,3 +526,88 @@ def test_a_failed_background_compilation_is_said_once_and_the_frames_stay_eager(
     warnings = [m.text for m in state.messages if m.level == WARNING]
     assert warnings == ["torch.compile failed, running eager (slower): no C++ compiler"]
     state.close()
+
+
+def test_editing_follows_an_undo_model_under_random_operations(files):
+    """Random sequences of moves, drags, resets, undo and redo (hypothesis' state machine) against a plain
+    undo/redo model: the targets, what can be undone and redone, and the prediction's code always agree."""
+    from hypothesis import settings
+    from hypothesis import strategies as st
+    from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
+
+    scene = files["handles"][2]
+    n = len(scene.handles)
+    rest = np.array([h.rest for h in scene.handles])
+    handle = st.integers(0, n - 1)
+    delta = st.lists(st.floats(-0.1, 0.1, allow_nan=False), min_size=3, max_size=3)
+
+    class Editing(RuleBasedStateMachine):
+        def __init__(self):
+            super().__init__()
+            self.state = ViewerState(scene, ViewerOptions(history=2), threaded=False)
+            self.current, self.undone, self.redone = rest.copy(), [], []
+
+        def _edited(self, targets):
+            if not np.array_equal(targets, self.current):  # an edit that changes nothing is no undo step
+                self.undone = (self.undone + [self.current])[-2:]
+                self.redone, self.current = [], targets
+
+        @rule(i=handle, d=delta)
+        def move(self, i, d):
+            self.state.move_handle(i, d)
+            targets = self.current.copy()
+            targets[i] = targets[i] + np.asarray(d)
+            self._edited(targets)
+
+        @rule(i=handle, steps=st.lists(delta, max_size=4))
+        def drag(self, i, steps):
+            self.state.begin_drag(i)
+            targets = self.current.copy()
+            for d in steps:
+                self.state.drag_by(d)
+                targets[i] = targets[i] + np.asarray(d)
+            self.state.end_drag()
+            self._edited(targets)
+
+        @rule(i=handle)
+        def reset_handle(self, i):
+            self.state.reset_handle(i)
+            targets = self.current.copy()
+            targets[i] = rest[i]
+            self._edited(targets)
+
+        @rule()
+        def reset(self):
+            self.state.reset()
+            self._edited(rest.copy())
+
+        @rule()
+        def undo(self):
+            assert self.state.undo() == bool(self.undone)
+            if self.undone:
+                self.redone.append(self.current)
+                self.current = self.undone.pop()
+
+        @rule()
+        def redo(self):
+            assert self.state.redo() == bool(self.redone)
+            if self.redone:
+                self.undone.append(self.current)
+                self.current = self.redone.pop()
+
+        @rule()
+        def predict(self):
+            self.state.wait()
+            assert np.array_equal(self.state.frame.z, self.state.z()) and np.isfinite(self.state.frame.X).all()
+
+        @invariant()
+        def agrees(self):
+            np.testing.assert_array_equal(self.state.targets, self.current)
+            assert (self.state.can_undo, self.state.can_redo) == (bool(self.undone), bool(self.redone))
+            np.testing.assert_array_equal(self.state.z(), self.current.reshape(-1))
+
+        def teardown(self):
+            self.state.close()
+
+    Editing.TestCase.settings = settings(max_examples=40, stateful_step_count=25, deadline=None)
+    Editing.TestCase().runTest()
