@@ -136,6 +136,10 @@ _MIN_FACES, _MAX_FACES = 1_000, 1_000_000
 #: Below about 1,640 faces the marching-cubes grid is coarser than the tail is thick: the tail loses its tip
 #: (and the nose shortens), so the tail's handle region is empty; measured from 1,000 to 6,000 faces.
 MIN_FACES_WHOLE = 2_000
+#: Median distance of a mesh's vertices from the critter's surface (:func:`critter_field`) up to which it is taken
+#: for a triangulation of the critter. Measured: 1e-16 for the critter's own meshes, 2e-4-1e-3 decimated to a quarter,
+#: 2e-3 (95th percentile) subdivided; 0.089 for libigl's armadillo, which lies in the same frame.
+_ON_CRITTER = 0.01
 _FACES_H2 = 2.88  # measured: the cleaned critter mesh has about _FACES_H2 / h**2 faces
 _BLOCK_EDGE = 0.06  # narrow-band blocks are at most this wide (unless one cell is wider)
 _CLAMP = 0.25  # grid values are kept at least this many spacings from zero
@@ -486,8 +490,17 @@ def critter_handle_regions(V: np.ndarray, radius: float = 0.1) -> dict[str, np.n
     Raises
     ------
     MeshError
-        If some anchor has no vertex within ``radius``.
+        If ``V`` is not on the critter's surface (the median of :func:`critter_field` over its vertices
+        above :data:`_ON_CRITTER`: the armadillo, in the same frame, got six "critter" handles wherever its
+        vertices happened to lie near the anchors), or some anchor has no vertex within ``radius``.
     """
+    V = np.asarray(V, dtype=np.float64)
+    sample = V[:: max(1, len(V) // 10_000)]  # the median of 10K vertices decides; 12 ms
+    off = float(np.median(np.abs(critter_field(sample)))) if len(V) else np.inf
+    if not off <= _ON_CRITTER:
+        where = "far" if off >= _FAR else f"a median {off:.3g}"  # the field is _FAR beyond every primitive's reach
+        raise MeshError(f"critter_handle_regions: not the critter (its vertices lie {where} from the critter's "
+                        f"surface, a triangulation of it within {_ON_CRITTER})")
     names = list(CRITTER_PARTS)
     anchors = np.array([CRITTER_PARTS[name] for name in names])
     dist = np.linalg.norm(np.asarray(V, float)[:, None, :] - anchors[None], axis=2)  # (n, parts)

@@ -1,6 +1,7 @@
 """Tests of the procedural default meshes (njf/shapes.py)."""
 import os
 import time
+from pathlib import Path
 
 import igl
 import numpy as np
@@ -192,8 +193,24 @@ def test_handle_regions(coarse, medium):
 
 
 def test_handle_regions_reject_other_meshes():
-    with pytest.raises(MeshError, match="head"):
+    """A mesh far away, and one in the critter's own frame: libigl's armadillo got six "critter" handles wherever
+    its vertices happened to lie within 0.1 of the anchors (a data set named foot_fl..tail on it)."""
+    with pytest.raises(MeshError, match=r"not the critter \(its vertices lie far from the critter's surface"):
         shapes.critter_handle_regions(shapes.sphere(2)[0] + 5.0)
+    V = shapes.sphere(3)[0] * 0.4  # inside the critter's box, not its surface
+    with pytest.raises(MeshError, match=r"^critter_handle_regions: not the critter \(its vertices lie a median "
+                                        r"0\.\d+ from the critter's surface, a triangulation of it within 0\.01\)$"):
+        shapes.critter_handle_regions(V)
+    C, F = shapes.critter("coarse")
+    for U, _ in (igl.upsample(C, F), igl.decimate(np.asfortranarray(C), np.asfortranarray(F, dtype=np.int32),
+                                                   len(F) // 4)[:2]):
+        assert len(shapes.critter_handle_regions(np.asarray(U))) == 6  # other triangulations of it still are
+    armadillo = Path(__file__).resolve().parents[2] / "shared/meshes/deform/libigl-tutorial-data/armadillo.obj"
+    if armadillo.exists():
+        from njf.mesh import load_checked
+
+        with pytest.raises(MeshError, match="not the critter"):
+            shapes.critter_handle_regions(load_checked(armadillo)[0])
 
 
 def test_skeleton_is_plain_consistent_data():
