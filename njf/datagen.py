@@ -547,10 +547,13 @@ def bone_cores(V: np.ndarray, radius: float, gap: float) -> tuple[np.ndarray, np
     Raises
     ------
     MeshError
-        If some bone has no core vertex.
+        If ``V`` is not on the critter's surface (:func:`njf.shapes.require_critter`), or some bone has no
+        core vertex.
     """
+    from .shapes import require_critter
+
     names, heads, tails, _ = _skeleton()
-    dist = _segment_distances(np.asarray(V, dtype=np.float64), heads, tails)
+    dist = _segment_distances(require_critter(V, "pose"), heads, tails)
     two = np.partition(dist, 1, axis=1)[:, :2]
     nearest = np.argmin(dist, axis=1)
     core = (two[:, 0] <= radius) & (two[:, 1] - two[:, 0] >= gap)

@@ -469,6 +469,27 @@ def critter(resolution: str = "coarse", target_faces: int | None = None) -> tupl
     return np.ascontiguousarray(_relax(V, F, _SMOOTH_ITERS)), np.ascontiguousarray(F)
 
 
+def require_critter(V: np.ndarray, what: str) -> np.ndarray:
+    """``V`` (n, 3) as float64 if it lies on the critter's surface, as any triangulation of it does.
+
+    The critter's handles and skeleton are positions in its frame; on another mesh in the same frame they
+    pick vertices wherever these happen to lie (libigl's armadillo got six "critter" handles).
+
+    Raises
+    ------
+    MeshError
+        ``"<what>: not the critter (...)"`` if the median of :func:`critter_field` over its vertices (10K of
+        them at most; 12 ms) is above :data:`_ON_CRITTER`.
+    """
+    V = np.asarray(V, dtype=np.float64)
+    off = float(np.median(np.abs(critter_field(V[:: max(1, len(V) // 10_000)])))) if len(V) else np.inf
+    if not off <= _ON_CRITTER:
+        where = "far" if off >= _FAR else f"a median {off:.3g}"  # the field is _FAR beyond every primitive's reach
+        raise MeshError(f"{what}: not the critter (its vertices lie {where} from the critter's surface, a "
+                        f"triangulation of it within {_ON_CRITTER})")
+    return V
+
+
 def critter_handle_regions(V: np.ndarray, radius: float = 0.1) -> dict[str, np.ndarray]:
     """Vertices of a critter mesh near each anchor of :data:`CRITTER_PARTS`.
 
@@ -490,17 +511,10 @@ def critter_handle_regions(V: np.ndarray, radius: float = 0.1) -> dict[str, np.n
     Raises
     ------
     MeshError
-        If ``V`` is not on the critter's surface (the median of :func:`critter_field` over its vertices
-        above :data:`_ON_CRITTER`: the armadillo, in the same frame, got six "critter" handles wherever its
-        vertices happened to lie near the anchors), or some anchor has no vertex within ``radius``.
+        If ``V`` is not on the critter's surface (:func:`require_critter`), or some anchor has no vertex
+        within ``radius``.
     """
-    V = np.asarray(V, dtype=np.float64)
-    sample = V[:: max(1, len(V) // 10_000)]  # the median of 10K vertices decides; 12 ms
-    off = float(np.median(np.abs(critter_field(sample)))) if len(V) else np.inf
-    if not off <= _ON_CRITTER:
-        where = "far" if off >= _FAR else f"a median {off:.3g}"  # the field is _FAR beyond every primitive's reach
-        raise MeshError(f"critter_handle_regions: not the critter (its vertices lie {where} from the critter's "
-                        f"surface, a triangulation of it within {_ON_CRITTER})")
+    V = require_critter(V, "critter_handle_regions")
     names = list(CRITTER_PARTS)
     anchors = np.array([CRITTER_PARTS[name] for name in names])
     dist = np.linalg.norm(np.asarray(V, float)[:, None, :] - anchors[None], axis=2)  # (n, parts)

@@ -3,6 +3,7 @@ import argparse
 import json
 import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -352,8 +353,12 @@ def test_pose_needs_the_critter(tmp_path):
     from njf.shapes import sphere
 
     save_mesh(tmp_path / "ball.obj", *sphere(2))
-    with pytest.raises(MeshError, match="is this the critter"):
+    with pytest.raises(MeshError, match=r"ball.obj: pose: not the critter \(its vertices lie far from"):
         datagen.generate("pose", tmp_path / "out", 1, mesh=str(tmp_path / "ball.obj"), progress=False)
+    armadillo = Path(__file__).resolve().parents[2] / "shared/meshes/deform/libigl-tutorial-data/armadillo.obj"
+    if armadillo.exists():  # in the critter's frame, a bone or two short of fitting its skeleton
+        with pytest.raises(MeshError, match="pose: not the critter"):
+            datagen.generate("pose", tmp_path / "out", 1, mesh=str(armadillo), progress=False)
     with pytest.raises(OptionsError, match="arap only"):
         datagen.generate("pose", tmp_path / "out", 1, handles='{"a": [0]}', progress=False)
 
