@@ -321,8 +321,8 @@ def _untrained_scene(source: _Mesh, inference, say) -> Scene:
     try:
         regions = critter_handle_regions(V)
     except MeshError as e:
-        raise NJFError(f"{source.name}: without a model the viewer uses the critter's handle regions, "
-                       f"which do not fit this mesh ({e})") from None
+        raise NJFError(f"{source.name}: without a model the viewer uses the critter's handle regions, which do "
+                       f"not fit this mesh ({e}); open it with a model trained on it (--model)") from None
     z_spec = HandleProblem(V, regions, 0.0).z_spec
     say("preparing the mesh")
     mesh = prepare(V, F, progress=say)

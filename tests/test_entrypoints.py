@@ -258,7 +258,7 @@ def test_repair_is_reported_then_the_next_problem_named(tmp_path, capsys, no_win
         pytest.skip("mesh collection not available")
     rc, err = run_main(["view", "--mesh", bunny, "--repair", "--no-compile"], capsys)
     line = assert_clean(rc, err, bunny.name, "view --repair")
-    assert "critter's handle regions" in line
+    assert "critter's handle regions" in line and line.endswith("; open it with a model trained on it (--model)")
 
 
 @pytest.mark.parametrize("entry", ["predict", "view"])
