@@ -310,21 +310,25 @@ def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
 
 def _untrained_scene(source: _Mesh, inference, say) -> Scene:
     from njf import prepare
-    from njf.datagen import HandleProblem, default_regions
+    from njf.datagen import HandleProblem
+    from njf.errors import MeshError
     from njf.model import JacobianMLP
+    from njf.shapes import critter_handle_regions
 
     V, F = source.V, source.F
     label = f"{source.label} (untrained model)" if source.resolution is None else \
         f"critter ({source.resolution}), untrained model"
-    regions, note = default_regions(V, F, source.name)
-    notes = source.notes + ((f"{note}: the untrained model keeps the rest shape; show the ARAP ground truth to "
-                             "see them deform it"),) if note else source.notes
+    try:
+        regions = critter_handle_regions(V)
+    except MeshError as e:
+        raise NJFError(f"{source.name}: without a model the viewer uses the critter's handle regions, which do "
+                       f"not fit this mesh ({e}); open it with a model trained on it (--model)") from None
     z_spec = HandleProblem(V, regions, 0.0).z_spec
     say("preparing the mesh")
     mesh = prepare(V, F, progress=say)
     predictor = _predictor(JacobianMLP(mesh.features.shape[1], 3 * len(regions)), mesh, inference, say)
     return Scene(label, mesh, predictor, z_spec, _handles(z_spec, regions, len(V), label), (), True,
-                 source.path, None, notes + cache_note(mesh) + compile_note(predictor),
+                 source.path, None, source.notes + cache_note(mesh) + compile_note(predictor),
                  resolution=source.resolution,
                  mesh_label=source.label)
 

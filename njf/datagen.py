@@ -71,7 +71,6 @@ import functools
 import json
 import os
 import re
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -411,62 +410,6 @@ def parse_handles(text: str, n: int) -> dict[str, np.ndarray]:
     except ValueError as err:
         raise OptionsError(f"--handles: not readable JSON ({' '.join(str(err).split())})") from None
     return check_regions(regions, n, "--handles")
-
-
-#: How many handles :func:`extremity_regions` places by default (the paper's raptor has six).
-EXTREMITIES = 6
-
-
-def extremity_regions(V: np.ndarray, F: np.ndarray, count: int = EXTREMITIES,
-                      radius: float = 0.06) -> dict[str, np.ndarray]:
-    """Default handles of a mesh that is not the critter: ``count`` regions at its extremities.
-
-    Seeds are farthest-point samples: first, per connected component, its vertex farthest from the
-    component's centroid (so every component is held and ARAP is well posed), then repeatedly the vertex
-    farthest from every seed so far. A region is the vertices of the seed's component within
-    ``radius`` of the bounding-box diagonal of it, each vertex given to its nearest seed (disjoint).
-    Positions only decide, so the regions follow the vertices under any renumbering.
-
-    Parameters
-    ----------
-    V : (n, 3) float
-    F : (m, 3) int
-        A validated mesh.
-    count : int
-        Handles; at least one per component.
-    radius : float
-        Region radius as a fraction of the bounding-box diagonal.
-
-    Returns
-    -------
-    dict of str to (k,) int64 ndarray
-        ``"h1"``, ``"h2"``, ... in seed order, sorted vertex indices, each non-empty.
-
-    Raises
-    ------
-    MeshError
-        More components than ``count`` (give the handles explicitly).
-    """
-    from .operators import vertex_components
-
-    V = np.asarray(V, dtype=np.float64)
-    n_comp, labels = vertex_components(np.asarray(F, dtype=np.int64), len(V))
-    if n_comp > count:
-        raise MeshError(f"{n_comp} connected components, more than the {count} default handles (one per component "
-                        "at least); give --handles")
-    seeds = []
-    for c in range(n_comp):
-        idx = np.flatnonzero(labels == c)
-        seeds.append(int(idx[np.argmax(np.linalg.norm(V[idx] - V[idx].mean(axis=0), axis=1))]))
-    nearest = np.min(np.linalg.norm(V[:, None, :] - V[seeds][None], axis=2), axis=1)
-    while len(seeds) < min(count, len(V)):
-        seeds.append(int(np.argmax(nearest)))
-        nearest = np.minimum(nearest, np.linalg.norm(V - V[seeds[-1]], axis=1))
-    dist = np.linalg.norm(V[:, None, :] - V[seeds][None], axis=2)
-    dist[labels[:, None] != labels[seeds][None]] = np.inf  # a region stays on its seed's component
-    owner = np.argmin(dist, axis=1)
-    inside = dist[np.arange(len(V)), owner] <= radius * bbox_diagonal(V)
-    return {f"h{i + 1}": np.flatnonzero(inside & (owner == i)).astype(np.int64) for i in range(len(seeds))}
 
 
 class HandleProblem:
@@ -823,55 +766,32 @@ class _ArapJob:
         ds.read_sample(path, self._z_dim, len(self._V))
 
 
-def default_regions(V: np.ndarray, F: np.ndarray, name: str) -> tuple[dict[str, np.ndarray], str | None]:
-    """The default handles of a mesh: the critter's own (:func:`njf.shapes.critter_handle_regions`) on any
-    triangulation of the critter, else :func:`extremity_regions` and a note that says so.
-
-    Raises
-    ------
-    MeshError
-        A critter too coarse for its handles, or a mesh of more components than default handles
-        (``name`` starts the message).
-    """
-    from .shapes import critter_handle_regions, require_critter
-
-    try:
-        require_critter(V, name)
-    except MeshError:
-        try:
-            regions = extremity_regions(V, F)
-        except MeshError as err:
-            raise MeshError(f"{name}: {err}") from None
-        return regions, f"{name}: not the critter, so {len(regions)} handles at its extremities ({', '.join(regions)})"
-    try:
-        return critter_handle_regions(V), None
-    except MeshError as err:
-        raise MeshError(f"{name}: give --handles: {err}") from None
-
-
-def _problem(kind: str, V: np.ndarray, F: np.ndarray, handles: str | None, mesh: str | None, options):
-    """The :class:`HandleProblem` or :class:`PoseProblem` to generate, and a note on its handles (or None)."""
+def _problem(kind: str, V: np.ndarray, handles: str | None, mesh: str | None, options):
+    """The :class:`HandleProblem` or :class:`PoseProblem` to generate."""
     if kind == "pose":
         try:
-            return PoseProblem(V, options.core_radius, options.core_gap), None
+            return PoseProblem(V, options.core_radius, options.core_gap)
         except MeshError as err:
             raise MeshError(f"{mesh}: {err}" if mesh is not None else str(err)) from None
     if handles is not None:
-        return HandleProblem(V, parse_handles(handles, len(V)), options.max_displacement), None
-    regions, note = default_regions(V, F, str(mesh or "the critter"))
-    return HandleProblem(V, regions, options.max_displacement), note and f"{note}; give --handles to choose them"
+        return HandleProblem(V, parse_handles(handles, len(V)), options.max_displacement)
+    from .shapes import critter_handle_regions
+
+    try:
+        regions = critter_handle_regions(V)
+    except MeshError as err:
+        raise MeshError(f"{mesh}: give --handles (default handles exist only for the critter): {err}") from None
+    return HandleProblem(V, regions, options.max_displacement)
 
 
 def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, handles: str | None,
-              resolution: str | None, options: SolverOptions, note=None) -> _ArapJob:
+              resolution: str | None, options: SolverOptions) -> _ArapJob:
     """Write ``source.obj`` and set up the ARAP solves of an ``arap`` or ``pose`` data set."""
     V0, F0, label = _input_mesh(mesh, resolution)
-    _problem(kind, V0, F0, handles, mesh, options)  # refuse a mesh without handles before writing anything
+    _problem(kind, V0, handles, mesh, options)  # refuse a mesh without handles before writing anything
     _make_folder(out)
     V, F = _write_source(out, V0, F0)
-    problem, handles_note = _problem(kind, V, F, handles, mesh, options)  # from the read-back mesh the samples use
-    if handles_note and note:
-        note(handles_note)
+    problem = _problem(kind, V, handles, mesh, options)  # from the read-back mesh the samples use
     spec = {"format": ds.FORMAT, "version": ds.VERSION, "kind": kind, "source": ds.SOURCE_FILE,
             "mesh_hash": mesh_hash(V, F), "z": problem.z_spec,
             "params": {"mesh": label, **dataclasses.asdict(options)}, "seed": int(seed), "count": int(count)}
@@ -1011,7 +931,7 @@ def _mesh_list(mesh) -> list[str]:
 
 def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard: str = "1/1",
              mesh: str | Sequence[str] | None = None, handles: str | None = None, resolution: str | None = None,
-             options=None, progress: bool = True, note=None) -> dict:
+             options=None, progress: bool = True) -> dict:
     """Generate (or resume) one shard of a data set; see the module docstring.
 
     Parameters
@@ -1030,16 +950,14 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
         ``uv``: mesh files to grow patches on; default the procedural sources
         (:func:`uv_sources`).
     handles : str, optional
-        ``arap`` only: JSON file or inline JSON ``{name: [vertex, ...]}``; default
-        :func:`default_regions` (the critter's own, or handles at another mesh's extremities).
+        ``arap`` only: JSON file or inline JSON ``{name: [vertex, ...]}``;
+        default the critter's :func:`njf.shapes.critter_handle_regions`.
     resolution : str, optional
         ``arap``, ``pose``: critter resolution (default ``"coarse"``); not with ``mesh``.
     options : ArapOptions, PoseOptions, UvOptions or mapping, optional
         Generator options; a mapping is checked by :func:`njf.options.options_from_dict`.
     progress : bool
         Show a tqdm progress bar.
-    note : callable(str), optional
-        Hears that default handles were placed at a mesh's extremities.
 
     Returns
     -------
@@ -1070,7 +988,7 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
     start = time.perf_counter()
     out = Path(out)
     job = (_UvJob(seed, count, meshes, options) if kind == "uv" else
-           _arap_job(kind, out, seed, count, next(iter(meshes), None), handles, resolution, options, note))
+           _arap_job(kind, out, seed, count, next(iter(meshes), None), handles, resolution, options))
     computed = _run(out, part, job, progress)
     n_mine = len(range(part[0], count, part[1]))
     return {"shard": f"{part[0] + 1}/{part[1]}", "skipped": n_mine - len(computed), "computed": computed,
@@ -1121,8 +1039,7 @@ def _cmd_generate(args) -> int:
     options = {name: getattr(args, name) for name in fields if getattr(args, name) is not None}
     summary = generate(args.generator, args.out, args.count, seed=args.seed, shard=args.shard, mesh=args.mesh,
                        handles=getattr(args, "handles", None), resolution=getattr(args, "resolution", None),
-                       options=options, progress=not args.quiet,
-                       note=lambda line: print(f"note: {line}", file=sys.stderr))
+                       options=options, progress=not args.quiet)
     print(_summary_line(args.out, summary))
     return 0
 

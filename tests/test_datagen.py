@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from njf import datagen
-from njf.dataset import Dataset, DatasetError, dropped_path, read_sample, read_spec, sample_path, write_sample
+from njf.dataset import Dataset, DatasetError, dropped_path, read_sample, sample_path, write_sample
 from njf.errors import MeshError, NJFError, OptionsError
 from njf.mesh import load_checked
 from njf.shapes import critter, save_mesh
@@ -207,38 +207,13 @@ def test_bad_handles_are_one_line_errors(tiny, tmp_path, handles, message):
     assert not (tmp_path / "out").exists()
 
 
-def test_default_handles_off_the_critter_sit_at_the_extremities(tmp_path):
-    """A mesh that is not the critter gets handles at its extremities, and says so (it used to be refused; the
-    armadillo, in the critter's frame, got the critter's six handles wherever its vertices happened to lie)."""
-    from njf.shapes import sphere, two_spheres
+def test_default_handles_need_the_critter(tmp_path):
+    from njf.shapes import sphere
 
-    V, F = sphere(2)
-    V = V * [1.0, 0.5, 0.3] + np.random.default_rng(1).normal(0.0, 1e-3, V.shape)  # an ellipsoid, no exact ties
-    save_mesh(tmp_path / "ball.obj", V, F)
-    notes = []
-    datagen.generate("arap", tmp_path / "out", 1, mesh=str(tmp_path / "ball.obj"), options=FAST, progress=False,
-                     note=notes.append)
-    assert notes == [f"{tmp_path / 'ball.obj'}: not the critter, so 6 handles at its extremities (h1, h2, h3, h4, h5, "
-                     "h6); give --handles to choose them"]
-    spec = read_spec(tmp_path / "out" / "dataset.json")
-    regions = datagen.extremity_regions(V, F)
-    assert [h["name"] for h in spec["z"]["handles"]] == list(regions)
-    seeds = np.array([V[r].mean(axis=0) for r in regions.values()])
-    assert (np.abs(seeds[:2, 0]) > 0.95 * V[:, 0].max()).all() and seeds[0, 0] * seeds[1, 0] < 0  # the long ends
-    # disjoint, non-empty, within the radius of their seed; positions decide, not vertex numbers
-    every = np.concatenate(list(regions.values()))
-    assert len(np.unique(every)) == len(every) and all(len(r) for r in regions.values())
-    perm = np.random.default_rng(0).permutation(len(V))
-    inverse = np.argsort(perm)
-    moved = datagen.extremity_regions(V[perm], inverse[F])
-    for (name, r), r2 in zip(regions.items(), moved.values()):
-        np.testing.assert_array_equal(np.sort(perm[r2]), r, err_msg=name)
-    # every component is held; more components than handles is refused
-    V2, F2 = two_spheres(1)
-    owners = [set(np.unique(V2[r][:, 0] > V2[:, 0].mean())) for r in datagen.extremity_regions(V2, F2).values()]
-    assert {True} in owners and {False} in owners and all(len(o) == 1 for o in owners)
-    with pytest.raises(MeshError, match=r"^2 connected components, more than the 1 default handles"):
-        datagen.extremity_regions(V2, F2, count=1)
+    save_mesh(tmp_path / "ball.obj", *sphere(2))
+    with pytest.raises(MeshError, match="give --handles"):
+        datagen.generate("arap", tmp_path / "out", 1, mesh=str(tmp_path / "ball.obj"), progress=False)
+    assert not (tmp_path / "out").exists()  # refused before anything was written (no provisional source.obj)
 
 
 def test_every_component_needs_a_handle(tmp_path):

@@ -251,21 +251,14 @@ def test_a_good_mesh_works_where_a_bad_one_fails(model, data, tmp_path, capsys):
     assert (rc, problem_lines(err)) == (0, [])
 
 
-def test_repair_is_reported_then_the_mesh_opens_with_handles_at_its_extremities(tmp_path, capsys, no_window):
-    """``view --repair`` repairs a bunny with unreferenced vertices, then opens it untrained with six handles at
-    its extremities (it used to stop there: the critter's handles did not fit) and says so; the window is next."""
+def test_repair_is_reported_then_the_next_problem_named(tmp_path, capsys, no_window):
+    """``view --repair`` repairs a bunny with unreferenced vertices, then names why it cannot drive it."""
     bunny = BAD / "common-3d-test-models" / "stanford-bunny.obj"
     if not bunny.exists():
         pytest.skip("mesh collection not available")
     rc, err = run_main(["view", "--mesh", bunny, "--repair", "--no-compile"], capsys)
-    assert rc == 2 and err.splitlines()[-1] == f"error: {NO_WINDOW}", err  # the scene opened; the window is next
-    from app.scene import inference_options, open_scene
-
-    scene = open_scene(str(bunny), repair=True, inference=inference_options(False))  # what the window shows
-    assert scene.untrained and [h.name for h in scene.handles] == ["h1", "h2", "h3", "h4", "h5", "h6"]
-    assert any("unreferenced" in note for note in scene.notes)
-    assert f"{bunny}: not the critter, so 6 handles at its extremities (h1, h2, h3, h4, h5, h6): the untrained " \
-           "model keeps the rest shape; show the ARAP ground truth to see them deform it" in scene.notes
+    line = assert_clean(rc, err, bunny.name, "view --repair")
+    assert "critter's handle regions" in line and line.endswith("; open it with a model trained on it (--model)")
 
 
 @pytest.mark.parametrize("entry", ["predict", "view"])
