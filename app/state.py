@@ -43,8 +43,8 @@ from .stats import Stats
 from .uvstate import UVInspection
 from .worker import LatestWorker, error_line
 
-#: What :meth:`ViewerState.save_mesh` writes.
-MESH_FILE_TYPES = ("obj", "ply")
+#: What :meth:`ViewerState.save_mesh` writes, and where when no folder is typed.
+MESH_FILE_TYPES, MESH_FOLDER = ("obj", "ply"), "meshes"
 
 #: Message levels.
 INFO, WARNING, ERROR = "info", "warning", "error"
@@ -356,7 +356,7 @@ class ViewerState:
             raise NJFError("no prediction to save yet")
         else:
             V, label = self.frame.X, scene.label
-        path = next_path(folder.strip() or "meshes", label, f".{file_type}")
+        path = next_path(folder.strip() or MESH_FOLDER, label, f".{file_type}")
         save_mesh(path, V, scene.mesh.F, UV)
         if self.uv is not None or not (self.show_ground_truth and self.ground_truth_current):
             return [path]

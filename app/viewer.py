@@ -39,7 +39,7 @@ from .camera import Camera, Drag, fit_view, pick
 from .options import GROUND_TRUTH_LAYOUTS
 from .scene import UV_CHOICES, triangulations
 from .screenshots import ScreenshotSettings, save_screenshot
-from .state import ERROR, MESH_FILE_TYPES, WARNING, ViewerState
+from .state import ERROR, MESH_FILE_TYPES, MESH_FOLDER, WARNING, ViewerState
 from .uvstate import SOURCE_LABELS
 from .uvview import UVView
 
@@ -108,30 +108,33 @@ class Viewer:
         self._open_uv: str | None = None  # open meshes as UV scenes showing this map
         self._triangulation = 0
         self.screenshots = ScreenshotSettings()
-        self.mesh_folder, self.mesh_type = "meshes", MESH_FILE_TYPES[0]  # what "Save mesh" writes
+        self.mesh_folder, self.mesh_type = MESH_FOLDER, MESH_FILE_TYPES[0]  # what "Save mesh" writes
 
-    def save_mesh(self) -> list[Path]:
-        """Write the shown prediction (and ground truth) or UV map as the next mesh file of :attr:`mesh_folder`;
-        says where, or why not."""
+    def _saved(self, write: Callable[[], list[Path]]) -> list[Path]:
+        """Run ``write`` and say which files it wrote, or why it could not (an error message, nothing raised)."""
         try:
-            paths = self.state.save_mesh(self.mesh_folder, "obj" if self.state.uv is not None else self.mesh_type)
+            paths = write()
         except (NJFError, OSError) as e:
             self.state.say(str(e), ERROR)
             return []
         self.state.say(f"saved {', '.join(map(str, paths))}")
         return paths
 
+    def save_mesh(self) -> list[Path]:
+        """Write the shown prediction (and ground truth) or UV map as the next mesh file of :attr:`mesh_folder`;
+        says where, or why not."""
+        file_type = "obj" if self.state.uv is not None else self.mesh_type
+        return self._saved(lambda: self.state.save_mesh(self.mesh_folder, file_type))
+
     def screenshot(self) -> Path | None:
         """Write the 3D view (no interface) as the next PNG of :attr:`screenshots`; says where, or why not."""
         settings = self.screenshots
-        try:
+
+        def write():
             pixels = ps.screenshot_to_buffer(transparent_bg=settings.transparent, vertical_flip=True)
-            path = save_screenshot(settings, self.state.scene.label, pixels)
-        except (NJFError, OSError) as e:
-            self.state.say(str(e), ERROR)
-            return None
-        self.state.say(f"saved {path}")
-        return path
+            return [save_screenshot(settings, self.state.scene.label, pixels)]
+
+        return next(iter(self._saved(write)), None)
 
     def files_dropped(self, paths) -> None:
         """Polyscope's files-dropped callback: open the mesh and/or model files dropped onto the window,

@@ -517,7 +517,7 @@ def critter_handle_regions(V: np.ndarray, radius: float = 0.1) -> dict[str, np.n
     V = require_critter(V, "critter_handle_regions")
     names = list(CRITTER_PARTS)
     anchors = np.array([CRITTER_PARTS[name] for name in names])
-    dist = np.linalg.norm(np.asarray(V, float)[:, None, :] - anchors[None], axis=2)  # (n, parts)
+    dist = np.linalg.norm(V[:, None, :] - anchors[None], axis=2)  # (n, parts)
     nearest = np.argmin(dist, axis=1)
     inside = dist[np.arange(len(dist)), nearest] <= radius
     regions = {name: np.flatnonzero(inside & (nearest == i)).astype(np.int64) for i, name in enumerate(names)}

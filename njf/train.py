@@ -541,13 +541,19 @@ def read_samples(dataset, indices, mesh: PreparedMesh, transfer=None, progress: 
     return np.stack(Z), X, J
 
 
+def chosen_architecture(arch: str, hidden: int, layers: int, encoder: dict | None = None) -> dict:
+    """The description entries (:func:`njf.checkpoint.describe`) that a run's options decide, before any data."""
+    return {"arch": "njf-mlp" if arch == "njf" else "global-mlp", "hidden": hidden, "n_layers": layers,
+            "groups": GROUPS, "encoder": encoder}
+
+
 def untrained_model(arch: str, feature_dim: int, z_dim: int, n_faces: int, hidden: int, layers: int,
                     encoder: dict | None = None) -> NJF:
     """An untrained :class:`NJF` around a :class:`JacobianMLP` (``"njf"``) or :class:`GlobalMLP`,
     built from the same description a model file stores (:func:`njf.checkpoint.build_model`);
     ``encoder`` (``{"in_dim", "code_dim"}``) adds a PointNet whose code is ``z``."""
-    desc = {"arch": "njf-mlp" if arch == "njf" else "global-mlp", "feature_dim": feature_dim, "z_dim": z_dim,
-            "n_faces": n_faces, "hidden": hidden, "n_layers": layers, "groups": GROUPS, "encoder": encoder}
+    desc = {**chosen_architecture(arch, hidden, layers, encoder), "feature_dim": feature_dim, "z_dim": z_dim,
+            "n_faces": n_faces}
     with torch.device("meta"):  # sized before a byte is allocated
         size = sum(p.numel() for p in build_model(desc).parameters())
     if size > MAX_PARAMETERS:
@@ -787,13 +793,11 @@ class _Run:
             raise NJFError(f"{data}: a uv data set has a mesh per sample; the global-MLP baseline needs one mesh")
         if self.patches and mesh is not None:
             raise NJFError(f"--mesh {mesh}: a uv data set has a mesh per sample; there is no source surface")
+        encoder = {"in_dim": self.dataset.point_shape[1], "code_dim": CODE_DIM} if self.patches else None
         if init is not None:  # what the options and the data set's kind decide, before any mesh is prepared
-            encoder = {"in_dim": self.dataset.point_shape[1], "code_dim": CODE_DIM} if self.patches else None
-            check_fits(init, read_description(init), {
-                "arch": "njf-mlp" if opts.arch == "njf" else "global-mlp", "hidden": opts.hidden,
-                "n_layers": opts.layers, "groups": GROUPS, "encoder": encoder,
-                "features": dataclasses.asdict(opts.features)}, ("arch", "hidden", "n_layers", "groups", "encoder",
-                                                                 "features"))
+            known = {**chosen_architecture(opts.arch, opts.hidden, opts.layers, encoder),
+                     "features": dataclasses.asdict(opts.features)}
+            check_fits(init, read_description(init), known, tuple(known))
         V, F, self.transfer = (None, None, None) if self.patches else other_mesh(self.dataset, mesh)
         self.mesh = None if self.patches else prepare(V, F, opts.features)
         self._note(None if self.mesh is None else self.mesh.cache_note)
@@ -814,7 +818,6 @@ class _Run:
             self.sets = {name: read_patches(self.dataset, idx, opts.features, procs.device, self.say)
                          for name, idx in splits}
             first = self.sets["train"].meshes[0]
-            encoder = {"in_dim": self.dataset.point_shape[1], "code_dim": CODE_DIM}
             self.model = untrained_model(opts.arch, first.features.shape[1], CODE_DIM, first.ops.n_faces,
                                          opts.hidden, opts.layers, encoder)
             self.z_spec, self.extras = self.dataset.z_spec, {}

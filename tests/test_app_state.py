@@ -581,19 +581,19 @@ def test_editing_follows_an_undo_model_under_random_operations(files):
             self.state.reset()
             self._edited(rest.copy())
 
+        def _travel(self, went: bool, source: list, dest: list):
+            assert went == bool(source)
+            if source:
+                dest.append(self.current)
+                self.current = source.pop()
+
         @rule()
         def undo(self):
-            assert self.state.undo() == bool(self.undone)
-            if self.undone:
-                self.redone.append(self.current)
-                self.current = self.undone.pop()
+            self._travel(self.state.undo(), self.undone, self.redone)
 
         @rule()
         def redo(self):
-            assert self.state.redo() == bool(self.redone)
-            if self.redone:
-                self.undone.append(self.current)
-                self.current = self.redone.pop()
+            self._travel(self.state.redo(), self.redone, self.undone)
 
         @rule()
         def predict(self):
