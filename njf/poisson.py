@@ -199,7 +199,14 @@ class PoissonSolver:
         X : (n, d) or (B, n, d) array, d = 3 (deformation) or 2 (UV map)
         frame : bool
             ``True``: in the triangle frames, ``(m, d, 2)``; ``False``: extrinsic ``(m, d, 3)``.
+
+        Returns
+        -------
+        J : (m, d, 2|3) or (B, m, d, 2|3) float64 array
         """
+        if np.ndim(X) not in (2, 3) or np.shape(X)[-2] != self.n_vertices:
+            raise NJFError(f"jacobians: the map must have shape (n, d) or (B, n, d) with n={self.n_vertices}, "
+                           f"got {tuple(np.shape(X))}")
         return jacobians(self.ops.grad2 if frame else self.ops.grad3, X, 2 if frame else 3)
 
 

@@ -192,6 +192,11 @@ def test_bad_arguments_are_clear(knight):
     solver = PoissonSolver(V, F)
     with pytest.raises(NJFError, match="m=1000"):
         solver.solve(np.zeros((10, 3, 2)))
+    n = len(V)
+    for shape in [(n - 1, 3), (n,), (2, n + 1, 3)]:
+        with pytest.raises(NJFError, match=rf"^jacobians: the map must have shape \(n, d\) or \(B, n, d\) with n={n}, "
+                                           rf"got \({', '.join(map(str, shape))},?\)$"):
+            solver.jacobians(np.zeros(shape))
     with pytest.raises(NJFError, match="valid backends"):
         factorize(solver.ops.laplacian, "umfpack")
 
