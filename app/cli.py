@@ -60,8 +60,12 @@ def _cmd_view(args) -> int:
     if args.preset is not None:
         from .preset import load_preset, scene_arguments
 
-        if args.mesh or args.model or args.resolution:
-            raise NJFError("view: give --preset or --mesh/--model/--resolution, not both")
+        given = [flag for flag, value in (("--mesh", args.mesh), ("--model", args.model),
+                                          ("--resolution", args.resolution), ("--uv", args.uv),
+                                          ("--repair", args.repair)) if value]
+        if given:  # the preset names all of these; one given too would be ignored
+            raise NJFError(f"view: give --preset or {', '.join(given)}, not both (the preset names its mesh, "
+                           f"model and repair)")
         preset = load_preset(args.preset)
         scene = scene_arguments(preset)
         return start(options, scene["mesh_path"], scene["model_path"], scene["resolution"], scene["repair"],

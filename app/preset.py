@@ -527,12 +527,20 @@ def save_preset(path, preset: Preset) -> Path:
 
     Paths inside are written relative to the file's folder. Returns the file written.
     """
-    path = Path(path)
-    if path.suffix.lower() != ".json":
-        path = path / FILE_NAME
-    text = json.dumps(to_dict(preset, path.parent), indent=2) + "\n"
+    path = _written_file(path)
+    try:
+        text = json.dumps(to_dict(preset, path.parent), indent=2, allow_nan=False) + "\n"
+    except ValueError:  # NaN or infinity: Python would write them, no JSON reader takes them back
+        raise NJFError(f"{path}: not saved, the preset holds a number that is not finite") from None
     write_bytes_atomic(path, text.encode())
     return path
+
+
+def _written_file(path) -> Path:
+    """The file saving to ``path`` writes: ``path`` itself if it ends in ``.json``, else ``path/preset.json``
+    (never a shipped preset's by its bare name, unlike :func:`preset_file`)."""
+    path = Path(path)
+    return path if path.suffix.lower() == ".json" else path / FILE_NAME
 
 
 def descriptions(preset: Preset) -> dict[str, dict]:
@@ -599,7 +607,7 @@ def scene_mesh(scene) -> MeshSource:
     from njf.checkpoint import read_description
 
     if scene.mesh_path is not None:
-        return MeshSource(file=Path(scene.mesh_path).resolve())
+        return MeshSource(file=Path(scene.mesh_path).resolve(), repair=scene.repaired)
     if scene.resolution is not None:
         return MeshSource(critter=scene.resolution)
     if scene.model_path is not None and read_description(scene.model_path).get("mesh_hash") == scene.mesh.hash:
@@ -641,9 +649,8 @@ def preset_from_state(state, views: dict[str, View], base: Preset | None = None,
         values = {p.name: float(state.values[i]) for i, p in enumerate(scene.parameters)}
     overlay = None
     if state.overlay is not None:
-        colormap = base.overlay.colormap if base is not None and base.overlay is not None else Overlay.colormap
-        rng = (1.0, float(state.threshold)) if state.overlay == "distortion" else None
-        overlay = Overlay(state.overlay, colormap, rng)
+        rng = (1.0, float(state.threshold)) if state.overlay == "distortion" else state.overlay_range
+        overlay = Overlay(state.overlay, state.overlay_cmap, rng)
     kept = base or Preset(MeshSource(critter="medium"), ())
     material = kept.material
     if overlay is not None and material_kinds()[material] != "blendable":
@@ -689,6 +696,9 @@ def apply_preset(state, preset: Preset, configuration: str | None = None) -> Non
     """
     from njf.evaluate import code_from
 
+    if state.mode == "uv":
+        _apply_uv(state, preset)
+        return
     name = configuration or next(iter(preset.configurations))
     if name not in preset.configurations:
         raise OptionsError(f"unknown configuration {name!r}; valid configurations are "
@@ -708,7 +718,25 @@ def apply_preset(state, preset: Preset, configuration: str | None = None) -> Non
     state.end_gesture()
     state.set_ground_truth(any(m.model == GROUND_TRUTH for m in preset.methods))
     state.set_overlay(None if preset.overlay is None else preset.overlay.name)
+    if preset.overlay is not None:
+        state.overlay_cmap = preset.overlay.colormap
+        if preset.overlay.name == "distortion":
+            state.set_threshold(preset.overlay.vminmax()[1])
+        else:
+            state.overlay_range = preset.overlay.range
+        state.set_overlay(preset.overlay.name)  # asks for a frame in the preset's colours
+
+
+def _apply_uv(state, preset: Preset) -> None:
+    """A UV preset in a UV scene (it has no configurations): the first method's map is shown, compared with the
+    second's (SLIM for ``ground-truth``, LSCM, or the model), and a distortion overlay's range is the threshold."""
+    uv, sources = state.uv, {GROUND_TRUTH: "slim", LSCM: "lscm"}
+    shown = [s for s in (sources.get(m.model, "model") for m in preset.methods) if s in uv.sources]
+    if shown:
+        uv.set_source(shown[0])
+        uv.set_compare(next((s for s in shown[1:] if s != shown[0]), None))
     if preset.overlay is not None and preset.overlay.name == "distortion":
+        uv.set_style("distortion")
         state.set_threshold(preset.overlay.vminmax()[1])
 
 
@@ -732,7 +760,8 @@ class PresetSession:
         self.views: dict[str, View] = {}
         self.path = ""
         self.view_name = "view"
-        self._pending: tuple[Preset, object] | None = None
+        self.confirming: Path | None = None
+        self._pending: tuple[Preset, object, dict] | None = None
 
     def adopt(self, state, preset: Preset) -> View | None:
         """Take ``preset`` as the scene's preset and apply it to ``state`` (which shows its scene).
@@ -760,7 +789,7 @@ class PresetSession:
         preset = load_preset(typed_path(path))
         args = scene_arguments(preset)
         state.open(args["mesh_path"], args["model_path"], args["resolution"], args["repair"])
-        self._pending = (preset, state.scene)
+        self._pending = (preset, state.scene, args)
 
     @property
     def opening(self) -> bool:
@@ -773,10 +802,13 @@ class PresetSession:
         """
         if self._pending is None:
             return None
-        preset, before = self._pending
+        preset, before, args = self._pending
         if state.scene is before:
             if state.loading is None:
                 self._pending = None
+            return None
+        if not _opened(state.scene, args):  # another scene came first (a swap started before): keep waiting
+            self._pending = (preset, state.scene, args)
             return None
         self._pending = None
         self.adopt(state, preset)
@@ -786,13 +818,31 @@ class PresetSession:
         """Remember ``view`` as ``name`` (a file-name-safe name; an existing one is replaced)."""
         self.views[_name(name.strip(), "a view name")] = view
 
-    def save(self, state, path, current: View) -> Path:
+    def save(self, state, path, current: View) -> Path | None:
         """Save the scene as a preset at ``path`` (folder or ``.json``) with the session's views, or
-        ``current`` (named ``current``) if none was saved; returns the file written."""
+        ``current`` (named ``current``) if none was saved; returns the file written.
+
+        An existing preset file (the one the scene came from, say) is replaced only when the same path is
+        saved twice in a row: the first call writes nothing, sets :attr:`confirming` and returns ``None``.
+        """
         preset = preset_from_state(state, self.views or {"current": current}, self.preset)
-        written = save_preset(typed_path(path), preset)
+        target = _written_file(typed_path(path))
+        if target.exists() and self.confirming != target:
+            self.confirming = target
+            return None
+        self.confirming = None
+        written = save_preset(target, preset)
         self.preset, self.path = replace(preset, path=written.resolve()), str(written.parent)
         return written
+
+
+def _opened(scene, args: dict) -> bool:
+    """``scene`` is what :func:`scene_arguments`' ``args`` open (model file, and mesh file or critter)."""
+    def same(a, b) -> bool:
+        return (a is None) == (b is None) and (a is None or Path(a).resolve() == Path(b).resolve())
+
+    return same(scene.model_path, args["model_path"]) and same(scene.mesh_path, args["mesh_path"]) \
+        and scene.resolution == args["resolution"]
 
 
 _sessions: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

@@ -111,6 +111,8 @@ class Scene:
     handle_reach : float or None
         The farthest handle move the model was trained on, in mesh units
         (:func:`njf.evaluate.handle_reach`); ``None`` when the model records none.
+    repaired : bool
+        The mesh file was repaired on opening (it opens again only with repair).
     """
 
     label: str
@@ -127,6 +129,7 @@ class Scene:
     resolution: str | None = None
     mesh_label: str = "the mesh"
     handle_reach: float | None = None
+    repaired: bool = False
 
     @property
     def mode(self) -> str:
@@ -305,7 +308,7 @@ def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
                  str(model_path), (source.notes if source else ()) + cache_note(mesh) + compile_note(predictor),
                  resolution=source and source.resolution,
                  mesh_label=source.label if source else f"the training mesh of {Path(model_path).name}",
-                 handle_reach=handle_reach(desc, extras))
+                 handle_reach=handle_reach(desc, extras), repaired=bool(source and source.repaired is not None))
 
 
 def _untrained_scene(source: _Mesh, inference, say) -> Scene:
@@ -329,8 +332,7 @@ def _untrained_scene(source: _Mesh, inference, say) -> Scene:
     predictor = _predictor(JacobianMLP(mesh.features.shape[1], 3 * len(regions)), mesh, inference, say)
     return Scene(label, mesh, predictor, z_spec, _handles(z_spec, regions, len(V), label), (), True,
                  source.path, None, source.notes + cache_note(mesh) + compile_note(predictor),
-                 resolution=source.resolution,
-                 mesh_label=source.label)
+                 resolution=source.resolution, mesh_label=source.label, repaired=source.repaired is not None)
 
 
 def _uv_model(model_path, source: _Mesh, say):
@@ -375,7 +377,7 @@ def _uv_scene(model_path, source: _Mesh | None, uv: str | None, say) -> Scene:
     label = f"{Path(model_path).name} on {source.label}" if model_path is not None else source.label
     return Scene(f"{label}: UV inspection", mesh, None, {"kind": "uv"}, (), (), False, source.path,
                  None if model_path is None else str(model_path), source.notes + cache_note(mesh), uv=inputs,
-                 resolution=source.resolution, mesh_label=source.label)
+                 resolution=source.resolution, mesh_label=source.label, repaired=source.repaired is not None)
 
 
 def open_scene(mesh_path=None, model_path=None, resolution: str | None = None, repair: bool = False,

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from njf.atomic import WriteError
 from njf.files import typed_path
 
 from .shaders import write_png
@@ -44,11 +45,20 @@ def file_stem(label: str) -> str:
 
 
 def next_path(folder: str | Path, label: str, suffix: str = ".png") -> Path:
-    """``folder/<stem>-NNNN<suffix>`` numbered one past the highest such file there (``-0001`` in a new folder)."""
+    """``folder/<stem>-NNNN<suffix>`` numbered one past the highest such file there (``-0001`` in a new folder).
+
+    Raises
+    ------
+    njf.atomic.WriteError
+        The folder cannot be listed (its name is too long, it is not readable).
+    """
     folder, stem = typed_path(folder), file_stem(label)
     pattern = re.compile(re.escape(stem) + r"-(\d{4,})" + re.escape(suffix))
-    taken = [int(m[1]) for m in map(pattern.fullmatch, (p.name for p in folder.glob(f"{stem}-*{suffix}"))) if m] \
-        if folder.is_dir() else []
+    try:
+        taken = [int(m[1]) for m in map(pattern.fullmatch, (p.name for p in folder.glob(f"{stem}-*{suffix}")))
+                 if m] if folder.is_dir() else []
+    except OSError as e:  # a name too long, a folder not readable: what writing there would say
+        raise WriteError(f"{folder}: cannot write ({e.strerror or type(e).__name__})") from None
     return folder / f"{stem}-{max(taken, default=0) + 1:04d}{suffix}"
 
 

@@ -26,6 +26,7 @@ does not open leaves the previous scene as it was. Files that open go to the fro
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -96,7 +97,8 @@ class _LivePath:
         self._X: np.ndarray | None = None
         self._R: np.ndarray | None = None
 
-    def __call__(self, z: np.ndarray, overlay: str | None, threshold: float, truth: GroundTruth | None) -> Frame:
+    def __call__(self, z: np.ndarray, overlay: str | None, threshold: float, truth: GroundTruth | None,
+                 look: tuple[str, tuple[float, float] | None] = (overlays.CMAP, None)) -> Frame:
         from njf.evaluate import place
 
         scene, timings = self.scene, {}
@@ -116,6 +118,8 @@ class _LivePath:
         t = time.perf_counter()
         shown = self._overlay(overlay, threshold, truth)
         if shown is not None:
+            cmap, vminmax = look
+            shown = dataclasses.replace(shown, cmap=cmap, vminmax=vminmax or shown.vminmax)
             timings["overlay"] = time.perf_counter() - t
         return Frame(scene, z, self._X, shown, timings)
 
@@ -169,6 +173,11 @@ class ViewerState:
     show_ground_truth : bool
     overlay : str or None
         One of :data:`app.overlays.OVERLAYS`.
+    overlay_cmap : str
+        The overlay's colormap (a preset's, else :data:`app.overlays.CMAP`).
+    overlay_range : (float, float) or None
+        The overlay's colormap range, set by a preset (``None``: the overlay's own fixed range; the
+        distortion overlay's is ``[1, threshold]``).
     threshold : float
         Distortion threshold.
     flips : int or None
@@ -201,6 +210,8 @@ class ViewerState:
         self.uv: UVInspection | None = None
         self.stats = Stats()
         self.overlay: str | None = None
+        self.overlay_cmap = overlays.CMAP
+        self.overlay_range: tuple[float, float] | None = None
         self.threshold = self.options.distortion_threshold
         self.show_ground_truth = False
         self.loading: str | None = None
@@ -344,6 +355,8 @@ class ViewerState:
         scene, UV = self.scene, None
         if self.uv is not None:
             shown = self.uv.maps.get(self.uv.source)
+            if shown is None and self.uv.source in self.uv.errors:
+                raise NJFError(f"no {self.uv.source} UV map to save: {self.uv.errors[self.uv.source]}")
             if shown is None:
                 raise NJFError(f"the {self.uv.source} UV map is not computed yet; save it when it is shown")
             if file_type != "obj":
@@ -436,8 +449,10 @@ class ViewerState:
         self.begin_gesture()
 
     def drag_to(self, position) -> None:
-        """Move the selected handle's target to ``position`` (3,)."""
-        self._edit(self._moved(self._check_handle(self.selected), position))
+        """Move the selected handle's target to ``position`` (3,); a non-finite position is refused (a warning)."""
+        i = self._check_handle(self.selected)
+        if self._finite(position, f"handle {self.scene.handles[i].name}"):
+            self._edit(self._moved(i, position))
 
     def drag_by(self, delta) -> None:
         """Move the selected handle's target by ``delta`` (3,)."""
@@ -475,6 +490,8 @@ class ViewerState:
         if self.mode != "pose":
             raise IndexError("this scene has no pose parameters (handle model)")
         p = self.scene.parameters[i]
+        if not self._finite(value, p.name):
+            return
         values = self.values.copy()
         values[i] = float(np.clip(value, p.min, p.max))
         self._edit(values)
@@ -512,24 +529,42 @@ class ViewerState:
         """Show one of :data:`app.overlays.OVERLAYS` on the prediction, or none."""
         if name not in (None, *overlays.OVERLAYS):
             raise ValueError(f"unknown overlay {name!r}; valid overlays are {', '.join(overlays.OVERLAYS)}")
+        if name != self.overlay:
+            self.overlay_range = None  # a range set for one overlay means nothing for another
         self.overlay = name
         if name in overlays.NEEDS_GROUND_TRUTH and not self.show_ground_truth:
             self.set_ground_truth(True)
         self._request_prediction()
 
     def set_threshold(self, threshold: float) -> None:
-        """Distortion threshold (> 1)."""
+        """Distortion threshold (> 1; a non-finite one, typed with Ctrl+click, is refused with a warning)."""
+        if not self._finite(threshold, "threshold"):
+            return
         self.threshold = max(float(threshold), 1.0 + 1e-6)
         if self.overlay == "distortion":
             self._request_prediction()
 
     def set_ground_truth(self, on: bool) -> None:
-        """Show (and compute) the ARAP ground truth, or stop (UV scenes have none)."""
+        """Show (and compute) the ARAP ground truth, or stop (UV scenes have none); stopping it also turns off
+        an overlay measured against it (it would keep its stale colours, then wait for a solve never asked)."""
         self.show_ground_truth = bool(on) and self.mode != "uv"
         if on:
             self._request_ground_truth()
         else:
             self.ground_truth_worker.cancel()
+            if self.overlay in overlays.NEEDS_GROUND_TRUTH:
+                self.set_overlay(None)
+
+    def _finite(self, value, what: str) -> bool:
+        """``True`` if every number of ``value`` is finite; otherwise say so (nothing changes)."""
+        try:
+            numbers = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            numbers = np.array(np.nan)
+        finite = bool(np.all(np.isfinite(numbers)))
+        if not finite:
+            self.say(f"{what}: {numbers.tolist()} is not finite; kept the previous value", WARNING)
+        return finite
 
     @property
     def ground_truth_current(self) -> bool:
@@ -543,7 +578,8 @@ class ViewerState:
             return
         z, overlay, threshold, live = self.z(), self.overlay, self.threshold, self._live
         truth = self.ground_truth if self.ground_truth_current else None
-        self.predictions.submit(lambda cancelled: live(z, overlay, threshold, truth))
+        look = self.overlay_cmap, self.overlay_range
+        self.predictions.submit(lambda cancelled: live(z, overlay, threshold, truth, look))
 
     def _request_ground_truth(self) -> None:
         if not self.show_ground_truth or self.in_gesture or self.ground_truth_current or self._truth is None:
@@ -584,13 +620,18 @@ class ViewerState:
         scene, keep = loaded.value
         same_code = [h.name for h in scene.handles] == [h.name for h in self.scene.handles] and \
             [p.name for p in scene.parameters] == [p.name for p in self.scene.parameters]
-        kept = (self.targets, self.values, self.selected, self._undo, self._redo) \
+        # A gesture open across the swap (a drag while the new triangulation loaded) stays one undo step.
+        kept = (self.targets, self.values, self.selected, self._undo, self._redo, self._gesture) \
             if keep and same_code and scene.mode == self.mode != "uv" else None
         self._remember(scene)
         self._set_scene(scene)
         if kept is not None:
-            self.targets, self.values, self.selected, self._undo, self._redo = kept
+            self.targets, self.values, self.selected, self._undo, self._redo, self._gesture = kept
             self._request_prediction()
+            if self.in_gesture:  # end_gesture asks for the kept code's; _set_scene asked for the rest code's
+                self.ground_truth_worker.cancel()
+            else:
+                self._request_ground_truth()
         self.say(f"opened {scene.label}")
         return True
 

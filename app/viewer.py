@@ -527,9 +527,14 @@ class Viewer:
         psim.SameLine()
         if psim.Button("Save scene as preset"):
             try:
-                state.say(f"saved {session.save(state, session.path or 'presets/saved', views.capture())}")
+                written = session.save(state, session.path or "presets/saved", views.capture())
             except (NJFError, OSError) as e:
                 state.say(str(e), ERROR)
+            else:
+                if written is None:
+                    state.say(f"{session.confirming} exists: press Save scene as preset again to replace it", WARNING)
+                else:
+                    state.say(f"saved {written}")
         _, session.view_name = psim.InputText("view name", session.view_name)
         psim.SameLine()
         if psim.Button("Save view"):

@@ -306,6 +306,49 @@ def test_ground_truth_is_cancelled_when_handles_move(files):
     state.close()
 
 
+def test_non_finite_input_is_refused_and_nothing_changes(files):
+    """Ctrl+click on an ImGui slider lets a user type ``nan`` or ``inf``: refused with a warning, no undo step."""
+    for kind in ("handles", "pose"):
+        state = ViewerState(files[kind][2], threaded=False)
+        state.wait()
+        code, threshold = state.z(), state.threshold
+        state.set_threshold(float("nan"))
+        state.set_threshold(float("inf"))
+        if kind == "handles":
+            state.begin_drag(0)
+            state.drag_to([0.0, float("nan"), 0.0])
+            state.end_drag()
+        else:
+            state.set_parameter(0, float("nan"))
+        state.wait()
+        assert state.threshold == threshold and not state.can_undo
+        np.testing.assert_array_equal(state.z(), code)
+        np.testing.assert_array_equal(state.frame.z, code)
+        texts = [m.text for m in state.messages if m.level == WARNING]
+        assert "threshold: nan is not finite; kept the previous value" in texts
+        assert "threshold: inf is not finite; kept the previous value" in texts
+        assert (f"handle {state.scene.handles[0].name}: [0.0, nan, 0.0] is not finite; kept the previous value"
+                if kind == "handles" else
+                f"{state.scene.parameters[0].name}: nan is not finite; kept the previous value") in texts
+        state.close()
+
+
+def test_turning_the_ground_truth_off_turns_off_the_overlay_measured_against_it(files):
+    state = ViewerState(files["handles"][2], threaded=False)
+    state.move_handle(4, [0.05, 0.1, 0.0])
+    state.set_overlay("vertex error")
+    state.wait()
+    assert state.show_ground_truth and state.frame.overlay is not None
+    state.set_ground_truth(False)
+    state.wait()
+    assert state.overlay is None and state.frame.overlay is None
+    state.set_overlay("distortion")
+    state.set_ground_truth(True)
+    state.set_ground_truth(False)
+    assert state.overlay == "distortion"  # an overlay of the prediction alone stays
+    state.close()
+
+
 def test_overlays_equal_njf_metrics(files):
     _, model, scene = files["handles"]
     state = ViewerState(scene, threaded=False)

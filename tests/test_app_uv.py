@@ -272,6 +272,9 @@ def test_uv_scene_problems_are_one_line(tmp_path, small_patch, files_models):
     state.uv.set_source("lscm")
     state.wait()  # asked once per source, never again
     assert set(state.uv.errors) == {"slim", "lscm"} and state.uv_worker.submitted == 2
+    with pytest.raises(NJFError) as failed:  # said "not computed yet; save it when it is shown": it never will be
+        state.save_mesh(str(tmp_path))
+    assert str(failed.value) == f"no lscm UV map to save: {state.uv.errors['lscm']}"
     state.close()
 
 
@@ -415,6 +418,35 @@ def test_swap_keeps_the_handles_and_the_prediction(choice):
     assert moved > 0.03 and mean < SWAPS[choice][0] and worst < SWAPS[choice][1], (moved, mean, worst)
     state.undo()
     np.testing.assert_array_equal(state.targets[5], old_scene.handles[5].rest)  # undo reaches across the swap
+    state.close()
+
+
+def test_a_drag_open_across_a_swap_stays_one_undo_step_and_the_ground_truth_follows_the_kept_handles():
+    """A drag still open when the new triangulation arrives: releasing it records one step (the redo branch
+    is dropped), and the ground truth shown is solved for the kept targets, not for the rest pose."""
+    from app.cli import DEFAULT_MODEL
+
+    state = ViewerState(open_scene(model_path=DEFAULT_MODEL, resolution="coarse", inference=EAGER), threaded=False)
+    state.move_handle(0, [0.05, 0.0, 0.0])
+    state.move_handle(2, [0.0, 0.03, 0.0])
+    state.undo()
+    before_drag = state.targets.copy()
+    assert state.can_redo
+    state.begin_drag(1)
+    state.drag_by([0.0, 0.05, 0.0])
+    state.retriangulate(DECIMATED)
+    state.wait()
+    assert state.in_gesture and state.scene.label.endswith("decimated")
+    state.end_drag()
+    assert not state.can_redo
+    state.undo()
+    np.testing.assert_array_equal(state.targets, before_drag)
+    state.redo()
+    state.set_ground_truth(True)
+    state.retriangulate(SUBDIVIDED)
+    state.wait()
+    assert state.ground_truth is not None and not np.array_equal(state.targets.ravel(), state.scene.rest_code())
+    np.testing.assert_array_equal(state.ground_truth.z, state.targets.ravel())
     state.close()
 
 

@@ -241,6 +241,12 @@ def test_the_screenshot_button_writes_numbered_pngs_atomically(app, tmp_path, mo
     v.screenshots.folder = str(first)  # a file: one message, no file, the viewer goes on
     assert v.screenshot() is None and state.messages[-1].level == ERROR
     assert state.messages[-1].text == f"{first}/{stem}-0001.png: cannot write ({first} is a file, not a folder)"
+    long = tmp_path / ("x" * 300)  # listing it raised "[Errno 36] File name too long" in the panel line
+    v.screenshots.folder = str(long)
+    assert v.screenshot() is None and state.messages[-1].text == f"{long}: cannot write (File name too long)"
+    v.mesh_folder = str(long)
+    v.save_mesh()
+    assert state.messages[-1].text == f"{long}: cannot write (File name too long)"
 
 
 def test_the_save_mesh_button_writes_the_prediction(app, tmp_path, monkeypatch):

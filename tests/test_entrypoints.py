@@ -469,6 +469,15 @@ def test_empty_arguments_are_refused_before_anything_runs(model, tmp_path, monke
     assert list(tmp_path.iterdir()) == []
 
 
+def test_view_with_a_preset_refuses_every_option_the_preset_decides(capsys):
+    """``--uv`` and ``--repair`` beside ``--preset`` were ignored silently (the window opened without them)."""
+    for extra, named in ((["--uv", "slim"], "--uv"), (["--repair"], "--repair"),
+                         (["--model", "m.safetensors", "--repair"], "--model, --repair")):
+        rc, err = run_main(["view", "--preset", "critter-arap", *extra], capsys)
+        assert (rc, err.strip()) == (2, f"error: view: give --preset or {named}, not both (the preset names its "
+                                        f"mesh, model and repair)")
+
+
 def test_an_unfinished_data_set_is_noted_by_train_and_eval(model, data, tmp_path, capsys):
     """A generator stopped early (or one shard of several) left a set that trained and evaluated silently."""
     import shutil

@@ -510,3 +510,108 @@ def test_a_uv_figure_draws_every_map_in_the_patch_units(tmp_path, tiny):
     np.testing.assert_allclose(shapes["njf"].layout[:, :2] - shift[:2], expected, atol=1e-9 * diagonal)
     for name in ("slim", "lscm"):
         assert area(shapes[name].layout) == pytest.approx(area(V), rel=0.02), name
+
+
+# ---------------------------------------------------------------------------
+# The preset panel's session: overwriting, UV presets, a swap racing a preset, repaired meshes, overlay look
+
+
+def test_saving_over_an_existing_preset_asks_first(tmp_path, tiny):
+    """"Save scene as preset" after opening a preset used to rewrite the opened preset at once (its field holds
+    the preset's folder): the shipped default would then open in the dragged pose."""
+    from app import views
+
+    d = minimal(tiny["handles"], configurations={"a": {}, "b": {"head": [0.36, 0.42, 0.0]}})
+    path = write_json(tmp_path / "p" / "preset.json", d)
+    original = path.read_bytes()
+    state = ViewerState(open_scene(model_path=tiny["handles"], resolution="coarse",
+                                   inference=inference_options(False)), threaded=False)
+    s = session(state)
+    s.adopt(state, load_preset(path))
+    assert s.path == str(path.parent.resolve())
+    state.move_handle(0, [0.05, 0.0, 0.0])
+    view = View(30.0, eye=(0.0, 0.0, 2.0), target=(0.0, 0.0, 0.0))
+    assert s.save(state, s.path, view) is None and s.confirming == path.resolve()
+    assert path.read_bytes() == original
+    assert s.save(state, tmp_path / "new", view) == tmp_path / "new" / "preset.json"  # a new folder: no question
+    assert s.save(state, path.parent, view) is None  # asked again: the last save was elsewhere
+    assert s.save(state, path.parent, view) == path and s.confirming is None
+    assert list(load_preset(path).configurations) == ["current"]
+    state.close()
+
+
+def test_a_uv_preset_on_a_mesh_file_opens_in_the_viewer(tmp_path, tiny):
+    """A UV preset naming a mesh file raised "code_from() got an unexpected keyword argument 'uv'"."""
+    from njf.shapes import patch, save_mesh
+
+    save_mesh(tmp_path / "p" / "patch.obj", *patch("cap", 300))
+    d = minimal(tiny["uv"], mesh={"file": "patch.obj"},
+                methods=[{"name": "njf", "model": str(tiny["uv"])}, {"name": "lscm", "model": "lscm"}],
+                overlay={"name": "distortion", "range": [1, 3]})
+    path = write_json(tmp_path / "p" / "preset.json", d)
+    preset = load_preset(path)
+    state = ViewerState(open_scene(**scene_arguments(preset), inference=inference_options(False)), threaded=False)
+    assert state.mode == "uv"
+    session(state).adopt(state, preset)
+    state.wait()
+    uv = state.uv
+    assert (uv.source, uv.compare, uv.style, state.threshold) == ("model", "lscm", "distortion", 3.0)
+    assert set(uv.maps) == {"model", "lscm"}
+    state.close()
+
+
+def test_a_preset_opened_while_a_swap_loads_waits_for_its_own_scene(tmp_path, tiny):
+    """The swap's scene arrived first and took the preset; then the preset's scene came up at rest."""
+    from app.scene import DECIMATED
+
+    d = minimal(tiny["handles"], configurations={"up": {"head": [0.36, 0.42, 0.0]}})
+    path = write_json(tmp_path / "p" / "preset.json", d)
+    state = ViewerState(open_scene(model_path=tiny["handles"], resolution="coarse",
+                                   inference=inference_options(False)), threaded=False)
+    s = session(state)
+    head = [h.name for h in state.scene.handles].index("head")
+    s.open(state, path)
+    state.retriangulate(DECIMATED)  # inline workers: the swap's scene is what poll takes now
+    state.poll()
+    assert state.scene.label.endswith("decimated") and s.poll(state) is None
+    np.testing.assert_array_equal(state.targets[head], state.scene.handles[head].rest)  # not applied there
+    assert s.poll(state) is None and not s.opening  # nothing more is loading: the request is dropped
+    s.open(state, path)
+    state.wait()
+    assert s.poll(state) is not None and state.scene.resolution == "coarse"
+    np.testing.assert_allclose(state.targets[head], [0.36, 0.42, 0.0])
+    state.close()
+
+
+def test_a_preset_saved_from_a_repaired_mesh_reopens(tmp_path, tiny):
+    from njf.shapes import save_mesh
+
+    V, F = critter("coarse")
+    save_mesh(tmp_path / "needs_repair.obj", np.vstack([V, [[9.0, 9.0, 9.0]]]), F)  # one unreferenced vertex
+    state = ViewerState(open_scene(tmp_path / "needs_repair.obj", tiny["handles"], repair=True,
+                                   inference=inference_options(False)), threaded=False)
+    view = View(30.0, eye=(0.0, 0.0, 2.0), target=(0.0, 0.0, 0.0))
+    preset = load_preset(save_preset(tmp_path / "saved", preset_from_state(state, {"current": view})))
+    assert preset.mesh.repair and scene_arguments(preset)["repair"]
+    state.close()
+
+
+def test_the_viewer_draws_a_preset_overlay_in_its_colormap_and_range_and_saves_them(tmp_path, tiny):
+    d = minimal(tiny["handles"], configurations={"up": {"head": [0.36, 0.42, 0.0]}},
+                overlay={"name": "vertex error", "colormap": "njf-viridis", "range": [0, 2]})
+    preset = load_preset(write_json(tmp_path / "p" / "preset.json", d))
+    state = ViewerState(open_scene(**scene_arguments(preset), inference=inference_options(False)), threaded=False)
+    session(state).adopt(state, preset)
+    state.wait()
+    assert (state.frame.overlay.cmap, state.frame.overlay.vminmax) == ("njf-viridis", (0.0, 2.0))
+    view = View(30.0, eye=(0.0, 0.0, 2.0), target=(0.0, 0.0, 0.0))
+    saved = load_preset(save_preset(tmp_path / "saved", preset_from_state(state, {"current": view})))
+    assert saved.overlay == Overlay("vertex error", "njf-viridis", (0.0, 2.0))
+    state.set_overlay("jacobian error")  # another overlay: its own range, the colormap kept
+    state.wait()
+    assert (state.frame.overlay.cmap, state.frame.overlay.vminmax) == ("njf-viridis", (0.0, 0.5))
+    state.threshold = float("nan")  # what the panel now refuses: a preset holding it is not written
+    state.set_overlay("distortion")
+    with pytest.raises(NJFError, match=r"saved/preset.json: not saved, the preset holds a number that is not finite$"):
+        save_preset(tmp_path / "saved", preset_from_state(state, {"current": view}))
+    state.close()
