@@ -33,8 +33,6 @@ _LIFT = 2e-3
 _MARKER = 0.012
 #: Checker squares along the diagonal of the map's bounding box.
 _CHECKERS = 24
-#: Layouts with more faces are drawn without edges (too dense to read); distortion hides them too.
-_EDGE_FACES = 20_000
 
 
 def layout_name(source: str) -> str:
@@ -47,6 +45,13 @@ def _triangles(points: np.ndarray, faces: np.ndarray, lift: np.ndarray) -> tuple
     P = (points[faces] + lift[:, None, :]).reshape(-1, 3)
     return P, np.arange(len(P)).reshape(-1, 3)
 
+
+def _register(name: str, points: np.ndarray, faces: np.ndarray, **options):
+    """A polyscope surface mesh whose clicks always pick a face: in "auto" mode a click near a corner picked the
+    vertex or corner instead, and a fifth of the clicks on a view selected no triangle (measured on a 7-pixel grid)."""
+    mesh = ps.register_surface_mesh(name, points, faces, **options)
+    mesh.set_selection_mode("faces_only")
+    return mesh
 
 class UVView:
     """The polyscope structures of one inspection; every call on the main thread."""
@@ -62,7 +67,7 @@ class UVView:
         self._uv, self._maps_key, self._selection_key, self._faces, self._layouts = uv, None, None, {}, {}
         self._diag = bbox_diagonal(uv.display)
         self._normals = face_normals(uv.display, uv.ops.F)
-        ps.register_surface_mesh(SURFACE, uv.display, uv.ops.F, color=_SURFACE_COLOR, smooth_shade=False)
+        _register(SURFACE, uv.display, uv.ops.F, color=_SURFACE_COLOR, smooth_shade=False)
         return self.extent()
 
     def extent(self) -> list[np.ndarray]:
@@ -101,10 +106,10 @@ class UVView:
                 ps.remove_surface_mesh(layout_name(source))
             self._flips(layout_name(source), None, None, None)
         for source, layout in self._layouts.items():
-            edges = uv.style == "checker" and len(layout.faces) <= _EDGE_FACES
-            mesh = ps.register_surface_mesh(layout_name(source), layout.points, layout.faces, color=_LAYOUT_COLOR,
-                                            smooth_shade=False, edge_width=1.0 if edges else 0.0,
-                                            edge_color=(0.72, 0.72, 0.72), back_face_policy="identical")
+            # No edges, as on the mesh: at 600 faces they already hid half of the checkerboard (polyscope's
+            # Edges checkbox shows them)
+            mesh = _register(layout_name(source), layout.points, layout.faces, color=_LAYOUT_COLOR,
+                             smooth_shade=False, back_face_policy="identical")
             if uv.style == "distortion":
                 self._distortion(mesh, distortion_overlay(uv.maps[source], threshold))
             else:  # the same squares as on the mesh (its face i is the mesh's face i), so the two can be compared
@@ -138,7 +143,7 @@ class UVView:
             return
         P, T = _triangles(points, faces[which], lift[which])
         # a flipped triangle of a layout faces away from the viewer: light both sides alike
-        ps.register_surface_mesh(name, P, T, color=FLIP_COLOR, smooth_shade=False, back_face_policy="identical")
+        _register(name, P, T, color=FLIP_COLOR, smooth_shade=False, back_face_policy="identical")
         self._faces[name] = which
 
     def _draw_selection(self, uv: UVInspection) -> None:
@@ -162,8 +167,8 @@ class UVView:
                 continue
             up = self._normals[highlight.face] if view == SURFACE else np.array([0.0, 0.0, 1.0])
             P = corners + 2.0 * _LIFT * self._diag * up  # above the flip highlight
-            ps.register_surface_mesh(name, P, np.array([[0, 1, 2]]), color=SELECTED_COLOR, smooth_shade=False,
-                                     edge_width=2.0, edge_color=(0.2, 0.1, 0.0))
+            _register(name, P, np.array([[0, 1, 2]]), color=SELECTED_COLOR, smooth_shade=False,
+                      edge_width=2.0, edge_color=(0.2, 0.1, 0.0))
             self._faces[name] = np.array([highlight.face])
 
     # ------------------------------------------------------------ picking

@@ -159,6 +159,8 @@ class Viewer:
     def callback(self) -> None:
         """Polyscope's user callback: one interface frame."""
         t = time.perf_counter()
+        ps.build_polyscope_gui()  # the default panels but the pick window (see init)
+        ps.build_structure_gui()
         self.state.stats.tick("frame", t)
         self.state.poll()
         self._sync()
@@ -628,6 +630,9 @@ def init(backend: str = "auto") -> None:
     ps.set_ground_plane_mode("shadow_only")
     ps.set_transparency_mode("simple")
     ps.set_open_imgui_window_for_user_callback(False)
+    # polyscope's own panels are built by Viewer.callback, without its "Selection" window: that opened over the
+    # NJF panel on every click on the mesh (a UV scene's triangle selection too) and took the panel's clicks.
+    ps.set_build_default_gui_panels(False)
     ps.set_use_prefs_file(False)  # no .polyscope.ini in the working folder
     ps.set_enable_vsync(False)  # a blocking buffer swap would hold the GIL (see loop)
     ps.set_max_fps(MAX_FPS)

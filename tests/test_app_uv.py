@@ -573,6 +573,13 @@ EGL_CLICK = EGL_WINDOW + textwrap.dedent("""
     ps.frame_tick()
     state.wait()
     ps.frame_tick()
+    hits = missed = 0  # every click on a view picks a triangle (near a corner it picked the vertex or corner)
+    for x in range(300, 980, 11):
+        for y in range(150, 650, 11):
+            r = ps.pick(screen_coords=(x, y))
+            if r.is_hit:
+                hits, missed = hits + 1, missed + (v._uv.pick(x, y) is None)
+    assert hits > 300 and missed == 0, (hits, missed)
     F = state.scene.mesh.F
     layout = state.uv.layouts()["file"]
     areas = np.abs(np.cross(*(layout.points[layout.faces[:, k]] - layout.points[layout.faces[:, 0]]

@@ -187,6 +187,17 @@ def test_a_click_on_a_handle_region_grabs_its_handle(app):
     assert state.selected == 5 and state.can_undo
 
 
+def test_the_window_builds_polyscopes_panels_but_not_its_selection_window(app, monkeypatch):
+    """polyscope's "Selection" window opened over the NJF panel on every click on the mesh (seen under Xvfb:
+    Face #1327 covering the Open and Triangulation headers) and took the panel's clicks. Its default panels
+    are off (viewer.init) and the callback builds them all but that one."""
+    built = []
+    for name in ("build_polyscope_gui", "build_structure_gui", "build_pick_gui"):
+        monkeypatch.setattr(ps, name, lambda name=name: built.append(name))
+    ticks(2)
+    assert built == ["build_polyscope_gui", "build_structure_gui"] * 2
+
+
 def test_a_click_off_the_handles_grabs_nothing(app):
     state, v = app
     targets = state.targets.copy()
