@@ -391,9 +391,9 @@ def check_regions(regions, n: int, what: str) -> dict[str, np.ndarray]:
               and all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) for i in idx))
         if not ok:
             raise OptionsError(f"{what}: handle {name!r} must be a non-empty list of vertex indices")
-        idx = np.asarray(idx, dtype=np.int64)
-        if idx.min() < 0 or idx.max() >= n:
+        if not all(0 <= i < n for i in idx):  # before the int64 conversion, which overflows on huge ones
             raise OptionsError(f"{what}: handle {name!r} has vertex indices outside 0..{n - 1}")
+        idx = np.asarray(idx, dtype=np.int64)
         out[str(name)] = idx
     every = np.concatenate(list(out.values()))
     if len(np.unique(every)) != len(every):
@@ -403,7 +403,8 @@ def check_regions(regions, n: int, what: str) -> dict[str, np.ndarray]:
 
 def parse_handles(text: str, n: int) -> dict[str, np.ndarray]:
     """``--handles``: a JSON file, or an inline JSON object, mapping handle names to vertex index lists."""
-    if not text.lstrip().startswith("{"):
+    inline = text.strip().startswith(("{", "[")) or text.strip() == "null"  # a list or null is refused below
+    if not inline:
         return check_regions(read_json(text, OptionsError, f"--handles {text}"), n, f"--handles {text}")
     try:
         regions = parse_json(text)

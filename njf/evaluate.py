@@ -411,16 +411,19 @@ def _code_meaning(z_spec: dict) -> tuple[str, tuple[str, ...]]:
     return z_spec.get("kind", "raw"), tuple(item["name"] for item in items)  # validated when the file was read
 
 
+#: The largest code value: the model computes in float32.
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
 def _numbers(value, count: int, what: str) -> np.ndarray:
     """``value`` (a number, or a list of ``count`` numbers) as a float64 array, or a one-line error.
 
     The numbers must be finite in float32, the precision the model computes in.
     """
-    limit = float(np.finfo(np.float32).max)
     if count == 1:
         one = value[0] if isinstance(value, list) and len(value) == 1 else value
-        return np.array([finite_number(one, what, limit)])
-    return np.array(finite_numbers(value, count, what, limit))
+        return np.array([finite_number(one, what, _FLOAT32_MAX)])
+    return np.array(finite_numbers(value, count, what, _FLOAT32_MAX))
 
 
 def code_from(z_spec: dict, z_dim: int, z=None, handles: dict | None = None, pose: dict | None = None) -> np.ndarray:
@@ -469,7 +472,7 @@ def code_from(z_spec: dict, z_dim: int, z=None, handles: dict | None = None, pos
             if not isinstance(pose, dict):
                 raise NJFError(f"--pose must be a JSON object mapping parameter names to numbers, got {pose!r}")
             check_keys(pose, names, "--pose")
-            values |= {name: float(_numbers(v, 1, f"--pose {name!r}")[0]) for name, v in pose.items()}
+            values |= {name: finite_number(v, f"--pose {name!r}", _FLOAT32_MAX) for name, v in pose.items()}
         return np.array([values[name] for name in names])
     raise NJFError("this model takes a raw code: give --z")
 
@@ -625,6 +628,8 @@ def _json_arg(text: str | None, flag: str):
     try:
         source = read_regular(text)
     except (FileNotFoundError, NotADirectoryError):
+        if text.strip().lower().endswith(".json"):  # a file name, not inline JSON
+            raise NJFError(f"{flag} {text}: no such file") from None
         source = text  # not a file name: inline JSON
     except OSError as err:
         if err.errno == errno.ENAMETOOLONG:  # an inline value too long to be a file name
@@ -632,11 +637,14 @@ def _json_arg(text: str | None, flag: str):
         else:
             raise NJFError(f"{flag} {text}: {err if isinstance(err, NotARegularFile) else err.strerror}") from None
     try:
-        return parse_json(source)
+        value = parse_json(source)
     except json.JSONDecodeError as e:
         raise NJFError(f"{flag}: neither a JSON file nor valid JSON ({e.msg} at character {e.pos})") from None
     except UnicodeDecodeError:
         raise NJFError(f"{flag} {text}: not a JSON file (not UTF-8 text)") from None
+    if value is None:  # would read as the flag not given: the rest pose, silently
+        raise NJFError(f"{flag}: got null; give a JSON {'list of numbers' if flag == '--z' else 'object'}")
+    return value
 
 
 def _table(results: dict) -> str:

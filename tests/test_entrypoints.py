@@ -537,7 +537,12 @@ def test_option_errors_name_the_flags_the_user_typed(tmp_path, capsys):
             (["generate", "arap", "--out", tmp_path / "g", "--count", "0"],
              "generate arap: --count must be an integer from 1 to 10,000,000, got 0"),
             (["generate", "arap", "--out", tmp_path / "g", "--mesh", tmp_path / "m.obj", "--handles", '{"seed": [7]}'],
-             "--handles: handle 'seed' has vertex indices outside 0..2")):  # a handle's name is left alone
+             "--handles: handle 'seed' has vertex indices outside 0..2"),  # a handle's name is left alone
+            (["generate", "arap", "--out", tmp_path / "g", "--mesh", tmp_path / "m.obj", "--handles",
+              '{"a": [99999999999999999999999]}'],  # an OverflowError traceback
+             "--handles: handle 'a' has vertex indices outside 0..2"),
+            (["generate", "arap", "--out", tmp_path / "g", "--mesh", tmp_path / "m.obj", "--handles", "[1, 2]"],
+             "--handles: expected a non-empty mapping of handle names to vertex index lists")):  # "no such file"
         rc, err = run_main(command, capsys)
         assert assert_clean(rc, err, expected.split()[0], str(command[:2])) == f"error: {expected}"
 
@@ -613,7 +618,11 @@ def test_codes_of_the_wrong_size(model, data, tmp_path, capsys):
                                   ("--z", "/dev/zero", "--z /dev/zero: not a regular file (a device)"),
                                   ("--z", tmp_path / "pipe.json", "pipe.json: not a regular file (a named pipe)"),
                                   ("--handles", tmp_path, f"--handles {tmp_path}: is a directory"),
-                                  ("--z", tmp_path / "z.bin", "z.bin: not a JSON file (not UTF-8 text)")):
+                                  ("--z", tmp_path / "z.bin", "z.bin: not a JSON file (not UTF-8 text)"),
+                                  # null predicted the rest pose silently; a missing file was "not valid JSON"
+                                  ("--z", "null", "--z: got null; give a JSON list of numbers"),
+                                  ("--handles", " null", "--handles: got null; give a JSON object"),
+                                  ("--handles", tmp_path / "nofile.json", "nofile.json: no such file")):
         rc, err = run_main(["predict", "--model", model, "--mesh", data / "source.obj", "--out", tmp_path / "p.obj",
                             flag, value], capsys)
         assert "Traceback" not in err and rc == 2 and problem_lines(err) == [f"error: {problem_lines(err)[0][7:]}"]

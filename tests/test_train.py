@@ -662,6 +662,8 @@ def test_codes_from_named_handles_and_pose():
         code_from(pose, 2, pose={"bent": 0.3})
     with pytest.raises(NJFError, match="must be a number"):
         code_from(pose, 2, pose={"bend": "a lot"})
+    with pytest.raises(NJFError, match=r"^--pose 'bend' must be a number of magnitude at most 3.4e\+38, got \[0.3\]$"):
+        code_from(pose, 2, pose={"bend": [0.3]})  # was taken as 0.3, where --handles refuses a nested list
     with pytest.raises(NJFError, match=r"must be a number of magnitude at most 3.4e\+38, got 1000"):  # beyond any float
         code_from(pose, 2, pose={"bend": 10**400})
     with pytest.raises(NJFError, match="of magnitude at most 3.4e"):  # beyond float32: the model's precision
