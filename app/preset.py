@@ -385,7 +385,8 @@ def check_turntable(turntable: Turntable) -> Turntable:
     if (not 0 <= turntable.frames <= MAX_TURNTABLE_FRAMES or not 1 <= turntable.fps <= MAX_FPS
             or (turntable.mp4 and turntable.frames < 2)):
         raise OptionsError(f"turntable: frames must be 0 to {MAX_TURNTABLE_FRAMES:,} (at least 2 for an mp4; "
-                           f"render --turntable N sets them) and fps 1 to {MAX_FPS}, got {turntable}")
+                           f"render --turntable N sets them) and fps 1 to {MAX_FPS}, got {turntable.frames} frames "
+                           f"at {turntable.fps} fps{' (mp4)' if turntable.mp4 else ''}")
     finite_number(turntable.degrees, "turntable.degrees")
     return turntable
 

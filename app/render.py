@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from njf.atomic import check_destination
 from njf.cli import DefaultsHelpFormatter
 from njf.errors import NJFError, OptionsError
 
@@ -46,6 +47,9 @@ from .shaders import colormap_colors, write_png
 
 #: Largest rendered side in pixels, supersampling included (Mesa llvmpipe's framebuffer limit).
 MAX_RENDER = 16384
+#: A shape reaching farther from the mesh's centre than this many diagonals (a handle target absurdly far) is
+#: refused: no view frames it.
+MAX_SPAN = 100.0
 SHAPE, LAYOUT = "shape", "layout"
 DEFAULT_VIEW = "default"
 _LABEL_COLOR = (38, 38, 38)
@@ -286,6 +290,13 @@ def compute(preset: Preset, say=print) -> Figure:
         shapes = _uv_shapes(preset, models, V, F, say)
     else:
         shapes = _deformation_shapes(preset, models, V, F, kind, say)
+    center, diagonal = (V.min(axis=0) + V.max(axis=0)) / 2.0, float(np.linalg.norm(np.ptp(V, axis=0)))
+    for (config, name), shape in shapes.items():
+        reach = float(np.abs(shape.X - center).max())
+        if not reach <= MAX_SPAN * diagonal:  # NaN too: polyscope's lookAt fails, every image is blank
+            raise NJFError(f"configuration {config!r}, method {name!r}: the shape reaches {reach:.3g} from the "
+                           f"mesh's centre, more than {MAX_SPAN:g} times its diagonal ({diagonal:.3g}); no view can "
+                           f"frame it")
     if preset.extents is not None:
         low, high = (np.array(e, dtype=np.float64) for e in preset.extents)
     else:
@@ -538,6 +549,7 @@ def render(preset: Preset, out, say=print) -> list[Path]:
     """
     if preset.turntable.mp4:
         _require_video()
+    check_destination(out, folder=True)  # before the shapes are computed, not after
     t0 = time.perf_counter()
     figure = compute(preset, say)
     start_headless()

@@ -52,10 +52,7 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
     target = Path(os.path.realpath(path)) if path.is_symlink() else path  # the link stays, its target is written
     tmp = None
     try:
-        with contextlib.suppress(FileNotFoundError, NotADirectoryError):
-            kind = what_it_is(os.stat(target).st_mode)
-            if kind is not None:
-                raise WriteError(f"{path}: cannot write (it is {kind}, not a regular file)")
+        _refuse_non_regular(path, target)
         target.parent.mkdir(parents=True, exist_ok=True)
         # The temporary name is shortened: a destination name near the 255-byte limit is valid, ".name.XXXX.tmp" not.
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name[:100]}.",
@@ -90,6 +87,43 @@ def file_in_the_way(folder: Path) -> str | None:
             return None if candidate.is_dir() else \
                 f"{candidate} is {what_it_is(os.stat(candidate).st_mode) or 'a file'}, not a folder"
     return None
+
+
+def check_destination(path: str | os.PathLike, folder: bool = False) -> None:
+    """Refuse, before any work, a destination that :func:`atomic_path` would refuse only when writing.
+
+    Parameters
+    ----------
+    path : path-like
+        A file to write (``folder=False``) or a folder to write files into.
+    folder : bool
+
+    Raises
+    ------
+    WriteError
+        ``path: cannot write (it is a folder, not a regular file)`` (or a device, a named pipe, ...), or
+        ``path: cannot write (out/notes.txt is a file, not a folder)``.
+    """
+    path = Path(path)
+    try:
+        if not folder:
+            _refuse_non_regular(path, path)
+        blocker = file_in_the_way(path if folder else path.parent)
+    except WriteError:
+        raise
+    except OSError as e:  # a name too long, a folder not searchable
+        raise WriteError(f"{path}: cannot write ({e.strerror or type(e).__name__})") from None
+    if blocker is not None:
+        raise WriteError(f"{path}: cannot write ({blocker})")
+
+
+def _refuse_non_regular(path: Path, target: Path) -> None:
+    """:class:`WriteError` naming ``path`` if ``target`` (``path`` or its link's target) exists and is not a
+    regular file (a folder, a device, a named pipe)."""
+    with contextlib.suppress(FileNotFoundError, NotADirectoryError):
+        kind = what_it_is(os.stat(target).st_mode)
+        if kind is not None:
+            raise WriteError(f"{path}: cannot write (it is {kind}, not a regular file)")
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:

@@ -677,10 +677,33 @@ def _write_spec(out: Path, spec: dict) -> None:
                               "use another --out folder or the same settings")
 
 
-def _make_folder(out: Path) -> None:
-    """Create ``out/samples`` if needed; :class:`njf.dataset.DatasetError` if ``out`` is a file."""
+def _check_folder(out: Path) -> None:
+    """Refuse, before anything is written, an ``out`` that holds something other than an NJF data set (or the
+    start of one: its source mesh and samples folder, written before its ``dataset.json``).
+
+    A folder of other files got the generator's ``source.obj``, ``manifest.json`` and ``samples/`` among them
+    (an unrelated ``manifest.json`` was replaced); a foreign ``dataset.json`` was refused after ``samples/``
+    had been created.
+
+    Raises
+    ------
+    njf.dataset.DatasetError
+    """
     if out.exists() and not out.is_dir():
         raise ds.DatasetError(f"{out}: exists and is not a folder")
+    if (out / ds.SPEC_FILE).exists():
+        ds.read_spec(out / ds.SPEC_FILE)
+    elif out.is_dir():
+        started = {ds.SOURCE_FILE, ds.SAMPLES_DIR}
+        other = sorted(p.name for p in out.iterdir() if p.name not in started and not p.name.startswith("."))
+        if other:
+            raise ds.DatasetError(f"{out}: a folder of other files ({', '.join(other[:3])}"
+                                  f"{', ...' if len(other) > 3 else ''}), not a data set (no {ds.SPEC_FILE}); "
+                                  f"use a new or empty --out folder")
+
+
+def _make_folder(out: Path) -> None:
+    """Create ``out/samples`` if needed (``out`` passed :func:`_check_folder`)."""
     try:
         (out / ds.SAMPLES_DIR).mkdir(parents=True, exist_ok=True)
     except OSError as err:  # a read-only parent, a file where a folder should be
@@ -988,6 +1011,7 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
         raise OptionsError("generate pose: --handles applies to arap only")
     start = time.perf_counter()
     out = Path(out)
+    _check_folder(out)
     job = (_UvJob(seed, count, meshes, options) if kind == "uv" else
            _arap_job(kind, out, seed, count, next(iter(meshes), None), handles, resolution, options))
     computed = _run(out, part, job, progress)

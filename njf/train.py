@@ -91,7 +91,8 @@ import numpy as np
 import torch
 
 from .checkpoint import build_model, describe, load_model, read_description, save_model, write_safetensors
-from .errors import NJFError, OptionsError
+from .atomic import check_destination
+from .errors import ModelFileError, NJFError, OptionsError
 from .evaluate import dataset_identity, evaluate_model, live_predictor, map_metrics, other_mesh, prepare_for
 from .features import FeatureOptions
 from .files import parse_json
@@ -1003,8 +1004,9 @@ class _Run:
                     "plateau": dataclasses.asdict(self.plateau),
                     "z_standardization": self.norm and self.norm.to_json()})
 
-    def finish(self, apply_mesh=None) -> tuple[NJF, dict]:
-        """Evaluate the best model in full (and on ``apply_mesh``); write it again with those metrics."""
+    def finish(self, applied: tuple | None = None) -> tuple[NJF, dict]:
+        """Evaluate the best model in full (and on ``applied``, the ``(path, V, F, transfer)`` of another
+        triangulation, :func:`njf.evaluate.other_mesh`); write it again with those metrics."""
         model, _, _ = load_model(self.out)
         description = self.description(model, {})
         split, indices = ("val", self.val_idx) if len(self.val_idx) else ("train", self.train_idx)
@@ -1018,8 +1020,8 @@ class _Run:
         # A few per-sample numbers, so a test can regenerate those samples and check the file's claims.
         metrics = {"split": split, "epoch": self.best["epoch"], **_without_samples(result),
                    "check": result["per_sample"][:CHECK_SAMPLES]}
-        if apply_mesh is not None:
-            V, F, transfer = other_mesh(self.dataset, apply_mesh)
+        if applied is not None:
+            apply_mesh, V, F, transfer = applied
             mesh = prepare_for(description, V, F)
             predictor = live_predictor(model, description, mesh, str(apply_mesh))
             metrics["apply_mesh"] = {"mesh": str(apply_mesh), **_without_samples(
@@ -1077,15 +1079,31 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
         raise OptionsError(f"--set-lr {set_lr}: the {opts.schedule} schedule sets every epoch's rate itself")
     if opts.arch == "global-mlp" and apply_mesh is not None:
         raise NJFError("--apply-mesh: the global-MLP baseline cannot be applied to another triangulation")
+    _check_out(out, resume)
     with processes(opts.device) as procs:
         run = _Run(data, out, opts, procs, info, tensors, progress, mesh, set_lr, init)
         if run.patches and apply_mesh is not None:
             raise NJFError("--apply-mesh: a uv model is applied to each patch itself; there is no source surface")
+        # Read and matched before the first epoch: a typo in it used to end the run after all its training.
+        applied = None if apply_mesh is None else (apply_mesh, *other_mesh(run.dataset, apply_mesh))
         stopped = run.epochs()
         if not procs.main:
             return None
-        model, description = run.finish(apply_mesh)
+        model, description = run.finish(applied)
         return TrainResult(model, description, out, stopped)
+
+
+def _check_out(out: Path, resume: bool) -> None:
+    """Refuse, before any work, an ``--out`` that training could not write, or would replace though it is not
+    a model file (``--out DATA/dataset.json`` replaced the data set's own description with a model)."""
+    check_destination(out)
+    check_destination(state_path(out))
+    if out.is_file() and not resume:
+        try:
+            read_description(out)
+        except ModelFileError:
+            raise NJFError(f"{out}: exists and is not an NJF model file (training would replace it); "
+                           f"choose another --out") from None
 
 
 def _without_samples(result: dict) -> dict:

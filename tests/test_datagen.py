@@ -253,6 +253,32 @@ def test_a_file_in_the_way_of_the_folder_is_named(tiny, tmp_path):
         datagen.generate("arap", tmp_path / "file", 1, mesh=tiny, progress=False)
 
 
+def test_a_folder_of_other_files_is_refused_before_anything_is_written(tiny, tmp_path):
+    """An unrelated manifest.json was replaced, and a folder with a foreign dataset.json got samples/ first."""
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "manifest.json").write_text("my notes")
+    (notes / "paper.tex").write_text("draft")
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "dataset.json").write_text('{"format": "something else"}')
+    for out, expected in ((notes, f"{notes}: a folder of other files (manifest.json, paper.tex), not a data set "
+                                  f"(no dataset.json); use a new or empty --out folder"),
+                          (foreign, f"{foreign / 'dataset.json'}: not an NJF data set (format 'something else', "
+                                    f"expected 'njf-dataset')")):
+        before = sorted(p.name for p in out.iterdir())
+        with pytest.raises(DatasetError) as refused:
+            datagen.generate("arap", out, 1, mesh=tiny, progress=False)
+        assert str(refused.value) == expected and sorted(p.name for p in out.iterdir()) == before
+    assert (notes / "manifest.json").read_text() == "my notes"
+    started = tmp_path / "started"  # what an interrupted first run leaves: resumed
+    started.mkdir()
+    datagen.generate("arap", started, 1, mesh=tiny, progress=False)
+    (started / "dataset.json").unlink()
+    (started / "manifest.json").unlink()
+    assert datagen.generate("arap", started, 2, mesh=tiny, progress=False)["skipped"] == 1  # sample 0 kept
+
+
 @pytest.mark.parametrize("kwargs, message", [
     ({"shard": "0/2"}, "--shard"), ({"shard": "3/2"}, "--shard"), ({"shard": "1-2"}, "--shard"),
     ({"count": 0}, "count"), ({"count": 10**8}, "count must be an integer from 1 to 10,000,000"), ({"seed": -1}, "seed"),

@@ -230,8 +230,30 @@ def test_sizes_beyond_the_renderer_are_refused(tiny, tmp_path):
         render.with_overrides(preset, mp4=True)
     assert render.with_overrides(preset, turntable=3600).turntable.frames == 3600
     for frames in (-5, 3601):  # -5 used to say 'wrote -5 frames' and render none; 10**6, for days
-        with pytest.raises(NJFError, match="frames must be 0 to 3,600"):
-            render.with_overrides(preset, turntable=frames)
+        with pytest.raises(NJFError, match=rf"frames must be 0 to 3,600 .*, got {frames} frames at 24 fps$"):
+            render.with_overrides(preset, turntable=frames)  # was "got Turntable(frames=-5, mp4=False, ...)"
+
+
+def test_an_output_folder_that_cannot_be_written_is_refused_before_any_shape_is_computed(tiny, tmp_path, monkeypatch):
+    """``--out notes.txt`` (a file) prepared the mesh and rendered every still (19 s), then failed to write."""
+    folder, _ = filled_in("critter-arap", tiny, tmp_path)
+    (tmp_path / "notes.txt").write_text("mine")
+    monkeypatch.setattr(render, "compute", lambda *a, **k: pytest.fail("computed before the folder was checked"))
+    with pytest.raises(NJFError, match=rf"^{tmp_path / 'notes.txt'}/x: cannot write \({tmp_path / 'notes.txt'} is a "
+                                       rf"file, not a folder\)$"):
+        render.render(load_preset(folder), tmp_path / "notes.txt" / "x")
+
+
+def test_a_handle_target_too_far_to_frame_is_refused(tiny, tmp_path):
+    """A target at 1e30 rendered blank images with exit status 0 (polyscope: "lookAt() yielded an invalid view")."""
+    folder, _ = filled_in("critter-arap", tiny, tmp_path)
+    d = json.loads((folder / "preset.json").read_text())
+    d["configurations"] = {"far": {"head": [1e30, 0.0, 0.0]}}
+    d["methods"] = d["methods"][:1]
+    preset = load_preset(write_json(folder / "preset.json", d))
+    with pytest.raises(NJFError, match=r"^configuration 'far', method 'njf': the shape reaches .* from the mesh's "
+                                       r"centre, more than 100 times its diagonal \(.*\); no view can frame it$"):
+        render.compute(preset, say=lambda line: None)
 
 
 def test_a_turntable_that_would_look_straight_down_is_refused_before_any_still():

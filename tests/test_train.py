@@ -273,6 +273,30 @@ def test_resume_refuses_other_settings_and_missing_state(work, pose_data):
         train(pose_data, work / "never.safetensors", {}, resume=True, progress=False)
 
 
+def test_outputs_and_apply_mesh_are_checked_before_the_first_epoch(work, pose_data, monkeypatch):
+    """--out DATA/dataset.json replaced the data set's description with a model; --out a folder, or
+    --apply-mesh with a typo, failed only after the whole run had trained."""
+    from njf import train as train_module
+
+    monkeypatch.setattr(train_module._Run, "epochs", lambda self: pytest.fail("trained before the check"))
+    notes = work / "notes.txt"
+    notes.write_text("mine")
+    (work / "a folder").mkdir(exist_ok=True)
+    for out, expected in ((pose_data / "dataset.json", f"{pose_data / 'dataset.json'}: exists and is not an NJF "
+                                                      f"model file (training would replace it); choose another --out"),
+                          (notes, f"{notes}: exists and is not an NJF model file (training would replace it); "
+                                  f"choose another --out"),
+                          (work / "a folder", f"{work / 'a folder'}: cannot write (it is a directory, not a regular file)"),
+                          (notes / "m.safetensors", f"{notes / 'm.safetensors'}: cannot write ({notes} is a file, not "
+                                                    f"a folder)")):
+        with pytest.raises(NJFError) as refused:
+            train(pose_data, out, FAST, progress=False)
+        assert str(refused.value) == expected
+    assert notes.read_text() == "mine"
+    with pytest.raises(NJFError, match=rf"^{work / 'nonexist.obj'}: no such file"):
+        train(pose_data, work / "fresh.safetensors", FAST, progress=False, apply_mesh=work / "nonexist.obj")
+
+
 def test_train_command_and_resume(work, pose_data):
     model = work / "cli.safetensors"
     flags = ["--wks-dim", "8", "--n-eigen", "16", "--hidden", "32", "--layers", "4", "--batch", "4"]
