@@ -184,7 +184,7 @@ def test_custom_handles_inline_and_file(tiny, tmp_path, source):
     ('{"a": []}', "non-empty list"),
     ('{"a": [true]}', "non-empty list"),
     ('{"a": [0,', "not readable JSON"),
-    ("[1, 2]", "no such file"),
+    ("[1, 2]", "expected a non-empty mapping of handle names"),  # was "no such file": inline JSON of another kind
     ("missing.json", "no such file"),
     ("/dev/zero", "not a regular file \\(a device\\)"),  # read to its end, it would fill the memory
     ("pipe", "not a regular file \\(a named pipe\\)"),  # with no writer, reading it would block forever
