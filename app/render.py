@@ -135,7 +135,7 @@ def source_mesh(preset: Preset, first_model: tuple) -> tuple[np.ndarray, np.ndar
     if m.file is not None:
         from njf.mesh import load_checked
 
-        V, F, _, _ = load_checked(m.file, repair=m.repair)
+        V, F, _, _ = load_checked(m.file, repair=m.repair, repair_option='"repair": true in the preset\'s mesh')
         return V, F
     from njf.checkpoint import training_mesh
 

@@ -203,7 +203,8 @@ def _mesh(mesh_path, resolution, surface: Surface | None, repair: bool, say) -> 
         from njf.mesh import load_checked
 
         say("reading mesh")
-        V, F, _, repaired = load_checked(mesh_path, repair=repair)
+        V, F, _, repaired = load_checked(mesh_path, repair=repair,
+                                         repair_option='--repair (in the Open panel: "repair mesh problems")')
         changed = repaired is not None and repaired.changed
         notes = (f"{Path(mesh_path).name}: {repaired.message()}",) if changed else ()
         return _Mesh(V, F, Path(mesh_path).name, notes, str(mesh_path), repaired if changed else None)

@@ -33,37 +33,71 @@ class DefaultsHelpFormatter(argparse.HelpFormatter):
 
 
 def _cmd_check(args) -> int:
+    from .errors import MeshError
     from .mesh import load_checked
 
-    V, F, report, repair = load_checked(args.mesh, repair=args.repair)
-    print(report.summary())
+    V, F, report, repair = load_checked(args.mesh, repair=args.repair, repair_option="--repair")
+    say(report.summary())
     if repair is not None and repair.changed:
-        print(f"{args.mesh}: {repair.message()}")
+        say(f"{args.mesh}: {repair.message()}")
     if args.out:
         from .shapes import save_mesh
 
-        save_mesh(args.out, V, F)
-        print(f"wrote {args.out}")
+        try:
+            UV = _texture_coordinates(args.mesh, F, len(V), repair)
+        except MeshError as err:  # vt lines that do not describe the faces: the mesh is still written
+            say(f"note: {err}; {args.out} is written without texture coordinates", file=sys.stderr)
+            UV = None
+        if UV is not None and args.out.lower().endswith(".ply"):
+            say(f"note: {args.out}: PLY holds no texture coordinates, so those of {args.mesh} are not written "
+                "(write .obj to keep them)", file=sys.stderr)
+            UV = None
+        save_mesh(args.out, V, F, UV)
+        say(f"wrote {args.out}" + (" (with the texture coordinates)" if UV is not None else ""))
     return 0
+
+
+def _texture_coordinates(path: str, F, n: int, repair):
+    """The texture coordinates of an OBJ file with ``vt`` lines, on the faces ``F`` over ``n`` vertices it was
+    loaded (and repaired) as, in the form :func:`njf.shapes.save_mesh` takes: per vertex where each vertex's
+    corners agree exactly, else per corner; ``None`` for other formats and OBJ files without ``vt`` lines.
+
+    Raises
+    ------
+    MeshError
+        From :func:`njf.uvmap.read_uv`: ``vt`` lines that the faces do not use, or use wrongly.
+    """
+    import numpy as np
+
+    from .files import read_regular
+    from .uvmap import read_uv
+
+    if not path.lower().endswith(".obj") or not re.search(rb"(?m)^[ \t]*vt[ \t]", read_regular(path)):
+        return None
+    uv = read_uv(path)
+    if repair is not None:
+        uv = uv.faces(repair.face_map, F, n)
+    return uv.vertices if uv.vertices is not None and np.array_equal(uv.vertices[F], uv.corners) else uv.corners
 
 
 def _cmd_prepare(args) -> int:
     from .features import FeatureOptions
-    from .mesh import load_checked
+    from .mesh import _count, load_checked
     from .preprocess import prepare
 
-    V, F, report, repair = load_checked(args.mesh, repair=args.repair)
+    V, F, report, repair = load_checked(args.mesh, repair=args.repair, repair_option="--repair")
     if repair is not None and repair.changed:
-        print(f"{args.mesh}: {repair.message()}")
+        say(f"{args.mesh}: {repair.message()}")
     t = time.perf_counter()
     mesh = prepare(V, F, FeatureOptions(wks_dim=args.wks_dim, n_eigen=args.n_eigen), backend=args.backend,
                    progress=lambda stage: print(f"  {stage}...", flush=True))
     stages = ", ".join(f"{k} {1000 * v:.0f} ms" for k, v in mesh.timings.items())
-    print(f"{args.mesh}: {len(V)} vertices, {len(F)} faces, {mesh.ops.n_components} component(s); "
-          f"{'cache hit' if mesh.cache_hit else 'computed' if mesh.cache_error else 'computed and cached'} ({stages}; "
-          f"total {1000 * (time.perf_counter() - t):.0f} ms, backend {mesh.solver.backend})")
+    components = _count(mesh.ops.n_components, "vertex-connected component")
+    say(f"{args.mesh}: {len(V)} vertices, {len(F)} faces, {components}; "
+        f"{'cache hit' if mesh.cache_hit else 'computed' if mesh.cache_error else 'computed and cached'} ({stages}; "
+        f"total {1000 * (time.perf_counter() - t):.0f} ms, backend {mesh.solver.backend})")
     if mesh.cache_note:
-        print(f"note: {_printable(mesh.cache_note)}", file=sys.stderr)
+        say(f"note: {mesh.cache_note}", file=sys.stderr)
     return 0
 
 
@@ -80,6 +114,10 @@ def _cmd_bench(args) -> int:
     for size in args.sizes or ():
         if not low <= size <= high:
             raise OptionsError(f"bench: --sizes must be triangle counts from {low:,} to {high:,}, got {size}")
+    if args.json:  # before minutes of timing, not after
+        from .atomic import check_destination
+
+        check_destination(args.json)
     if args.soak:
         record = bench.soak(args.soak, args.sizes[0] if args.sizes else 20_000, compile_modes=not args.no_compile)
     elif args.memory:
@@ -197,6 +235,15 @@ def _printable(text: str) -> str:
     return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
+def say(text: str, file=None) -> None:
+    """Print ``text`` as one line, through :func:`_printable`, to ``file`` (default: standard output).
+
+    For every line a command prints that may hold a user's text (file names, handle names, numbers
+    computed from their input): a summary, a ``wrote`` line, a ``note:`` or an ``error:``.
+    """
+    print(_printable(text), file=sys.stdout if file is None else file)
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM, raised like Ctrl+C so that the files being written are finished or removed.
 
@@ -237,10 +284,10 @@ def main(argv=None, extra=(), default=None) -> int:
         with _terminate_as_interrupt():
             return args.func(args) if getattr(args, "func", None) else default()
     except OptionsError as e:
-        print(f"error: {_printable(_in_flags(str(e), parser, args))}", file=sys.stderr)
+        say(f"error: {_in_flags(str(e), parser, args)}", file=sys.stderr)
         return 2
     except NJFError as e:
-        print(f"error: {_printable(str(e))}", file=sys.stderr)
+        say(f"error: {e}", file=sys.stderr)
         return 2
     except Terminated:
         print("terminated", file=sys.stderr)
@@ -253,7 +300,7 @@ def main(argv=None, extra=(), default=None) -> int:
         return 2
     except OSError as e:  # a file or folder the OS refuses (permissions, a full disk): it names the file
         where = f"{e.filename}: " if e.filename else ""
-        print(f"error: {_printable(where + (e.strerror or ' '.join(str(e).split())))}", file=sys.stderr)
+        say(f"error: {where}{e.strerror or ' '.join(str(e).split())}", file=sys.stderr)
         return 2
 
 

@@ -83,6 +83,7 @@ import scipy.sparse as sp
 from . import dataset as ds
 from . import uvdata
 from .atomic import file_in_the_way
+from .cli import say
 from .errors import MeshError, OptionsError
 from .features import MAX_POINTS, FeatureOptions
 from .files import parse_json, read_json
@@ -1065,7 +1066,7 @@ def _cmd_generate(args) -> int:
     summary = generate(args.generator, args.out, args.count, seed=args.seed, shard=args.shard, mesh=args.mesh,
                        handles=getattr(args, "handles", None), resolution=getattr(args, "resolution", None),
                        options=options, progress=not args.quiet)
-    print(_summary_line(args.out, summary))
+    say(_summary_line(args.out, summary))
     return 0
 
 

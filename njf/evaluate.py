@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_model, training_mesh
-from .cli import DefaultsHelpFormatter
+from .cli import DefaultsHelpFormatter, say
 from .errors import ModelFileError, NJFError
 from .features import FeatureOptions
 from .files import NotARegularFile, parse_json, read_regular
@@ -666,7 +666,7 @@ def _cmd_eval(args) -> int:
 
     set_threads(args.threads)
     results = evaluate(args.model, args.data, args.mesh, args.split, progress=not args.json,
-                       note=lambda line: print(f"note: {line}", file=sys.stderr))
+                       note=lambda line: say(f"note: {line}", file=sys.stderr))
     print(json.dumps(results) if args.json else _table(results))
     return 0
 
@@ -674,8 +674,8 @@ def _cmd_eval(args) -> int:
 def _cmd_predict(args) -> int:
     t = time.perf_counter()
     X = predict(args.model, args.mesh, args.out, _json_arg(args.z, "--z"), _json_arg(args.handles, "--handles"),
-                _json_arg(args.pose, "--pose"), note=lambda line: print(f"note: {line}", file=sys.stderr))
-    print(f"wrote {args.out} ({len(X)} vertices, {1000 * (time.perf_counter() - t):.0f} ms)")
+                _json_arg(args.pose, "--pose"), note=lambda line: say(f"note: {line}", file=sys.stderr))
+    say(f"wrote {args.out} ({len(X)} vertices, {1000 * (time.perf_counter() - t):.0f} ms)")
     return 0
 
 

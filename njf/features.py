@@ -89,6 +89,14 @@ def point_code_problem(z: dict) -> str | None:
 def laplacian_eigenpairs(ops: MeshOperators, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Lowest non-constant eigenpairs of ``L φ = λ M φ`` on the unit-area-normalized mesh.
 
+    ``L`` is block diagonal over the vertex-connected components. A mesh of one component, or of
+    fewer than 400 vertices, is solved whole. On a larger mesh of several components each one is
+    solved on its own, as a one-component mesh of its size would be (its constant and up to ``k``
+    pairs, at most its vertex count less 2), and the ``k`` lowest of all are kept: the whole
+    mesh's solve asked for ``k`` pairs plus one constant per component, and identical components
+    repeat every eigenvalue, so it took 1.6 s on a 300-triangle soup, 59 s on 100 spheres of 42
+    vertices and over 5 minutes on 3,020 components (now 0.1 s, 0.1 s and 1.0 s).
+
     Parameters
     ----------
     ops : MeshOperators
@@ -99,20 +107,45 @@ def laplacian_eigenpairs(ops: MeshOperators, k: int) -> tuple[np.ndarray, np.nda
     -------
     evals : (k',) float64, ascending, all > 0
     evecs : (n, k') float64, M-orthonormal (for unit total area)
+
+    Raises
+    ------
+    NJFError
+        When the mesh has no non-constant eigenpair.
     """
-    n = ops.n_vertices
-    c = ops.n_components
-    want = min(k + c, n - 1)
-    if want <= c:
+    n, c = ops.n_vertices, ops.n_components
+    if min(k + c, n - 1) <= c:
         raise NJFError(f"mesh with {n} vertices is too small for {k} Laplacian eigenpairs")
-    M = sp.diags(ops.masses / ops.masses.sum())
+    masses = ops.masses / ops.masses.sum()
+    if c == 1 or n < 400:
+        return _lowest_eigenpairs(ops.laplacian, masses, k, c)
+    order = np.argsort(ops.components, kind="stable")  # vertices component by component
+    ends = np.cumsum(np.bincount(ops.components))
+    starts = np.r_[0, ends[:-1]]
+    L = ops.laplacian.tocsr()[order][:, order]
+    parts = [_lowest_eigenpairs(L[s:e, s:e], masses[order[s:e]], k, 1) for s, e in zip(starts, ends)]
+    lam = np.concatenate([evals for evals, _ in parts])
+    owner = np.repeat(np.arange(c), [len(evals) for evals, _ in parts])
+    column = np.concatenate([np.arange(len(evals)) for evals, _ in parts])
+    chosen = np.argsort(lam, kind="stable")[:k]
+    phi = np.zeros((n, len(chosen)))
+    for j, i in enumerate(chosen):
+        phi[order[starts[owner[i]]:ends[owner[i]]], j] = parts[owner[i]][1][:, column[i]]
+    return lam[chosen], phi
+
+
+def _lowest_eigenpairs(L: sp.spmatrix, masses: np.ndarray, k: int, c: int) -> tuple[np.ndarray, np.ndarray]:
+    """Up to ``k`` lowest non-constant eigenpairs of ``L φ = λ diag(masses) φ`` with ``c`` components."""
+    n = len(masses)
+    want = min(k + c, n - 1)
+    M = sp.diags(masses)
     v0 = np.random.default_rng(0).standard_normal(n)  # deterministic start; not the constant nullspace
     if n < 400:
-        lam, phi = _dense_eigh(ops.laplacian, M)
+        lam, phi = _dense_eigh(L, M)
         lam, phi = lam[:want], phi[:, :want]
     else:
         # Shift-invert about a small negative shift keeps L - σM positive definite.
-        lam, phi = sla.eigsh(ops.laplacian.tocsc(), k=want, M=M.tocsc(), sigma=-1e-3, which="LM", v0=v0)
+        lam, phi = sla.eigsh(L.tocsc(), k=want, M=M.tocsc(), sigma=-1e-3, which="LM", v0=v0)
     order = np.argsort(lam)
     lam, phi = lam[order], phi[:, order]
     keep = lam > 1e-8 * max(lam[-1], 1.0)

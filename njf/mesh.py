@@ -2,9 +2,11 @@
 
 Loading never changes the mesh: vertices keep their file order and are never
 welded, faces keep their file order. Polygons are fan-triangulated in place and
-counted so that the report can say so. Validation only counts problems;
-:func:`repair_mesh` is the one place that drops anything, and it says what it
-dropped and how indices moved.
+counted so that the report can say so. STL is the one format without shared
+vertices (each triangle stores its three corners' coordinates), so its corners at
+exactly equal coordinates are read as one vertex, and the report says so.
+Validation only counts problems; :func:`repair_mesh` is the one place that drops
+anything, and it says what it dropped and how indices moved.
 
 OBJ and OFF are read here rather than by trimesh: with ``process=False`` and
 ``maintain_order=True`` trimesh 5.2 still copies the whole vertex list once per
@@ -25,8 +27,9 @@ Conventions used by :class:`MeshReport`
   out-of-range or repeated index are reported on their own.
 * ``components`` counts groups of faces connected through shared *edges* (as
   the mesh manifest does), so two patches touching only at a (bowtie) vertex
-  are two components. The Laplacian's null space follows vertex connectivity
-  instead and can be smaller when non-manifold vertices exist.
+  are two components; the summary calls them edge-connected. The Laplacian's
+  null space follows vertex connectivity instead (``MeshOperators.n_components``,
+  vertex-connected) and can be smaller when non-manifold vertices exist.
 * ``boundary_loops`` counts connected groups of boundary edges (edges with
   exactly one incident face); two holes touching at one vertex count as one.
 * A vertex is non-manifold when its incident faces form more than one fan,
@@ -45,6 +48,7 @@ import hashlib
 import logging
 import os
 import re
+import shlex
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -110,6 +114,10 @@ class MeshReport:
         Groups of faces connected through shared edges.
     boundary_loops : int
         Connected groups of boundary edges (edges with one incident face).
+    stl_corners : int
+        Triangle corners stored in an STL file (three per triangle, each with its own coordinates),
+        which the loader merged into the ``n_vertices`` vertices at exactly equal coordinates;
+        0 for other formats and for arrays.
     """
 
     name: str
@@ -126,6 +134,7 @@ class MeshReport:
     inconsistent_orientation: int
     components: int
     boundary_loops: int
+    stl_corners: int = 0
 
     def _issues(self) -> list[tuple[str, str]]:
         """``(phrase, severity)`` pairs, severity ``fatal``, ``blocking`` or ``warning``."""
@@ -166,14 +175,21 @@ class MeshReport:
         return [phrase for phrase, severity in self._issues() if severity != "warning"]
 
     @property
+    def kept(self) -> list[str]:
+        """Problems that do not block a Poisson solve, which :func:`repair_mesh` leaves as they are."""
+        return [phrase for phrase, severity in self._issues() if severity == "warning"]
+
+    @property
     def ok(self) -> bool:
         """True when there is no problem at all."""
         return not self._issues()
 
     def summary(self) -> str:
-        """One line: sizes, components, boundary loops and problems."""
-        head = (f"{self.name}: {_count(self.n_vertices, 'vertex', 'vertices')}, {_count(self.n_faces, 'face')}, "
-                f"{_count(self.components, 'component')}, {_count(self.boundary_loops, 'boundary loop')}")
+        """One line: sizes, edge-connected components, boundary loops and problems."""
+        merged = f" (merged from {self.stl_corners} STL corners)" if self.stl_corners else ""
+        head = (f"{self.name}: {_count(self.n_vertices, 'vertex', 'vertices')}{merged}, "
+                f"{_count(self.n_faces, 'face')}, {_count(self.components, 'edge-connected component')}, "
+                f"{_count(self.boundary_loops, 'boundary loop')}")
         return f"{head}; " + ("no problems" if self.ok else "problems: " + ", ".join(self.problems()))
 
 
@@ -277,15 +293,36 @@ def _zero_area(V: np.ndarray, F: np.ndarray) -> np.ndarray:
         return _repeated(F) | (twice_area <= 2 * ZERO_AREA_REL * diag2)
 
 
-def _later_copies(rows: np.ndarray) -> np.ndarray:
-    """(m,) bool: row equals an earlier row of ``rows`` (m, k)."""
+def _first_equal(rows: np.ndarray) -> np.ndarray:
+    """(m,) int64: index of the first row of ``rows`` (m, k) equal to each row.
+
+    Equal as ``==`` says: 0.0 equals -0.0, and a NaN equals nothing.
+    """
     if len(rows) == 0:
-        return np.zeros(0, dtype=bool)
+        return np.zeros(0, dtype=np.int64)
     order = np.lexsort(rows.T[::-1])  # stable: equal rows stay in index order
     s = rows[order]
-    copy = np.empty(len(rows), dtype=bool)
-    copy[order] = np.r_[False, (s[1:] == s[:-1]).all(axis=1)]
-    return copy
+    starts = np.r_[True, ~(s[1:] == s[:-1]).all(axis=1)]
+    first = np.empty(len(rows), dtype=np.int64)
+    first[order] = order[np.flatnonzero(starts)][np.cumsum(starts) - 1]
+    return first
+
+
+def _later_copies(rows: np.ndarray) -> np.ndarray:
+    """(m,) bool: row equals an earlier row of ``rows`` (m, k)."""
+    return _first_equal(rows) != np.arange(len(rows))
+
+
+def _merge_equal_vertices(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One vertex for each group of vertices at exactly equal coordinates, in order of first appearance.
+
+    What STL files mean: they store each triangle's corners, and vertex identity only by value. As
+    ``igl.remove_duplicate_vertices(V, F, 0)`` (which sorts the vertices) but in file order; no
+    tolerance, so corners that differ in the last bit stay apart and the report shows the seam.
+    """
+    first = _first_equal(V)
+    kept = first == np.arange(len(V))
+    return V[kept], (np.cumsum(kept) - 1)[first][F]
 
 
 def _n_components(n_nodes: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
@@ -340,7 +377,7 @@ def _topology(F: np.ndarray, n: int) -> dict[str, int]:
     )
 
 
-def validate_mesh(V, F, name: str = "mesh", non_triangle_faces: int = 0) -> MeshReport:
+def validate_mesh(V, F, name: str = "mesh", non_triangle_faces: int = 0, stl_corners: int = 0) -> MeshReport:
     """Count the problems of a triangle mesh without changing it.
 
     Parameters
@@ -353,6 +390,8 @@ def validate_mesh(V, F, name: str = "mesh", non_triangle_faces: int = 0) -> Mesh
         Label used in the report and in error messages.
     non_triangle_faces : int
         Number of polygons the loader triangulated (see :func:`load_checked`).
+    stl_corners : int
+        Number of STL corners the loader merged into the vertices (see :attr:`MeshReport.stl_corners`).
 
     Returns
     -------
@@ -366,7 +405,8 @@ def validate_mesh(V, F, name: str = "mesh", non_triangle_faces: int = 0) -> Mesh
     V, F = _as_mesh_arrays(V, F, name)
     Fr = F[_in_range(F, len(V))]
     return MeshReport(name=name, n_vertices=len(V), n_faces=len(F), non_triangle_faces=int(non_triangle_faces),
-                      **_element_counts(V, F, Fr), **_topology(Fr[~_repeated(Fr)], len(V)))
+                      **_element_counts(V, F, Fr), **_topology(Fr[~_repeated(Fr)], len(V)),
+                      stl_corners=int(stl_corners))
 
 
 def _element_counts(V: np.ndarray, F: np.ndarray, Fr: np.ndarray) -> dict[str, int]:
@@ -607,7 +647,7 @@ def _ply_elements(path: Path) -> dict[str, int]:
 
 
 def _read_with_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray, int]:
-    """PLY, STL, glTF via trimesh (never processed); PLY triangle strips via libigl."""
+    """PLY, STL, glTF via trimesh (never processed); PLY triangle strips via libigl; STL corners merged."""
     import trimesh
 
     with _quiet("trimesh"):
@@ -620,6 +660,8 @@ def _read_with_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray, int]:
         import igl
 
         V, F = igl.read_triangle_mesh(str(path))
+    if path.suffix.lower() == ".stl":
+        V, F = _merge_equal_vertices(V, F)
     return V, F, 0
 
 
@@ -701,8 +743,11 @@ def load_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     how many there were). OBJ and OFF are read by a vectorized reader here;
     PLY, STL, GLB and glTF by ``trimesh.load(path, process=False,
     maintain_order=True, force='mesh')``, with ``igl.read_triangle_mesh`` for
-    PLY files storing triangle strips. STL stores separate triangles, so an STL
-    mesh has three vertices per face.
+    PLY files storing triangle strips. STL stores each triangle's corners
+    separately, vertex identity only by value: its corners at exactly equal
+    coordinates become one vertex (no tolerance), numbered in order of first
+    appearance, as ``igl.remove_duplicate_vertices(V, F, 0)`` does after
+    ``igl.read_triangle_mesh``, which keeps three vertices per triangle.
 
     Parameters
     ----------
@@ -724,7 +769,7 @@ def load_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     return V, F
 
 
-def load_checked(path: str | os.PathLike, repair: bool = False
+def load_checked(path: str | os.PathLike, repair: bool = False, repair_option: str | None = None
                  ) -> tuple[np.ndarray, np.ndarray, MeshReport, RepairReport | None]:
     """Load and validate a mesh; refuse or repair meshes a Poisson solve cannot use.
 
@@ -740,13 +785,18 @@ def load_checked(path: str | os.PathLike, repair: bool = False
     path : path-like
     repair : bool
         Drop the faces and vertices that block the solve.
+    repair_option : str, optional
+        How the caller's user asks for ``repair`` (``"--repair"``): the refusal then says to rerun
+        with it. Without one it names the explicit route, ``python main.py check PATH --repair
+        --out FIXED.obj``. Either way it names what repair keeps (non-manifold elements,
+        orientation, polygons), which does not block a solve.
 
     Returns
     -------
     V : (n, 3) float64
     F : (m, 3) int64
     report : MeshReport
-        Of the returned mesh.
+        Of the returned mesh (for an STL file, with the corners the loader merged).
     repair_report : RepairReport or None
         None when ``repair`` is False.
 
@@ -758,13 +808,18 @@ def load_checked(path: str | os.PathLike, repair: bool = False
     """
     V, F, n_poly = read_mesh(path)
     name = Path(path).name
-    report = validate_mesh(V, F, name=name, non_triangle_faces=n_poly)
+    stl_corners = F.size if Path(path).suffix.lower() == ".stl" else 0
+    report = validate_mesh(V, F, name=name, non_triangle_faces=n_poly, stl_corners=stl_corners)
     if not repair:
         if report.blocking:
-            raise MeshError(f"{path}: {', '.join(report.problems())}; rerun with repair to drop them")
+            remedy = (f"rerun with {repair_option} to drop them" if repair_option else
+                      f"to drop them, repair a copy: python main.py check {shlex.quote(str(path))} --repair "
+                      "--out FIXED.obj")
+            kept = f" (repair keeps what does not block a solve: {', '.join(report.kept)})" if report.kept else ""
+            raise MeshError(f"{path}: {', '.join(report.blocking)}; {remedy}{kept}")
         return V, F, report, None
     V, F, repaired = repair_mesh(V, F)
-    report = validate_mesh(V, F, name=name, non_triangle_faces=n_poly)
+    report = validate_mesh(V, F, name=name, non_triangle_faces=n_poly, stl_corners=stl_corners)
     if report.blocking:
         raise MeshError(f"{path}: {', '.join(report.blocking)} after repair ({repaired.message()})")
     return V, F, report, repaired

@@ -90,8 +90,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checkpoint import build_model, describe, load_model, read_description, save_model, write_safetensors
 from .atomic import check_destination
+from .checkpoint import build_model, describe, load_model, read_description, save_model, write_safetensors
+from .cli import say
 from .errors import ModelFileError, NJFError, OptionsError
 from .evaluate import dataset_identity, evaluate_model, live_predictor, map_metrics, other_mesh, prepare_for
 from .features import FeatureOptions
@@ -862,7 +863,7 @@ class _Run:
     def _note(self, line: str | None) -> None:
         """A ``note:`` line on stderr, from the main process only (nothing for ``None``)."""
         if line and self.procs.main:
-            print(f"note: {line}", file=sys.stderr)
+            say(f"note: {line}", file=sys.stderr)
 
     def _describe(self, model: NJF, extra: dict) -> dict:
         return describe(model, self.opts.features, self.z_spec, mesh_hash=self.mesh and self.mesh.hash, **extra)
@@ -1127,10 +1128,10 @@ def _cmd_train(args) -> int:
         return 0
     h, m = result.history, result.description["metrics"]
     per_epoch = np.mean([e["seconds"] for e in h]) if h else 0.0
-    print(f"wrote {result.path}: best epoch {m['epoch']} of {len(h)} (stopped: {result.stopped}; "
-          f"{per_epoch:.2f} s per epoch); {m['split']} L2-V {m['L2-V']:.3f}, L2-J {m['L2-J']:.3f}, "
-          + (f"L2-N {m['L2-N']:.2f}, " if "L2-N" in m else "")
-          + f"flips {m['flips_avg']:.1f}, live {m['hz']:.0f} Hz")
+    say(f"wrote {result.path}: best epoch {m['epoch']} of {len(h)} (stopped: {result.stopped}; "
+        f"{per_epoch:.2f} s per epoch); {m['split']} L2-V {m['L2-V']:.3f}, L2-J {m['L2-J']:.3f}, "
+        + (f"L2-N {m['L2-N']:.2f}, " if "L2-N" in m else "")
+        + f"flips {m['flips_avg']:.1f}, live {m['hz']:.0f} Hz")
     return 0
 
 

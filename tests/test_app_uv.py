@@ -282,7 +282,7 @@ def test_a_repaired_file_keeps_the_texture_coordinates_of_its_kept_faces(tmp_pat
     V, F = small_patch
     path = tmp_path / "twice.obj"
     path.write_text(Path(flipped_file[0]).read_text() + "f 1/1 2/2 3/3\nf 1/1 2/2 3/3\n")  # face 1 twice more
-    with pytest.raises(MeshError, match="rerun with repair"):
+    with pytest.raises(MeshError, match=r'rerun with --repair \(in the Open panel: "repair mesh problems"\) to drop them'):
         open_scene(path, uv="file")
     scene = open_scene(path, uv="file", repair=True)
     assert scene.notes[0] == "twice.obj: repaired: dropped 2 duplicate faces"

@@ -556,6 +556,19 @@ def test_a_huge_number_is_shortened_in_its_error(tmp_path, capsys):
         assert rc == 2
 
 
+def test_predict_and_bench_print_one_line_and_check_their_output_first(model, data, tmp_path, capsys):
+    """predict's "wrote" line split at a newline in --out; bench --json into a folder failed after the timings."""
+    out = tmp_path / "p\nred.obj"
+    assert cli.main(["predict", "--model", str(model), "--mesh", str(data / "source.obj"), "--out", str(out)],
+                    extra=COMMANDS) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert out.is_file() and len(printed) == 1 and printed[0].startswith(f"wrote {tmp_path}/p\\nred.obj (")
+    (tmp_path / "a folder").mkdir()
+    rc, err = run_main(["bench", "--sizes", "2000", "--json", tmp_path / "a folder"], capsys)
+    assert (rc, err.strip()) == (2, f"error: {tmp_path / 'a folder'}: cannot write (it is a directory, not a regular "
+                                    f"file)")
+
+
 def test_control_characters_in_names_stay_on_one_line(tmp_path, capsys):
     """A file name holding a newline split the one-line error in two; an escape sequence recoloured the terminal."""
     for name, shown in (("bad\nname.obj", "bad\\nname.obj"), ("red\x1b[31m.obj", "red\\x1b[31m.obj"),

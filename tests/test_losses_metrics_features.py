@@ -5,11 +5,11 @@ import torch
 
 from njf import metrics
 from njf.errors import OptionsError
-from njf.features import FeatureOptions, centroid_features, sample_surface, vertex_wks
+from njf.features import FeatureOptions, centroid_features, laplacian_eigenpairs, sample_surface, vertex_wks
 from njf.losses import center, jacobian_loss, total_loss, vertex_loss
 from njf.operators import MeshOperators
 from njf.poisson import PoissonSolver
-from tests.conftest import two_components
+from tests.conftest import time_limit, two_components
 
 
 def rotation(axis, angle):
@@ -114,6 +114,37 @@ def test_wks_on_multi_component_mesh_skips_constant_modes():
     V, F = two_components()
     w = vertex_wks(MeshOperators.build(V, F), FeatureOptions(wks_dim=10, n_eigen=20))
     assert np.isfinite(w).all() and w.shape == (len(V), 10)
+
+
+def spheres(scales):
+    """One 42-vertex sphere per scale, side by side: a mesh of as many components."""
+    from njf.shapes import sphere
+
+    V, F = sphere(1)
+    return (np.vstack([s * V + [3.0 * i, 0, 0] for i, s in enumerate(scales)]),
+            np.vstack([F + i * len(V) for i in range(len(scales))]))
+
+
+def test_wks_of_many_components_is_fast():
+    """The eigensolver asked for n_eigen pairs plus one constant per component, and identical components repeat
+    every eigenvalue: 100 spheres took 59 s, a 3,020-triangle soup over 5 minutes (now 0.1 s and 1 s)."""
+    ops = MeshOperators.build(*spheres([1.0] * 300))
+    with time_limit(20):
+        w = vertex_wks(ops, FeatureOptions())
+    assert ops.n_components == 300 and w.shape == (12600, 50) and np.isfinite(w).all()
+
+
+def test_eigenpairs_of_several_components_are_those_of_the_whole_mesh():
+    """Solved per component, the lowest pairs are the whole mesh's: its dense generalized eigenproblem's values."""
+    import scipy.linalg
+
+    ops = MeshOperators.build(*spheres(np.linspace(1.0, 1.3, 12)))  # 504 vertices: the per-component path
+    lam, phi = laplacian_eigenpairs(ops, 40)
+    M = ops.masses / ops.masses.sum()
+    dense = scipy.linalg.eigh(ops.laplacian.toarray(), np.diag(M), eigvals_only=True)
+    np.testing.assert_allclose(lam, dense[12:52], rtol=1e-9)
+    np.testing.assert_allclose(phi.T @ (M[:, None] * phi), np.eye(40), atol=1e-9)
+    np.testing.assert_allclose(ops.laplacian @ phi, M[:, None] * phi * lam, atol=1e-9 * lam.max())
 
 
 def test_centroid_features_and_samples(knight):

@@ -170,9 +170,11 @@ def test_every_bad_file_loads_or_fails_cleanly(path):
 @needs_meshes
 def test_load_checked_refuses_then_repairs():
     path = MESHES / "bad/libigl-unit-tests/sliver_tet.ply"
-    with pytest.raises(MeshError, match="5005 unreferenced vertices; rerun with repair to drop them") as excinfo:
+    with pytest.raises(MeshError) as excinfo:
         load_checked(path)
     assert_one_line_error(excinfo, "sliver_tet.ply")
+    assert str(excinfo.value) == (f"{path}: 5005 unreferenced vertices; to drop them, repair a copy: "
+                                  f"python main.py check {path} --repair --out FIXED.obj")
     V, F, rep, repaired = load_checked(path, repair=True)
     assert V.shape == (4, 3) and rep.ok
     assert repaired.message() == "repaired: dropped 5005 unreferenced vertices"
@@ -182,7 +184,7 @@ def test_load_checked_refuses_then_repairs():
 def test_load_checked_keeps_nonmanifold_meshes_with_a_report():
     V, F, rep, repaired = load_checked(MESHES / "bad/common-3d-test-models/teapot.obj")
     assert rep.problems() == ["38 non-manifold vertices"] and not rep.blocking and repaired is None
-    assert rep.summary() == ("teapot.obj: 3644 vertices, 6320 faces, 19 components, 10 boundary loops; "
+    assert rep.summary() == ("teapot.obj: 3644 vertices, 6320 faces, 19 edge-connected components, 10 boundary loops; "
                              "problems: 38 non-manifold vertices")
 
 
@@ -215,7 +217,7 @@ def test_single_triangle_is_valid(tmp_path):
     np.testing.assert_array_equal(V, [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
     np.testing.assert_array_equal(F, [[0, 1, 2]])
     assert rep.ok and rep.components == 1 and rep.boundary_loops == 1 and repaired is None
-    assert rep.summary() == "tri.obj: 3 vertices, 1 face, 1 component, 1 boundary loop; no problems"
+    assert rep.summary() == "tri.obj: 3 vertices, 1 face, 1 edge-connected component, 1 boundary loop; no problems"
 
 
 @pytest.mark.parametrize("name, data, problem", [
@@ -267,7 +269,7 @@ def test_truncated_binary_files_raise(tmp_path, source):
 
 def test_faces_past_the_vertex_list(tmp_path):
     path = write(tmp_path, "past.obj", TRI_OBJ + "f 1 2 9\n")
-    with pytest.raises(MeshError, match="1 face with out-of-range vertex indices; rerun with repair"):
+    with pytest.raises(MeshError, match="1 face with out-of-range vertex indices; to drop them, repair a copy"):
         load_checked(path)
     V, F, rep, repaired = load_checked(path, repair=True)
     assert rep.ok and repaired.dropped_out_of_range == 1
@@ -335,7 +337,7 @@ def test_trimesh_formats_keep_order(tmp_path):
         assert n_poly == 0
     box.export(tmp_path / "box.stl")
     V, F = load_mesh(tmp_path / "box.stl")
-    assert V.shape == (36, 3) and F.shape == (12, 3)  # STL stores separate triangles: never welded
+    assert V.shape == (8, 3) and F.shape == (12, 3)  # STL stores separate triangles: equal corners are one vertex
 
 
 def test_nothing_left_after_repair(tmp_path):
@@ -529,3 +531,180 @@ def test_mesh_hash():
     assert h != mesh_hash(TET_V, TET_F[:3])
     # same bytes, different split between V and F
     assert mesh_hash(np.zeros((2, 3)), np.zeros((0, 3))) != mesh_hash(np.zeros((1, 3)), np.zeros((1, 3)))
+
+
+# ---------------------------------------------------------------------------
+# STL: corners at equal coordinates are one vertex
+
+
+def _stl(path: Path, V: np.ndarray, F: np.ndarray) -> Path:
+    import trimesh
+
+    trimesh.Trimesh(V, F, process=False).export(path)  # binary STL: three float32 corners per triangle
+    return path
+
+
+def test_stl_corners_at_equal_coordinates_are_merged_exactly(tmp_path):
+    """An STL export of the closed critter loaded as 3,020 separate triangles (3,020 components); its corners at
+    exactly equal coordinates are one vertex now, in order of first appearance, as libigl's zero-tolerance merge."""
+    import igl
+    import trimesh
+
+    from njf.shapes import critter
+
+    path = _stl(tmp_path / "crit.stl", *critter("coarse"))
+    V, F, rep, repaired = load_checked(path)
+    assert rep.summary() == ("crit.stl: 1512 vertices (merged from 9060 STL corners), 3020 faces, "
+                             "1 edge-connected component, 0 boundary loops; no problems") and repaired is None
+    corners = np.asarray(trimesh.load(path, process=False).vertices)  # the file's corners, one per face corner
+    np.testing.assert_array_equal(V[F].reshape(-1, 3), corners)  # every corner keeps its exact coordinates
+    first = np.unique(F.ravel(), return_index=True)[1]
+    assert (np.diff(first) > 0).all()  # numbered in order of first appearance
+    SV, _, _, SF = igl.remove_duplicate_vertices(*igl.read_triangle_mesh(str(path)), 0.0)
+    assert len(SV) == len(V) and np.array_equal(SV[SF], V[F])
+
+
+def test_stl_corners_one_bit_apart_stay_apart(tmp_path):
+    """No tolerance: a corner nudged by one float32 step is a separate vertex (an open seam the report shows);
+    0.0 and -0.0 are equal coordinates."""
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], dtype=float)
+    F = np.array([[0, 1, 2], [2, 1, 3]])
+    path = _stl(tmp_path / "pair.stl", V, F)
+    data = bytearray(path.read_bytes())
+    first_corner_of_second = 84 + 50 + 12  # header, count, first triangle; then the normal
+    data[first_corner_of_second:first_corner_of_second + 4] = np.float32(-0.0).tobytes()  # (-0, 1, 0) is (0, 1, 0)
+    nudged = 84 + 50 + 12 + 12  # second corner of the second triangle, (1, 0, 0)
+    data[nudged:nudged + 4] = np.nextafter(np.float32(1), np.float32(2)).tobytes()
+    path.write_bytes(bytes(data))
+    V2, F2, rep, _ = load_checked(path)
+    assert (len(V2), rep.components, rep.boundary_loops) == (5, 2, 1)
+    np.testing.assert_array_equal(F2, [[0, 1, 2], [2, 3, 4]])
+
+
+# ---------------------------------------------------------------------------
+# The remedy a refusal names
+
+
+@needs_meshes
+def test_refusal_names_the_repair_the_caller_offers_and_what_repair_keeps():
+    """The refusal said "rerun with repair to drop them" in commands without a repair option, and listed
+    non-manifold vertices among what repair drops (it never does)."""
+    path = MESHES / "bad/cgal/fused_vertices.off"
+    with pytest.raises(MeshError) as excinfo:
+        load_checked(path)
+    assert str(excinfo.value) == (f"{path}: 7 zero-area faces; to drop them, repair a copy: python main.py check "
+                                  f"{path} --repair --out FIXED.obj (repair keeps what does not block a solve: "
+                                  "5 non-manifold vertices)")
+    with pytest.raises(MeshError) as excinfo:
+        load_checked(path, repair_option="--repair")
+    assert str(excinfo.value) == (f"{path}: 7 zero-area faces; rerun with --repair to drop them (repair keeps what "
+                                  "does not block a solve: 5 non-manifold vertices)")
+
+
+def test_refusal_quotes_the_file_for_the_shell(tmp_path):
+    path = write(tmp_path, "my mesh.obj", TRI_OBJ + "v 5 5 5\n")
+    with pytest.raises(MeshError) as excinfo:
+        load_checked(path)
+    assert str(excinfo.value).endswith(f"python main.py check '{path}' --repair --out FIXED.obj")
+
+
+# ---------------------------------------------------------------------------
+# python main.py check and prepare
+
+
+def run_cli(argv, capsys) -> tuple[int, list[str], list[str]]:
+    from njf.cli import main
+
+    rc = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out.splitlines(), err.splitlines()
+
+
+@needs_meshes
+def test_check_and_prepare_say_which_components_they_count(tmp_path, capsys):
+    """After repairing fused_vertices.off, check said "6 components" and prepare "1 component(s)": faces joined
+    through edges, vertices joined through faces (what the Poisson solve pins)."""
+    path = MESHES / "bad/cgal/fused_vertices.off"
+    rc, out, _ = run_cli(["check", path, "--repair"], capsys)
+    assert rc == 0 and out == ["fused_vertices.off: 40 vertices, 38 faces, 6 edge-connected components, "
+                               "1 boundary loop; problems: 9 non-manifold vertices",
+                               f"{path}: repaired: dropped 7 zero-area faces"]
+    rc, out, _ = run_cli(["prepare", path, "--repair"], capsys)
+    assert rc == 0 and out[-1].startswith(f"{path}: 40 vertices, 38 faces, 1 vertex-connected component; computed")
+
+
+@needs_meshes
+def test_check_and_prepare_point_at_their_own_repair_flag(capsys):
+    path = MESHES / "bad/libigl-unit-tests/sliver_tet.ply"
+    for command in ("check", "prepare"):
+        rc, out, err = run_cli([command, path], capsys)
+        assert (rc, out) == (2, [])
+        assert err == [f"error: {path}: 5005 unreferenced vertices; rerun with --repair to drop them"]
+
+
+def test_check_of_an_stl_says_its_corners_were_merged(tmp_path, capsys):
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=float)
+    path = _stl(tmp_path / "tet.stl", V, TET_F)
+    rc, out, err = run_cli(["check", path], capsys)
+    assert (rc, err) == (0, []) and out == ["tet.stl: 4 vertices (merged from 12 STL corners), 4 faces, "
+                                            "1 edge-connected component, 0 boundary loops; no problems"]
+
+
+def test_check_output_lines_escape_control_characters(tmp_path, capsys):
+    """A file named ok<newline>name.obj split check's summary and "wrote" line over several lines."""
+    path = write(tmp_path, "ok\nname.obj", TRI_OBJ)
+    out_path = tmp_path / "o\nut.obj"
+    rc, out, err = run_cli(["check", path, "--out", out_path], capsys)
+    assert (rc, err) == (0, []) and out == [
+        "ok\\nname.obj: 3 vertices, 1 face, 1 edge-connected component, 1 boundary loop; no problems",
+        f"wrote {tmp_path}/o\\nut.obj"]
+    assert load_mesh(out_path)[1].tolist() == [[0, 1, 2]]
+
+
+def test_say_shortens_long_numbers_and_escapes(capsys):
+    from njf.cli import say
+
+    say("note: head moved " + "1" * 33 + "% of the farthest move\x1b[31m")
+    assert capsys.readouterr().out == "note: head moved 11111111... (33 digits)% of the farthest move\\x1b[31m\n"
+
+
+# ---------------------------------------------------------------------------
+# check --out carries texture coordinates
+
+
+@needs_meshes
+def test_check_out_keeps_texture_coordinates_bit_for_bit(tmp_path, capsys):
+    """spot.obj's 3,225 vt lines came out as none."""
+    from njf.uvmap import read_uv
+
+    spot = MESHES / "deform/common-3d-test-models/spot.obj"
+    rc, out, err = run_cli(["check", spot, "--out", tmp_path / "spot.obj"], capsys)
+    assert (rc, err, out[-1]) == (0, [], f"wrote {tmp_path / 'spot.obj'} (with the texture coordinates)")
+    before, after = read_uv(spot), read_uv(tmp_path / "spot.obj")
+    assert before.corners.shape == (5856, 3, 2) and np.array_equal(after.corners, before.corners)
+    rc, out, err = run_cli(["check", spot, "--out", tmp_path / "spot.ply"], capsys)
+    assert (rc, out[-1]) == (0, f"wrote {tmp_path / 'spot.ply'}")
+    assert err == [f"note: {tmp_path / 'spot.ply'}: PLY holds no texture coordinates, so those of {spot} are not "
+                   "written (write .obj to keep them)"]
+
+
+def test_check_repair_out_keeps_the_texture_coordinates_of_the_kept_faces(tmp_path, capsys):
+    from njf.uvmap import read_uv
+
+    text = ("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 7 7 7\n"
+            "vt 0.1 0.2\nvt 0.30000000000000004 0.4\nvt 0.5 0.6\nvt 0.7 0.8\nvt 0.9 1e-300\n"
+            "f 1/1 2/2 3/3\nf 1/1 2/2 3/3\nf 3/5 2/2 4/4\n")  # a duplicate face, an unused vertex, a seam at vertex 3
+    path = write(tmp_path, "seam.obj", text)
+    rc, out, err = run_cli(["check", path, "--repair", "--out", tmp_path / "fixed.obj"], capsys)
+    assert (rc, err) == (0, []) and out[1:] == [
+        f"{path}: repaired: dropped 1 duplicate face, 1 unreferenced vertex",
+        f"wrote {tmp_path / 'fixed.obj'} (with the texture coordinates)"]
+    np.testing.assert_array_equal(read_uv(tmp_path / "fixed.obj").corners, read_uv(path).corners[[0, 2]])
+
+
+def test_check_out_notes_texture_coordinates_it_cannot_carry(tmp_path, capsys):
+    path = write(tmp_path, "half.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/1 2 3\n")
+    rc, out, err = run_cli(["check", path, "--out", tmp_path / "o.obj"], capsys)
+    assert (rc, out[-1]) == (0, f"wrote {tmp_path / 'o.obj'}")
+    assert err == [f"note: {path}: face 1 has a corner without a texture coordinate; {tmp_path / 'o.obj'} is "
+                   "written without texture coordinates"]

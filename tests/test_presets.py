@@ -519,8 +519,6 @@ def test_a_uv_figure_draws_every_map_in_the_patch_units(tmp_path, tiny):
 def test_saving_over_an_existing_preset_asks_first(tmp_path, tiny):
     """"Save scene as preset" after opening a preset used to rewrite the opened preset at once (its field holds
     the preset's folder): the shipped default would then open in the dragged pose."""
-    from app import views
-
     d = minimal(tiny["handles"], configurations={"a": {}, "b": {"head": [0.36, 0.42, 0.0]}})
     path = write_json(tmp_path / "p" / "preset.json", d)
     original = path.read_bytes()
