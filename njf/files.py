@@ -57,7 +57,7 @@ def read_json(path: str | os.PathLike, error: type[Exception], name: str | None 
     name = str(path) if name is None else name
     try:
         return parse_json(read_regular(path))
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # the second: a file where its folder should be
         raise error(f"{name}: no such file{missing}") from None
     except NotARegularFile as err:
         raise error(f"{name}: {err}{missing}") from None

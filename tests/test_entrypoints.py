@@ -569,6 +569,14 @@ def test_predict_and_bench_print_one_line_and_check_their_output_first(model, da
                                     f"file)")
 
 
+def test_a_file_given_as_a_data_set_folder_is_no_data_set(model, tmp_path, capsys):
+    """eval --data text.obj said "not readable JSON ([Errno 20] Not a directory: ...)"."""
+    (tmp_path / "text.obj").write_text("v 0 0 0\n")
+    rc, err = run_main(["eval", "--model", model, "--data", tmp_path / "text.obj"], capsys)
+    assert (rc, err.strip()) == (2, f"error: {tmp_path / 'text.obj' / 'dataset.json'}: no such file (not an NJF data "
+                                    f"set folder)")
+
+
 def test_control_characters_in_names_stay_on_one_line(tmp_path, capsys):
     """A file name holding a newline split the one-line error in two; an escape sequence recoloured the terminal."""
     for name, shown in (("bad\nname.obj", "bad\\nname.obj"), ("red\x1b[31m.obj", "red\\x1b[31m.obj"),
