@@ -202,7 +202,7 @@ def test_unmutated_seeds_load(tmp_path):
         (tmp_path / name).write_bytes(data)
         if name.startswith(("s.", "s_")):
             V, F, _ = read_mesh(tmp_path / name)
-            assert len(F) == 80 and (len(V) == 42 or (name.endswith(".stl") and len(V) == 240)), name
+            assert len(F) == 80 and len(V) == 42, name  # STL too: its 240 corners merge into the 42 vertices
 
 
 # ---------------------------------------------------------------------------
