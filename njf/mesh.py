@@ -186,7 +186,7 @@ class MeshReport:
 
     def summary(self) -> str:
         """One line: sizes, edge-connected components, boundary loops and problems."""
-        merged = f" (merged from {self.stl_corners} STL corners)" if self.stl_corners else ""
+        merged = f" (merged from {self.stl_corners} STL corners)" if self.stl_corners > self.n_vertices else ""
         head = (f"{self.name}: {_count(self.n_vertices, 'vertex', 'vertices')}{merged}, "
                 f"{_count(self.n_faces, 'face')}, {_count(self.components, 'edge-connected component')}, "
                 f"{_count(self.boundary_loops, 'boundary loop')}")

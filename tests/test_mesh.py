@@ -122,6 +122,7 @@ def test_named_bad_meshes():
     soup = report_of("bad/trimesh/soup.stl")
     assert (soup.n_vertices, soup.n_faces, soup.components) == (300, 100, 100)
     assert soup.ok  # separate triangles are not a problem, just 100 components
+    assert "merged" not in soup.summary()  # no two of its 300 corners coincide: nothing was merged
 
 
 @needs_meshes
