@@ -101,3 +101,13 @@ def vertex_error(mesh: PreparedMesh, X: np.ndarray, X_gt: np.ndarray) -> Overlay
     err = 100.0 * np.linalg.norm(A - B, axis=1) / np.linalg.norm(B, axis=1).max()
     return Overlay("vertex error", err, "vertices", VERTEX_ERROR_RANGE, CMAP,
                    f"L2-V {metrics.l2_v(X, X_gt, ops.masses, labels):.4g} (max {err.max():.3g}%)")
+
+
+def value_at(overlay: Overlay, F: np.ndarray, face: int, bary: np.ndarray) -> str:
+    """What ``overlay`` shows at a clicked point of face ``face`` (barycentric ``bary`` (3,)), for the panel:
+    ``"face 12: distortion 1.23"``, or for a per-vertex overlay the value at the face's nearest corner,
+    ``"vertex 7: vertex error 0.5"``. ``F`` (m, 3) are the mesh's faces."""
+    if overlay.defined_on == "faces":
+        return f"face {face}: {overlay.name} {overlay.values[face]:.4g}"
+    vertex = int(F[face][int(np.argmax(bary))])
+    return f"vertex {vertex}: {overlay.name} {overlay.values[vertex]:.4g}"

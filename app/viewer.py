@@ -104,7 +104,8 @@ class Viewer:
         self._region_owners: np.ndarray | None = None
         self._uv = UVView()
         self._framed: list[np.ndarray] = []  # what the camera was last fitted to
-        self._press: tuple[float, float] | None = None  # where a click in a UV scene started
+        self._press: tuple[float, float] | None = None  # where a click (not a drag) started
+        self._picked: tuple[int, np.ndarray] | None = None  # the prediction's face clicked, barycentric point
         self._open_uv: str | None = None  # open meshes as UV scenes showing this map
         self._triangulation = 0
         self.screenshots = ScreenshotSettings()
@@ -210,6 +211,8 @@ class Viewer:
         # mesh twice (at 100K triangles under llvmpipe, ~0.35 s of the interface's time each).
         mesh = ps.register_surface_mesh(MESH, V, F, color=_SURFACE_COLOR, smooth_shade=True,
                                         enabled=self.state.frame is not None)
+        mesh.set_selection_mode("faces_only")  # a click reads the overlay there (see _probe)
+        self._picked = None
         self._region_vertices = np.concatenate([h.region for h in scene.handles] or [np.zeros(0, np.int64)])
         self._region_owners = np.repeat(np.arange(len(scene.handles)), [len(h.region) for h in scene.handles])
         self._region_colors = np.tile(_SURFACE_COLOR, (len(V), 1))
@@ -286,34 +289,58 @@ class Viewer:
             else:
                 self._end_drag()
             return
-        if self.state.mode == "uv":
-            self._uv_click(x, y, io.WantCaptureMouse)
+        if psim.IsMouseClicked(0) and not io.WantCaptureMouse and self.state.mode == "handles" \
+                and self._grab(x, y, io.KeyShift):
             return
-        if io.WantCaptureMouse or self.state.mode != "handles" or not psim.IsMouseClicked(0):
+        if not self._clicked(x, y, io.WantCaptureMouse):
             return
+        if self.state.mode == "uv":  # a triangle selected in every view
+            face = self._uv.pick(x, y)
+            if face is not None:
+                self.state.uv.select_face(face)
+        else:
+            self._probe(x, y)
+
+    def _grab(self, x: float, y: float, shift: bool) -> bool:
+        """Start dragging the handle (sphere or region) under ``(x, y)``; ``False`` if there is none."""
         if ps.get_view_projection_mode() != "perspective":
             self.state.say("handles can be dragged in the perspective view only", WARNING)
-            return
+            return False
         view, slack = camera(), self.state.options.pick_pixels
         i = pick(view, self.state.targets, self.state.options.handle_radius * self._scene.diagonal, x, y, slack)
         if i is None and self._frame is not None:  # a sphere inside the surface: its coloured region works too
             i = pick(view, self._frame.X[self._region_vertices], 0.0, x, y, slack, self._region_owners)
         if i is None:
-            return
+            return False
         self.state.begin_drag(i)
-        self._drag = Drag(view, self.state.targets[i], x, y, io.KeyShift)
+        self._drag = Drag(view, self.state.targets[i], x, y, shift)
         ps.set_do_default_mouse_interaction(False)
+        return True
 
-    def _uv_click(self, x: float, y: float, captured: bool) -> None:
-        """A click (press and release within ``pick_pixels``; a drag turns the camera) selects a triangle."""
+    def _clicked(self, x: float, y: float, captured: bool) -> bool:
+        """``True`` at the release of a click: press and release within ``pick_pixels`` (a drag turns the camera)."""
         if psim.IsMouseClicked(0):
             self._press = None if captured else (x, y)
         elif psim.IsMouseReleased(0) and self._press is not None:
             (x0, y0), self._press = self._press, None
-            if np.hypot(x - x0, y - y0) <= self.state.options.pick_pixels:
-                face = self._uv.pick(x, y)
-                if face is not None:
-                    self.state.uv.select_face(face)
+            return bool(np.hypot(x - x0, y - y0) <= self.state.options.pick_pixels)
+        return False
+
+    def _probe(self, x: float, y: float) -> None:
+        """Remember the prediction's face under ``(x, y)`` (nothing there: forget it); the Overlays section shows
+        the overlay's value there, what polyscope's Selection window listed (see init)."""
+        hit = ps.pick(screen_coords=(x, y))
+        data = hit.structure_data if hit.is_hit and hit.structure_name == MESH else {}
+        self._picked = (int(data["index"]), np.asarray(data["bary_coords"], dtype=np.float64)) \
+            if data.get("element_type") == "face" else None
+
+    @property
+    def picked(self) -> str | None:
+        """The Overlays section's line for the clicked point (``None``: no click on the mesh, or no overlay)."""
+        frame = self.state.frame
+        if self._picked is None or frame is None or frame.overlay is None:
+            return None
+        return overlays.value_at(frame.overlay, self._scene.mesh.F, *self._picked)
 
     def _end_drag(self) -> None:
         if self._drag is not None:
@@ -478,6 +505,7 @@ class Viewer:
             lo, hi = frame.overlay.vminmax
             psim.Text(f"{frame.overlay.summary}")
             psim.Text(f"colours fixed on [{lo:g}, {hi:g}]")
+            psim.Text(f"clicked: {self.picked or 'click the mesh to read the value there'}")
         elif state.overlay in overlays.NEEDS_GROUND_TRUTH:
             psim.Text("waiting for the ground truth...")
         psim.Text(f"inverted triangles: {'counting...' if state.flips is None else state.flips}")

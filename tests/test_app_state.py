@@ -349,6 +349,16 @@ def test_turning_the_ground_truth_off_turns_off_the_overlay_measured_against_it(
     state.close()
 
 
+def test_the_value_under_a_click_is_the_overlays_value_there():
+    F = np.array([[0, 1, 2], [2, 1, 3]])
+    faces = overlays.Overlay("distortion", np.array([1.5, 7.25]), "faces", (1.0, 10.0), overlays.CMAP, "")
+    vertices = overlays.Overlay("vertex error", np.array([0.0, 1.0, 2.0, 3.0]), "vertices", (0.0, 5.0),
+                                overlays.CMAP, "")
+    assert overlays.value_at(faces, F, 1, np.array([0.2, 0.3, 0.5])) == "face 1: distortion 7.25"
+    assert overlays.value_at(vertices, F, 1, np.array([0.2, 0.7, 0.1])) == "vertex 1: vertex error 1"  # nearest corner
+    assert overlays.value_at(vertices, F, 1, np.array([0.1, 0.2, 0.7])) == "vertex 3: vertex error 3"
+
+
 def test_overlays_equal_njf_metrics(files):
     _, model, scene = files["handles"]
     state = ViewerState(scene, threaded=False)

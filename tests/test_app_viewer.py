@@ -295,6 +295,20 @@ SCREENSHOT = EGL_WINDOW + textwrap.dedent("""
     assert state.can_undo
     state.wait()
     ps.frame_tick()
+    # A click (no drag) on the body reads the overlay there, what polyscope's Selection window listed.
+    state.set_overlay("distortion")
+    state.wait()
+    ps.frame_tick()
+    X, F = state.frame.X, state.scene.mesh.F
+    px = viewer.camera().project(X)[0]
+    x, y = (px.min(axis=0) + px.max(axis=0)) / 2  # the middle of the body, away from every handle
+    assert ps.pick(screen_coords=(x, y)).structure_name == viewer.MESH
+    io.AddMousePosEvent(x, y); ps.frame_tick()
+    io.AddMouseButtonEvent(0, True); ps.frame_tick()
+    io.AddMouseButtonEvent(0, False); ps.frame_tick()
+    face = int(v.picked.split()[1].rstrip(":"))
+    assert v.picked == f"face {face}: distortion {state.frame.overlay.values[face]:.4g}", v.picked
+    assert not state.in_gesture and not v.dragging
     ps.screenshot(sys.argv[1], transparent_bg=False, include_UI=True)
     state.close()
 """)
