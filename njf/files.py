@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import stat
 from pathlib import Path
 
@@ -27,12 +28,34 @@ def parse_json(text: str | bytes):
     Raises
     ------
     json.JSONDecodeError
-        Malformed, or nested more deeply than the interpreter's recursion limit.
+        Malformed, nested more deeply than the interpreter's recursion limit, or an object naming a key twice
+        (at the key's last occurrence).
     """
     try:
-        return json.loads(text)
+        return json.loads(text, object_pairs_hook=_unique_keys)
     except RecursionError:
         raise json.JSONDecodeError("nested too deeply", text if isinstance(text, str) else "", 0) from None
+    except _DuplicateKey as dup:
+        doc = text if isinstance(text, str) else text.decode("utf-8", "replace")
+        found = [m.start() for m in re.finditer(re.escape(json.dumps(dup.key)) + r"\s*:", doc)]
+        raise json.JSONDecodeError(f"duplicate key {dup.key!r}", doc, found[-1] if found else 0) from None
+
+
+class _DuplicateKey(Exception):
+    def __init__(self, key: str):
+        super().__init__(key)
+        self.key = key
+
+
+def _unique_keys(pairs: list) -> dict:
+    """A JSON object's dict, or :class:`_DuplicateKey`: Python keeps the last of two equal keys silently
+    (``{"head": [0, 0, 0], "head": [1, 1, 1]}`` moved the head to the second target without a word)."""
+    seen = set()
+    for key, _ in pairs:
+        if key in seen:
+            raise _DuplicateKey(key)
+        seen.add(key)
+    return dict(pairs)
 
 
 def read_json(path: str | os.PathLike, error: type[Exception], name: str | None = None, missing: str = ""):

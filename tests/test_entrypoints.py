@@ -643,7 +643,10 @@ def test_codes_of_the_wrong_size(model, data, tmp_path, capsys):
                                   # null predicted the rest pose silently; a missing file was "not valid JSON"
                                   ("--z", "null", "--z: got null; give a JSON list of numbers"),
                                   ("--handles", " null", "--handles: got null; give a JSON object"),
-                                  ("--handles", tmp_path / "nofile.json", "nofile.json: no such file")):
+                                  ("--handles", tmp_path / "nofile.json", "nofile.json: no such file"),
+                                  # the last of two equal keys won silently
+                                  ("--handles", '{"left": [0, 0, 0], "left": [1, 1, 1]}',
+                                   "--handles: neither a JSON file nor valid JSON (duplicate key 'left' at character 20)")):
         rc, err = run_main(["predict", "--model", model, "--mesh", data / "source.obj", "--out", tmp_path / "p.obj",
                             flag, value], capsys)
         assert "Traceback" not in err and rc == 2 and problem_lines(err) == [f"error: {problem_lines(err)[0][7:]}"]
