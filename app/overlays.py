@@ -7,9 +7,10 @@ Every number is computed by :mod:`njf.metrics`, so what the viewer shows is what
   (:func:`njf.metrics.distortion` of ``solver.jacobians(X)``), range ``[1, threshold]``:
   every triangle above the threshold has the top colour and is counted;
 * ``inverted``: 3D fold-overs against the rest shape (:func:`njf.metrics.inverted_3d`), 0/1;
-* ``jacobian error`` (needs the ground truth): ``‖R_i − J_i(gt)‖_F`` per triangle, ``R_i`` the
-  network's restricted jacobians, ``J_i(gt)`` those of the ARAP map; their area-weighted
-  mean ×10 is :func:`njf.metrics.l2_j`;
+* ``jacobian error`` (needs the ground truth): ``‖J_i − J_i(gt)‖_F`` per triangle, ``J_i`` the
+  jacobians of the predicted map (after the Poisson solve, as ``eval`` measures every method,
+  the global-MLP baseline too), ``J_i(gt)`` those of the ARAP map; their area-weighted mean
+  ×10 is :func:`njf.metrics.l2_j`, ``eval``'s L2-J;
 * ``vertex error`` (needs the ground truth): per vertex ``100 ‖Φ̂_j − Ψ̂_j‖ / r`` after centering
   both maps at their mass centroids, ``r`` the ground truth's bounding-sphere radius; their
   mean is :func:`njf.metrics.l2_v`.
@@ -61,14 +62,6 @@ class Overlay:
     summary: str
 
 
-def restricted(M: np.ndarray, frames: np.ndarray) -> np.ndarray:
-    """The network's ``R_i = P_i B_i`` ``(m, 3, 2)`` from :meth:`njf.inference.Predictor.matrices` ``(m, 3, 3)``.
-
-    ``M[i, j, d] = P_i[d, j]`` (the right-hand side's layout), ``frames`` the ``B_i`` ``(m, 3, 2)``.
-    """
-    return np.einsum("ijd,ijk->idk", M, frames)
-
-
 def distortion(mesh: PreparedMesh, X: np.ndarray, threshold: float) -> Overlay:
     """Distortion of the map ``X`` (n, 3), colours fixed on ``[1, threshold]``."""
     d = metrics.distortion(mesh.solver.jacobians(X))
@@ -84,12 +77,16 @@ def inverted(mesh: PreparedMesh, X: np.ndarray) -> Overlay:
                    f"{int(flips.sum())} inverted triangles ({100.0 * flips.mean():.2f}%)")
 
 
-def jacobian_error(mesh: PreparedMesh, R: np.ndarray, X_gt: np.ndarray) -> Overlay:
-    """``‖R_i − J_i(gt)‖_F`` of the network's jacobians ``R`` (m, 3, 2) against the ground truth's map."""
-    J_gt = mesh.solver.jacobians(X_gt)
-    err = np.linalg.norm((R - J_gt).reshape(len(R), -1), axis=1)
+def jacobian_error(mesh: PreparedMesh, X: np.ndarray, X_gt: np.ndarray) -> Overlay:
+    """``‖J_i − J_i(gt)‖_F`` of the map ``X``'s jacobians against the ground truth's ``X_gt`` (n, 3).
+
+    Deliberately the solved map's jacobians, not the network's ``R_i = P_i B_i``: labelled L2-J, it showed
+    0.81 where ``eval`` reported 0.67 for the same pose (measured on the shipped pose model).
+    """
+    J, J_gt = mesh.solver.jacobians(X), mesh.solver.jacobians(X_gt)
+    err = np.linalg.norm((J - J_gt).reshape(len(J), -1), axis=1)
     return Overlay("jacobian error", err, "faces", JACOBIAN_ERROR_RANGE, CMAP,
-                   f"L2-J {metrics.l2_j(R, J_gt, mesh.ops.areas):.4g} (max {err.max():.3g})")
+                   f"L2-J {metrics.l2_j(J, J_gt, mesh.ops.areas):.4g} (max {err.max():.3g})")
 
 
 def vertex_error(mesh: PreparedMesh, X: np.ndarray, X_gt: np.ndarray) -> Overlay:

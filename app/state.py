@@ -95,26 +95,20 @@ class _LivePath:
         self.scene = scene
         self._key: bytes | None = None
         self._X: np.ndarray | None = None
-        self._R: np.ndarray | None = None
 
     def __call__(self, z: np.ndarray, overlay: str | None, threshold: float, truth: GroundTruth | None,
                  look: tuple[str, tuple[float, float] | None] = (overlays.CMAP, None)) -> Frame:
         from njf.evaluate import place
 
         scene, timings = self.scene, {}
-        want_R = overlay == "jacobian error" and truth is not None
         if z.tobytes() != self._key:
-            self._key, self._R = None, None
+            self._key = None
             X = scene.predictor.predict(z)
             timings |= {k: scene.predictor.timings[k] for k in ("mlp", "solve")}
             t = time.perf_counter()
             self._X = place(X, scene.mesh, scene.z_spec, z, scene.regions)
             timings["place"] = time.perf_counter() - t
             self._key = z.tobytes()
-        if want_R and self._R is None:
-            # Every prediction goes through here, so the predictor's last matrices are this z's:
-            # no second MLP pass for the jacobian overlay.
-            self._R = overlays.restricted(scene.predictor.last_matrices, scene.mesh.ops.frames)
         t = time.perf_counter()
         shown = self._overlay(overlay, threshold, truth)
         if shown is not None:
@@ -132,7 +126,7 @@ class _LivePath:
         if truth is None:
             return None
         if name == "jacobian error":
-            return overlays.jacobian_error(mesh, self._R, truth.X)
+            return overlays.jacobian_error(mesh, X, truth.X)
         if name == "vertex error":
             return overlays.vertex_error(mesh, X, truth.X)
         return None

@@ -20,7 +20,7 @@ from app.worker import LatestWorker
 from njf import metrics
 from njf.checkpoint import FORMAT, FORMAT_VERSION, describe, save_model, write_safetensors
 from njf.errors import ModelFileError, NJFError, OptionsError
-from njf.evaluate import place
+from njf.evaluate import map_metrics, place
 from njf.features import FeatureOptions
 from njf.model import NJF, JacobianMLP
 from njf.options import options_from_dict
@@ -378,12 +378,14 @@ def test_overlays_equal_njf_metrics(files):
     flips = metrics.inverted_3d(ops.F, X, ops.V)
     np.testing.assert_array_equal(shown["inverted"].values, flips)
     assert state.flips == flips.sum()
+    J_gt = mesh.solver.jacobians(X_gt)
+    err = shown["jacobian error"].values  # the solved map's jacobians, what eval's L2-J measures (it used the
+    # network's R_i = P_i B_i: 0.81 where eval said 0.67 on the shipped pose model)
+    np.testing.assert_allclose(err, np.linalg.norm((J - J_gt).reshape(len(J), -1), axis=1), rtol=0, atol=1e-12)
+    assert f"L2-J {map_metrics(mesh, X, X_gt, J_gt, full=False)['L2-J']:.4g}" in shown["jacobian error"].summary
     with torch.no_grad():
         R = model.jacobians(mesh, torch.as_tensor(z, dtype=torch.float32)[None])[0].double().numpy()
-    J_gt = mesh.solver.jacobians(X_gt)
-    err = shown["jacobian error"].values
-    np.testing.assert_allclose(err, np.linalg.norm((R - J_gt).reshape(len(R), -1), axis=1), atol=1e-5)
-    assert 10 * (ops.areas * err).sum() / ops.areas.sum() == pytest.approx(metrics.l2_j(R, J_gt, ops.areas), rel=1e-5)
+    assert abs(metrics.l2_j(R, J_gt, ops.areas) - metrics.l2_j(J, J_gt, ops.areas)) > 1e-3  # the two differ
     assert shown["vertex error"].values.mean() == pytest.approx(metrics.l2_v(X, X_gt, ops.masses), rel=1e-12)
     assert f"L2-V {metrics.l2_v(X, X_gt, ops.masses):.4g}" in shown["vertex error"].summary
     state.set_overlay("distortion")
