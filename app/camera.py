@@ -160,6 +160,11 @@ class Drag:
         return self.last.copy()
 
 
+#: The narrowest band between the panels that a view is fitted into (narrower: the whole window). It was 30% of
+#: the width, which at 900x600 (a 190-pixel band) put the critter's head under the NJF panel.
+MIN_BAND_PX = 150
+
+
 def fit_view(points: np.ndarray, direction, fov_deg: float, width: int, height: int, left_px: float = 0.0,
              right_px: float = 0.0, margin: float = 0.06, up=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
     """A camera looking along ``-direction`` that shows every point inside the window's free band.
@@ -180,7 +185,8 @@ def fit_view(points: np.ndarray, direction, fov_deg: float, width: int, height: 
     width, height : int
         Window size in pixels.
     left_px, right_px : float
-        Pixels covered at the left and right edges; ignored if they leave less than 30% of the width.
+        Pixels covered at the left and right edges; ignored if they leave a band narrower than
+        :data:`MIN_BAND_PX`.
     margin : float
         Share of the band's width and height kept empty on each side.
     up : (3,) float
@@ -202,7 +208,7 @@ def fit_view(points: np.ndarray, direction, fov_deg: float, width: int, height: 
     x, y, w = Q @ right, Q @ cam_up, Q @ d
     width, height = max(float(width), 1.0), max(float(height), 1.0)  # a minimized window reports 0 x 0
     focal = 0.5 * height / np.tan(np.radians(fov_deg) / 2.0)
-    if width - left_px - right_px < 0.3 * width:
+    if width - left_px - right_px < MIN_BAND_PX:
         left_px = right_px = 0.0
     band_w, band_h = width - left_px - right_px, float(height)
     # Pixel bounds relative to the window's centre, x to the right and y up.

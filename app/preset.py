@@ -697,6 +697,8 @@ def apply_preset(state, preset: Preset, configuration: str | None = None) -> Non
     """
     from njf.evaluate import code_from
 
+    from .state import WARNING
+
     if state.mode == "uv":
         _apply_uv(state, preset)
         return
@@ -715,6 +717,10 @@ def apply_preset(state, preset: Preset, configuration: str | None = None) -> Non
         state.select(selected)
     else:
         for i, value in enumerate(z):
+            p = scene.parameters[i]
+            if not p.min <= value <= p.max:  # render predicts it as given: say that the viewer's slider cannot
+                state.say(f"{name}: pose {p.name!r} = {value:.4g} is outside its slider range [{p.min:.4g}, "
+                          f"{p.max:.4g}]; shown at {min(max(value, p.min), p.max):.4g}", WARNING)
             state.set_parameter(i, float(value))
     state.end_gesture()
     state.set_ground_truth(any(m.model == GROUND_TRUTH for m in preset.methods))

@@ -104,6 +104,7 @@ class Viewer:
         self._region_owners: np.ndarray | None = None
         self._uv = UVView()
         self._framed: list[np.ndarray] = []  # what the camera was last fitted to
+        self._window: tuple[int, int] | None = None  # the window size the camera was fitted for
         self._press: tuple[float, float] | None = None  # where a click (not a drag) started
         self._picked: tuple[int, np.ndarray] | None = None  # the prediction's face clicked, barycentric point
         self._open_uv: str | None = None  # open meshes as UV scenes showing this map
@@ -165,6 +166,7 @@ class Viewer:
         self.state.stats.tick("frame", t)
         self.state.poll()
         self._sync()
+        self._refit_on_resize()
         self._mouse()
         self._keys()
         self._panel()
@@ -190,6 +192,15 @@ class Viewer:
         if state.mode == "handles":
             self._sync_handles()
         self._sync_truth()
+
+    def _refit_on_resize(self) -> None:
+        """A resized window (not a minimized one) fits the framed meshes into the new band between the panels,
+        keeping the view's direction: at 900x600 the critter's head was under the NJF panel."""
+        size = tuple(ps.get_window_size())
+        if size != self._window and min(size) > 0:
+            if self._window is not None and self._framed and ps.get_view_projection_mode() == "perspective":
+                frame_view(self._framed, direction=-camera().look)
+            self._window = size
 
     def _frame_view(self, meshes: list[np.ndarray]) -> None:
         """:func:`frame_view` from the front, remembering ``meshes`` for a preset's view."""

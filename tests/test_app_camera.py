@@ -5,7 +5,7 @@ import numpy as np
 
 import pytest
 
-from app.camera import Camera, Drag, fit_view, pick
+from app.camera import MIN_BAND_PX, Camera, Drag, fit_view, pick
 from njf.shapes import critter
 
 
@@ -65,13 +65,13 @@ def test_drag_follows_the_mouse_in_the_plane_and_in_depth():
 
 
 @pytest.mark.parametrize("size, panels", [((1280, 720), (320, 390)), ((1920, 1080), (320, 390)), ((800, 800), (0, 0)),
-                                          ((600, 700), (320, 390))])
+                                          ((600, 700), (320, 390)), ((900, 600), (320, 390))])
 def test_fit_view_fills_the_band_between_the_panels(size, panels):
     """Every vertex projects inside the free band less its margin, some touch its bounds (as close as it
     goes), and the points are centred in the band: the viewer's default framing of the critter."""
     V, _ = critter("coarse")
     w, h = size
-    left, right = panels if w - sum(panels) >= 0.3 * w else (0, 0)  # a window too narrow ignores the panels
+    left, right = panels if w - sum(panels) >= MIN_BAND_PX else (0, 0)  # a window too narrow ignores the panels
     eye, target = fit_view(V, (0.0, 0.25, 1.0), 30.0, w, h, *panels, margin=0.05)
     cam = Camera(look_at(eye, target), 30.0, w, h)
     np.testing.assert_allclose(cam.look, -np.array([0.0, 0.25, 1.0]) / np.hypot(0.25, 1.0), atol=1e-12)

@@ -130,6 +130,25 @@ def test_a_presets_view_keeps_its_direction_and_is_fitted_between_the_panels(app
     assert px[:, 1].min() > 0 and px[:, 1].max() < 720
 
 
+def test_a_resized_window_refits_the_mesh_between_the_panels_keeping_the_direction(app):
+    """Shrinking the window to 900x600 left the head under the NJF panel and the tail under polyscope's."""
+    state, v = app
+    V = state.scene.mesh.V
+    look = viewer.camera().look
+    try:
+        ps.set_window_size(900, 600)
+        ticks(1)
+        cam = viewer.camera()
+        px, depth = cam.project(V)
+    finally:
+        ps.set_window_size(1280, 800)
+        ticks(1)
+    np.testing.assert_allclose(cam.look, look, atol=1e-9)
+    assert (depth > 0).all()
+    assert px[:, 0].min() > viewer._POLYSCOPE_PANEL_WIDTH + 10 and px[:, 0].max() < 900 - viewer.PANEL_WIDTH - 20
+    assert px[:, 1].min() > 0 and px[:, 1].max() < 600
+
+
 def test_drag_a_handle_moves_the_mesh(app):
     state, v = app
     before = uploaded()

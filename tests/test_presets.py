@@ -613,3 +613,17 @@ def test_the_viewer_draws_a_preset_overlay_in_its_colormap_and_range_and_saves_t
     with pytest.raises(NJFError, match=r"saved/preset.json: not saved, the preset holds a number that is not finite$"):
         save_preset(tmp_path / "saved", preset_from_state(state, {"current": view}))
     state.close()
+
+
+def test_a_pose_outside_its_slider_range_is_said_when_a_preset_is_applied(tmp_path, tiny):
+    """render predicts the preset's value as given; the viewer's slider clamped it without a word."""
+    from app.state import WARNING
+
+    state = ViewerState(open_scene(model_path=tiny["pose"], inference=inference_options(False)), threaded=False)
+    p = state.scene.parameters[0]
+    d = minimal(tiny["pose"], mesh={"training": True}, configurations={"far": {p.name: 2.0}})
+    session(state).adopt(state, load_preset(write_json(tmp_path / "p" / "preset.json", d)))
+    assert state.values[0] == p.max
+    assert state.messages[-1].level == WARNING and state.messages[-1].text == (
+        f"far: pose {p.name!r} = 2 is outside its slider range [{p.min:.4g}, {p.max:.4g}]; shown at {p.max:.4g}")
+    state.close()
