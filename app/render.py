@@ -340,8 +340,10 @@ def _setup(preset: Preset, figure: Figure) -> None:
 
     ps.set_ground_plane_mode(preset.ground)
     ps.set_ground_plane_height_mode("automatic")
-    # Alpha 0 for transparent images: screenshots keep the background's alpha.
-    ps.set_background_color((1.0, 1.0, 1.0, 0.0) if preset.transparent else (*preset.background, 1.0))
+    # Alpha 0 for transparent images: screenshots keep the background's alpha. Black, so what blends with it (the
+    # ground's shadow, supersampled silhouettes) comes out premultiplied, which _screenshot turns into straight
+    # alpha: against white, the shadow was near-white pixels (RGB 235-249) that lightened what lay beneath.
+    ps.set_background_color((0.0, 0.0, 0.0, 0.0) if preset.transparent else (*preset.background, 1.0))
     ps.set_transparency_mode("none")  # "simple" also hides the ground plane and its shadows (polyscope 2.6.1)
     ps.set_SSAA_factor(preset.supersample)
     try:
@@ -386,7 +388,14 @@ def _screenshot(preset: Preset) -> np.ndarray:
         w, h = preset.resolution
         raise NJFError(f"rendering {w} x {h} at {preset.supersample}x supersampling failed "
                        f"({' '.join(str(e).split())[:120]})") from None
-    return pixels if preset.transparent else np.ascontiguousarray(pixels[..., :3])
+    return _straight_alpha(pixels) if preset.transparent else np.ascontiguousarray(pixels[..., :3])
+
+
+def _straight_alpha(pixels: np.ndarray) -> np.ndarray:
+    """``(h, w, 4)`` uint8 rendered over transparent black (premultiplied) as straight alpha, what PNG means."""
+    alpha = pixels[..., 3:].astype(np.float64)
+    rgb = pixels[..., :3] * np.divide(255.0, alpha, out=np.zeros_like(alpha), where=alpha > 0)
+    return np.concatenate([np.clip(np.rint(rgb), 0, 255).astype(np.uint8), pixels[..., 3:]], axis=-1)
 
 
 def shoot(shape: Shape, preset: Preset, view: views.View) -> np.ndarray:

@@ -119,7 +119,10 @@ def test_the_background_is_transparent_where_asked(rendered):
         alpha = pixels[..., 3]
         assert alpha[0, 0] == 0 and alpha[:, 0].max() == 0
         assert 0.03 < (alpha == 255).mean() < 0.6  # the mesh is opaque
-        assert ((alpha > 0) & (alpha < 255)).sum() > 20  # the shadow-only ground: partly transparent shadow
+        shadow = (alpha > 0) & (alpha < 255)
+        assert shadow.sum() > 20  # the shadow-only ground: partly transparent shadow
+        # dark, in straight alpha: it was near-white (RGB 235-249), a light halo over any darker background
+        assert pixels[shadow][:, :3].mean() < 30
     opaque = png(next(out["compare-arap"][1].glob("*_njf.png")))
     clear = png(next(folder.glob("*_njf.png")))[..., 3] == 0
     np.testing.assert_array_equal(opaque[clear], 255)  # where nothing is drawn, the opaque image is background
