@@ -656,8 +656,11 @@ def preset_from_state(state, views: dict[str, View], base: Preset | None = None,
     material = kept.material
     if overlay is not None and material_kinds()[material] != "blendable":
         material = Preset.material  # a static matcap would hide the overlay
+    # The base preset's description told its own configurations and mesh, which this one replaces ("The pose model
+    # on the medium critter..." stayed on a preset of the coarse critter in another pose).
+    description = f"Saved from the viewer: {scene.label}, configuration {configuration!r}."
     return replace(kept, mesh=scene_mesh(scene), methods=tuple(methods), configurations={configuration: values},
-                   views=dict(views), overlay=overlay, material=material, path=None)
+                   views=dict(views), overlay=overlay, material=material, path=None, description=description)
 
 
 def scene_arguments(preset: Preset) -> dict:

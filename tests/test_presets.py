@@ -452,6 +452,8 @@ def test_the_window_shows_a_preset_with_its_view(mock_polyscope, tmp_path, tiny)
     assert saved.configurations == {"current": {h.name: state.targets[i].tolist()
                                                 for i, h in enumerate(state.scene.handles)}}
     assert saved.views == {"front": view} and saved.overlay.vminmax() == (1.0, 4.0)
+    # the opened preset's description told other configurations: the saved one says what it holds
+    assert saved.description == f"Saved from the viewer: {state.scene.label}, configuration 'current'."
     state.close()
 
 
