@@ -415,6 +415,12 @@ def _font(size: int):
     return ImageFont.load_default(size=size)
 
 
+def label_band(height: int) -> int:
+    """Pixels below images ``height`` tall that hold their labels (the font is 55% of it): at least 22, so a
+    label stays legible on a small figure (a 320x160 UV composite's labels were 8 pixels tall)."""
+    return max(22, height // 10)
+
+
 def composite(images: list[np.ndarray], labels: list[str], background) -> np.ndarray:
     """The images side by side with a label centred under each.
 
@@ -432,10 +438,10 @@ def composite(images: list[np.ndarray], labels: list[str], background) -> np.nda
     from PIL import Image, ImageDraw
 
     h, w, c = images[0].shape
-    gap, band = max(2, w // 40), max(14, h // 10)
+    gap, band = max(2, w // 40), label_band(h)
     fill = (0, 0, 0, 0) if background == TRANSPARENT else tuple(int(round(255 * v)) for v in background)
     canvas = Image.new("RGBA" if c == 4 else "RGB", (len(images) * w + (len(images) - 1) * gap, h + band), fill)
-    draw, font = ImageDraw.Draw(canvas), _font(max(8, int(band * 0.55)))
+    draw, font = ImageDraw.Draw(canvas), _font(int(band * 0.55))
     for k, (img, label) in enumerate(zip(images, labels)):
         x = k * (w + gap)
         canvas.paste(Image.fromarray(img), (x, 0))

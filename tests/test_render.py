@@ -106,7 +106,7 @@ def test_every_shipped_preset_renders_its_files_at_the_requested_size(rendered, 
             covered = (np.abs(pixels.astype(int) - BACKGROUND).sum(axis=2) > 24).mean()
             assert 0.03 < covered < 0.6, (path.name, covered)  # the mesh fills a plausible part of the frame
     for path in folder.glob(f"*_{COMPOSITE}.png"):
-        n, gap, band = len(preset.methods), max(2, W // 40), max(14, H // 10)
+        n, gap, band = len(preset.methods), max(2, W // 40), render.label_band(H)
         assert png(path).shape == (H + band, n * W + (n - 1) * gap, 3)
 
 
@@ -126,6 +126,15 @@ def test_the_background_is_transparent_where_asked(rendered):
     opaque = png(next(out["compare-arap"][1].glob("*_njf.png")))
     clear = png(next(folder.glob("*_njf.png")))[..., 3] == 0
     np.testing.assert_array_equal(opaque[clear], 255)  # where nothing is drawn, the opaque image is background
+
+
+def test_composite_labels_stay_legible_on_small_figures():
+    """`render uv-patches --width 320` (images 320x160) drew its labels 8 pixels tall."""
+    images = [np.full((160, 320, 3), 255, np.uint8)] * 3
+    pixels = render.composite(images, ["SLIM", "NJF", "LSCM"], (1.0, 1.0, 1.0))
+    ink = (pixels[160:] < 128).any(axis=2)
+    rows = np.flatnonzero(ink.any(axis=1))
+    assert rows.max() - rows.min() + 1 >= 9  # the capitals' height in pixels
 
 
 def test_two_renders_write_identical_files(rendered, tmp_path):
