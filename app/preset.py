@@ -702,6 +702,9 @@ def apply_preset(state, preset: Preset, configuration: str | None = None) -> Non
 
     from .state import WARNING
 
+    ov = preset.overlay
+    if ov is not None and ov.name == "distortion":  # its range's top is the threshold, in every scene
+        state.set_threshold(ov.vminmax()[1])
     if state.mode == "uv":
         _apply_uv(state, preset)
         return
@@ -727,19 +730,15 @@ def apply_preset(state, preset: Preset, configuration: str | None = None) -> Non
             state.set_parameter(i, float(value))
     state.end_gesture()
     state.set_ground_truth(any(m.model == GROUND_TRUTH for m in preset.methods))
-    state.set_overlay(None if preset.overlay is None else preset.overlay.name)
-    if preset.overlay is not None:
-        state.overlay_cmap = preset.overlay.colormap
-        if preset.overlay.name == "distortion":
-            state.set_threshold(preset.overlay.vminmax()[1])
-        else:
-            state.overlay_range = preset.overlay.range
-        state.set_overlay(preset.overlay.name)  # asks for a frame in the preset's colours
+    if ov is None:
+        state.set_overlay(None)
+    else:  # the threshold is distortion's range
+        state.set_overlay(ov.name, ov.colormap, None if ov.name == "distortion" else ov.range)
 
 
 def _apply_uv(state, preset: Preset) -> None:
     """A UV preset in a UV scene (it has no configurations): the first method's map is shown, compared with the
-    second's (SLIM for ``ground-truth``, LSCM, or the model), and a distortion overlay's range is the threshold."""
+    second's (SLIM for ``ground-truth``, LSCM, or the model), coloured by distortion if the preset's overlay is."""
     uv, sources = state.uv, {GROUND_TRUTH: "slim", LSCM: "lscm"}
     shown = [s for s in (sources.get(m.model, "model") for m in preset.methods) if s in uv.sources]
     if shown:
@@ -747,7 +746,6 @@ def _apply_uv(state, preset: Preset) -> None:
         uv.set_compare(next((s for s in shown[1:] if s != shown[0]), None))
     if preset.overlay is not None and preset.overlay.name == "distortion":
         uv.set_style("distortion")
-        state.set_threshold(preset.overlay.vminmax()[1])
 
 
 class PresetSession:
@@ -835,12 +833,12 @@ class PresetSession:
         An existing preset file (the one the scene came from, say) is replaced only when the same path is
         saved twice in a row: the first call writes nothing, sets :attr:`confirming` and returns ``None``.
         """
-        preset = preset_from_state(state, self.views or {"current": current}, self.preset)
         target = _written_file(typed_path(path))
-        if target.exists() and self.confirming != target:
+        asked, self.confirming = self.confirming, None  # a failure below asks nothing
+        preset = preset_from_state(state, self.views or {"current": current}, self.preset)
+        if target.exists() and asked != target:
             self.confirming = target
             return None
-        self.confirming = None
         written = save_preset(target, preset)
         self.preset, self.path = replace(preset, path=written.resolve()), str(written.parent)
         return written

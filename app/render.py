@@ -40,6 +40,7 @@ import numpy as np
 from njf.atomic import check_destination
 from njf.cli import DefaultsHelpFormatter
 from njf.errors import NJFError, OptionsError
+from njf.operators import bbox_diagonal
 
 from . import overlays, views
 from .preset import COMPOSITE, GROUND_TRUTH, TRANSPARENT, Method, Preset, load_preset, model_kind
@@ -290,7 +291,7 @@ def compute(preset: Preset, say=print) -> Figure:
         shapes = _uv_shapes(preset, models, V, F, say)
     else:
         shapes = _deformation_shapes(preset, models, V, F, kind, say)
-    center, diagonal = (V.min(axis=0) + V.max(axis=0)) / 2.0, float(np.linalg.norm(np.ptp(V, axis=0)))
+    center, diagonal = (V.min(axis=0) + V.max(axis=0)) / 2.0, bbox_diagonal(V)
     for (config, name), shape in shapes.items():
         reach = float(np.abs(shape.X - center).max())
         if not reach <= MAX_SPAN * diagonal:  # NaN too: polyscope's lookAt fails, every image is blank

@@ -519,12 +519,16 @@ class ViewerState:
 
     # --------------------------------------------------------------- settings
 
-    def set_overlay(self, name: str | None) -> None:
-        """Show one of :data:`app.overlays.OVERLAYS` on the prediction, or none."""
+    def set_overlay(self, name: str | None, colormap: str | None = None,
+                    vminmax: tuple[float, float] | None = None) -> None:
+        """Show one of :data:`app.overlays.OVERLAYS` on the prediction, or none; ``colormap`` and ``vminmax``
+        (a preset's) set its colours (default: the colormap kept, the overlay's own range)."""
         if name not in (None, *overlays.OVERLAYS):
             raise ValueError(f"unknown overlay {name!r}; valid overlays are {', '.join(overlays.OVERLAYS)}")
-        if name != self.overlay:
-            self.overlay_range = None  # a range set for one overlay means nothing for another
+        if name != self.overlay or vminmax is not None:
+            self.overlay_range = vminmax  # a range set for one overlay means nothing for another
+        if colormap is not None:
+            self.overlay_cmap = colormap
         self.overlay = name
         if name in overlays.NEEDS_GROUND_TRUTH and not self.show_ground_truth:
             self.set_ground_truth(True)

@@ -53,6 +53,7 @@ def _register(name: str, points: np.ndarray, faces: np.ndarray, **options):
     mesh.set_selection_mode("faces_only")
     return mesh
 
+
 class UVView:
     """The polyscope structures of one inspection; every call on the main thread."""
 

@@ -113,13 +113,15 @@ class Viewer:
         self.mesh_folder, self.mesh_type = MESH_FOLDER, MESH_FILE_TYPES[0]  # what "Save mesh" writes
 
     def _saved(self, write: Callable[[], list[Path]]) -> list[Path]:
-        """Run ``write`` and say which files it wrote, or why it could not (an error message, nothing raised)."""
+        """Run ``write`` and say which files it wrote (if any), or why it could not (an error message, nothing
+        raised)."""
         try:
             paths = write()
         except (NJFError, OSError) as e:
             self.state.say(str(e), ERROR)
             return []
-        self.state.say(f"saved {', '.join(map(str, paths))}")
+        if paths:
+            self.state.say(f"saved {', '.join(map(str, paths))}")
         return paths
 
     def save_mesh(self) -> list[Path]:
@@ -567,15 +569,10 @@ class Viewer:
         psim.EndDisabled()
         psim.SameLine()
         if psim.Button("Save scene as preset"):
-            try:
-                written = session.save(state, session.path or "presets/saved", views.capture())
-            except (NJFError, OSError) as e:
-                state.say(str(e), ERROR)
-            else:
-                if written is None:
-                    state.say(f"{session.confirming} exists: press Save scene as preset again to replace it", WARNING)
-                else:
-                    state.say(f"saved {written}")
+            self._saved(lambda: [p for p in [session.save(state, session.path or "presets/saved", views.capture())]
+                                 if p is not None])
+            if session.confirming is not None:
+                state.say(f"{session.confirming} exists: press Save scene as preset again to replace it", WARNING)
         _, session.view_name = psim.InputText("view name", session.view_name)
         psim.SameLine()
         if psim.Button("Save view"):

@@ -82,7 +82,7 @@ def _texture_coordinates(path: str, F, n: int, repair):
 
 def _cmd_prepare(args) -> int:
     from .features import FeatureOptions
-    from .mesh import _count, load_checked
+    from .mesh import counted, load_checked
     from .preprocess import prepare
 
     V, F, report, repair = load_checked(args.mesh, repair=args.repair, repair_option="--repair")
@@ -92,7 +92,7 @@ def _cmd_prepare(args) -> int:
     mesh = prepare(V, F, FeatureOptions(wks_dim=args.wks_dim, n_eigen=args.n_eigen), backend=args.backend,
                    progress=lambda stage: print(f"  {stage}...", flush=True))
     stages = ", ".join(f"{k} {1000 * v:.0f} ms" for k, v in mesh.timings.items())
-    components = _count(mesh.ops.n_components, "vertex-connected component")
+    components = counted(mesh.ops.n_components, "vertex-connected component")
     say(f"{args.mesh}: {len(V)} vertices, {len(F)} faces, {components}; "
         f"{'cache hit' if mesh.cache_hit else 'computed' if mesh.cache_error else 'computed and cached'} ({stages}; "
         f"total {1000 * (time.perf_counter() - t):.0f} ms, backend {mesh.solver.backend})")

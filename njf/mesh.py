@@ -73,7 +73,7 @@ _MAX_ERROR_CHARS = 300
 # Reports
 
 
-def _count(n: int, singular: str, plural: str | None = None) -> str:
+def counted(n: int, singular: str, plural: str | None = None) -> str:
     """``"1 face"`` / ``"3 faces"``."""
     return f"{n} {singular if n == 1 else (plural or singular + 's')}"
 
@@ -141,20 +141,20 @@ class MeshReport:
         checks = [
             (self.n_vertices == 0, "no vertices", "fatal"),
             (self.n_faces == 0, "no faces", "fatal"),
-            (self.nonfinite_vertices, _count(self.nonfinite_vertices, "vertex with non-finite coordinates",
+            (self.nonfinite_vertices, counted(self.nonfinite_vertices, "vertex with non-finite coordinates",
                                              "vertices with non-finite coordinates"), "fatal"),
-            (self.out_of_range_faces, _count(self.out_of_range_faces, "face with out-of-range vertex indices",
+            (self.out_of_range_faces, counted(self.out_of_range_faces, "face with out-of-range vertex indices",
                                              "faces with out-of-range vertex indices"), "fatal"),
-            (self.zero_area_faces, _count(self.zero_area_faces, "zero-area face"), "blocking"),
-            (self.duplicate_faces, _count(self.duplicate_faces, "duplicate face"), "blocking"),
-            (self.unreferenced_vertices, _count(self.unreferenced_vertices, "unreferenced vertex",
+            (self.zero_area_faces, counted(self.zero_area_faces, "zero-area face"), "blocking"),
+            (self.duplicate_faces, counted(self.duplicate_faces, "duplicate face"), "blocking"),
+            (self.unreferenced_vertices, counted(self.unreferenced_vertices, "unreferenced vertex",
                                                 "unreferenced vertices"), "blocking"),
-            (self.non_triangle_faces, _count(self.non_triangle_faces, "non-triangle face") + " (fan-triangulated)",
+            (self.non_triangle_faces, counted(self.non_triangle_faces, "non-triangle face") + " (fan-triangulated)",
              "warning"),
-            (self.nonmanifold_edges, _count(self.nonmanifold_edges, "non-manifold edge"), "warning"),
-            (self.nonmanifold_vertices, _count(self.nonmanifold_vertices, "non-manifold vertex",
+            (self.nonmanifold_edges, counted(self.nonmanifold_edges, "non-manifold edge"), "warning"),
+            (self.nonmanifold_vertices, counted(self.nonmanifold_vertices, "non-manifold vertex",
                                                "non-manifold vertices"), "warning"),
-            (self.inconsistent_orientation, _count(self.inconsistent_orientation, "edge with inconsistent orientation",
+            (self.inconsistent_orientation, counted(self.inconsistent_orientation, "edge with inconsistent orientation",
                                                    "edges with inconsistent orientation"), "warning"),
         ]
         return [(phrase, severity) for present, phrase, severity in checks if present]
@@ -187,9 +187,9 @@ class MeshReport:
     def summary(self) -> str:
         """One line: sizes, edge-connected components, boundary loops and problems."""
         merged = f" (merged from {self.stl_corners} STL corners)" if self.stl_corners > self.n_vertices else ""
-        head = (f"{self.name}: {_count(self.n_vertices, 'vertex', 'vertices')}{merged}, "
-                f"{_count(self.n_faces, 'face')}, {_count(self.components, 'edge-connected component')}, "
-                f"{_count(self.boundary_loops, 'boundary loop')}")
+        head = (f"{self.name}: {counted(self.n_vertices, 'vertex', 'vertices')}{merged}, "
+                f"{counted(self.n_faces, 'face')}, {counted(self.components, 'edge-connected component')}, "
+                f"{counted(self.boundary_loops, 'boundary loop')}")
         return f"{head}; " + ("no problems" if self.ok else "problems: " + ", ".join(self.problems()))
 
 
@@ -235,7 +235,7 @@ class RepairReport:
             (self.dropped_duplicate, "duplicate face", None),
             (self.dropped_unreferenced, "unreferenced vertex", "unreferenced vertices"),
         ]
-        dropped = [_count(n, singular, plural) for n, singular, plural in parts if n]
+        dropped = [counted(n, singular, plural) for n, singular, plural in parts if n]
         return "repaired: dropped " + ", ".join(dropped) if dropped else "repair: nothing to drop"
 
     @property
@@ -551,7 +551,7 @@ def _check_min(counts: np.ndarray, minimum: int, what: str, unit: str) -> None:
     short = np.flatnonzero(counts < minimum)
     if short.size:
         i = int(short[0])
-        raise ValueError(f"{what} {i + 1} has {_count(int(counts[i]), unit)} (truncated or malformed file)")
+        raise ValueError(f"{what} {i + 1} has {counted(int(counts[i]), unit)} (truncated or malformed file)")
 
 
 def _vertex_rows(rows: list[str]) -> np.ndarray:
@@ -730,7 +730,7 @@ def read_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, int]:
     except Exception as err:  # any parser failure, ours or trimesh's, becomes one line
         raise MeshError(f"{path}: cannot read {ext[1:].upper()} file: {_one_line(err)}") from None
     if len(F) == 0:
-        raise MeshError(f"{path}: no faces (a point cloud of {_count(len(V), 'vertex', 'vertices')})" if len(V) else
+        raise MeshError(f"{path}: no faces (a point cloud of {counted(len(V), 'vertex', 'vertices')})" if len(V) else
                         f"{path}: no vertices or faces (truncated, or not a {ext[1:].upper()} file)")
     return np.ascontiguousarray(V, dtype=np.float64).reshape(-1, 3), np.ascontiguousarray(F, dtype=np.int64), n_poly
 
