@@ -13,7 +13,8 @@ so every method is framed, clipped and grounded identically), it writes into ``D
 * ``{view}_{configuration}_{method}.png`` for every view x configuration x method;
 * ``{view}_{configuration}_composite.png``: the methods side by side, labelled;
 * ``colorbar.png`` when the preset has an overlay: matplotlib, with the colours read
-  from the same colormap file polyscope draws with and the overlay's range;
+  from the same colormap file polyscope draws with and the overlay's range, as wide
+  as one image (at least 800 px);
 * ``turntable/{configuration}_{method}/NNNN.png`` (and ``.mp4`` with ``--mp4``, which
   needs the ``video`` extra, imageio-ffmpeg): the first view orbiting the scene's
   vertical axis.
@@ -56,7 +57,9 @@ DEFAULT_VIEW = "default"
 _LABEL_COLOR = (38, 38, 38)
 _CHECKERS = 16  # checkerboard squares across the patch
 _CHECKER_COLORS = ((0.96, 0.96, 0.96), (0.45, 0.52, 0.66))
-_COLORBAR_SIZE, _COLORBAR_DPI = (1200, 240), 200
+#: A colorbar image is 5:1, at 200 dpi when 1200 px wide (its text scales with it), and at least
+#: ``_COLORBAR_MIN_WIDTH`` px wide so its 6-point tick labels stay legible (9 px tall there).
+_COLORBAR_ASPECT, _COLORBAR_DPI_PER_PX, _COLORBAR_MIN_WIDTH = 5, 200 / 1200, 800
 #: What a colorbar says it shows, per overlay.
 COLORBAR_LABELS = {"distortion": "distortion max(σ1, 1/σ2)", "inverted": "folded triangles (1: folded)",
                    "jacobian error": "jacobian error ‖J − J_gt‖_F per triangle",
@@ -451,7 +454,8 @@ def composite(images: list[np.ndarray], labels: list[str], background) -> np.nda
     return np.asarray(canvas)
 
 
-def colorbar(path, colormap: str, vminmax: tuple[float, float], label: str, transparent: bool = False):
+def colorbar(path, colormap: str, vminmax: tuple[float, float], label: str, transparent: bool = False,
+             width: int = 1200):
     """A horizontal colorbar PNG, written atomically, with exactly the colours of ``colormap``'s file.
 
     Parameters
@@ -462,6 +466,8 @@ def colorbar(path, colormap: str, vminmax: tuple[float, float], label: str, tran
     vminmax : (float, float)
     label : str
     transparent : bool
+    width : int
+        Pixels across (at least 800: smaller is raised to it); the height is a fifth of it.
 
     Returns
     -------
@@ -476,7 +482,8 @@ def colorbar(path, colormap: str, vminmax: tuple[float, float], label: str, tran
 
     from njf.atomic import write_bytes_atomic
 
-    (w, h), dpi = _COLORBAR_SIZE, _COLORBAR_DPI
+    w = max(int(width), _COLORBAR_MIN_WIDTH)
+    h, dpi = round(w / _COLORBAR_ASPECT), w * _COLORBAR_DPI_PER_PX
     fig = MplFigure(figsize=(w / dpi, h / dpi), dpi=dpi)
     FigureCanvasAgg(fig)
     left, bottom, width, height = _COLORBAR_AXES
@@ -592,7 +599,7 @@ def render(preset: Preset, out, say=print) -> list[Path]:
     if preset.overlay is not None:
         spec = preset.overlay
         wrote(colorbar(out / "colorbar.png", spec.colormap, spec.vminmax(), COLORBAR_LABELS[spec.name],
-                       preset.transparent)[0])
+                       preset.transparent, preset.resolution[0])[0])
     turntable = preset.turntable
     if turntable.frames:
         for config in preset.configurations:

@@ -155,9 +155,12 @@ def test_the_colorbar_shows_the_overlay_colormap_and_range(rendered, tmp_path):
     assert spec.vminmax() == (0.0, 5.0)
     colors = np.round(255 * shaders.colormap_colors(spec.colormap)).astype(int)
     _, (left, top, right, bottom) = render.colorbar(tmp_path / "bar.png", spec.colormap, spec.vminmax(),
-                                                    render.COLORBAR_LABELS[spec.name])
+                                                    render.COLORBAR_LABELS[spec.name], width=W)
     assert (tmp_path / "bar.png").read_bytes() == (folder / "colorbar.png").read_bytes()
     pixels = png(folder / "colorbar.png")[..., :3].astype(int)
+    assert pixels.shape[:2] == (160, 800)  # a 160 px render's colorbar is raised to 800 px, legible
+    render.colorbar(tmp_path / "wide.png", spec.colormap, spec.vminmax(), "x", width=2400)
+    assert png(tmp_path / "wide.png").shape[:2] == (480, 2400)  # it followed --width (it was always 1200 x 240)
     row = pixels[(top + bottom) // 2]
     np.testing.assert_array_equal(row[left + 2], colors[0])  # the low end is the colormap's first colour
     np.testing.assert_array_equal(row[right - 3], colors[-1])  # the high end its last
