@@ -49,7 +49,8 @@ class InferenceOptions:
     background : bool
         With ``compile``: compile in a background thread and run eager until it is done, so
         that a viewer shows the mesh at once (compiling takes 3-12 s in a fresh process, most
-        of it torch.compile's own start-up). :meth:`Predictor.wait_compiled` waits for it.
+        of it torch.compile's own start-up). :meth:`Predictor.wait_compiled` waits for it, and
+        so does the interpreter at exit.
     """
 
     dtype: str = "float32"
@@ -173,6 +174,16 @@ class _CompileGate:
 _GATE = _CompileGate()
 
 
+#: The name of a :class:`Predictor`'s background compilation thread.
+COMPILE_THREAD = "njf-compile"
+
+
+def compilations_running() -> int:
+    """Background compilations still running in this process; the interpreter waits for them at exit
+    (torch.compile cannot be stopped, and leaving one behind aborts the process)."""
+    return sum(t.name == COMPILE_THREAD and t.is_alive() for t in threading.enumerate())
+
+
 def outside_compilation():
     """Context manager for calls of torch modules from a thread beside the live path: waits while a
     :class:`Predictor` compiles (see :class:`_CompileGate`), and keeps a compilation from starting meanwhile."""
@@ -252,8 +263,12 @@ class Predictor:
             # Freezing lets Inductor constant-fold and prepack the weights (oneDNN) for this one shape.
             compiled = torch.compile(chunk_net, dynamic=False)
             if opts.background:
-                self._compiler = threading.Thread(target=self._warm_up, args=(compiled,), name="njf-compile",
-                                                  daemon=True)
+                # Not a daemon: a daemon thread still compiling when the interpreter exits runs on while torch's
+                # operators are torn down, and the process aborts ("terminate called without an active
+                # exception", exit status 134: 1 of 4 runs of a script that returned right after creating a
+                # predictor, 5 of 6 of one that swapped the viewer's triangulation). The interpreter waits for
+                # it instead, at most the compilation's 10 s or so (see :func:`compilations_running`).
+                self._compiler = threading.Thread(target=self._warm_up, args=(compiled,), name=COMPILE_THREAD)
                 self._compiler.start()
             else:
                 self._warm_up(compiled)

@@ -1,6 +1,8 @@
 """The MLP, PointNet, NJF module and the live predictor."""
+import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -213,6 +215,37 @@ def test_background_compilation_predicts_at_once_and_swaps_in_the_compiled_modul
     pred = Predictor(net, spot, InferenceOptions(compile=True, chunk=2048, background=True))
     assert not pred.wait_compiled(60) and pred.compile_error == "no C++ compiler" and not pred.compiling
     np.testing.assert_array_equal(pred.predict(z), ref)
+
+
+EXIT_DURING_COMPILATION = """
+import atexit
+import numpy as np, torch
+from njf.features import FeatureOptions
+from njf.inference import InferenceOptions, Predictor, compilations_running
+from njf.model import JacobianMLP
+from njf.preprocess import prepare
+from njf.shapes import sphere
+torch.set_num_threads(1)
+mesh = prepare(*sphere(2), FeatureOptions(wks_dim=4, n_eigen=8), cache_dir=False)
+pred = Predictor(JacobianMLP(mesh.features.shape[1], 3), mesh, InferenceOptions(compile=True, background=True))
+atexit.register(lambda: print("at exit:", compilations_running(), pred.compiled, flush=True))
+print("returning:", compilations_running(), flush=True)
+"""
+
+
+def test_the_interpreter_waits_for_a_background_compilation_at_exit():
+    """A script that returns while its predictor compiles: the compilation finishes before the interpreter
+    tears torch down. As a daemon thread it ran on into the teardown, and the process aborted ("terminate called
+    without an active exception", exit status 134) in 1 of 4 such runs, 5 of 6 after a viewer's triangulation
+    swap; the atexit line said "1 False" (still compiling)."""
+    run = subprocess.run([sys.executable, "-c", EXIT_DURING_COMPILATION], capture_output=True, text=True,
+                         timeout=600, cwd=Path(__file__).resolve().parents[1])
+    assert run.returncode == 0, run.stderr[-2000:]
+    returning, at_exit = run.stdout.split("\n")[:2]
+    # Finished or failed (Inductor refuses new work once the interpreter shuts down: the thread then ends at once,
+    # eager), but no longer running.
+    assert returning == "returning: 1" and at_exit in ("at exit: 0 True", "at exit: 0 False")
+    assert "terminate called" not in run.stderr
 
 
 def test_pointnet_is_permutation_invariant():
