@@ -555,6 +555,22 @@ def test_default_scene_is_the_critter_arap_preset_at_rest(monkeypatch):
     assert cli.run_default() == 0 and seen["args"] == () and "preset" not in seen["kw"]
 
 
+def test_view_says_it_waits_for_a_compilation_at_exit(monkeypatch, capsys, tmp_path):
+    """The window closed while a live path compiles: the interpreter waits for it (leaving it behind aborted the
+    process), and the command says why it has not exited yet; nothing is said when none runs."""
+    import njf.inference
+    from app import cli, recent, viewer
+
+    monkeypatch.setattr(recent, "default_path", lambda: tmp_path / "recent.json")
+    for name in ("check_display", "init", "run"):
+        monkeypatch.setattr(viewer, name, lambda *a, **k: None)
+    for running, said in ((1, True), (0, False)):
+        monkeypatch.setattr(njf.inference, "compilations_running", lambda: running)
+        assert cli.start(ViewerOptions(compile=False, threads=1), resolution="coarse") == 0
+        line = "view: finishing the live path's compilation before exiting (torch.compile cannot be stopped)"
+        assert (line in capsys.readouterr().err) is said
+
+
 def test_a_failed_background_compilation_is_said_once_and_the_frames_stay_eager(monkeypatch):
     """The viewer compiles its live path in the background (the mesh shows at once); a failure arrives after
     the scene opened, as one warning, and the frames go on eager."""
