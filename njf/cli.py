@@ -216,7 +216,8 @@ def _in_flags(message: str, parser: argparse.ArgumentParser, args: argparse.Name
     quoted ``'seed'`` a handle's name.
     """
     command, actions = _command(parser, args)
-    flags = {a.dest: a.option_strings[-1] for a in actions if a.option_strings and a.option_strings[-1][:2] == "--"}
+    # The first long flag: a boolean option's is the one that sets it (``--compile``, not ``--no-compile``).
+    flags = {a.dest: long[0] for a in actions if (long := [o for o in a.option_strings if o[:2] == "--"])}
     message = re.sub(r"^[A-Z]\w*Options: ", f"{command}: ", message)
     message = re.sub(r"option '(\w+)'", lambda m: f"option {flags[m[1]]}" if m[1] in flags else m[0], message)
     message = re.sub(r"(?:^|(?<=: ))([a-z]\w*)(?= must\b)", lambda m: flags.get(m[1], m[1]), message)

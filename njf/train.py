@@ -188,7 +188,7 @@ class TrainOptions:
                                 (self.precision == "float32" or self.arch == "njf"),
                                 f"one of {', '.join(PRECISIONS)} (bfloat16 only for the njf arch)"),
                                ("compile", isinstance(self.compile, bool) and (not self.compile or self.arch == "njf"),
-                                "a bool (true only for the njf arch)"),
+                                "a bool, and false unless arch is 'njf' (only the njf network is compiled)"),
                                ("epochs", self.epochs >= 1, "at least 1"), ("batch", self.batch >= 1, "at least 1"),
                                ("lr", 0 < self.lr <= MAX_LR, f"in (0, {MAX_LR:g}]"),
                                ("min_lr", 0 < self.min_lr <= self.lr, "in (0, lr]"),

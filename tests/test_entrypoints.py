@@ -542,7 +542,11 @@ def test_option_errors_name_the_flags_the_user_typed(tmp_path, capsys):
               '{"a": [99999999999999999999999]}'],  # an OverflowError traceback
              "--handles: handle 'a' has vertex indices outside 0..2"),
             (["generate", "arap", "--out", tmp_path / "g", "--mesh", tmp_path / "m.obj", "--handles", "[1, 2]"],
-             "--handles: expected a non-empty mapping of handle names to vertex index lists")):  # "no such file"
+             "--handles: expected a non-empty mapping of handle names to vertex index lists"),  # "no such file"
+            (["train", "--data", tmp_path / "d", "--out", tmp_path / "m.safetensors", "--arch", "global-mlp",
+              "--compile"],  # named --no-compile, the other flag of the option
+             "train: option --compile must be a bool, and false unless arch is 'njf' (only the njf network is "
+             "compiled), got True")):
         rc, err = run_main(command, capsys)
         assert assert_clean(rc, err, expected.split()[0], str(command[:2])) == f"error: {expected}"
 

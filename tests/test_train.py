@@ -441,7 +441,7 @@ def test_options_are_typed():
         TrainOptions(schedule="step")
     with pytest.raises(OptionsError, match=r"'precision' must be one of float32, bfloat16 \(bfloat16 only for the njf"):
         TrainOptions(arch="global-mlp", precision="bfloat16")
-    with pytest.raises(OptionsError, match=r"'compile' must be a bool \(true only for the njf arch\)"):
+    with pytest.raises(OptionsError, match=r"'compile' must be a bool, and false unless arch is 'njf' \(only the njf network is compiled\)"):
         TrainOptions(arch="global-mlp", compile=True)
     with pytest.raises(OptionsError, match=r"'lr' must be in \(0, 1\], got inf"):
         TrainOptions(lr=math.inf)
