@@ -651,12 +651,13 @@ def with_overrides(preset: Preset, width=None, height=None, supersample=None, tr
 
 
 def _cmd_render(args) -> int:
+    from njf.cli import say
     from njf.runtime import set_threads
 
     set_threads(args.threads)
     preset = with_overrides(load_preset(args.preset), args.width, args.height, args.supersample, args.transparent,
                             args.turntable, args.mp4)
-    render(preset, args.out)
+    render(preset, args.out, say)  # one escaped line each, long numbers shortened (as every command prints)
     return 0
 
 

@@ -8,6 +8,7 @@ again to show that two runs write identical bytes. Skipped where EGL cannot star
 from __future__ import annotations
 
 import json
+import re
 import os
 import subprocess
 import sys
@@ -269,6 +270,22 @@ def test_a_handle_target_too_far_to_frame_is_refused(tiny, tmp_path):
     with pytest.raises(NJFError, match=r"^configuration 'far', method 'njf': the shape reaches .* from the mesh's "
                                        r"centre, more than 100 times its diagonal \(.*\); no view can frame it$"):
         render.compute(preset, say=lambda line: None)
+
+
+def test_render_prints_one_line_each_with_long_numbers_shortened(tiny, tmp_path, capsys):
+    """render printed its lines with print: a handle moved 1e30 gave a note with a 33-digit percentage."""
+    from types import SimpleNamespace
+
+    folder, _ = filled_in("critter-arap", tiny, tmp_path)
+    d = json.loads((folder / "preset.json").read_text())
+    d["configurations"], d["methods"] = {"far": {"head": [0.0, 1e30, 0.0]}}, d["methods"][:1]
+    write_json(folder / "preset.json", d)
+    args = SimpleNamespace(preset=str(folder), out=str(tmp_path / "fig"), threads=1, width=None, height=None,
+                           supersample=None, transparent=False, turntable=None, mp4=False)
+    with pytest.raises(NJFError, match="no view can frame it"):
+        render._cmd_render(args)
+    notes = [line for line in capsys.readouterr().out.splitlines() if line.startswith("note: far, njf: ")]
+    assert len(notes) == 1 and re.search(r"moved 1e\+30, \d{8}\.\.\. \(33 digits\)% of the farthest", notes[0])
 
 
 def test_a_turntable_that_would_look_straight_down_is_refused_before_any_still():
