@@ -694,8 +694,9 @@ def save_mesh(path: str | os.PathLike, V: np.ndarray, F: np.ndarray, UV: np.ndar
     V : (n, 3) float ndarray
     F : (m, 3) int ndarray
     UV : (n, 2) or (m, 3, 2) float ndarray, optional
-        Texture coordinates per vertex (``f a/a b/b c/c``) or per face corner, seams included (``vt`` ``3i+1..3i+3``
-        for face ``i``), written as the ``vt`` of an ``.obj``.
+        Texture coordinates per vertex (``f a/a b/b c/c``) or per face corner, seams included, written as the
+        ``vt`` of an ``.obj``: per corner, one ``vt`` line for each distinct value in order of first use (spot.obj's
+        3,225 came back as 17,568, one per corner).
 
     Raises
     ------
@@ -721,8 +722,15 @@ def save_mesh(path: str | os.PathLike, V: np.ndarray, F: np.ndarray, UV: np.ndar
         rows += [f"f {a} {b} {c}" for a, b, c in (F + 1).tolist()]
     else:  # trimesh's OBJ export of texture coordinates names a material file it does not write
         UV = np.asarray(UV, dtype=np.float64)
-        rows += [f"vt {u!r} {v!r}" for u, v in UV.reshape(-1, 2).tolist()]
-        T = np.arange(1, 3 * len(F) + 1).reshape(-1, 3) if UV.ndim == 3 else F + 1
+        if UV.ndim == 3:
+            values, first, T = np.unique(UV.reshape(-1, 2), axis=0, return_index=True, return_inverse=True)
+            order = np.argsort(first)
+            rank = np.empty_like(order)
+            rank[order] = np.arange(len(order))
+            UV, T = values[order], rank[T.reshape(-1)].reshape(-1, 3) + 1
+        else:
+            T = F + 1
+        rows += [f"vt {u!r} {v!r}" for u, v in UV.tolist()]
         rows += [f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip((F + 1).tolist(), T.tolist())]
     with atomic_path(path) as tmp:
         Path(tmp).write_text("\n".join(rows) + "\n")

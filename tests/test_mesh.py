@@ -683,6 +683,8 @@ def test_check_out_keeps_texture_coordinates_bit_for_bit(tmp_path, capsys):
     assert (rc, err, out[-1]) == (0, [], f"wrote {tmp_path / 'spot.obj'} (with the texture coordinates)")
     before, after = read_uv(spot), read_uv(tmp_path / "spot.obj")
     assert before.corners.shape == (5856, 3, 2) and np.array_equal(after.corners, before.corners)
+    written = (tmp_path / "spot.obj").read_text().splitlines()
+    assert sum(line.startswith("vt ") for line in written) == 3225  # one per distinct value, as read (was 17,568)
     rc, out, err = run_cli(["check", spot, "--out", tmp_path / "spot.ply"], capsys)
     assert (rc, out[-1]) == (0, f"wrote {tmp_path / 'spot.ply'}")
     assert err == [f"note: {tmp_path / 'spot.ply'}: PLY holds no texture coordinates, so those of {spot} are not "
