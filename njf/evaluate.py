@@ -639,7 +639,9 @@ def _json_arg(text: str | None, flag: str):
     try:
         value = parse_json(source)
     except json.JSONDecodeError as e:
-        raise NJFError(f"{flag}: neither a JSON file nor valid JSON ({e.msg} at character {e.pos})") from None
+        # Some of json's messages end in "at" already ("Invalid control character at").
+        raise NJFError(f"{flag}: neither a JSON file nor valid JSON ({e.msg.removesuffix(' at')} at character "
+                       f"{e.pos})") from None
     except UnicodeDecodeError:
         raise NJFError(f"{flag} {text}: not a JSON file (not UTF-8 text)") from None
     if value is None:  # would read as the flag not given: the rest pose, silently

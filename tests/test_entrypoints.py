@@ -616,6 +616,14 @@ def test_json_nested_too_deeply_is_one_line(model, data, tmp_path, capsys):
         assert assert_clean(rc, err, "nested", str(command[:2])) == expected
 
 
+def test_a_raw_newline_in_inline_json_is_named_once(model, data, tmp_path, capsys):
+    """json's own message ends in "at": the line said "Invalid control character at at character 6"."""
+    rc, err = run_main(["predict", "--model", model, "--mesh", data / "source.obj", "--handles",
+                        '{"head\n": [0, 0, 0]}', "--out", tmp_path / "o.obj"], capsys)
+    assert assert_clean(rc, err, "control", "predict") == ("error: --handles: neither a JSON file nor valid JSON "
+                                                            "(Invalid control character at character 6)")
+
+
 def test_network_sizes_beyond_the_machine_are_one_line(data, tmp_path, capsys):
     """--hidden 1000000 was a traceback (torch asked for 4 TB); --layers 100000 built layers for minutes."""
     for flags, expected in ((["--hidden", 10**6],
