@@ -856,7 +856,8 @@ class _UvJob:
                                  for label, V, F in sources],
                      "z": {"kind": "pointnet", "points": options.points,
                            "features": dataclasses.asdict(self._features)},
-                     "params": dataclasses.asdict(options), "seed": int(seed), "count": int(count)}
+                     "params": dataclasses.asdict(options), "seed": int(seed), "count": int(count),
+                     "alignment": ds.UV_ALIGNMENT}
         self._point_shape = ds.point_shape(self.spec["z"])
 
     def draw(self, rng: np.random.Generator) -> _Outcome:

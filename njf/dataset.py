@@ -30,9 +30,10 @@ Layout of ``uv`` sets
     ``{"format", "version", "kind": "uv", "sources": [{"label", "hash",
     "vertices", "faces"}, ...], "z": {"kind": "pointnet", "points": P,
     "features": {njf.features.FeatureOptions fields}}, "params", "seed",
-    "count"}``: the source meshes patches were grown on (``hash``:
-    :func:`njf.mesh.mesh_hash`), and the PointNet input of each sample:
-    ``P`` points of ``6 + wks_dim`` numbers. There is no ``source.obj``.
+    "count", "alignment": UV_ALIGNMENT}``: the source meshes patches were
+    grown on (``hash``: :func:`njf.mesh.mesh_hash`), the PointNet input of
+    each sample: ``P`` points of ``6 + wks_dim`` numbers, and how the patches
+    were laid onto the plane (:data:`UV_ALIGNMENT`). There is no ``source.obj``.
 ``DIR/samples/000123.npz``
     The members of :data:`UV_SAMPLE_ARRAYS`: ``V`` (n, 3) float64, the patch
     moved onto the ``xy`` plane (:func:`njf.uvdata.align_to_plane`); ``F``
@@ -79,6 +80,10 @@ KINDS = ("arap", "pose", "uv")
 #: Most samples a data set may have: readers list every index below ``count``, so an edited
 #: ``count`` of 10**12 would otherwise take all memory and hours instead of being refused.
 MAX_COUNT = 10_000_000
+#: How the patches of a ``uv`` set lie in the plane (:func:`njf.uvdata.align_to_plane`), recorded in its
+#: ``dataset.json``: sets made before the in-plane sign was fixed (no ``alignment`` entry) hold patches turned
+#: by 180 degrees against the ones this version grows, so they are refused rather than mixed or trained on.
+UV_ALIGNMENT = "principal axes; x to the positive third moment"
 SPEC_FILE = "dataset.json"
 SOURCE_FILE = "source.obj"
 MANIFEST_FILE = "manifest.json"
@@ -375,6 +380,10 @@ def read_spec(path: str | os.PathLike) -> dict:
         bad.append(f"count (1 to {MAX_COUNT:,}) or seed (at least 0)")
     if bad:
         raise DatasetError(f"{path}: corrupt data set description (missing or mistyped {', '.join(bad)})")
+    if spec["kind"] == "uv" and spec.get("alignment") != UV_ALIGNMENT:
+        raise DatasetError(f"{path}: its patches were laid onto the plane another way (alignment "
+                           f"{spec.get('alignment', 'before the in-plane sign was fixed')!r}; this version: "
+                           f"{UV_ALIGNMENT!r}); generate the set again")
     _check_z_spec(path, spec.get("z"), spec["kind"])
     return spec
 

@@ -271,9 +271,12 @@ def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name:
 
 
 def dataset_identity(dataset) -> dict:
-    """The ``dataset.json`` fields that tell datasets apart (recorded by training, checked by ``--split``)."""
-    source = "sources" if dataset.kind == "uv" else "mesh_hash"
-    return {k: dataset.spec[k] for k in ("kind", source, "params", "seed", "count")}
+    """The ``dataset.json`` fields that tell datasets apart (recorded by training, checked by ``--split``).
+
+    A ``uv`` set's include how its patches lie in the plane (:data:`njf.dataset.UV_ALIGNMENT`).
+    """
+    own = ("sources", "alignment") if dataset.kind == "uv" else ("mesh_hash",)
+    return {k: dataset.spec[k] for k in ("kind", *own, "params", "seed", "count")}
 
 
 def split_indices(dataset, description: dict, split: str) -> list[int]:

@@ -246,7 +246,15 @@ def align_to_plane(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray
     ``x`` (largest variance), ``y`` and ``z`` (smallest: the plane's normal).
     ``z`` points to the side of the area-weighted mean face normal, so the
     projection to ``xy`` keeps the triangles' orientation where the patch
-    faces the plane.
+    faces the plane, and ``x`` to the side where the vertices' third moment
+    along it is positive (the sign ``numpy.linalg.eigh`` gives an axis is
+    arbitrary: with it, aligning an aligned patch again turned half of the
+    patches by 180 degrees in their plane, and a network, which is not
+    invariant to that turn, predicted differently for the same patch).
+    The alignment is thus idempotent and the same for any rigid motion of
+    the input, up to rounding, except for a patch whose third moment along
+    ``x`` vanishes (symmetric under the turn, so both alignments show a
+    network the same shape).
 
     Parameters
     ----------
@@ -265,6 +273,7 @@ def align_to_plane(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray
     X = V - center
     axes = np.linalg.eigh(X.T @ X)[1]  # columns by ascending variance
     normal, first = axes[:, 0], axes[:, 2]
+    first = first if np.sum((X @ first) ** 3) >= 0 else -first
     mean_normal = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]).sum(axis=0)
     normal = normal if normal @ mean_normal >= 0 else -normal
     R = np.stack([first, np.cross(normal, first), normal])

@@ -205,6 +205,21 @@ def test_align_to_plane_is_a_proper_rigid_motion_onto_the_best_plane(critter_pat
     assert normals[:, 2].sum() > 0
 
 
+def test_align_to_plane_is_idempotent_and_independent_of_the_patch_placement(sources):
+    """The in-plane sign is fixed by the patch: before, aligning an aligned patch again turned 4 of 8 critter
+    patches by 180 degrees (vertices moved by up to 0.64), and so did a rigid motion of the input."""
+    rng = np.random.default_rng(4)
+    for _, V, F in sources[:2]:
+        grower = uvdata.PatchGrower(V, F, min_faces=20)
+        for _ in range(8):
+            Vp, Fp, _ = grower.grow(int(rng.integers(len(F))), rng.uniform(0.1, 0.3) * grower.diagonal)
+            Va = uvdata.align_to_plane(Vp, Fp)[0]
+            moved = Vp @ random_rotation(rng, 3).T + rng.normal(size=3)
+            for again in (Va, moved):
+                assert np.abs(uvdata.align_to_plane(again, Fp)[0] - Va).max() < 1e-9
+            assert np.sum(Va[:, 0] ** 3) > 0
+
+
 @settings(max_examples=30, deadline=None)
 @given(angle=st.floats(-np.pi, np.pi), shift=st.tuples(st.floats(-5, 5), st.floats(-5, 5)), mirror=st.booleans())
 def test_procrustes_is_a_proper_rigid_motion_that_reduces_the_distance(angle, shift, mirror):
@@ -370,7 +385,11 @@ def test_reader_checks_uv_files(uv_set, tmp_path):
     spec = json.loads((out / "dataset.json").read_text())
     for bad, message in (({**spec, "z": {"kind": "handles", "handles": [{}]}}, "expected kind 'pointnet'"),
                          ({**spec, "z": {**spec["z"], "features": {"wks": 3}}}, "unknown option"),
-                         ({**spec, "sources": [{"label": 1}]}, "sources")):
+                         ({**spec, "sources": [{"label": 1}]}, "sources"),
+                         ({k: v for k, v in spec.items() if k != "alignment"},
+                          r"dataset\.json: its patches were laid onto the plane another way \(alignment 'before the "
+                          r"in-plane sign was fixed'; this version: 'principal axes; x to the positive third moment'\); "
+                          r"generate the set again$")):
         (out / "dataset.json").write_text(json.dumps(bad))
         with pytest.raises(DatasetError, match=message):
             Dataset(out)

@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from njf import datagen
-from njf.checkpoint import load_model
-from njf.dataset import Dataset
+from njf.checkpoint import load_model, save_model
+from njf.dataset import UV_ALIGNMENT, Dataset
 from njf.errors import NJFError
 from njf.evaluate import evaluate, predict
 from njf.mesh import load_mesh
@@ -46,6 +46,19 @@ def test_uv_training_reduces_the_loss_and_writes_a_uv_model(uv_work):
     assert is_uv_model(desc) and model.encoder is not None and model.encoder.in_dim == 6 + 50
     assert desc["z"] == Dataset(data).z_spec and desc["z_standardization"] is None and extras == {}
     assert desc["metrics"]["split"] == "val" and {"L2-V", "L2-J", "flips_avg", "flips_pct"} <= set(desc["metrics"])
+    assert desc["training"]["dataset"]["alignment"] == UV_ALIGNMENT  # which plane alignment the model learned
+
+
+def test_a_model_of_differently_aligned_patches_has_no_split_of_this_set(uv_work, tmp_path):
+    """A model whose training set recorded another plane alignment (or none: made before the in-plane sign was
+    fixed) learned differently turned patches: its validation split of this set is refused."""
+    work, data, result = uv_work
+    model, desc, extras = load_model(result.path)
+    del desc["training"]["dataset"]["alignment"]
+    save_model(tmp_path / "old.safetensors", model, desc, extras)
+    with pytest.raises(NJFError, match="--split val: this model was not trained on this dataset; use --split all"):
+        evaluate(tmp_path / "old.safetensors", data, split="val")
+    assert evaluate(tmp_path / "old.safetensors", data)["samples"] == len(Dataset(data).indices())
 
 
 def test_uv_eval_numbers_equal_the_definitions(uv_work):
