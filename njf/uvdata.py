@@ -271,10 +271,12 @@ def align_to_plane(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray
     """
     center = V.mean(axis=0)
     X = V - center
-    axes = np.linalg.eigh(X.T @ X)[1]  # columns by ascending variance
+    # The axes do not depend on the scale; without it, X.T @ X and the cubes overflowed for coordinates of 1e150.
+    unit = X / (np.abs(X).max() or 1.0)
+    axes = np.linalg.eigh(unit.T @ unit)[1]  # columns by ascending variance
     normal, first = axes[:, 0], axes[:, 2]
-    first = first if np.sum((X @ first) ** 3) >= 0 else -first
-    mean_normal = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]).sum(axis=0)
+    first = first if np.sum((unit @ first) ** 3) >= 0 else -first
+    mean_normal = np.cross(unit[F[:, 1]] - unit[F[:, 0]], unit[F[:, 2]] - unit[F[:, 0]]).sum(axis=0)
     normal = normal if normal @ mean_normal >= 0 else -normal
     R = np.stack([first, np.cross(normal, first), normal])
     return X @ R.T, R, -R @ center

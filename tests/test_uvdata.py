@@ -218,6 +218,9 @@ def test_align_to_plane_is_idempotent_and_independent_of_the_patch_placement(sou
             for again in (Va, moved):
                 assert np.abs(uvdata.align_to_plane(again, Fp)[0] - Va).max() < 1e-9
             assert np.sum(Va[:, 0] ** 3) > 0
+            for scale in (1e200, 1e-150):  # 1e150 overflowed the third moment (a warning, and a turned patch)
+                with np.errstate(over="raise", invalid="raise"):
+                    assert np.abs(uvdata.align_to_plane(scale * moved, Fp)[0] / scale - Va).max() < 1e-9
 
 
 @settings(max_examples=30, deadline=None)
