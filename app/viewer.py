@@ -92,6 +92,7 @@ class Viewer:
         self._scene = None
         self._frame = None
         self._truth = None
+        self._transparency = "none"  # polyscope's transparency mode (see init)
         self._targets: np.ndarray | None = None
         self._selected: int | None = None
         self._drag: Drag | None = None
@@ -267,6 +268,10 @@ class Viewer:
         """Show the ground truth beside the prediction (offset by 1.2 bounding-box widths) or over it."""
         state = self.state
         shown = state.show_ground_truth and state.ground_truth is not None
+        mode = "pretty" if shown and self.layout != "beside" else "none"
+        if mode != self._transparency:
+            ps.set_transparency_mode(mode)
+            self._transparency = mode
         if not shown:
             if ps.has_surface_mesh(TRUTH):
                 ps.remove_surface_mesh(TRUTH)
@@ -664,7 +669,11 @@ def init(backend: str = "auto") -> None:
     ps.set_program_name("NJF Viewer")
     ps.set_up_dir("y_up")
     ps.set_ground_plane_mode("shadow_only")
-    ps.set_transparency_mode("simple")
+    # "none": polyscope's "simple" mode blends every surface without depth order, so opaque meshes showed their back
+    # faces and the flip and selection highlights came out as faint tints of the checkerboard beneath them (measured
+    # (145, 105, 162) where the flip colour is drawn (70, 130, 205)). The overlaid ground truth switches to "pretty"
+    # (depth peeling) while it is shown (Viewer._sync_truth).
+    ps.set_transparency_mode("none")
     ps.set_open_imgui_window_for_user_callback(False)
     # polyscope's own panels are built by Viewer.callback, without its "Selection" window: that opened over the
     # NJF panel on every click on the mesh (a UV scene's triangle selection too) and took the panel's clicks.

@@ -596,6 +596,12 @@ EGL_CLICK = EGL_WINDOW + textwrap.dedent("""
     drawn = np.array([buffer.get_value(i).as_tuple() for i in range(buffer.size())])
     lift = np.linalg.norm(drawn - state.uv.display[F[face]], axis=1)
     assert lift.max() < 0.01, lift  # the 3D view highlights the same triangle, just above the surface
+    P = layout.points[layout.faces]
+    signed = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])[:, 2]
+    flipped = np.flatnonzero(signed < 0)
+    flip = int(flipped[np.argmax(-signed[flipped])])  # the largest flipped triangle of the layout
+    points = viewer.camera().project(np.stack([P[face].mean(axis=0), P[flip].mean(axis=0)]))[0]
+    print("PIXELS", *np.round(points).astype(int).ravel())
     ps.screenshot(sys.argv[2], transparent_bg=False, include_UI=True)
     state.close()
 """)
@@ -615,3 +621,10 @@ def test_egl_click_in_the_layout_selects_the_triangle_in_the_mesh(tmp_path, flip
     assert pixels.shape == (800, 1280, 3) and pixels.std() > 10
     orange = (pixels[:, :, 0] > 200) & (np.abs(pixels[:, :, 1] - 140) < 40) & (pixels[:, :, 2] < 60)
     assert orange.sum() > 20  # the selection markers are drawn
+    # Solid, not blended into the checkerboard: polyscope's "simple" transparency mode drew the selected triangle as
+    # (196, 137, 90), brownish, and a flipped one as (171, 100, 146), purple; now (201, 154, 59) and (59, 115, 191).
+    xs, ys, xf, yf = map(int, next(line for line in run.stdout.splitlines() if line.startswith("PIXELS")).split()[1:])
+    r, g, b = pixels[ys, xs]
+    assert r > 180 and 100 < g < 180 and b < 75, (r, g, b)
+    r, g, b = pixels[yf, xf]
+    assert b > r + 80 and b > g + 30, (r, g, b)
