@@ -351,6 +351,21 @@ def _uv_model(model_path, source: _Mesh, say):
     return UVPredictor(model, desc, source.V, source.F, name=source.name)
 
 
+def has_file_map(path) -> bool:
+    """Whether the mesh file at ``path`` holds texture coordinates a UV scene can show (an ``.obj`` with
+    usable ``vt``)."""
+    from njf.errors import MeshError
+    from njf.uvmap import read_uv
+
+    if Path(path).suffix.lower() != ".obj":
+        return False
+    try:
+        read_uv(path)
+    except (MeshError, OSError):
+        return False
+    return True
+
+
 def _uv_scene(model_path, source: _Mesh | None, uv: str | None, say) -> Scene:
     """A UV scene: the mesh, its file's texture coordinates if any, a UV model's prediction if given."""
     from njf import prepare

@@ -39,7 +39,7 @@ from njf.files import typed_path
 from . import overlays, recent as recent_files
 from .groundtruth import GroundTruth, GroundTruthProcess, GroundTruthSolver, Problem
 from .options import ViewerOptions
-from .scene import Scene, compile_note, inference_options, open_scene, retriangulated
+from .scene import Scene, compile_note, has_file_map, inference_options, open_scene, retriangulated
 from .stats import Stats
 from .uvstate import UVInspection
 from .worker import LatestWorker, error_line
@@ -245,15 +245,20 @@ class ViewerState:
         self._request_ground_truth()
 
     def open(self, mesh=None, model=None, resolution: str | None = None, repair: bool = False,
-             uv: str | None = None) -> None:
+             uv: str | None = None, file_or_slim: bool = False) -> None:
         """Open files in the background; :meth:`poll` swaps the scene in, or reports why not.
 
-        ``uv`` (``"file"``, ``"slim"``, ``"lscm"``) opens the mesh as a UV scene showing that map.
+        ``uv`` (``"file"``, ``"slim"``, ``"lscm"``) opens the mesh as a UV scene showing that map;
+        ``file_or_slim``: ``uv="file"`` shows SLIM's map instead (and says so) for a mesh whose file has none.
         """
         inference = inference_options(self.options.compile)
 
         def job(cancelled):
-            return open_scene(mesh, model, resolution, repair, inference, progress=self._progress, uv=uv), False
+            shown, notes = uv, ()
+            if file_or_slim and uv == "file" and not has_file_map(mesh):
+                shown, notes = "slim", (f"{Path(mesh).name}: no texture coordinates to show; showing SLIM's map",)
+            scene = open_scene(mesh, model, resolution, repair, inference, progress=self._progress, uv=shown)
+            return dataclasses.replace(scene, notes=scene.notes + notes), False
 
         self.loading = "starting"
         self.loading_worker.submit(job)
@@ -274,22 +279,30 @@ class ViewerState:
         self.loading = stage  # one attribute store: safe from the loading thread
 
     def open_path(self, path: str, repair: bool = False, uv: str | None = None) -> None:
-        """Open a model file (``.safetensors``) with its training mesh, or a mesh file with the current model.
+        """Open a model file (``.safetensors``) with its training mesh, or a mesh file.
 
-        In a UV scene, or with ``uv``, a mesh opens as a UV scene (showing ``uv``, else the map shown now).
+        A mesh opens as ``uv`` says: ``None``, like the scene now (a deformation scene with the current
+        model, or a UV scene with its UV model showing the map shown now, SLIM's where a file's map was shown
+        and the new file has none); ``"deformation"``, a deformation scene (with the current model if it is
+        a deformation model); ``"file"``, ``"slim"`` or ``"lscm"``, a UV scene showing that map (with the
+        current UV model, if any).
         """
         path = path.strip()
         if not path:
             self.say("type a mesh or model file to open", WARNING)
             return
         path = str(typed_path(path))
+        uv_model = self.scene.model_path if self.uv is not None else None
         if Path(path).suffix.lower() == ".safetensors":
             self.open(model=path)
-        elif uv is None and self.uv is not None:
+        elif uv == "deformation" or (uv is None and self.uv is None):
+            self.open(mesh=path, model=None if self.uv is not None else self.scene.model_path, repair=repair)
+        elif uv is None:
             shown = self.uv.source
-            self.open(mesh=path, model=self.scene.model_path, repair=repair, uv=None if shown == "model" else shown)
+            self.open(mesh=path, model=uv_model, repair=repair, uv=None if shown == "model" else shown,
+                      file_or_slim=True)
         else:
-            self.open(mesh=path, model=None if uv is not None else self.scene.model_path, repair=repair, uv=uv)
+            self.open(mesh=path, model=uv_model, repair=repair, uv=uv)
 
     def open_dropped(self, paths: list[str], repair: bool = False) -> None:
         """Files dropped onto the window: one mesh, one model, or a model and a mesh to apply it to."""

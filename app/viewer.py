@@ -108,7 +108,7 @@ class Viewer:
         self._window: tuple[int, int] | None = None  # the window size the camera was fitted for
         self._press: tuple[float, float] | None = None  # where a click (not a drag) started
         self._picked: tuple[int, np.ndarray] | None = None  # the prediction's face clicked, barycentric point
-        self._open_uv: str | None = None  # open meshes as UV scenes showing this map
+        self._open_uv: str | None = None  # how meshes open (ViewerState.open_path's uv): like this scene
         self._triangulation = 0
         self.screenshots = ScreenshotSettings()
         self.mesh_folder, self.mesh_type = MESH_FOLDER, MESH_FILE_TYPES[0]  # what "Save mesh" writes
@@ -415,11 +415,9 @@ class Viewer:
         if psim.CollapsingHeader("Open"):
             _, self._path = psim.InputText("file", self._path)
             _, self._repair = psim.Checkbox("repair mesh problems", self._repair)
-            if psim.BeginCombo("open as", "deformation" if self._open_uv is None else
-                               f"UV inspection ({SOURCE_LABELS[self._open_uv]})"):
-                for choice in (None, *UV_CHOICES):
-                    label = "deformation" if choice is None else f"UV inspection ({SOURCE_LABELS[choice]})"
-                    if psim.Selectable(label, self._open_uv == choice):
+            if psim.BeginCombo("open as", _open_as_label(self._open_uv)):
+                for choice in (None, "deformation", *UV_CHOICES):
+                    if psim.Selectable(_open_as_label(choice), self._open_uv == choice):
                         self._open_uv = choice
                 psim.EndCombo()
             if psim.Button("Open"):
@@ -694,6 +692,13 @@ def init(backend: str = "auto") -> None:
     from . import shaders
 
     shaders.load()  # the figure materials and colormaps (shaders/)
+
+
+def _open_as_label(choice: str | None) -> str:
+    """The Open panel's name for a ``ViewerState.open_path`` ``uv`` choice."""
+    if choice is None:
+        return "like this scene"
+    return "deformation" if choice == "deformation" else f"UV inspection ({SOURCE_LABELS[choice]})"
 
 
 def loop(stop: Callable[[], bool]) -> None:

@@ -485,6 +485,37 @@ def test_recent_files_persist_and_a_corrupt_list_is_ignored(tmp_path, monkeypatc
                                          "a new list starts")
 
 
+def test_the_open_choice_is_honoured_in_uv_scenes(tmp_path, flipped_file):
+    """In a UV model's scene "open as: deformation" opened a UV scene and "UV inspection (SLIM)" dropped the model;
+    in a scene showing a file's map, a mesh without texture coordinates (opened or dropped) was refused."""
+    model = ROOT / "presets" / "uv-patches" / "model.safetensors"
+    other = tmp_path / "other.obj"
+    save_mesh(other, *patch("cap", 200))
+    state = ViewerState(open_scene(flipped_file[0], model_path=model), threaded=False)
+    assert state.uv.source == "model"
+    state.open_path(str(other), uv="slim")
+    state.wait()
+    assert state.scene.model_path == str(model) and state.uv.source == "slim" and "model" in state.uv.sources
+    save_mesh(tmp_path / "critter.obj", *critter("coarse"))
+    state.open_path(str(tmp_path / "critter.obj"), uv="deformation")  # no UV model on a deformation scene
+    state.wait()
+    assert state.scene.mode == "handles" and state.scene.model_path is None and state.uv is None
+    state.close()
+    state = ViewerState(open_scene(flipped_file[0], uv="file"), threaded=False)
+    state.open_dropped([str(other)])
+    state.wait()
+    assert state.scene.label == "other.obj: UV inspection" and state.uv.source == "slim"
+    assert [m.text for m in state.messages if m.level == WARNING] == [
+        "other.obj: no texture coordinates to show; showing SLIM's map"]
+    state.open_path(str(flipped_file[0]))  # a file with texture coordinates shows them again
+    state.wait()
+    assert state.uv.source == "slim"  # like the scene now: SLIM is what it shows
+    state.open_path(str(flipped_file[0]), uv="file")
+    state.wait()
+    assert state.uv.source == "file"
+    state.close()
+
+
 def test_dropped_files_open_a_model_on_a_mesh(tmp_path, files_models):
     state = ViewerState(open_scene(resolution="coarse", inference=EAGER), threaded=False)
     save_mesh(tmp_path / "other.obj", *critter(target_faces=4000))
