@@ -829,14 +829,26 @@ def uv_sources(meshes: Sequence[str], target_faces: int) -> list[tuple[str, np.n
     Parameters
     ----------
     meshes : sequence of str
-        Mesh files (:func:`njf.mesh.load_checked`), labelled by file name.
+        Mesh files (:func:`njf.mesh.load_checked`), labelled by file name, or by the path as given where
+        two files share a name (every sample names its source by the label).
     target_faces : int
         Triangles of the procedural sources: critters ``"critter:N"`` at
         ``target_faces`` and ``4 * target_faces``, and each
         :data:`njf.shapes.PATCH_KINDS` as ``"patch:KIND:N"``.
+
+    Raises
+    ------
+    OptionsError
+        The same file given twice.
     """
     if meshes:
-        return [(Path(path).name, *load_checked(path)[:2]) for path in meshes]
+        resolved = [Path(path).resolve() for path in meshes]
+        for k, path in enumerate(resolved):
+            if path in resolved[:k]:
+                raise OptionsError(f"generate uv: --mesh {meshes[k]} is given more than once")
+        names = [Path(path).name for path in meshes]
+        return [(name if names.count(name) == 1 else str(path), *load_checked(path)[:2])
+                for name, path in zip(names, meshes)]
     from .shapes import PATCH_KINDS, critter, patch
 
     return [*((f"critter:{n}", *critter(target_faces=n)) for n in (target_faces, 4 * target_faces)),

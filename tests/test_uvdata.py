@@ -373,6 +373,21 @@ def test_bad_uv_options_are_one_line_errors(tmp_path, kwargs, message):
         datagen.generate("arap", tmp_path / "a", 1, mesh=["a.obj", "b.obj"], progress=False)
 
 
+def test_uv_sources_of_the_same_name_keep_apart(tmp_path):
+    """Two files named p.obj were both labelled p.obj (a sample's source could not be told), and the same file
+    given twice was taken twice."""
+    paths = []
+    for folder, kind in (("x1", "bumpy"), ("x2", "cap")):
+        (tmp_path / folder).mkdir()
+        paths.append(str(tmp_path / folder / "p.obj"))
+        save_mesh(paths[-1], *patch(kind, 300))
+    save_mesh(tmp_path / "q.obj", *patch("saddle", 300))
+    sources = datagen.uv_sources([*paths, str(tmp_path / "q.obj")], 2000)
+    assert [label for label, _, _ in sources] == [*paths, "q.obj"]
+    with pytest.raises(OptionsError, match=r"^generate uv: --mesh \S*x1/\.\./x1/p\.obj is given more than once$"):
+        datagen.uv_sources([paths[0], str(tmp_path / "x1" / ".." / "x1" / "p.obj")], 2000)
+
+
 def test_reader_checks_uv_files(uv_set, tmp_path):
     out = tmp_path / "set"
     shutil.copytree(uv_set[0], out)
