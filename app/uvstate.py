@@ -268,7 +268,7 @@ class UVInspection:
         if not np.isfinite(uv.corners).all():
             raise NJFError(f"{self.name}: the {SOURCE_LABELS[source]} UV map is not finite")
         if source in ARBITRARY_SCALE:
-            uv = equal_area(ops, uv)
+            uv = equal_area(ops, uv, f"{self.name}: the {SOURCE_LABELS[source]} UV map")
         stats = uv_stats(ops, uv)
         return ShownMap(source, uv, stats, self._flat(uv, stats), time.perf_counter() - t)
 

@@ -256,10 +256,21 @@ def uv_stats(ops: MeshOperators, uv: UVMap) -> UVStats:
     return UVStats(J, metrics.distortion(J), metrics.inverted_2d(J))
 
 
-def equal_area(ops: MeshOperators, uv: UVMap) -> UVMap:
-    """``uv`` scaled so its triangles' total (unsigned) area equals the surface's."""
-    J = corner_jacobians(ops.grad2, ops.F, uv.corners)
+def equal_area(ops: MeshOperators, uv: UVMap, name: str = "the UV map") -> UVMap:
+    """``uv`` scaled so its triangles' total (unsigned) area equals the surface's.
+
+    The area is measured on the map divided by its largest coordinate first: a file's map scaled by 1e200
+    overflowed (distortion ``inf``) and one scaled by 1e-200 underflowed to a false "collapses every triangle".
+
+    Raises
+    ------
+    NJFError
+        ``"{name} collapses every triangle (zero area)"``.
+    """
+    size = float(np.abs(uv.corners).max()) if uv.corners.size else 0.0
+    unit = uv.scaled(1.0 / size) if size > 0.0 else uv
+    J = corner_jacobians(ops.grad2, ops.F, unit.corners)
     uv_area = float(ops.areas @ np.abs(np.linalg.det(J)))
     if not uv_area > 0.0:
-        raise NJFError("the UV map collapses every triangle (zero area)")
-    return uv.scaled(np.sqrt(ops.areas.sum() / uv_area))
+        raise NJFError(f"{name} collapses every triangle (zero area)")
+    return unit.scaled(np.sqrt(ops.areas.sum() / uv_area))

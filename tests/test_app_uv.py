@@ -147,6 +147,12 @@ def test_stats_equal_njf_metrics_on_planted_flips(small_patch, flipped_file):
     scaled = equal_area(ops, UVMap.from_vertices(F, 7.0 * UV))
     J2 = corner_jacobians(ops.grad2, F, scaled.corners)
     assert ops.areas @ np.abs(np.linalg.det(J2)) == pytest.approx(ops.areas.sum(), rel=1e-12)
+    for s in (1e200, 1e-200):  # overflowed (max distortion inf) and underflowed ("collapses every triangle")
+        with np.errstate(over="raise", invalid="raise"):
+            np.testing.assert_allclose(equal_area(ops, UVMap.from_vertices(F, s * UV)).corners, scaled.corners,
+                                       rtol=1e-12, atol=1e-14)
+    with pytest.raises(NJFError, match=r"^p\.obj: the file \(vt\) UV map collapses every triangle \(zero area\)$"):
+        equal_area(ops, UVMap.from_vertices(F, 0.0 * UV), "p.obj: the file (vt) UV map")
 
 
 # ------------------------------------------------------------------ app.uvstate through the state
