@@ -555,8 +555,8 @@ def model_kind(preset: Preset) -> str:
     """``"handles"``, ``"pose"`` or ``"pointnet"`` (UV): the code of the preset's models (all the same)."""
     kinds = {name: (d.get("z") or {}).get("kind", "raw") for name, d in descriptions(preset).items()}
     if not kinds:
-        raise OptionsError("methods: at least one method needs a model file (the reference solvers take its "
-                           "handles or pose)")
+        raise OptionsError("methods: at least one method needs a model file: a deformation model, whose handles or "
+                           "pose the ARAP reference takes, or a UV model for SLIM and LSCM to be compared with")
     if len(set(kinds.values())) > 1:
         raise OptionsError(f"methods: the models' codes differ ({', '.join(f'{k}: {v}' for k, v in kinds.items())})")
     return next(iter(kinds.values()))
@@ -637,10 +637,10 @@ def preset_from_state(state, views: dict[str, View], base: Preset | None = None,
         The scene's model is the untrained default (no file to refer to).
     """
     scene = state.scene
+    if state.mode not in ("handles", "pose"):  # first: a UV scene without a model was told to open "a model"
+        raise NJFError("UV scenes are not saved from the viewer; write the preset by hand (see presets/uv-patches)")
     if scene.model_path is None:
         raise NJFError("the untrained default model has no file for a preset to name; open a model first")
-    if state.mode not in ("handles", "pose"):
-        raise NJFError("UV scenes are not saved from the viewer; write the preset by hand (see presets/uv-patches)")
     methods = [Method("njf", "NJF", Path(scene.model_path).resolve())]
     if state.show_ground_truth:
         methods.append(Method("arap", "ARAP (ground truth)", GROUND_TRUTH))

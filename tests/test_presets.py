@@ -276,7 +276,7 @@ def test_viewer_state_to_preset_and_back(tmp_path, tiny, kind):
         s.close()
 
 
-def test_the_mesh_source_of_a_scene_is_recognized(tiny):
+def test_the_mesh_source_of_a_scene_is_recognized(tiny, tmp_path):
     scene = open_scene(model_path=tiny["handles"], resolution="coarse", inference=inference_options(False))
     assert presets.scene_mesh(scene) == MeshSource(critter="coarse")
     scene = open_scene(model_path=tiny["handles"], inference=inference_options(False))
@@ -284,6 +284,24 @@ def test_the_mesh_source_of_a_scene_is_recognized(tiny):
     untrained = open_scene(resolution="coarse", inference=inference_options(False))
     with pytest.raises(NJFError, match="untrained default model has no file"):
         preset_from_state(ViewerState(untrained, threaded=False), {})
+    from njf.shapes import patch, save_mesh
+
+    save_mesh(tmp_path / "p.obj", *patch("cap", 200))
+    uv = ViewerState(open_scene(tmp_path / "p.obj", uv="slim"), threaded=False)  # no model: was told to open one
+    with pytest.raises(NJFError, match=r"^UV scenes are not saved from the viewer; write the preset by hand"):
+        preset_from_state(uv, {})
+    uv.close()
+
+
+def test_a_preset_of_references_only_says_what_a_model_is_for(tmp_path):
+    """A UV preset with LSCM alone was told that "the reference solvers take its handles or pose"."""
+    path = write_json(tmp_path / "p" / "preset.json", {"format": "njf-preset", "version": 1,
+                                                         "mesh": {"patch": {"kind": "cap"}},
+                                                         "methods": [{"name": "lscm", "model": "lscm"}]})
+    with pytest.raises(NJFError, match=r"preset\.json: methods: at least one method needs a model file: a deformation "
+                                       r"model, whose handles or pose the ARAP reference takes, or a UV model for SLIM "
+                                       r"and LSCM to be compared with$"):
+        load_preset(path)
 
 
 def test_presets_the_viewer_cannot_open_say_so(tmp_path, tiny):
