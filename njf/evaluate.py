@@ -376,6 +376,10 @@ def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: boo
     if dataset.kind == "uv":
         if mesh_path is not None:
             raise NJFError(f"--mesh {mesh_path}: a UV model is evaluated on each patch of the data set itself")
+        theirs, mine = dataset.z_spec.get("points"), (desc.get("z") or {}).get("points")
+        if note is not None and theirs != mine:  # the PointNet's max pooling takes any count; train --init refuses
+            note(f"{data}: its samples hold {theirs} PointNet points per patch, the model was trained on {mine}; "
+                 "evaluated on the samples' points as they are")
         return {"model": str(model_path), "data": str(data), "mesh": None, "split": split,
                 **evaluate_uv(model, desc, dataset, indices, progress)}
     if desc["z_dim"] != dataset.z_dim:

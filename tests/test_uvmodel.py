@@ -128,6 +128,14 @@ def test_uv_predict_writes_texture_coordinates(uv_work, tmp_path):
 
 def test_uv_models_and_data_sets_do_not_mix(uv_work, tmp_path):
     work, data, result = uv_work
+    fewer = tmp_path / "fewer"  # eval took a set of another point count without a word (train --init refuses it)
+    datagen.generate("uv", fewer, 2, seed=5, options={**TINY, "points": 32}, progress=False)
+    notes = []
+    assert evaluate(result.path, fewer, note=notes.append)["samples"] == 2
+    assert notes == [f"{fewer}: its samples hold 32 PointNet points per patch, the model was trained on 64; "
+                     "evaluated on the samples' points as they are"]
+    evaluate(result.path, data, note=notes.append)
+    assert len(notes) == 1
     with pytest.raises(NJFError, match="a 'uv' data set, but"):
         evaluate(_untrained_handles_model(tmp_path), data)
     with pytest.raises(NJFError, match="--mesh"):
