@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import re
 import signal
@@ -37,9 +38,10 @@ def _cmd_check(args) -> int:
     from .mesh import load_checked
 
     V, F, report, repair = load_checked(args.mesh, repair=args.repair, repair_option="--repair")
-    say(report.summary())
-    if repair is not None and repair.changed:
+    if repair is not None and repair.changed:  # the report is of the repaired mesh: said after the repair, as such
         say(f"{args.mesh}: {repair.message()}")
+        report = dataclasses.replace(report, name=f"{report.name} after the repair")
+    say(report.summary())
     if args.out:
         from .shapes import save_mesh
 

@@ -627,9 +627,10 @@ def test_check_and_prepare_say_which_components_they_count(tmp_path, capsys):
     through edges, vertices joined through faces (what the Poisson solve pins)."""
     path = MESHES / "bad/cgal/fused_vertices.off"
     rc, out, _ = run_cli(["check", path, "--repair"], capsys)
-    assert rc == 0 and out == ["fused_vertices.off: 40 vertices, 38 faces, 6 edge-connected components, "
-                               "1 boundary loop; problems: 9 non-manifold vertices",
-                               f"{path}: repaired: dropped 7 zero-area faces"]
+    # the repaired mesh's report, said after the repair (first, it read as the file's: "...; no problems")
+    assert rc == 0 and out == [f"{path}: repaired: dropped 7 zero-area faces",
+                               "fused_vertices.off after the repair: 40 vertices, 38 faces, 6 edge-connected "
+                               "components, 1 boundary loop; problems: 9 non-manifold vertices"]
     rc, out, _ = run_cli(["prepare", path, "--repair"], capsys)
     assert rc == 0 and out[-1].startswith(f"{path}: 40 vertices, 38 faces, 1 vertex-connected component; computed")
 
@@ -699,8 +700,8 @@ def test_check_repair_out_keeps_the_texture_coordinates_of_the_kept_faces(tmp_pa
             "f 1/1 2/2 3/3\nf 1/1 2/2 3/3\nf 3/5 2/2 4/4\n")  # a duplicate face, an unused vertex, a seam at vertex 3
     path = write(tmp_path, "seam.obj", text)
     rc, out, err = run_cli(["check", path, "--repair", "--out", tmp_path / "fixed.obj"], capsys)
-    assert (rc, err) == (0, []) and out[1:] == [
-        f"{path}: repaired: dropped 1 duplicate face, 1 unreferenced vertex",
+    assert (rc, err) == (0, []) and out[0] == f"{path}: repaired: dropped 1 duplicate face, 1 unreferenced vertex"
+    assert out[1].startswith("seam.obj after the repair: 4 vertices, 2 faces") and out[2:] == [
         f"wrote {tmp_path / 'fixed.obj'} (with the texture coordinates)"]
     np.testing.assert_array_equal(read_uv(tmp_path / "fixed.obj").corners, read_uv(path).corners[[0, 2]])
 
