@@ -596,11 +596,12 @@ def predict(model_path, mesh_path, out, z=None, handles: dict | None = None, pos
         ``vt`` of ``out`` (an ``.obj``) beside the mesh's own vertices.
     """
     from .mesh import load_checked, mesh_hash
-    from .shapes import save_mesh
+    from .shapes import mesh_file_type, save_mesh
 
     from .uvmodel import UVPredictor, is_uv_model
 
     model, desc, extras = load_model(model_path)
+    mesh_file_type(out, is_uv_model(desc))  # before the work: a UV model's .ply was refused after its prediction
     if mesh_path is None:  # as the viewer opens a model alone
         V, F = training_mesh(model_path, extras, "give --mesh")
         mesh_path = f"the training mesh of {model_path}"

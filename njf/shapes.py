@@ -678,6 +678,22 @@ def two_spheres(subdivisions: int = 2) -> tuple[np.ndarray, np.ndarray]:
 # Output
 # --------------------------------------------------------------------------
 
+def mesh_file_type(path, uv: bool = False) -> str:
+    """``"obj"`` or ``"ply"``: the format :func:`save_mesh` writes to ``path`` (its suffix), checked before any work.
+
+    Raises
+    ------
+    MeshError
+        Another suffix, or a ``.ply`` for a mesh with texture coordinates (``uv``).
+    """
+    file_type = Path(path).suffix.lower().lstrip(".")
+    if file_type not in ("obj", "ply"):
+        raise MeshError(f"{path}: cannot write this mesh format; use .obj or .ply")
+    if uv and file_type == "ply":
+        raise MeshError(f"{path}: UV coordinates are written to .obj files, not .ply")
+    return file_type
+
+
 def save_mesh(path: str | os.PathLike, V: np.ndarray, F: np.ndarray, UV: np.ndarray | None = None) -> None:
     """Write a triangle mesh to an ``.obj`` or ``.ply`` file, atomically.
 
@@ -703,13 +719,9 @@ def save_mesh(path: str | os.PathLike, V: np.ndarray, F: np.ndarray, UV: np.ndar
     MeshError
         If the suffix is neither ``.obj`` nor ``.ply``, or UV coordinates are to go to a ``.ply``.
     """
-    file_type = Path(path).suffix.lower().lstrip(".")
-    if file_type not in ("obj", "ply"):
-        raise MeshError(f"{path}: cannot write this mesh format; use .obj or .ply")
+    file_type = mesh_file_type(path, UV is not None)
     V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
     if file_type == "ply":
-        if UV is not None:
-            raise MeshError(f"{path}: UV coordinates are written to .obj files, not .ply")
         header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(V)}\nproperty double x\n"
                   f"property double y\nproperty double z\nelement face {len(F)}\n"
                   "property list uchar int vertex_indices\nend_header\n")

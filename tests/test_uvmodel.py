@@ -93,6 +93,17 @@ def test_uv_eval_numbers_equal_the_definitions(uv_work):
     assert res["flips_pct"] == pytest.approx(100 * np.mean(np.array(flips) > 0))
 
 
+def test_uv_predict_refuses_a_ply_before_predicting(uv_work, tmp_path, monkeypatch):
+    work, data, result = uv_work
+    s = Dataset(data).sample(int(Dataset(data).indices()[0]))
+    save_mesh(tmp_path / "patch.obj", s["V"], s["F"])
+    monkeypatch.setattr("njf.uvmodel.UVPredictor", lambda *a, **k: pytest.fail("predicted before the check"))
+    for out, message in (("o.ply", "UV coordinates are written to .obj files, not .ply"),
+                         ("o.stl", "cannot write this mesh format; use .obj or .ply")):
+        with pytest.raises(NJFError, match=rf"^{tmp_path / out}: {message}$"):
+            predict(result.path, tmp_path / "patch.obj", tmp_path / out)
+
+
 def test_uv_predict_writes_texture_coordinates(uv_work, tmp_path):
     work, data, result = uv_work
     s = Dataset(data).sample(int(Dataset(data).indices()[0]))
