@@ -71,6 +71,7 @@ import functools
 import json
 import os
 import re
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -1080,6 +1081,10 @@ def _cmd_generate(args) -> int:
                        handles=getattr(args, "handles", None), resolution=getattr(args, "resolution", None),
                        options=options, progress=not args.quiet)
     say(_summary_line(args.out, summary))
+    done = summary["computed"]
+    if done and all(r["dropped"] is not None for r in done):  # it exited 0, and train said "no training samples"
+        say(f"note: {args.out}: every sample this run computed was dropped (sample {done[0]['index']}: "
+            f"{done[0]['dropped']}); see its samples/*.dropped.json", file=sys.stderr)
     return 0
 
 

@@ -373,6 +373,20 @@ def test_bad_uv_options_are_one_line_errors(tmp_path, kwargs, message):
         datagen.generate("arap", tmp_path / "a", 1, mesh=["a.obj", "b.obj"], progress=False)
 
 
+def test_a_run_that_drops_every_sample_says_so(tmp_path, capsys):
+    """It exited 0 with "3 computed (3 dropped)", and train then said "no training samples"."""
+    save_mesh(tmp_path / "tri.obj", np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))
+    p = argparse.ArgumentParser(prog="main.py")
+    datagen.add_parser(p.add_subparsers(dest="command"))
+    args = p.parse_args(["generate", "uv", "--out", str(tmp_path / "set"), "--count", "3", "--mesh",
+                         str(tmp_path / "tri.obj"), "--quiet"])
+    assert args.func(args) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith(f"note: {tmp_path / 'set'}: every sample this run computed was dropped "
+                                               "(sample 0: patch too small: ")
+    assert err[0].endswith("; see its samples/*.dropped.json")
+
+
 def test_uv_sources_of_the_same_name_keep_apart(tmp_path):
     """Two files named p.obj were both labelled p.obj (a sample's source could not be told), and the same file
     given twice was taken twice."""
