@@ -52,7 +52,7 @@ MAX_RENDER = 16384
 #: A shape reaching farther from the mesh's centre than this many diagonals (a handle target absurdly far) is
 #: refused: no view frames it.
 MAX_SPAN = 100.0
-SHAPE, LAYOUT = "shape", "layout"
+SHAPE, LAYOUT, LAYOUT_FLIPPED = "shape", "layout", "layout (flipped)"
 DEFAULT_VIEW = "default"
 _LABEL_COLOR = (38, 38, 38)
 _CHECKERS = 16  # checkerboard squares across the patch
@@ -366,19 +366,31 @@ def _draw(shape: Shape, preset: Preset) -> None:
     color = shape.method.color or preset.color
     style = dict(color=color, material=preset.material, edge_width=preset.edge_width, edge_color=(0.15, 0.15, 0.15),
                  back_face_policy="identical")
-    meshes = [ps.register_surface_mesh(SHAPE, shape.X, shape.F, smooth_shade=preset.smooth, **style)]
+    meshes = [(ps.register_surface_mesh(SHAPE, shape.X, shape.F, smooth_shade=preset.smooth, **style), None)]
     if shape.layout is not None:
         # The 2D layout is a diagram: flat shading shows its checkerboard (or overlay) colours exactly.
-        meshes.append(ps.register_surface_mesh(LAYOUT, shape.layout, shape.F, smooth_shade=False,
-                                               **{**style, "material": "flat"}))
-    for mesh in meshes:
+        flat = {**style, "material": "flat"}
+        meshes.append((ps.register_surface_mesh(LAYOUT, shape.layout, shape.F, smooth_shade=False, **flat), None))
+        P = shape.layout[shape.F]
+        flipped = np.flatnonzero(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])[:, 2] < 0)
+        if len(flipped):
+            # A folded layout overlaps itself in one plane, and its flipped and unflipped triangles z-fought in
+            # stripes; the flipped ones are drawn again just in front, as the viewer lifts them (LAYOUT_FLIPPED).
+            lift = np.array([0.0, 0.0, 1e-3 * float(np.ptp(shape.layout[:, 0]))])
+            corners = P[flipped].reshape(-1, 3) + lift
+            meshes.append((ps.register_surface_mesh(LAYOUT_FLIPPED, corners, np.arange(len(corners)).reshape(-1, 3),
+                                                    smooth_shade=False, **flat), flipped))
+    for mesh, faces in meshes:
         if shape.uv is not None:
-            mesh.add_parameterization_quantity("uv", shape.uv, coords_type="unit", viz_style="checker",
+            uv = shape.uv if faces is None else shape.uv[shape.F[faces]].reshape(-1, 2)
+            mesh.add_parameterization_quantity("uv", uv, coords_type="unit", viz_style="checker",
                                                checker_size=1.0 / _CHECKERS, checker_colors=_CHECKER_COLORS,
                                                enabled=shape.overlay is None)
         o = shape.overlay
         if o is not None:
-            mesh.add_scalar_quantity(o.name, o.values, defined_on=o.defined_on, vminmax=o.vminmax, cmap=o.cmap,
+            values = o.values if faces is None else (o.values[faces] if o.defined_on == "faces" else
+                                                     o.values[shape.F[faces]].reshape(-1))
+            mesh.add_scalar_quantity(o.name, values, defined_on=o.defined_on, vminmax=o.vminmax, cmap=o.cmap,
                                      enabled=True)
 
 

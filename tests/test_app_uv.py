@@ -547,6 +547,29 @@ def test_view_command_takes_uv():
 # ------------------------------------------------------------------ the window
 
 
+def test_render_draws_a_folded_layouts_flips_in_front(flipped_file, small_patch):
+    """A folded layout overlaps itself in one plane: render's flipped and unflipped triangles z-fought in stripes.
+    The flipped ones are drawn again, just in front, with their own colours (the viewer lifts them too)."""
+    ps = pytest.importorskip("polyscope")
+    from app import render, viewer
+    from app.preset import MeshSource, Method, Preset
+
+    viewer.init("openGL_mock")
+    V, F = small_patch
+    UV = flipped_file[1]
+    layout = np.concatenate([UV, np.zeros((len(UV), 1))], axis=1)
+    flipped = np.flatnonzero(metrics.inverted_2d(jacobians(MeshOperators.build(V, F).grad2, UV, 2)))
+    assert len(flipped) >= len(PLANTED)
+    method = Method("njf", "NJF", Path("m.safetensors"))
+    for overlay in (None, overlays.Overlay("inverted", np.arange(len(F), dtype=float), "faces", (0, 1), "reds", ""),
+                    overlays.Overlay("vertex error", np.arange(len(V), dtype=float), "vertices", (0, 1), "reds", "")):
+        render._draw(render.Shape(method, "default", V, F, overlay, UV, layout),
+                     Preset(MeshSource(critter="medium"), ()))
+        drawn = ps.get_surface_mesh(render.LAYOUT_FLIPPED)
+        assert drawn.n_faces() == len(flipped) and drawn.n_vertices() == 3 * len(flipped)
+    ps.remove_all_structures()
+
+
 def test_uv_scene_in_the_window_mock(flipped_file, monkeypatch):
     ps = pytest.importorskip("polyscope")
     from app import viewer, uvview
