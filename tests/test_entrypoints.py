@@ -154,10 +154,11 @@ def problem_lines(err: str) -> list[str]:
     return [line for line in lines if line.strip() and not line.startswith("  ") and not _BAR.match(line)]
 
 
-def assert_clean(rc: int, err: str, name: str, what: str) -> str:
-    """Exit 0 with nothing to complain about, or 2 with one ``error:`` line naming ``name``; returns that line."""
+def assert_clean(rc: int, err: str, name: str, what: str, note: str | None = None) -> str:
+    """Exit 0 with nothing to complain about (but lines starting with ``note``, if given), or 2 with one ``error:``
+    line naming ``name``; returns that line."""
     assert "Traceback" not in err, f"{what}: traceback\n{err[-3000:]}"
-    lines = problem_lines(err)
+    lines = [line for line in problem_lines(err) if note is None or not line.startswith(note)]
     if rc == 0:
         assert lines == [], f"{what}: exit 0 but stderr says {lines}"
         return ""
@@ -206,7 +207,9 @@ def _every_command(path: Path, model: Path, data: Path, out: Path, capsys) -> di
     results = {}
     for what, argv in mesh_commands(path, model, data, out).items():
         rc, err = run_main(argv, capsys)
-        results[what] = assert_clean(rc, err, path.name, f"{what} {path.name}")
+        # generate uv may drop its one sample (no disk patch on the mesh), and says so
+        dropped = f"note: {out / 'uv'}: every sample this run computed was dropped" if what == "generate uv" else None
+        results[what] = assert_clean(rc, err, path.name, f"{what} {path.name}", dropped)
         if rc != 0 and "--out" in argv:  # a refused command writes nothing, not even a provisional file
             target = Path(argv[argv.index("--out") + 1])
             assert not target.exists(), f"{what} {path.name}: refused but left {sorted(target.rglob('*'))[:5]}"
