@@ -60,7 +60,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from .errors import NJFError
 from .features import FeatureOptions, sample_surface, vertex_wks
-from .mesh import validate_mesh
+from .mesh import counted, validate_mesh
 from .metrics import distortion_stats, inverted_2d
 from .operators import MeshOperators, bbox_diagonal, face_areas, jacobians
 
@@ -193,7 +193,7 @@ class PatchGrower:
         face_distance = self.distances(seed_face, radius)[self.F].max(axis=1)
         faces = np.flatnonzero(self._grow(seed_face, face_distance <= radius, face_distance))
         if len(faces) < self.min_faces:
-            raise PatchError(f"patch too small: {len(faces)} faces within radius {radius:.3g} "
+            raise PatchError(f"patch too small: {counted(len(faces), 'face')} within radius {radius:.3g} "
                              f"of face {seed_face} (min_faces {self.min_faces})")
         vertex_ids, Fp = np.unique(self.F[faces], return_inverse=True)
         Fp = Fp.reshape(-1, 3).astype(np.int64)

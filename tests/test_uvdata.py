@@ -117,7 +117,7 @@ def test_every_seed_and_radius_give_a_disk_on_a_torus(face, radius):
 
 def test_small_patches_and_bad_input_are_rejected():
     V, F = patch("bumpy", 1000)
-    with pytest.raises(uvdata.PatchError, match="too small: 1 faces"):
+    with pytest.raises(uvdata.PatchError, match="too small: 1 face within"):
         uvdata.grow_patch(V, F, 0, 0.0, min_faces=2)
     assert len(uvdata.grow_patch(V, F, 0, 0.0)[1]) == 1  # the seed alone
     flipped = F.copy()
@@ -383,7 +383,7 @@ def test_a_run_that_drops_every_sample_says_so(tmp_path, capsys):
     assert args.func(args) == 0
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and err[0].startswith(f"note: {tmp_path / 'set'}: every sample this run computed was dropped "
-                                               "(sample 0: patch too small: ")
+                                               "(sample 0: patch too small: 1 face within radius ")
     assert err[0].endswith("; see its samples/*.dropped.json")
 
 
