@@ -36,7 +36,7 @@ from njf.inference import InferenceOptions, Predictor
 from njf.operators import bbox_diagonal
 from njf.preprocess import PreparedMesh
 
-from .uvstate import UV_SOURCES, UVInputs
+from .uvstate import SOURCE_LABELS, UV_SOURCES, UVInputs
 
 #: The kinds of code the viewer can drive (:mod:`njf.checkpoint`'s ``z`` description).
 MODES = ("handles", "pose")
@@ -351,23 +351,9 @@ def _uv_model(model_path, source: _Mesh, say):
     return UVPredictor(model, desc, source.V, source.F, name=source.name)
 
 
-def has_file_map(path) -> bool:
-    """Whether the mesh file at ``path`` holds texture coordinates a UV scene can show (an ``.obj`` with
-    usable ``vt``)."""
-    from njf.errors import MeshError
-    from njf.uvmap import read_uv
-
-    if Path(path).suffix.lower() != ".obj":
-        return False
-    try:
-        read_uv(path)
-    except (MeshError, OSError):
-        return False
-    return True
-
-
-def _uv_scene(model_path, source: _Mesh | None, uv: str | None, say) -> Scene:
-    """A UV scene: the mesh, its file's texture coordinates if any, a UV model's prediction if given."""
+def _uv_scene(model_path, source: _Mesh | None, uv: str | None, say, uv_fallback: str | None = None) -> Scene:
+    """A UV scene: the mesh, its file's texture coordinates if any, a UV model's prediction if given
+    (``uv_fallback``: see :func:`open_scene`)."""
     from njf import prepare
     from njf.errors import MeshError
     from njf.uvmap import read_uv
@@ -375,30 +361,34 @@ def _uv_scene(model_path, source: _Mesh | None, uv: str | None, say) -> Scene:
     if source is None:
         what = f"{model_path}: a UV model needs" if model_path is not None else "UV inspection needs"
         raise NJFError(f"{what} a disk-like mesh to parameterize: open a mesh file with it (--mesh)")
-    file_map = None
+    file_map, strict, notes = None, uv == "file" and uv_fallback is None, ()
     if source.path is not None and Path(source.path).suffix.lower() == ".obj":
         try:
             file_map = read_uv(source.path)
         except MeshError:
-            if uv == "file":
+            if strict:
                 raise
         if file_map is not None and source.repaired is not None:
             file_map = file_map.faces(source.repaired.face_map, source.F, len(source.V))
     if uv == "file" and file_map is None:
-        raise MeshError(f"{source.name}: no texture coordinates (only OBJ files carry them)")
+        if strict:
+            raise MeshError(f"{source.name}: no texture coordinates (only OBJ files carry them)")
+        uv, notes = uv_fallback, (f"{source.label}: no texture coordinates to show; showing "
+                                  f"{SOURCE_LABELS[uv_fallback]}'s map",)
     predictor = _uv_model(model_path, source, say) if model_path is not None else None
     say("preparing the mesh")
     mesh = prepare(source.V, source.F, progress=say)
     inputs = UVInputs(file_map, predictor, uv or "model")
     label = f"{Path(model_path).name} on {source.label}" if model_path is not None else source.label
     return Scene(f"{label}: UV inspection", mesh, None, {"kind": "uv"}, (), (), False, source.path,
-                 None if model_path is None else str(model_path), source.notes + cache_note(mesh), uv=inputs,
-                 resolution=source.resolution, mesh_label=source.label, repaired=source.repaired is not None)
+                 None if model_path is None else str(model_path), source.notes + notes + cache_note(mesh),
+                 uv=inputs, resolution=source.resolution, mesh_label=source.label,
+                 repaired=source.repaired is not None)
 
 
 def open_scene(mesh_path=None, model_path=None, resolution: str | None = None, repair: bool = False,
                inference: InferenceOptions | None = None, progress: Callable[[str], None] | None = None,
-               uv: str | None = None, surface: Surface | None = None) -> Scene:
+               uv: str | None = None, surface: Surface | None = None, uv_fallback: str | None = None) -> Scene:
     """Open a scene (see the module docstring for what each combination opens).
 
     Parameters
@@ -419,6 +409,9 @@ def open_scene(mesh_path=None, model_path=None, resolution: str | None = None, r
         Open a UV scene showing this map first (a UV model's scene shows its prediction first).
     surface : Surface, optional
         The mesh as arrays, instead of ``mesh_path`` or ``resolution``.
+    uv_fallback : {"slim", "lscm"}, optional
+        With ``uv="file"``: show this map instead, with a note, where the mesh file holds no usable
+        texture coordinates (without it, such a file is refused).
 
     Returns
     -------
@@ -444,7 +437,7 @@ def open_scene(mesh_path=None, model_path=None, resolution: str | None = None, r
                        "and optionally a UV model")
     source = _mesh(mesh_path, resolution, surface, repair, say)
     if uv is not None or kind == UV_MODEL_KIND:
-        return _uv_scene(model_path, source, uv, say)
+        return _uv_scene(model_path, source, uv, say, uv_fallback)
     if model_path is not None:
         return _model_scene(model_path, source, inference, say)
     return _untrained_scene(source or _mesh(None, "medium", None, False, say), inference, say)

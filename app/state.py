@@ -39,7 +39,7 @@ from njf.files import typed_path
 from . import overlays, recent as recent_files
 from .groundtruth import GroundTruth, GroundTruthProcess, GroundTruthSolver, Problem
 from .options import ViewerOptions
-from .scene import Scene, compile_note, has_file_map, inference_options, open_scene, retriangulated
+from .scene import Scene, compile_note, inference_options, open_scene, retriangulated
 from .stats import Stats
 from .uvstate import UVInspection
 from .worker import LatestWorker, error_line
@@ -245,20 +245,17 @@ class ViewerState:
         self._request_ground_truth()
 
     def open(self, mesh=None, model=None, resolution: str | None = None, repair: bool = False,
-             uv: str | None = None, file_or_slim: bool = False) -> None:
+             uv: str | None = None, uv_fallback: str | None = None) -> None:
         """Open files in the background; :meth:`poll` swaps the scene in, or reports why not.
 
-        ``uv`` (``"file"``, ``"slim"``, ``"lscm"``) opens the mesh as a UV scene showing that map;
-        ``file_or_slim``: ``uv="file"`` shows SLIM's map instead (and says so) for a mesh whose file has none.
+        ``uv`` (``"file"``, ``"slim"``, ``"lscm"``) opens the mesh as a UV scene showing that map, and
+        ``uv_fallback`` the map shown instead where the file has none to show (:func:`app.scene.open_scene`).
         """
         inference = inference_options(self.options.compile)
 
         def job(cancelled):
-            shown, notes = uv, ()
-            if file_or_slim and uv == "file" and not has_file_map(mesh):
-                shown, notes = "slim", (f"{Path(mesh).name}: no texture coordinates to show; showing SLIM's map",)
-            scene = open_scene(mesh, model, resolution, repair, inference, progress=self._progress, uv=shown)
-            return dataclasses.replace(scene, notes=scene.notes + notes), False
+            return open_scene(mesh, model, resolution, repair, inference, progress=self._progress, uv=uv,
+                              uv_fallback=uv_fallback), False
 
         self.loading = "starting"
         self.loading_worker.submit(job)
@@ -300,7 +297,7 @@ class ViewerState:
         elif uv is None:
             shown = self.uv.source
             self.open(mesh=path, model=uv_model, repair=repair, uv=None if shown == "model" else shown,
-                      file_or_slim=True)
+                      uv_fallback="slim")
         else:
             self.open(mesh=path, model=uv_model, repair=repair, uv=uv)
 
