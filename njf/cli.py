@@ -71,12 +71,11 @@ def _texture_coordinates(path: str, F, n: int, repair):
     """
     import numpy as np
 
-    from .files import read_regular
     from .uvmap import read_uv
 
-    if not path.lower().endswith(".obj") or not re.search(rb"(?m)^[ \t]*vt[ \t]", read_regular(path)):
+    uv = read_uv(path, missing_ok=True) if path.lower().endswith(".obj") else None
+    if uv is None:
         return None
-    uv = read_uv(path)
     if repair is not None:
         uv = uv.faces(repair.face_map, F, n)
     return uv.vertices if uv.vertices is not None and np.array_equal(uv.vertices[F], uv.corners) else uv.corners

@@ -93,17 +93,19 @@ def _texture_indices(tokens: list[str]) -> np.ndarray | None:
         return None
 
 
-def read_uv(path) -> UVMap:
+def read_uv(path, missing_ok: bool = False) -> UVMap | None:
     """An OBJ file's texture coordinates (``vt`` lines, referenced as ``f v/vt ...``).
 
     Parameters
     ----------
     path : path-like
         An ``.obj`` file; its triangles are those of :func:`njf.mesh.load_mesh`, in the same order.
+    missing_ok : bool
+        Return ``None`` for a file without ``vt`` lines instead of raising.
 
     Returns
     -------
-    UVMap
+    UVMap or None
         ``corners`` (m, 3, 2) and, when no vertex is split by a seam, ``vertices`` (n, 2).
 
     Raises
@@ -119,6 +121,8 @@ def read_uv(path) -> UVMap:
     lines = _text(path.read_bytes(), "OBJ").splitlines()
     vt_rows = [line[3:] for line in lines if line[:3] == "vt "]
     if not vt_rows:
+        if missing_ok:
+            return None
         raise MeshError(f"{path}: no texture coordinates (no vt lines)")
     try:
         counts, flat = _rows(vt_rows, np.float64, "texture coordinates")
