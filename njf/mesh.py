@@ -313,10 +313,12 @@ def _later_copies(rows: np.ndarray) -> np.ndarray:
     return _first_equal(rows) != np.arange(len(rows))
 
 
-def _merge_equal_vertices(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """One vertex for each group of vertices at exactly equal coordinates, in order of first appearance.
+def merge_equal_vertices(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One vertex for each group of vertices (rows of ``V`` (n, k)) at exactly equal coordinates, in order of
+    first appearance, and ``F`` renumbered to them: ``(V', F')``.
 
-    What STL files mean: they store each triangle's corners, and vertex identity only by value. As
+    What STL files mean: they store each triangle's corners, and vertex identity only by value (an OBJ's
+    per-corner texture coordinates are written the same way, :func:`njf.shapes.save_mesh`). As
     ``igl.remove_duplicate_vertices(V, F, 0)`` (which sorts the vertices) but in file order; no
     tolerance, so corners that differ in the last bit stay apart and the report shows the seam.
     """
@@ -661,7 +663,7 @@ def _read_with_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray, int]:
 
         V, F = igl.read_triangle_mesh(str(path))
     if path.suffix.lower() == ".stl":
-        V, F = _merge_equal_vertices(V, F)
+        V, F = merge_equal_vertices(V, F)
     return V, F, 0
 
 

@@ -30,6 +30,7 @@ from skimage.measure import marching_cubes
 
 from .atomic import atomic_path, write_bytes_atomic
 from .errors import MeshError, OptionsError
+from .mesh import merge_equal_vertices
 
 # --------------------------------------------------------------------------
 # Critter geometry: plain data
@@ -735,11 +736,8 @@ def save_mesh(path: str | os.PathLike, V: np.ndarray, F: np.ndarray, UV: np.ndar
     else:  # trimesh's OBJ export of texture coordinates names a material file it does not write
         UV = np.asarray(UV, dtype=np.float64)
         if UV.ndim == 3:
-            values, first, T = np.unique(UV.reshape(-1, 2), axis=0, return_index=True, return_inverse=True)
-            order = np.argsort(first)
-            rank = np.empty_like(order)
-            rank[order] = np.arange(len(order))
-            UV, T = values[order], rank[T.reshape(-1)].reshape(-1, 3) + 1
+            UV, T = merge_equal_vertices(UV.reshape(-1, 2), np.arange(3 * len(F)).reshape(-1, 3))
+            T = T + 1
         else:
             T = F + 1
         rows += [f"vt {u!r} {v!r}" for u, v in UV.tolist()]
