@@ -376,10 +376,12 @@ def _draw(shape: Shape, preset: Preset) -> None:
         if len(flipped):
             # A folded layout overlaps itself in one plane, and its flipped and unflipped triangles z-fought in
             # stripes; the flipped ones are drawn again just in front, as the viewer lifts them (LAYOUT_FLIPPED).
-            lift = np.array([0.0, 0.0, 1e-3 * float(np.ptp(shape.layout[:, 0]))])
-            corners = P[flipped].reshape(-1, 3) + lift
-            meshes.append((ps.register_surface_mesh(LAYOUT_FLIPPED, corners, np.arange(len(corners)).reshape(-1, 3),
-                                                    smooth_shade=False, **flat), flipped))
+            from .uvview import lifted_triangles
+
+            lift = np.tile([0.0, 0.0, 1e-3 * float(np.ptp(shape.layout[:, 0]))], (len(flipped), 1))
+            corners, T = lifted_triangles(shape.layout, shape.F[flipped], lift)
+            meshes.append((ps.register_surface_mesh(LAYOUT_FLIPPED, corners, T, smooth_shade=False, **flat),
+                           flipped))
     for mesh, faces in meshes:
         if shape.uv is not None:
             uv = shape.uv if faces is None else shape.uv[shape.F[faces]].reshape(-1, 2)

@@ -40,8 +40,9 @@ def layout_name(source: str) -> str:
     return f"uv: {SOURCE_LABELS[source]} layout"
 
 
-def _triangles(points: np.ndarray, faces: np.ndarray, lift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Separate copies of triangles ``faces`` (k, 3) of ``points``, moved by ``lift`` (k, 3): (3k, 3) and (k, 3)."""
+def lifted_triangles(points: np.ndarray, faces: np.ndarray, lift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Separate copies of triangles ``faces`` (k, 3) of ``points``, moved by ``lift`` (k, 3): (3k, 3) and (k, 3);
+    drawn over the triangles they copy (flip highlights, here and in :mod:`app.render`)."""
     P = (points[faces] + lift[:, None, :]).reshape(-1, 3)
     return P, np.arange(len(P)).reshape(-1, 3)
 
@@ -142,7 +143,7 @@ class UVView:
                 ps.remove_surface_mesh(name)
             self._faces.pop(name, None)
             return
-        P, T = _triangles(points, faces[which], lift[which])
+        P, T = lifted_triangles(points, faces[which], lift[which])
         # a flipped triangle of a layout faces away from the viewer: light both sides alike
         _register(name, P, T, color=FLIP_COLOR, smooth_shade=False, back_face_policy="identical")
         self._faces[name] = which
