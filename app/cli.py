@@ -52,11 +52,12 @@ def start(options: ViewerOptions, mesh=None, model=None, resolution: str | None 
 
         session(state).adopt(state, preset)
     viewer.run(state)
+    from njf.cli import say
     from njf.inference import compilations_running
 
     if compilations_running():  # the interpreter waits for them (leaving one behind aborts the process)
-        print("view: finishing the live path's compilation before exiting (torch.compile cannot be stopped)",
-              file=sys.stderr, flush=True)
+        say("view: finishing the live path's compilation before exiting (torch.compile cannot be stopped)",
+            file=sys.stderr)
     return 0
 
 
