@@ -215,23 +215,29 @@ def fit_view(points: np.ndarray, direction, fov_deg: float, width: int, height: 
     x_lo, x_hi = left_px - width / 2.0 + margin * band_w, width / 2.0 - right_px - margin * band_w
     y_lo, y_hi = -(0.5 - margin) * band_h, (0.5 - margin) * band_h
 
+    # At distance D a point's depth is D - w, and the shifts that keep it in the band are bounded by
+    # x - x_hi (D - w) / focal = (x + x_hi w / focal) - x_hi D / focal (and alike): extremes over the points of
+    # values that do not depend on D, taken once here, so the bisection below costs nothing per step (it
+    # took 189 ms at 400K triangles when every step projected every point).
+    w_max = float(w.max())
+    bounds = [(x_hi, (x + x_hi / focal * w).max()), (x_lo, (x + x_lo / focal * w).min()),
+              (y_hi, (y + y_hi / focal * w).max()), (y_lo, (y + y_lo / focal * w).min())]
+
     def shifts(D: float):
         """The camera's sideways and vertical shift at distance ``D``, or None if no shift shows every point."""
-        depth = D - w
-        if depth.min() <= 0:
+        if D <= w_max:
             return None
-        sx = (x - x_hi * depth / focal).max(), (x - x_lo * depth / focal).min()
-        sy = (y - y_hi * depth / focal).max(), (y - y_lo * depth / focal).min()
-        if sx[0] > sx[1] or sy[0] > sy[1]:
+        sx_lo, sx_hi, sy_lo, sy_hi = (float(extreme) - edge * D / focal for edge, extreme in bounds)
+        if sx_lo > sx_hi or sy_lo > sy_hi:
             return None
-        return (sx[0] + sx[1]) / 2.0, (sy[0] + sy[1]) / 2.0
+        return (sx_lo + sx_hi) / 2.0, (sy_lo + sy_hi) / 2.0
 
     extent = max(float(np.abs(Q).max()), 1e-12)
-    near, far = float(w.max()), float(w.max()) + extent
+    near, far = w_max, w_max + extent
     for _ in range(64):  # the band is never empty, so some distance fits: 2**64 extents is far past it
         if shifts(far) is not None:
             break
-        near, far = far, far + 2.0 * (far - float(w.max()))
+        near, far = far, far + 2.0 * (far - w_max)
     for _ in range(50):
         mid = (near + far) / 2.0
         near, far = (near, mid) if shifts(mid) is not None else (mid, far)
