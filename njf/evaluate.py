@@ -246,7 +246,9 @@ def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name:
     Returns
     -------
     dict of str to (k,) int64
-        Vertex indices per handle name; empty for models without handle regions.
+        Vertex indices per handle name, in the order of the model's code ``z`` (a model file stores its
+        arrays sorted by name, so ``extras`` come in another order when the names are not); empty for
+        models without handle regions.
 
     Raises
     ------
@@ -255,7 +257,9 @@ def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name:
         every model that holds its training mesh, pose models too: their joint angles mean nothing on
         another shape), or the model file holds no training mesh to carry its regions over with.
     """
-    regions = {k[len("region."):]: v for k, v in extras.items() if k.startswith("region.")}
+    stored = {k[len("region."):]: v for k, v in extras.items() if k.startswith("region.")}
+    order = [h["name"] for h in (description.get("z") or {}).get("handles", ()) if h["name"] in stored]
+    regions = {name: stored[name] for name in [*order, *(n for n in stored if n not in order)]}
     if hash_ == description.get("mesh_hash"):
         return regions
     if "source_vertices" not in extras:

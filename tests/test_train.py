@@ -785,3 +785,20 @@ def test_pose_model_predicts_from_named_parameters(work, pose_data):
     with pytest.raises(NJFError, match="elsewhere.obj: not a triangulation of the training surface"):
         predict(res.path, work / "elsewhere.obj", work / "no.obj", pose={"bend": 0.5})
     assert not (work / "no.obj").exists()
+
+
+def test_regions_on_returns_the_regions_in_code_order(trained, other_sphere):
+    """A model file stores its arrays sorted by name; the regions come back in ``z`` order all the same, on the
+    training mesh and carried over to another one. The render's ARAP ground truth, which pairs regions with the
+    code's rest positions by order, moved one handle's region by another's offset when the names were not sorted."""
+    _, desc, extras = load_model(trained.path)
+    assert [h["name"] for h in desc["z"]["handles"]] == ["left", "right"] and list(extras).index("region.left") < \
+        list(extras).index("region.right")
+    swapped = {**desc, "z": {**desc["z"], "handles": desc["z"]["handles"][::-1]}}  # z order right, left
+    V, F = load_mesh(other_sphere)
+    for mesh_V, hash_ in ((extras["source_vertices"], desc["mesh_hash"]), (V, mesh_hash(V, F))):
+        for d, names in ((desc, ["left", "right"]), (swapped, ["right", "left"])):
+            regions = regions_on(d, extras, mesh_V, hash_, "sphere")
+            assert list(regions) == names
+    same = regions_on(swapped, extras, extras["source_vertices"], desc["mesh_hash"], "sphere")
+    np.testing.assert_array_equal(same["right"], extras["region.right"])
