@@ -306,6 +306,49 @@ def _check_constrained(F: np.ndarray, n: int, b: np.ndarray) -> None:
                         "give every component a handle")
 
 
+#: Largest move of a vertex, as a fraction of the bounding-box diagonal, that libigl's ARAP may make with every
+#: handle at rest (:func:`check_rest_kept`). Its single-precision rotation fits leave about 3e-6 (2.0e-6 on the
+#: coarse critter, 3.2e-6 on the medium one); libigl's own decimated knight moves by 0.17 there, with 22 triangles
+#: turned inside out, and the shared elephant by 0.033 with none, which the generator kept as "converged" samples.
+REST_DRIFT_MAX = 1e-4
+
+
+def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options: SolverOptions, name: str) -> None:
+    """Refuse a mesh on which libigl's ARAP deforms the rest shape with every handle (or bone) at rest.
+
+    The spokes energy's local step fits each vertex's rotation to its cotangent-weighted edges; with
+    negative weights (obtuse triangles) that fit can turn away from the identity at rest, so the solve
+    drifts off a shape nobody moved, and every sample's ground truth carries that drift.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int64
+    problem : HandleProblem or PoseProblem
+        Its ``b``, ``rest_z`` and ``constraints``.
+    options : SolverOptions
+    name : str
+        The mesh, for the message.
+
+    Raises
+    ------
+    MeshError
+        A mesh component without a constrained vertex, or a drift above :data:`REST_DRIFT_MAX`.
+    """
+    try:
+        solver = ArapSolver(V, F, problem.b, options)
+    except MeshError as err:
+        raise MeshError(f"{name}: {err}") from None
+    X = solver.solve(*problem.constraints(problem.rest_z)).X
+    drift = float(np.linalg.norm(X - V, axis=1).max()) / bbox_diagonal(V)
+    if drift > REST_DRIFT_MAX:
+        negative = int((solver.weights < 0).sum()) // 2
+        raise MeshError(f"{name}: libigl's ARAP does not keep this mesh's rest shape: with every handle at rest it "
+                        f"moves vertices by up to {drift:.2g} of the bounding-box diagonal ({negative} edges have "
+                        "negative cotangent weights, from obtuse triangles), so every sample would carry that "
+                        "deformation; remesh it into well-shaped triangles (isotropic remeshing) first")
+
+
 class ArapSolver:
     """libigl ARAP (spokes energy, cotangent weights) with fixed constrained vertices, run to convergence.
 
@@ -338,6 +381,11 @@ class ArapSolver:
                                        ((np.arange(3)[:, None] * n + self._i).ravel(), np.tile(np.arange(e), 3))),
                                       shape=(3 * n, e))
         self._floor = ENERGY_FLOOR * float(np.abs(self._w) @ np.sum(self._rest**2, axis=1))
+
+    @property
+    def weights(self) -> np.ndarray:
+        """(e,) the cotangent weights of the directed spokes (each edge twice)."""
+        return self._w
 
     def energy(self, U: np.ndarray) -> float:
         """Spokes ARAP energy of ``U`` (n, 3) with per-vertex best-fit rotations."""
@@ -457,6 +505,11 @@ class HandleProblem:
         direction /= np.linalg.norm(direction, axis=1, keepdims=True)
         length = self._radius * rng.random(len(self.rest)) ** (1.0 / 3.0)
         return (self.rest + length[:, None] * direction).ravel()
+
+    @property
+    def rest_z(self) -> np.ndarray:
+        """(3h,) the code of every handle at rest."""
+        return self.rest.ravel()
 
     def constraints(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Targets ``bc`` (k, 3) of :attr:`b` for ``z`` (3h,), and the initial guess (the rest shape)."""
@@ -603,6 +656,11 @@ class PoseProblem:
     def sample_z(self, rng: np.random.Generator) -> np.ndarray:
         """(p,) angles, each uniform in its range."""
         return rng.uniform(self._lo, self._hi)
+
+    @property
+    def rest_z(self) -> np.ndarray:
+        """(p,) the rest pose: every angle at its default, 0."""
+        return np.zeros(len(self._lo))
 
     def constraints(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Targets ``bc`` (k, 3) of :attr:`b` for pose ``z``, and the initial guess: every vertex with its bone."""
@@ -814,7 +872,8 @@ def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, han
               resolution: str | None, options: SolverOptions) -> _ArapJob:
     """Write ``source.obj`` and set up the ARAP solves of an ``arap`` or ``pose`` data set."""
     V0, F0, label = _input_mesh(mesh, resolution)
-    _problem(kind, V0, handles, mesh, options)  # refuse a mesh without handles before writing anything
+    # Refuse a mesh without handles, or one whose ground truth would be wrong, before writing anything.
+    check_rest_kept(V0, F0, _problem(kind, V0, handles, mesh, options), options, mesh or label)
     _make_folder(out)
     V, F = _write_source(out, V0, F0)
     problem = _problem(kind, V, handles, mesh, options)  # from the read-back mesh the samples use

@@ -221,9 +221,33 @@ def test_every_component_needs_a_handle(tmp_path):
 
     V, F = two_spheres(1)
     save_mesh(tmp_path / "two.obj", V, F)
-    with pytest.raises(MeshError, match="1 of 2 mesh components"):
+    with pytest.raises(MeshError, match="1 of 2 mesh components") as err:
         datagen.generate("arap", tmp_path / "out", 1, mesh=str(tmp_path / "two.obj"), handles='{"a": [0]}',
                          progress=False)
+    assert str(err.value).startswith(f"{tmp_path / 'two.obj'}: ")  # named the mesh, and left no source.obj
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_mesh_whose_rest_shape_arap_does_not_keep_is_refused(knight, tmp_path):
+    """libigl's spokes ARAP moves the decimated knight (137 edges of negative cotangent weight) by 0.17-0.24 of its
+    diagonal with every handle at rest (six handles, two), turning 22 triangles over: the generator kept its samples as converged
+    ground truth of a deformation nobody asked for (of 30 draws, all dropped for folds; the shared elephant's
+    0.033 drift has none, so its samples were kept). The critter keeps its rest shape to 2e-6."""
+    V, F = knight
+    save_mesh(tmp_path / "knight.obj", V, F)
+    regions = {"low": np.argsort(V[:, 1])[:20].tolist(), "high": np.argsort(-V[:, 1])[:20].tolist()}
+    with pytest.raises(MeshError, match=r"knight\.obj: libigl's ARAP does not keep this mesh's rest shape: .* by up "
+                                        r"to 0\.[1-9]\d* of the bounding-box diagonal \(\d+ edges have negative") as err:
+        datagen.generate("arap", tmp_path / "out", 1, mesh=str(tmp_path / "knight.obj"), handles=json.dumps(regions),
+                         progress=False)
+    assert "\n" not in str(err.value) and not (tmp_path / "out").exists()
+    from njf.shapes import critter_handle_regions
+
+    Vc, Fc = critter("coarse")
+    problem = datagen.HandleProblem(Vc, critter_handle_regions(Vc), 0.25)
+    datagen.check_rest_kept(Vc, Fc, problem, datagen.SolverOptions(), "critter")  # no error
+    X = datagen.ArapSolver(Vc, Fc, problem.b, datagen.SolverOptions()).solve(*problem.constraints(problem.rest_z)).X
+    assert np.linalg.norm(X - Vc, axis=1).max() < 1e-5 * np.linalg.norm(np.ptp(Vc, axis=0))
 
 
 # ---------------------------------------------------------------- folder conflicts and options
