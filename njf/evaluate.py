@@ -255,7 +255,8 @@ def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name:
     NJFError
         ``V`` is not a triangulation of the training surface (see :func:`transfer_to`; checked for
         every model that holds its training mesh, pose models too: their joint angles mean nothing on
-        another shape), or the model file holds no training mesh to carry its regions over with.
+        another shape), covers too little of it to hold a vertex of every handle, or the model file
+        holds no training mesh to carry its regions over with.
     """
     stored = {k[len("region."):]: v for k, v in extras.items() if k.startswith("region.")}
     order = [h["name"] for h in (description.get("z") or {}).get("handles", ()) if h["name"] in stored]
@@ -267,7 +268,12 @@ def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name:
             raise ModelFileError(f"{name}: the model file holds no training mesh to carry its handle regions over "
                                  "to this mesh")
         return regions
-    return transfer_to(extras["source_vertices"], extras["source_faces"], V, name).regions(regions)
+    carried = transfer_to(extras["source_vertices"], extras["source_faces"], V, name).regions(regions)
+    for handle, idx in carried.items():
+        if len(idx) == 0:  # its moves would be dropped without a word (a mesh of one of two training components)
+            raise NJFError(f"{name}: handle {handle!r} gets no vertex of this mesh (it has {len(regions[handle])} "
+                           "on the training mesh): this mesh does not cover the surface the model was trained on")
+    return carried
 
 
 # ---------------------------------------------------------------------------

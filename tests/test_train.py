@@ -802,3 +802,18 @@ def test_regions_on_returns_the_regions_in_code_order(trained, other_sphere):
             assert list(regions) == names
     same = regions_on(swapped, extras, extras["source_vertices"], desc["mesh_hash"], "sphere")
     np.testing.assert_array_equal(same["right"], extras["region.right"])
+
+
+def test_a_mesh_without_a_vertex_of_some_handle_is_refused(trained, other_sphere, work):
+    """Half of the training surface lies on it, so it passed the closest-point check, but the right handle's
+    region carried over empty: predict wrote a mesh that ignored that handle's move, without a word."""
+    V, F = load_mesh(other_sphere)
+    keep = F[(V[F, 0] < 0.1).all(axis=1)]
+    used = np.unique(keep)
+    half = work / "half.obj"
+    save_mesh(half, V[used], np.searchsorted(used, keep))
+    _, desc, extras = load_model(trained.path)
+    with pytest.raises(NJFError, match=r"half\.obj: handle 'right' gets no vertex of this mesh \(it has \d+ on the "
+                                       "training mesh\\): this mesh does not cover the surface"):
+        predict(trained.path, half, work / "half-pred.obj", handles={"right": desc["z"]["handles"][1]["rest"]})
+    assert not (work / "half-pred.obj").exists()
