@@ -497,6 +497,10 @@ class Dataset:
         """(k,) int64: indices of the finished samples (those with a ``.npz`` file), sorted."""
         return self._listed(_SAMPLE_NAME)
 
+    def dropped(self) -> int:
+        """How many samples ``k < count`` the generator dropped (a ``.dropped.json`` record each)."""
+        return len(self._listed(_DROPPED_NAME))
+
     def unfinished_note(self) -> str | None:
         """A line saying how many of the ``count`` samples are neither written nor dropped, or ``None`` if none
         are (or if none is written: then there is nothing to use, and the caller says that).
@@ -505,7 +509,7 @@ class Dataset:
         evaluates on what is there; the line says so, so a partial set is not mistaken for a whole one.
         """
         written = len(self.indices())
-        done = written + len(self._listed(_DROPPED_NAME))
+        done = written + self.dropped()
         if done >= self.count or not written:
             return None
         return (f"{self.path}: {done:,} of its {self.count:,} samples are finished, {self.count - done:,} not generated "

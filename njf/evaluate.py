@@ -479,7 +479,7 @@ def code_from(z_spec: dict, z_dim: int, z=None, handles: dict | None = None, pos
         if handles is not None:
             if not isinstance(handles, dict):
                 raise NJFError(f"--handles must be a JSON object mapping handle names to [x, y, z], got {handles!r}")
-            check_keys(handles, names, "--handles")
+            check_keys(handles, names, "--handles", "handle")
             targets |= {name: _numbers(v, 3, f"--handles {name!r}") for name, v in handles.items()}
         return np.concatenate([targets[name] for name in names])
     if kind == "pose":
@@ -488,7 +488,7 @@ def code_from(z_spec: dict, z_dim: int, z=None, handles: dict | None = None, pos
         if pose is not None:
             if not isinstance(pose, dict):
                 raise NJFError(f"--pose must be a JSON object mapping parameter names to numbers, got {pose!r}")
-            check_keys(pose, names, "--pose")
+            check_keys(pose, names, "--pose", "pose parameter")
             values |= {name: finite_number(v, f"--pose {name!r}", _FLOAT32_MAX) for name, v in pose.items()}
         return np.array([values[name] for name in names])
     raise NJFError("this model takes a raw code: give --z")

@@ -14,7 +14,7 @@ from .errors import OptionsError
 T = TypeVar("T")
 
 
-def check_keys(given: Mapping[str, Any] | set | list, valid, what: str) -> None:
+def check_keys(given: Mapping[str, Any] | set | list, valid, what: str, noun: str = "option") -> None:
     """Raise :class:`OptionsError` if ``given`` holds a key not in ``valid``.
 
     Parameters
@@ -25,13 +25,15 @@ def check_keys(given: Mapping[str, Any] | set | list, valid, what: str) -> None:
         Accepted keys.
     what : str
         Name of the option group for the message.
+    noun : str
+        What a key is, for the message ("option", "handle", ...).
     """
     valid = sorted(valid)
     unknown = sorted(set(given) - set(valid))
     if unknown:
         raise OptionsError(
-            f"{what}: unknown option(s) {', '.join(map(repr, unknown))}; "
-            f"valid options are {', '.join(valid)}"
+            f"{what}: unknown {noun}(s) {', '.join(map(repr, unknown))}; "
+            f"valid {noun}s are {', '.join(valid)}"
         )
 
 
@@ -110,6 +112,16 @@ def is_number_list(value, count: int, limit: float = math.inf) -> bool:
     return isinstance(value, list) and len(value) == count and all(is_finite_number(v, limit) for v in value)
 
 
+def shown(value, width: int = 60) -> str:
+    """``repr(value)``, cut to about ``width`` characters for a one-line message (a list of 400 indices given
+    where 3 coordinates belong printed all 400)."""
+    text = repr(value)
+    if len(text) <= width:
+        return text
+    cut = text.rfind(", ", 0, width - 5)
+    return text[:cut] + ", ...]" if isinstance(value, list) and cut > 0 else text[:width - 4] + " ..."
+
+
 def finite_number(value, what: str, limit: float = math.inf) -> float:
     """``value`` as a float if it is a finite JSON number of magnitude at most ``limit``.
 
@@ -119,7 +131,7 @@ def finite_number(value, what: str, limit: float = math.inf) -> float:
         Naming ``what`` and the value.
     """
     if not is_finite_number(value, limit):
-        raise OptionsError(f"{what} must be a number{_within(limit)}, got {value!r}")
+        raise OptionsError(f"{what} must be a number{_within(limit)}, got {shown(value)}")
     return float(value)
 
 
@@ -132,7 +144,7 @@ def finite_numbers(value, count: int, what: str, limit: float = math.inf) -> tup
         Naming ``what`` and the value.
     """
     if not is_number_list(value, count, limit):
-        raise OptionsError(f"{what} must be a list of {count} numbers{_within(limit)}, got {value!r}")
+        raise OptionsError(f"{what} must be a list of {count} numbers{_within(limit)}, got {shown(value)}")
     return tuple(float(v) for v in value)
 
 

@@ -808,7 +808,9 @@ class _Run:
             raise NJFError(f"--resume: the interrupted run trained on another mesh than {mesh or 'the source'}")
         self.train_idx, self.val_idx = self.dataset.split(opts.val, opts.seed)
         if len(self.train_idx) == 0:
-            raise NJFError(f"{data}: no training samples (the dataset holds {len(self.dataset.indices())})")
+            dropped = self.dataset.dropped()
+            why = f"; the generator dropped {dropped:,} of its draws: see its samples/*.dropped.json" if dropped else ""
+            raise NJFError(f"{data}: no training samples (the dataset holds {len(self.dataset.indices())}{why})")
         counts = {"train": len(self.train_idx), "val": len(self.val_idx)}
         if info and info["samples"] != counts:
             raise NJFError(f"--resume: {data} now holds {counts['train']} + {counts['val']} finished samples, the "

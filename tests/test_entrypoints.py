@@ -648,7 +648,7 @@ def test_codes_of_the_wrong_size(model, data, tmp_path, capsys):
                                   ("--z", f"[1, 2, 3, 4, 5, 1{'0' * 400}]", "--z must be a list of 6 numbers"),
                                   ("--z", "[1, 2, 3, 4, 5, 1e300]", "of magnitude at most 3.4e+38"),
                                   ("--handles", '{"left": [1, 2]}', "--handles 'left' must be a list of 3 numbers"),
-                                  ("--handles", '{"elbow": [0, 0, 0]}', "valid options are left, right"),
+                                  ("--handles", '{"elbow": [0, 0, 0]}', "valid handles are left, right"),
                                   ("--pose", '{"bend": 1}', "this model's code is 'handles'"),
                                   ("--z", "{not json", "--z: neither a JSON file nor valid JSON"),
                                   ("--z", "/dev/zero", "--z /dev/zero: not a regular file (a device)"),

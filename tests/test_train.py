@@ -670,10 +670,13 @@ def test_codes_from_named_handles_and_pose():
     spec = {"kind": "handles", "handles": [{"name": "left", "rest": [0, 0, 0]}, {"name": "right", "rest": [1, 0, 0]}]}
     np.testing.assert_array_equal(code_from(spec, 6), [0, 0, 0, 1, 0, 0])
     np.testing.assert_array_equal(code_from(spec, 6, handles={"right": [1, 2, 3]}), [0, 0, 0, 1, 2, 3])
-    with pytest.raises(NJFError, match=r"--handles: unknown option\(s\) 'nose'; valid options are left, right"):
+    with pytest.raises(NJFError, match=r"--handles: unknown handle\(s\) 'nose'; valid handles are left, right"):
         code_from(spec, 6, handles={"nose": [0, 0, 0]})
     with pytest.raises(NJFError, match="must be a list of 3 numbers"):
         code_from(spec, 6, handles={"left": [0, 0]})
+    with pytest.raises(NJFError) as err:  # generate's vertex lists given to predict: the message printed all 400
+        code_from(spec, 6, handles={"left": list(range(400))})
+    assert str(err.value).endswith("got [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, ...]")
     with pytest.raises(NJFError, match="use --handles or --z"):
         code_from(spec, 6, pose={"bend": 1})
     with pytest.raises(NJFError, match="--z must be a list of 6 numbers"):
@@ -682,7 +685,7 @@ def test_codes_from_named_handles_and_pose():
         code_from(spec, 6, z=[0] * 6, handles={})
     pose = {"kind": "pose", "parameters": POSE}
     np.testing.assert_array_equal(code_from(pose, 2, pose={"bend": 0.3}), [0.3, 0.1])
-    with pytest.raises(NJFError, match="valid options are bend, twist"):
+    with pytest.raises(NJFError, match="valid pose parameters are bend, twist"):
         code_from(pose, 2, pose={"bent": 0.3})
     with pytest.raises(NJFError, match="must be a number"):
         code_from(pose, 2, pose={"bend": "a lot"})
@@ -729,7 +732,7 @@ def test_predict_handles_places_regions_on_their_targets(trained, work, handles_
     moved = (X[right] - V[right]).mean(0)
     assert np.linalg.norm(moved - (np.array(target) - rest["right"])) < 0.04
     assert np.linalg.norm((X[left] - V[left]).mean(0)) < 0.04
-    with pytest.raises(NJFError, match="valid options are left, right"):
+    with pytest.raises(NJFError, match="valid handles are left, right"):
         predict(trained.path, handles_data / "source.obj", out, handles={"head": [0, 0, 0]})
     with pytest.raises(NJFError, match="neither a JSON file nor valid JSON"):
         run_cli(add_eval_parsers, ["predict", "--model", str(trained.path), "--mesh",
@@ -775,7 +778,7 @@ def test_pose_model_predicts_from_named_parameters(work, pose_data):
     np.testing.assert_allclose(load_mesh(out)[0], X, atol=1e-6)
     run_cli(add_eval_parsers, [*common, "--z", "[0.5, 0.1]"])  # the same code, raw
     np.testing.assert_allclose(load_mesh(out)[0], X, atol=1e-6)
-    with pytest.raises(NJFError, match="valid options are bend, twist"):
+    with pytest.raises(NJFError, match="valid pose parameters are bend, twist"):
         predict(res.path, pose_data / "source.obj", out, pose={"roll": 0.5})
     with pytest.raises(NJFError, match="use --pose or --z"):
         predict(res.path, pose_data / "source.obj", out, handles={"left": [0, 0, 0]})

@@ -385,6 +385,11 @@ def test_a_run_that_drops_every_sample_says_so(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith(f"note: {tmp_path / 'set'}: every sample this run computed was dropped "
                                                "(sample 0: patch too small: 1 face within radius ")
     assert err[0].endswith("; see its samples/*.dropped.json")
+    from njf.train import train
+
+    with pytest.raises(NJFError, match=r"set: no training samples \(the dataset holds 0; the generator dropped 3 of "
+                                       r"its draws: see its samples/\*\.dropped\.json\)$"):
+        train(tmp_path / "set", tmp_path / "m.safetensors", {"epochs": 1}, progress=False)
 
 
 def test_uv_sources_of_the_same_name_keep_apart(tmp_path):
