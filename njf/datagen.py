@@ -90,7 +90,7 @@ from .features import MAX_POINTS, FeatureOptions
 from .files import parse_json, read_json
 from .mesh import load_checked, mesh_hash
 from .metrics import inverted_3d
-from .operators import bbox_diagonal
+from .operators import bbox_diagonal, vertex_components
 from .options import MAX_NAME, is_name, options_from_dict
 
 # --------------------------------------------------------------------------
@@ -297,8 +297,6 @@ class Solution:
 
 def _check_constrained(F: np.ndarray, n: int, b: np.ndarray) -> None:
     """Raise :class:`MeshError` if some connected component has no constrained vertex (singular ARAP)."""
-    from .operators import vertex_components
-
     count, labels = vertex_components(F, n)
     free = count - len(np.unique(labels[b]))
     if free:
@@ -340,13 +338,43 @@ def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options: SolverOption
     except MeshError as err:
         raise MeshError(f"{name}: {err}") from None
     X = solver.solve(*problem.constraints(problem.rest_z)).X
-    drift = float(np.linalg.norm(X - V, axis=1).max()) / bbox_diagonal(V)
+    drift = nonrigid_drift(V, X, F) / bbox_diagonal(V)
     if drift > REST_DRIFT_MAX:
         negative = int((solver.weights < 0).sum()) // 2
+        why = (f"{negative} edges have negative cotangent weights, from obtuse triangles" if negative else
+               "no cotangent weight is negative")
         raise MeshError(f"{name}: libigl's ARAP does not keep this mesh's rest shape: with every handle at rest it "
-                        f"moves vertices by up to {drift:.2g} of the bounding-box diagonal ({negative} edges have "
-                        "negative cotangent weights, from obtuse triangles), so every sample would carry that "
-                        "deformation; remesh it into well-shaped triangles (isotropic remeshing) first")
+                        f"bends it by up to {drift:.2g} of the bounding-box diagonal ({why}), so every sample "
+                        "would carry that deformation; remesh it into well-shaped triangles (isotropic remeshing) "
+                        "first")
+
+
+def nonrigid_drift(V: np.ndarray, X: np.ndarray, F: np.ndarray) -> float:
+    """Largest distance of a vertex of ``X`` from ``V`` moved rigidly onto it, one best rotation and translation
+    per mesh component (least squares, no reflection).
+
+    Handles that leave a rotation free (two single vertices, say: the axis through them) let the solve turn
+    a component rigidly from float32 round-off of the rotation fits; that is not a deformation of the rest
+    shape, so it is not counted.
+
+    Parameters
+    ----------
+    V, X : (n, 3) float64
+    F : (m, 3) int64
+
+    Returns
+    -------
+    float
+    """
+    _, labels = vertex_components(F, len(V))
+    worst = 0.0
+    for c in np.unique(labels):
+        mine = labels == c
+        P, Q = V[mine] - V[mine].mean(axis=0), X[mine] - X[mine].mean(axis=0)
+        U, _, Wt = np.linalg.svd(P.T @ Q)
+        R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Wt))]) @ Wt
+        worst = max(worst, float(np.linalg.norm(P @ R - Q, axis=1).max()))
+    return worst
 
 
 class ArapSolver:

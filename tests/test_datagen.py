@@ -12,7 +12,7 @@ from njf import datagen
 from njf.dataset import Dataset, DatasetError, dropped_path, read_sample, sample_path, write_sample
 from njf.errors import MeshError, NJFError, OptionsError
 from njf.mesh import load_checked
-from njf.shapes import critter, save_mesh
+from njf.shapes import critter, save_mesh, sphere
 
 FAST = {"tolerance": 1e-4}  # for tests about files, not about convergence
 
@@ -208,8 +208,6 @@ def test_bad_handles_are_one_line_errors(tiny, tmp_path, handles, message):
 
 
 def test_default_handles_need_the_critter(tmp_path):
-    from njf.shapes import sphere
-
     save_mesh(tmp_path / "ball.obj", *sphere(2))
     with pytest.raises(MeshError, match="give --handles"):
         datagen.generate("arap", tmp_path / "out", 1, mesh=str(tmp_path / "ball.obj"), progress=False)
@@ -236,8 +234,8 @@ def test_a_mesh_whose_rest_shape_arap_does_not_keep_is_refused(knight, tmp_path)
     V, F = knight
     save_mesh(tmp_path / "knight.obj", V, F)
     regions = {"low": np.argsort(V[:, 1])[:20].tolist(), "high": np.argsort(-V[:, 1])[:20].tolist()}
-    with pytest.raises(MeshError, match=r"knight\.obj: libigl's ARAP does not keep this mesh's rest shape: .* by up "
-                                        r"to 0\.[1-9]\d* of the bounding-box diagonal \(\d+ edges have negative") as err:
+    with pytest.raises(MeshError, match=r"knight\.obj: libigl's ARAP does not keep this mesh's rest shape: .* bends "
+                                        r"it by up to 0\.[1-9]\d* of the bounding-box diagonal \(\d+ edges have negative") as err:
         datagen.generate("arap", tmp_path / "out", 1, mesh=str(tmp_path / "knight.obj"), handles=json.dumps(regions),
                          progress=False)
     assert "\n" not in str(err.value) and not (tmp_path / "out").exists()
@@ -248,6 +246,16 @@ def test_a_mesh_whose_rest_shape_arap_does_not_keep_is_refused(knight, tmp_path)
     datagen.check_rest_kept(Vc, Fc, problem, datagen.SolverOptions(), "critter")  # no error
     X = datagen.ArapSolver(Vc, Fc, problem.b, datagen.SolverOptions()).solve(*problem.constraints(problem.rest_z)).X
     assert np.linalg.norm(X - Vc, axis=1).max() < 1e-5 * np.linalg.norm(np.ptp(Vc, axis=0))
+    # Two single-vertex handles leave the axis through them free: round-off turns the sphere about it (1.6e-4 of
+    # the diagonal), a rigid motion, not a bend of the rest shape, so it is accepted.
+    Vs, Fs = sphere(1)
+    problem = datagen.HandleProblem(Vs, {"a": np.array([0]), "b": np.array([1])}, 0.25)
+    X = datagen.ArapSolver(Vs, Fs, problem.b, datagen.SolverOptions()).solve(*problem.constraints(problem.rest_z)).X
+    assert np.linalg.norm(X - Vs, axis=1).max() > datagen.REST_DRIFT_MAX * np.linalg.norm(np.ptp(Vs, axis=0))
+    assert datagen.nonrigid_drift(Vs, X, Fs) < 0.2 * datagen.REST_DRIFT_MAX * np.linalg.norm(np.ptp(Vs, axis=0))
+    datagen.check_rest_kept(Vs, Fs, problem, datagen.SolverOptions(), "sphere")
+    R = np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))[0]
+    assert datagen.nonrigid_drift(Vs, Vs @ (R * np.sign(np.linalg.det(R))).T + 1.0, Fs) < 1e-12
 
 
 # ---------------------------------------------------------------- folder conflicts and options
@@ -400,8 +408,6 @@ def test_pose_generator_writes_valid_samples(tiny, tmp_path, source):
 
 
 def test_pose_needs_the_critter(tmp_path):
-    from njf.shapes import sphere
-
     save_mesh(tmp_path / "ball.obj", *sphere(2))
     with pytest.raises(MeshError, match=r"ball.obj: pose: not the critter \(its vertices lie far from"):
         datagen.generate("pose", tmp_path / "out", 1, mesh=str(tmp_path / "ball.obj"), progress=False)
