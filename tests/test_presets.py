@@ -143,7 +143,7 @@ def test_unknown_keys_are_refused_with_the_valid_ones(tmp_path, tiny, edit, key,
     (lambda d: d.update(version=2), "version 2 is not supported"),
     (lambda d: d["methods"].append({"name": "njf", "model": "ground-truth"}), "names must be unique"),
     (lambda d: d["methods"].append({"name": "composite", "model": "ground-truth"}), "reserved"),
-    (lambda d: d.update(configurations={"up": {"hed": [0, 0, 0]}}), "unknown option(s) 'hed'"),
+    (lambda d: d.update(configurations={"up": {"hed": [0, 0, 0]}}), "unknown handle(s) 'hed'; valid handles are foot_bl"),
     (lambda d: d.update(configurations={"up": {"head": [0, 0]}}), "head' must be a list of 3 numbers"),
     (lambda d: d.update(configurations={"bad name": {}}), "a configuration name must be"),
     (lambda d: d.update(overlay={"name": "distortion"}, material="jade"), "single-image matcap"),
@@ -200,7 +200,7 @@ def test_a_configuration_must_fit_every_model(tmp_path, tiny):
     with pytest.raises(NJFError, match="the models' codes differ"):
         load_preset(write_json(tmp_path / "a" / "preset.json", d))
     d = minimal(tiny["pose"], configurations={"sit": {"knee_bend_bl": 0.5, "tail": [0, 0, 0]}})
-    with pytest.raises(NJFError, match=r"configurations.sit for method njf: .*unknown option\(s\) 'tail'"):
+    with pytest.raises(NJFError, match=r"configurations.sit for method njf: .*unknown pose parameter\(s\) 'tail'"):
         load_preset(write_json(tmp_path / "b" / "preset.json", d))
     d = {**minimal(tiny["uv"]), "configurations": {"x": {}}}
     with pytest.raises(NJFError, match="UV models take no handles or pose"):
