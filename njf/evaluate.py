@@ -289,6 +289,30 @@ def dataset_identity(dataset) -> dict:
     return {k: dataset.spec[k] for k in ("kind", *own, "params", "seed", "count")}
 
 
+#: Labels of the ``uv`` generator's procedural sources (``critter:N``, ``patch:KIND:N``; see
+#: :func:`njf.datagen.uv_sources`); a file source is labelled by its name or path.
+PROCEDURAL_SOURCES = ("critter:", "patch:")
+
+
+def same_dataset(recorded, dataset) -> bool:
+    """Whether ``recorded`` (a :func:`dataset_identity` an earlier run wrote down) is that of ``dataset``.
+
+    A procedural source of a ``uv`` set is matched by its label and counts, not by its hash: numpy's
+    transcendental functions round differently on CPUs with AVX-512 than on AVX2-only ones, so the same
+    patch differs in its last bits from one to the other (the shipped UV model's bumpy and cap patches and
+    both critters hashed otherwise on an AVX2 machine, and its regenerated check samples' numbers agreed to
+    1e-7 relative). A file's hash is kept: the file itself may have changed.
+    """
+    def portable(identity):
+        if not isinstance(identity, dict) or not isinstance(identity.get("sources"), list):
+            return identity
+        sources = [{k: v for k, v in s.items() if k != "hash" or not str(s.get("label")).startswith(PROCEDURAL_SOURCES)}
+                   if isinstance(s, dict) else s for s in identity["sources"]]
+        return {**identity, "sources": sources}
+
+    return portable(recorded) == portable(dataset_identity(dataset))
+
+
 def split_indices(dataset, description: dict, split: str) -> list[int]:
     """Sample indices of ``split`` ("all", or the model's own "val"/"train" split of this dataset)."""
     if split not in SPLITS:
@@ -296,7 +320,7 @@ def split_indices(dataset, description: dict, split: str) -> list[int]:
     if split == "all":
         return [int(k) for k in dataset.indices()]
     training = description.get("training") or {}
-    if training.get("dataset") != dataset_identity(dataset):
+    if not same_dataset(training.get("dataset"), dataset):
         raise NJFError(f"--split {split}: this model was not trained on this dataset; use --split all")
     train, val = dataset.split(training["options"]["val"], training["options"]["seed"])
     return [int(k) for k in (val if split == "val" else train)]

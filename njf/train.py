@@ -94,9 +94,11 @@ from .atomic import check_destination
 from .checkpoint import build_model, describe, load_model, read_description, save_model, write_safetensors
 from .cli import say
 from .errors import ModelFileError, NJFError, OptionsError
-from .evaluate import dataset_identity, evaluate_model, live_predictor, map_metrics, other_mesh, prepare_for
+from .evaluate import (dataset_identity, evaluate_model, live_predictor, map_metrics, other_mesh, prepare_for,
+                       same_dataset)
 from .features import FeatureOptions
 from .files import parse_json
+from .locks import held
 from .losses import total_loss
 from .model import GROUPS, NJF, JacobianMLP
 from .options import options_from_dict
@@ -783,7 +785,7 @@ class _Run:
         self.dataset = Dataset(data)
         self._note(self.dataset.unfinished_note())
         identity = dataset_identity(self.dataset)
-        if info and info["dataset"] != identity:
+        if info and not same_dataset(info["dataset"], self.dataset):
             raise NJFError(f"--resume: {data} is not the dataset the interrupted run trained on")
         if opts.batch % procs.world:
             raise NJFError(f"--batch {opts.batch} must be a multiple of the {procs.world} training processes")
@@ -1083,7 +1085,10 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
     if opts.arch == "global-mlp" and apply_mesh is not None:
         raise NJFError("--apply-mesh: the global-MLP baseline cannot be applied to another triangulation")
     _check_out(out, resume)
-    with processes(opts.device) as procs:
+    with processes(opts.device) as procs, _writing(out, procs):
+        if procs.main and not resume and state_path(out).is_file():  # a job script's rerun lost its run silently
+            say(f"note: {state_path(out)}: replacing an earlier run's training state (--resume continues that run)",
+                file=sys.stderr)
         run = _Run(data, out, opts, procs, info, tensors, progress, mesh, set_lr, init)
         if run.patches and apply_mesh is not None:
             raise NJFError("--apply-mesh: a uv model is applied to each patch itself; there is no source surface")
@@ -1094,6 +1099,13 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
             return None
         model, description = run.finish(applied)
         return TrainResult(model, description, out, stopped)
+
+
+def _writing(out: Path, procs: Processes):
+    """Rank 0's lock on ``out`` for the whole run (:func:`njf.locks.held`): a second training into the same model
+    file is refused at once. Two used to run side by side, and a later ``--resume`` wrote one run's weights
+    under the other's description and history."""
+    return held(out.parent / f".{out.name}.lock", str(out)) if procs.main else contextlib.nullcontext()
 
 
 def _check_out(out: Path, resume: bool) -> None:
@@ -1175,7 +1187,9 @@ def add_parser(subparsers) -> None:
         p.add_argument("--" + name.replace("_", "-"), type=type(default), default=argparse.SUPPRESS,
                        help=f"{text} (default {default:g})" if isinstance(default, float) else
                        f"{text} (default {default})")
-    p.add_argument("--resume", action="store_true", help="continue the run whose state is in MODEL.train-state")
+    p.add_argument("--resume", action="store_true", help="continue the run whose state is in MODEL.train-state, with its options; only "
+                   f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE)} may be given anew (a resumed "
+                   "run keeps the interrupted one's time limit unless --time-limit is given)")
     p.add_argument("--apply-mesh", metavar="FILE",
                    help="also evaluate the final model on this other triangulation of the source surface")
     p.add_argument("--mesh", metavar="FILE",

@@ -7,7 +7,7 @@ import pytest
 from njf import datagen
 from njf.checkpoint import read_description
 from njf.dataset import Dataset
-from njf.evaluate import dataset_identity, evaluate, predict, transfer_to
+from njf.evaluate import evaluate, predict, same_dataset, transfer_to
 from njf.mesh import load_checked
 from njf.shapes import critter, save_mesh
 
@@ -40,8 +40,9 @@ def test_shipped_models_reproduce_their_recorded_numbers(name, tmp_path):
     assert len(checks) == 3 and desc["metrics"]["split"] == "val" and desc["training"]["samples"]["val"] >= 40
     for row in checks[:2]:
         folder = regenerate(desc, row["index"], tmp_path / str(row["index"]))
-        # the same data set: its identity too (the source was written with 8 decimals when these were trained)
-        assert dataset_identity(Dataset(folder)) == {**desc["training"]["dataset"], "count": row["index"] + 1}
+        # the same data set: its identity too (the source was written with 8 decimals when these were trained;
+        # the procedural UV sources' hashes depend on the CPU's SIMD math, see same_dataset)
+        assert same_dataset({**desc["training"]["dataset"], "count": row["index"] + 1}, Dataset(folder))
         got = evaluate(path, folder)["per_sample"][0]
         assert got["index"] == row["index"]
         for key in ("L2-V", "L2-J", "flips", "distortion_gt10"):

@@ -237,3 +237,27 @@ def test_edited_point_code_descriptions_are_refused_on_load(uv_work, tmp_path, e
                                        f"\\({message}") as err:
         load_model(path)
     assert "\n" not in str(err.value)
+
+
+def test_a_procedural_source_is_the_same_on_every_cpu_a_file_by_its_hash():
+    """The shipped UV model was refused its own --split val on an AVX2-only CPU: numpy's np.sin and np.exp round
+    otherwise there than with AVX-512, so the procedural bumpy patch and critters hashed otherwise."""
+    from types import SimpleNamespace
+
+    from njf.evaluate import dataset_identity, same_dataset
+
+    spec = {"kind": "uv", "alignment": UV_ALIGNMENT, "params": {"count": 3}, "seed": 1, "count": 10,
+            "sources": [{"label": "critter:2000", "hash": "a" * 64, "vertices": 984, "faces": 1964},
+                        {"label": "my/scan.obj", "hash": "b" * 64, "vertices": 10, "faces": 12}]}
+    here = SimpleNamespace(kind="uv", spec=spec)
+    recorded = dataset_identity(here)
+
+    def with_source(i, **change):
+        sources = [dict(s) for s in spec["sources"]]
+        sources[i].update(change)
+        return SimpleNamespace(kind="uv", spec={**spec, "sources": sources})
+
+    assert same_dataset(recorded, here) and same_dataset(recorded, with_source(0, hash="c" * 64))
+    assert not same_dataset(recorded, with_source(1, hash="c" * 64))  # a file that changed
+    assert not same_dataset(recorded, with_source(0, vertices=985)) and not same_dataset(None, here)
+    assert not same_dataset(recorded, SimpleNamespace(kind="uv", spec={**spec, "seed": 2}))
