@@ -11,6 +11,7 @@ as root replaces the device itself with a regular file, for every program.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import tempfile
 from pathlib import Path
@@ -28,7 +29,7 @@ class WriteError(NJFError, OSError):
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike, suffix: str | None = None):
+def atomic_path(path: str | os.PathLike, suffix: str | None = None, exclusive: bool = False):
     """Yield a temporary path next to ``path``; on success rename it into place.
 
     The temporary file lives in the destination folder so the final
@@ -43,10 +44,15 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
     suffix : str, optional
         Suffix of the temporary file (some writers choose the format from it);
         defaults to the destination's suffix.
+    exclusive : bool
+        Only create ``path``: the complete file is hard-linked into place, which fails if ``path``
+        exists, however many processes try at once (a check before the write leaves a gap).
 
     Raises
     ------
     WriteError
+    FileExistsError
+        With ``exclusive``, ``path`` exists (the temporary file is removed).
     """
     path = Path(path)
     target = Path(os.path.realpath(path)) if path.is_symlink() else path  # the link stays, its target is written
@@ -64,11 +70,16 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None):
         yield Path(tmp)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
-        os.replace(tmp, target)
+        if exclusive:
+            _link_new(Path(tmp), target)
+        else:
+            os.replace(tmp, target)
     except BaseException as err:
         if tmp is not None:
             with contextlib.suppress(OSError):
                 os.unlink(tmp)
+        if exclusive and isinstance(err, FileExistsError) and tmp is not None:
+            raise
         if isinstance(err, OSError) and not isinstance(err, WriteError):
             reason = err.strerror or " ".join(str(err).split()) or type(err).__name__
             in_the_way = isinstance(err, (FileExistsError, NotADirectoryError)) and tmp is None
@@ -126,7 +137,30 @@ def _refuse_non_regular(path: Path, target: Path) -> None:
             raise WriteError(f"{path}: cannot write (it is {kind}, not a regular file)")
 
 
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (:class:`WriteError` if it cannot be written)."""
-    with atomic_path(path) as tmp:
-        Path(tmp).write_bytes(data)
+def _link_new(tmp: Path, target: Path) -> None:
+    """Put the finished ``tmp`` at ``target`` unless something is there (``FileExistsError``)."""
+    try:
+        os.link(tmp, target)
+    except FileExistsError:
+        raise
+    except OSError:  # no hard links on this file system: the check has a gap there, the write stays atomic
+        if os.path.lexists(target):
+            raise FileExistsError(errno.EEXIST, os.strerror(errno.EEXIST), str(target)) from None
+        os.replace(tmp, target)
+        return
+    os.unlink(tmp)
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes, exclusive: bool = False) -> bool:
+    """Write ``data`` to ``path`` atomically (:class:`WriteError` if it cannot be written).
+
+    With ``exclusive``, only if ``path`` does not exist (see :func:`atomic_path`); returns whether it was written.
+    """
+    try:
+        with atomic_path(path, exclusive=exclusive) as tmp:
+            Path(tmp).write_bytes(data)
+    except FileExistsError:
+        if not exclusive:
+            raise
+        return False
+    return True

@@ -88,6 +88,7 @@ from .cli import say
 from .errors import MeshError, OptionsError
 from .features import MAX_POINTS, FeatureOptions
 from .files import parse_json, read_json
+from .locks import held
 from .mesh import load_checked, mesh_hash
 from .metrics import inverted_3d
 from .operators import bbox_diagonal, vertex_components
@@ -753,12 +754,13 @@ def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
 def _write_spec(out: Path, spec: dict) -> None:
     """Write ``dataset.json`` unless present, then check that the folder holds exactly ``spec``.
 
-    The check runs after writing too, so of two shards started at once with
-    different settings, one fails instead of both mixing samples.
+    The file is only created, never replaced (:func:`njf.atomic.atomic_path`'s ``exclusive``), so of two
+    runs started at once with different settings, one fails instead of both mixing samples: with a check
+    for the file before writing it, both could pass the check (1 of 15 tries, every try with a slow file
+    system), and each read back its own file before the other replaced it.
     """
     path = out / ds.SPEC_FILE
-    if not path.exists():
-        ds.write_json(path, spec)
+    ds.write_json(path, spec, exclusive=True)
     differ = _differences(ds.read_spec(path), json.loads(json.dumps(spec)))
     if differ:
         raise ds.DatasetError(f"{path}: holds a data set with a different {', '.join(differ)}; "
@@ -1014,10 +1016,17 @@ def _run(out: Path, part: tuple[int, int], job: _Job, progress: bool) -> list[di
         The records of the samples computed (see :func:`generate`); their
         number and the shard's size give the skipped ones.
     """
-    from tqdm import tqdm
-
     _make_folder(out)
     _write_spec(out, job.spec)
+    lock = out / ds.SAMPLES_DIR / f".shard-{part[0] + 1}-of-{part[1]}.lock"
+    with held(lock, f"{out}: shard {part[0] + 1}/{part[1]}"):
+        return _run_shard(out, part, job, progress)
+
+
+def _run_shard(out: Path, part: tuple[int, int], job: _Job, progress: bool) -> list[dict]:
+    """:func:`_run` once the shard's lock is held: its temporary files are no live writer's."""
+    from tqdm import tqdm
+
     _remove_stale_temporaries(out / ds.SAMPLES_DIR, part)
     mine = range(part[0], job.spec["count"], part[1])
     todo = [k for k in mine if not _finished(out, k, job)]

@@ -122,9 +122,10 @@ def _json_text(obj) -> bytes:
     return (json.dumps(obj, indent=1) + "\n").encode()
 
 
-def write_json(path: str | os.PathLike, obj) -> None:
-    """Write ``obj`` as JSON, atomically."""
-    write_bytes_atomic(path, _json_text(obj))
+def write_json(path: str | os.PathLike, obj, exclusive: bool = False) -> bool:
+    """Write ``obj`` as JSON, atomically; with ``exclusive`` only if ``path`` does not exist (returns whether it
+    was written: see :func:`njf.atomic.atomic_path`)."""
+    return write_bytes_atomic(path, _json_text(obj), exclusive)
 
 
 def read_json(path: str | os.PathLike, what: str):

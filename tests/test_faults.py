@@ -216,6 +216,85 @@ def test_train_killed_and_interrupted_then_resumed_equals_one_run(tmp_path):
         [{k: v for k, v in e.items() if k != "seconds"} for e in history[1]]
 
 
+def test_ctrl_c_while_the_command_loads_is_one_word(tmp_path):
+    """SIGINT in the first second (torch imports): a 30-line traceback ending in KeyboardInterrupt, status -2."""
+    proc = _start(["generate", "arap", "--out", tmp_path / "set", "--count", "2"], _env(tmp_path))
+    time.sleep(0.3)
+    rc, err = _interrupt(proc, signal.SIGINT)
+    assert (rc, err) == (130, "interrupted\n")
+    assert not (tmp_path / "set").exists()
+
+
+# ---------------------------------------------------------------------------
+# Two processes writing the same thing
+
+
+def test_a_second_writer_is_refused_while_the_first_holds_the_lock(tmp_path):
+    from njf.locks import LockedError, held
+
+    lock = tmp_path / ".x.lock"
+    with held(lock, "x"):
+        with pytest.raises(LockedError, match=rf"^x: another process is writing it now \(it holds {lock}\); wait"):
+            with held(lock, "x"):
+                pass
+        assert lock.exists()
+    assert not lock.exists()
+    with held(lock, "x"):  # free again; a lock file its killed holder left behind is taken over the same way
+        pass
+    lock.write_text("")
+    with held(lock, "x"):
+        pass
+    assert not lock.exists()
+
+
+def test_a_resubmitted_shard_and_a_second_training_into_one_model_are_refused(small, tmp_path, capsys):
+    """A second run of a running shard deleted the first one's temporary files at start-up (the first then
+    failed: "cannot write (No such file or directory)"); two trainings into one --out left one run's model file
+    beside the other's training state, mixed by a later --resume into one model."""
+    from njf.locks import LockedError, held
+    from njf.train import train
+
+    out = tmp_path / "set"
+    run = dict(mesh=str(small / "data" / "source.obj"), handles='{"a": [0], "b": [1]}', options={"tolerance": 1e-4},
+               progress=False)
+    datagen.generate("arap", out, 4, seed=1, shard="2/2", **run)
+    with held(out / "samples" / ".shard-1-of-2.lock", "the running shard"):
+        with pytest.raises(LockedError, match=rf"^{out}: shard 1/2: another process is writing it now"):
+            datagen.generate("arap", out, 4, seed=1, shard="1/2", **run)
+        datagen.generate("arap", out, 4, seed=1, shard="2/2", **run)  # another shard runs beside it
+    datagen.generate("arap", out, 4, seed=1, shard="1/2", **run)
+    assert len(Dataset(out).indices()) + Dataset(out).dropped() == 4
+    assert not [p for p in out.rglob(".*")]
+    model = tmp_path / "m.safetensors"
+    with held(tmp_path / ".m.safetensors.lock", "the running training"):
+        with pytest.raises(LockedError, match=rf"^{model}: another process is writing it now"):
+            train(small / "data", model, {"epochs": 1, "wks_dim": 4, "n_eigen": 8, "hidden": 8, "layers": 3},
+                  progress=False)
+    assert not model.exists()
+    options = {"epochs": 1, "wks_dim": 4, "n_eigen": 8, "hidden": 8, "layers": 3}
+    train(small / "data", model, options, progress=False)
+    capsys.readouterr()
+    train(small / "data", model, options, progress=False)
+    assert capsys.readouterr().err.splitlines()[0] == (f"note: {model}.train-state: replacing an earlier run's "
+                                                       "training state (--resume continues that run)")
+
+
+def test_two_runs_with_other_settings_cannot_both_claim_a_new_folder(tmp_path, monkeypatch):
+    """dataset.json was written if a check found none: two runs started at once both passed the check (1 of 15
+    tries; every try on a slow file system), each read its own file back, and their samples mixed."""
+    spec = {"format": "njf-dataset", "version": 1, "kind": "pose", "source": "source.obj", "mesh_hash": "0" * 64,
+            "z": {"kind": "pose", "parameters": [{"name": "bend", "min": -1, "max": 1, "default": 0}]}, "params": {},
+            "seed": 1, "count": 2}
+    datagen._write_spec(tmp_path, spec)
+    monkeypatch.setattr(Path, "exists", lambda self: False)  # the other run checked before this one wrote
+    with pytest.raises(datagen.ds.DatasetError, match="holds a data set with a different seed"):
+        datagen._write_spec(tmp_path, {**spec, "seed": 2})
+    monkeypatch.undo()
+    assert json.loads((tmp_path / "dataset.json").read_text())["seed"] == 1
+    assert atomic.write_bytes_atomic(tmp_path / "dataset.json", b"x", exclusive=True) is False
+    assert json.loads((tmp_path / "dataset.json").read_text())["seed"] == 1 and not list(tmp_path.glob(".*"))
+
+
 # ---------------------------------------------------------------------------
 # Full disks and read-only folders
 
