@@ -8,15 +8,20 @@ one model. :func:`held` refuses the second process at once instead.
 
 The lock is ``flock(2)`` on a hidden file beside what is written, so it is released however its
 holder ends (``kill -9`` included) and never has to be cleaned up by hand; the holder removes the
-file when it is done. A file system without ``flock`` (some network mounts), or a folder where the
-lock file cannot be created, leaves the block unlocked: the writes themselves then say what is wrong.
+file when it is done. A file system without ``flock`` (some network mounts), a folder where the lock
+file cannot be created, or a system without ``fcntl`` (Windows) leaves the block unlocked: the writes
+themselves then say what is wrong.
 """
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import os
 from pathlib import Path
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - Windows: no flock; the blocks run unlocked, as on a file system without it
+    fcntl = None
 
 from .errors import NJFError
 
@@ -54,6 +59,8 @@ def held(path: str | os.PathLike, what: str):
 
 def _acquire(path: Path, what: str) -> int | None:
     """The open, locked descriptor of ``path``; None if locking is not possible here."""
+    if fcntl is None:
+        return None
     while True:
         try:
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
