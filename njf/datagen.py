@@ -305,11 +305,12 @@ def _check_constrained(F: np.ndarray, n: int, b: np.ndarray) -> None:
                         "give every component a handle")
 
 
-#: Largest move of a vertex, as a fraction of the bounding-box diagonal, that libigl's ARAP may make with every
-#: handle at rest (:func:`check_rest_kept`). Its single-precision rotation fits leave about 3e-6 (2.0e-6 on the
-#: coarse critter, 3.2e-6 on the medium one); libigl's own decimated knight moves by 0.17 there, with 22 triangles
-#: turned inside out, and the shared elephant by 0.033 with none, which the generator kept as "converged" samples.
-REST_DRIFT_MAX = 1e-4
+#: Largest bend of the rest shape, as a fraction of the bounding-box diagonal, that libigl's ARAP may make with
+#: every handle at rest (:func:`check_rest_kept`): a pixel of a 1000-pixel view. Its single-precision rotation
+#: fits leave about 3e-6 (2.0e-6 on the coarse critter, 3.2e-6 on the medium one, 1.0e-5 on the armadillo);
+#: libigl's own decimated knight bends by 0.17 there, with 22 triangles turned inside out, fertility by 0.07 and
+#: the shared elephant by 0.036 with none, which the generator kept as "converged" samples.
+REST_DRIFT_MAX = 1e-3
 
 
 def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options: SolverOptions, name: str) -> None:

@@ -247,12 +247,12 @@ def test_a_mesh_whose_rest_shape_arap_does_not_keep_is_refused(knight, tmp_path)
     X = datagen.ArapSolver(Vc, Fc, problem.b, datagen.SolverOptions()).solve(*problem.constraints(problem.rest_z)).X
     assert np.linalg.norm(X - Vc, axis=1).max() < 1e-5 * np.linalg.norm(np.ptp(Vc, axis=0))
     # Two single-vertex handles leave the axis through them free: round-off turns the sphere about it (1.6e-4 of
-    # the diagonal), a rigid motion, not a bend of the rest shape, so it is accepted.
+    # the diagonal; 1.7e-5 without its rigid part), a rigid motion, not a bend of the rest shape.
     Vs, Fs = sphere(1)
     problem = datagen.HandleProblem(Vs, {"a": np.array([0]), "b": np.array([1])}, 0.25)
     X = datagen.ArapSolver(Vs, Fs, problem.b, datagen.SolverOptions()).solve(*problem.constraints(problem.rest_z)).X
-    assert np.linalg.norm(X - Vs, axis=1).max() > datagen.REST_DRIFT_MAX * np.linalg.norm(np.ptp(Vs, axis=0))
-    assert datagen.nonrigid_drift(Vs, X, Fs) < 0.2 * datagen.REST_DRIFT_MAX * np.linalg.norm(np.ptp(Vs, axis=0))
+    diag = np.linalg.norm(np.ptp(Vs, axis=0))
+    assert np.linalg.norm(X - Vs, axis=1).max() > 1e-4 * diag and datagen.nonrigid_drift(Vs, X, Fs) < 2e-5 * diag
     datagen.check_rest_kept(Vs, Fs, problem, datagen.SolverOptions(), "sphere")
     R = np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))[0]
     assert datagen.nonrigid_drift(Vs, Vs @ (R * np.sign(np.linalg.det(R))).T + 1.0, Fs) < 1e-12
