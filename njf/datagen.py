@@ -88,7 +88,7 @@ from .cli import say
 from .errors import MeshError, OptionsError
 from .features import MAX_POINTS, FeatureOptions
 from .files import parse_json, read_json
-from .locks import held
+from .locks import held, shared
 from .mesh import load_checked, mesh_hash
 from .metrics import inverted_3d
 from .operators import bbox_diagonal, vertex_components
@@ -339,9 +339,11 @@ def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options: SolverOption
         solver = ArapSolver(V, F, problem.b, options)
     except MeshError as err:
         raise MeshError(f"{name}: {err}") from None
-    X = solver.solve(*problem.constraints(problem.rest_z)).X
-    drift = nonrigid_drift(V, X, F) / bbox_diagonal(V)
-    if drift > REST_DRIFT_MAX:
+    solution = solver.solve(*problem.constraints(problem.rest_z))
+    if not np.isfinite(solution.X).all():
+        raise MeshError(f"{name}: libigl's ARAP gives no finite solution on this mesh even with every handle at rest")
+    drift = nonrigid_drift(V, solution.X, F) / bbox_diagonal(V)
+    if not drift <= REST_DRIFT_MAX:
         negative = int((solver.weights < 0).sum()) // 2
         why = (f"{negative} edges have negative cotangent weights, from obtuse triangles" if negative else
                "no cotangent weight is negative")
@@ -369,14 +371,17 @@ def nonrigid_drift(V: np.ndarray, X: np.ndarray, F: np.ndarray) -> float:
     float
     """
     _, labels = vertex_components(F, len(V))
+    scale = max(float(np.ptp(V, axis=0).max()), np.finfo(np.float64).tiny)  # unit size: P.T @ Q overflowed at 1e154
     worst = 0.0
     for c in np.unique(labels):
         mine = labels == c
-        P, Q = V[mine] - V[mine].mean(axis=0), X[mine] - X[mine].mean(axis=0)
+        P, Q = (V[mine] - V[mine].mean(axis=0)) / scale, (X[mine] - X[mine].mean(axis=0)) / scale
+        if not np.isfinite(Q).all():
+            return np.inf
         U, _, Wt = np.linalg.svd(P.T @ Q)
         R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Wt))]) @ Wt
         worst = max(worst, float(np.linalg.norm(P @ R - Q, axis=1).max()))
-    return worst
+    return worst * scale
 
 
 class ArapSolver:
@@ -762,7 +767,7 @@ def _write_spec(out: Path, spec: dict) -> None:
     """
     path = out / ds.SPEC_FILE
     ds.write_json(path, spec, exclusive=True)
-    differ = _differences(ds.read_spec(path), json.loads(json.dumps(spec)))
+    differ = _differences(ds.comparable(ds.read_spec(path)), ds.comparable(json.loads(json.dumps(spec))))
     if differ:
         raise ds.DatasetError(f"{path}: holds a data set with a different {', '.join(differ)}; "
                               "use another --out folder or the same settings")
@@ -906,11 +911,16 @@ def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, han
     # Refuse a mesh without handles, or one whose ground truth would be wrong, before writing anything.
     check_rest_kept(V0, F0, _problem(kind, V0, handles, mesh, options), options, mesh or label)
     _make_folder(out)
-    V, F = _write_source(out, V0, F0)
-    problem = _problem(kind, V, handles, mesh, options)  # from the read-back mesh the samples use
-    spec = {"format": ds.FORMAT, "version": ds.VERSION, "kind": kind, "source": ds.SOURCE_FILE,
-            "mesh_hash": mesh_hash(V, F), "z": problem.z_spec,
-            "params": {"mesh": label, **dataclasses.asdict(options)}, "seed": int(seed), "count": int(count)}
+    # source.obj and dataset.json are claimed together, one run at a time (the others wait a moment): a run with
+    # another mesh rewrote source.obj after the first had written it and before its dataset.json, so the first's
+    # set held the other's mesh and was refused ever after.
+    with held(out / ".claim.lock", str(out), wait=True):
+        V, F = _write_source(out, V0, F0)
+        problem = _problem(kind, V, handles, mesh, options)  # from the read-back mesh the samples use
+        spec = {"format": ds.FORMAT, "version": ds.VERSION, "kind": kind, "source": ds.SOURCE_FILE,
+                "mesh_hash": mesh_hash(V, F), "z": problem.z_spec,
+                "params": {"mesh": label, **dataclasses.asdict(options)}, "seed": int(seed), "count": int(count)}
+        _write_spec(out, spec)
     return _ArapJob(spec, problem, ArapSolver(V, F, problem.b, options), V, F)
 
 
@@ -1019,16 +1029,18 @@ def _run(out: Path, part: tuple[int, int], job: _Job, progress: bool) -> list[di
     """
     _make_folder(out)
     _write_spec(out, job.spec)
-    lock = out / ds.SAMPLES_DIR / f".shard-{part[0] + 1}-of-{part[1]}.lock"
-    with held(lock, f"{out}: shard {part[0] + 1}/{part[1]}"):
+    samples = out / ds.SAMPLES_DIR
+    with held(samples / f".shard-{part[0] + 1}-of-{part[1]}.lock", f"{out}: shard {part[0] + 1}/{part[1]}"), \
+            shared(samples / ".running.lock") as alone:
+        if alone:  # with another run on this set (any shard layout), a temporary file may be its live write
+            _remove_stale_temporaries(samples, part)
         return _run_shard(out, part, job, progress)
 
 
 def _run_shard(out: Path, part: tuple[int, int], job: _Job, progress: bool) -> list[dict]:
-    """:func:`_run` once the shard's lock is held: its temporary files are no live writer's."""
+    """:func:`_run` once the shard is locked."""
     from tqdm import tqdm
 
-    _remove_stale_temporaries(out / ds.SAMPLES_DIR, part)
     mine = range(part[0], job.spec["count"], part[1])
     todo = [k for k in mine if not _finished(out, k, job)]
     computed = []

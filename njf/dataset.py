@@ -122,6 +122,27 @@ def _json_text(obj) -> bytes:
     return (json.dumps(obj, indent=1) + "\n").encode()
 
 
+#: The ``uv`` generator's labels of its procedural sources (:func:`njf.datagen.uv_sources`): ``critter:N`` and
+#: ``patch:KIND:N``; a file source is labelled by its name or path.
+PROCEDURAL_SOURCE = re.compile(r"critter:\d+|patch:[a-z]+:\d+")
+
+
+def comparable(identity):
+    """A data set description (``dataset.json``, or the identity a model records) as it is compared with another.
+
+    A ``uv`` set's procedural sources are compared by their label and counts, not their hash: numpy's
+    transcendental functions round differently on CPUs with AVX-512 than on AVX2-only ones, so the same
+    patch differs in its last bits from one to the other (the shipped UV model's bumpy and cap patches and
+    both critters hashed otherwise on an AVX2 machine, and its regenerated check samples' numbers agreed to
+    1e-7 relative). A file's hash is kept: the file itself may have changed.
+    """
+    if not isinstance(identity, dict) or not isinstance(identity.get("sources"), list):
+        return identity
+    return {**identity, "sources": [
+        {k: v for k, v in s.items() if k != "hash" or not PROCEDURAL_SOURCE.fullmatch(str(s.get("label")))}
+        if isinstance(s, dict) else s for s in identity["sources"]]}
+
+
 def write_json(path: str | os.PathLike, obj, exclusive: bool = False) -> bool:
     """Write ``obj`` as JSON, atomically; with ``exclusive`` only if ``path`` does not exist (returns whether it
     was written: see :func:`njf.atomic.atomic_path`)."""

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_model, training_mesh
+from .dataset import comparable
 from .cli import DefaultsHelpFormatter, say
 from .errors import ModelFileError, NJFError
 from .features import FeatureOptions
@@ -272,7 +273,8 @@ def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name:
     for handle, idx in carried.items():
         if len(idx) == 0:  # its moves would be dropped without a word (a mesh of one of two training components)
             raise NJFError(f"{name}: handle {handle!r} gets no vertex of this mesh (it has {len(regions[handle])} "
-                           "on the training mesh): this mesh does not cover the surface the model was trained on")
+                           "on the training mesh): this mesh covers too little of the training surface, or is too "
+                           "coarse, to hold a vertex of that handle's region")
     return carried
 
 
@@ -289,28 +291,10 @@ def dataset_identity(dataset) -> dict:
     return {k: dataset.spec[k] for k in ("kind", *own, "params", "seed", "count")}
 
 
-#: Labels of the ``uv`` generator's procedural sources (``critter:N``, ``patch:KIND:N``; see
-#: :func:`njf.datagen.uv_sources`); a file source is labelled by its name or path.
-PROCEDURAL_SOURCES = ("critter:", "patch:")
-
-
 def same_dataset(recorded, dataset) -> bool:
-    """Whether ``recorded`` (a :func:`dataset_identity` an earlier run wrote down) is that of ``dataset``.
-
-    A procedural source of a ``uv`` set is matched by its label and counts, not by its hash: numpy's
-    transcendental functions round differently on CPUs with AVX-512 than on AVX2-only ones, so the same
-    patch differs in its last bits from one to the other (the shipped UV model's bumpy and cap patches and
-    both critters hashed otherwise on an AVX2 machine, and its regenerated check samples' numbers agreed to
-    1e-7 relative). A file's hash is kept: the file itself may have changed.
-    """
-    def portable(identity):
-        if not isinstance(identity, dict) or not isinstance(identity.get("sources"), list):
-            return identity
-        sources = [{k: v for k, v in s.items() if k != "hash" or not str(s.get("label")).startswith(PROCEDURAL_SOURCES)}
-                   if isinstance(s, dict) else s for s in identity["sources"]]
-        return {**identity, "sources": sources}
-
-    return portable(recorded) == portable(dataset_identity(dataset))
+    """Whether ``recorded`` (a :func:`dataset_identity` an earlier run wrote down) is that of ``dataset``, as
+    :func:`njf.dataset.comparable` compares them (a procedural UV source by its label, not its CPU-dependent hash)."""
+    return comparable(recorded) == comparable(dataset_identity(dataset))
 
 
 def split_indices(dataset, description: dict, split: str) -> list[int]:

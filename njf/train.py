@@ -1086,10 +1086,10 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
         raise NJFError("--apply-mesh: the global-MLP baseline cannot be applied to another triangulation")
     _check_out(out, resume)
     with processes(opts.device) as procs, _writing(out, procs):
+        run = _Run(data, out, opts, procs, info, tensors, progress, mesh, set_lr, init)
         if procs.main and not resume and state_path(out).is_file():  # a job script's rerun lost its run silently
             say(f"note: {state_path(out)}: replacing an earlier run's training state (--resume continues that run)",
                 file=sys.stderr)
-        run = _Run(data, out, opts, procs, info, tensors, progress, mesh, set_lr, init)
         if run.patches and apply_mesh is not None:
             raise NJFError("--apply-mesh: a uv model is applied to each patch itself; there is no source surface")
         # Read and matched before the first epoch: a typo in it used to end the run after all its training.
@@ -1105,7 +1105,12 @@ def _writing(out: Path, procs: Processes):
     """Rank 0's lock on ``out`` for the whole run (:func:`njf.locks.held`): a second training into the same model
     file is refused at once. Two used to run side by side, and a later ``--resume`` wrote one run's weights
     under the other's description and history."""
-    return held(out.parent / f".{out.name}.lock", str(out)) if procs.main else contextlib.nullcontext()
+    if not procs.main:
+        return contextlib.nullcontext()
+    target = Path(os.path.realpath(out))  # a link and its target are one model file, so one lock
+    with contextlib.suppress(OSError):  # a new folder: created now, not by the first save, so the lock holds from the start
+        target.parent.mkdir(parents=True, exist_ok=True)
+    return held(target.parent / f".{target.name[:100]}.lock", str(out))
 
 
 def _check_out(out: Path, resume: bool) -> None:

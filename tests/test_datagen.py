@@ -239,6 +239,9 @@ def test_a_mesh_whose_rest_shape_arap_does_not_keep_is_refused(knight, tmp_path)
         datagen.generate("arap", tmp_path / "out", 1, mesh=str(tmp_path / "knight.obj"), handles=json.dumps(regions),
                          progress=False)
     assert "\n" not in str(err.value) and not (tmp_path / "out").exists()
+
+
+def test_the_rest_shape_check_passes_the_critter_and_a_rigid_turn(monkeypatch):
     from njf.shapes import critter_handle_regions
 
     Vc, Fc = critter("coarse")
@@ -252,10 +255,19 @@ def test_a_mesh_whose_rest_shape_arap_does_not_keep_is_refused(knight, tmp_path)
     problem = datagen.HandleProblem(Vs, {"a": np.array([0]), "b": np.array([1])}, 0.25)
     X = datagen.ArapSolver(Vs, Fs, problem.b, datagen.SolverOptions()).solve(*problem.constraints(problem.rest_z)).X
     diag = np.linalg.norm(np.ptp(Vs, axis=0))
-    assert np.linalg.norm(X - Vs, axis=1).max() > 1e-4 * diag and datagen.nonrigid_drift(Vs, X, Fs) < 2e-5 * diag
+    assert np.linalg.norm(X - Vs, axis=1).max() > 1e-4 * diag
+    assert datagen.nonrigid_drift(Vs, X, Fs) < 0.1 * datagen.REST_DRIFT_MAX * diag
     datagen.check_rest_kept(Vs, Fs, problem, datagen.SolverOptions(), "sphere")
     R = np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))[0]
     assert datagen.nonrigid_drift(Vs, Vs @ (R * np.sign(np.linalg.det(R))).T + 1.0, Fs) < 1e-12
+    assert datagen.nonrigid_drift(Vs * 1e200, Vs * 1e200, Fs) < 1e-12 * 1e200  # P.T @ Q overflowed at 1e154
+    nan = X.copy()
+    nan[3, 1] = np.nan
+    assert datagen.nonrigid_drift(Vs, nan, Fs) == np.inf  # an SVD of NaN raised LinAlgError; a NaN drift passed
+    monkeypatch.setattr(datagen.ArapSolver, "solve", lambda self, bc, U0: datagen.Solution(nan, 3, np.nan, np.nan,
+                                                                                            False))
+    with pytest.raises(MeshError, match="^sphere: libigl's ARAP gives no finite solution on this mesh"):
+        datagen.check_rest_kept(Vs, Fs, problem, datagen.SolverOptions(), "sphere")
 
 
 # ---------------------------------------------------------------- folder conflicts and options

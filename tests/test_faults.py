@@ -247,6 +247,49 @@ def test_a_second_writer_is_refused_while_the_first_holds_the_lock(tmp_path):
     assert not lock.exists()
 
 
+@pytest.mark.parametrize("code, locked", [(errno.EACCES, True), (errno.EAGAIN, True), (errno.ENOLCK, False),
+                                          (errno.EOPNOTSUPP, False)])
+def test_what_flock_errors_mean(tmp_path, monkeypatch, code, locked):
+    """EACCES is a conflict where flock is emulated by byte-range locks (it was read as "no locks here", so the
+    second writer ran); ENOLCK and EOPNOTSUPP mean a file system without locks: the block runs unlocked."""
+    from njf import locks
+
+    def flock(fd, operation):
+        raise OSError(code, os.strerror(code))
+
+    monkeypatch.setattr(locks.fcntl, "flock", flock)
+    if locked:
+        with pytest.raises(locks.LockedError):
+            with locks.held(tmp_path / ".x.lock", "x"):
+                pass
+    else:
+        with locks.held(tmp_path / ".x.lock", "x"):
+            pass
+        with locks.shared(tmp_path / ".y.lock") as alone:
+            assert alone
+
+
+def test_a_training_into_a_new_folder_is_locked_from_the_start(tmp_path):
+    """The lock file beside the model could not be created before the first save made the folder, so a training
+    into a new folder, the usual case, ran unlocked; a link to the model and the model are one lock."""
+    from types import SimpleNamespace
+
+    from njf.locks import LockedError, held
+    from njf.train import _writing
+
+    out = tmp_path / "new" / "run" / "m.safetensors"
+    with _writing(out, SimpleNamespace(main=True)):
+        assert (out.parent / ".m.safetensors.lock").exists()
+        with pytest.raises(LockedError):
+            with held(out.parent / ".m.safetensors.lock", "again"):
+                pass
+        (tmp_path / "link.safetensors").symlink_to(out)
+        with pytest.raises(LockedError):
+            with _writing(tmp_path / "link.safetensors", SimpleNamespace(main=True)):
+                pass
+    assert not list(tmp_path.rglob(".*"))
+
+
 def test_a_resubmitted_shard_and_a_second_training_into_one_model_are_refused(small, tmp_path, capsys):
     """A second run of a running shard deleted the first one's temporary files at start-up (the first then
     failed: "cannot write (No such file or directory)"); two trainings into one --out left one run's model file
@@ -277,6 +320,40 @@ def test_a_resubmitted_shard_and_a_second_training_into_one_model_are_refused(sm
     train(small / "data", model, options, progress=False)
     assert capsys.readouterr().err.splitlines()[0] == (f"note: {model}.train-state: replacing an earlier run's "
                                                        "training state (--resume continues that run)")
+
+
+def test_a_run_with_another_mesh_cannot_replace_a_claimed_source(small, tmp_path):
+    """Two runs with other meshes into a new folder both wrote source.obj before either wrote dataset.json; the
+    first then claimed the folder with its mesh hash beside the other's mesh, and its set was refused ever after.
+    (Here the second run's set-up comes between the first's set-up and its samples.)"""
+    other = tmp_path / "other.obj"
+    V, F = load_mesh(small / "data" / "source.obj")
+    save_mesh(other, 1.5 * V, F)
+    out, handles, options = tmp_path / "set", '{"a": [0], "b": [1]}', datagen._options("arap", {"tolerance": 1e-4})
+    first = datagen._arap_job("arap", out, 1, 2, str(small / "data" / "source.obj"), handles, None, options)
+    with pytest.raises(datagen.ds.DatasetError, match="holds a different mesh than the one requested"):
+        datagen._arap_job("arap", out, 1, 2, str(other), handles, None, options)
+    datagen._run(out, (0, 1), first, progress=False)
+    np.testing.assert_array_equal(Dataset(out).source()[0], V)
+    assert len(Dataset(out).indices()) + Dataset(out).dropped() == 2 and not list(out.rglob(".*"))
+
+
+def test_temporaries_are_left_while_another_run_of_the_set_may_be_writing_them(small, tmp_path):
+    """Shard locks are per layout: a 1/1 run beside a running 2/2 removed 2/2's live temporary file."""
+    from njf.locks import shared
+
+    out = tmp_path / "set"
+    run = dict(mesh=str(small / "data" / "source.obj"), handles='{"a": [0], "b": [1]}', options={"tolerance": 1e-4},
+               progress=False)
+    datagen.generate("arap", out, 2, seed=1, shard="1/2", **run)
+    live = out / "samples" / ".000001.npz.x1y2.tmp"
+    with shared(out / "samples" / ".running.lock") as alone:  # a 2/2 run, writing sample 1
+        assert alone
+        live.write_bytes(b"half a sample")
+        datagen.generate("arap", out, 2, seed=1, shard="1/1", **run)
+        assert live.read_bytes() == b"half a sample"
+    datagen.generate("arap", out, 2, seed=1, shard="1/1", **run)  # alone: the left-over is stale now
+    assert not live.exists() and not list(out.rglob(".*"))
 
 
 def test_two_runs_with_other_settings_cannot_both_claim_a_new_folder(tmp_path, monkeypatch):

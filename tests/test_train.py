@@ -817,6 +817,6 @@ def test_a_mesh_without_a_vertex_of_some_handle_is_refused(trained, other_sphere
     save_mesh(half, V[used], np.searchsorted(used, keep))
     _, desc, extras = load_model(trained.path)
     with pytest.raises(NJFError, match=r"half\.obj: handle 'right' gets no vertex of this mesh \(it has \d+ on the "
-                                       "training mesh\\): this mesh does not cover the surface"):
+                                       "training mesh\\): this mesh covers too little of the training surface"):
         predict(trained.path, half, work / "half-pred.obj", handles={"right": desc["z"]["handles"][1]["rest"]})
     assert not (work / "half-pred.obj").exists()
