@@ -688,7 +688,7 @@ def mesh_file_type(path, uv: bool = False) -> str:
         A folder, another suffix, or a ``.ply`` for a mesh with texture coordinates (``uv``).
     """
     if Path(path).is_dir():  # "predict --out results/" said "cannot write this mesh format"
-        raise MeshError(f"{path}: is a folder; give a file name ending in .obj or .ply")
+        raise MeshError(f"{path}: is a folder; give a file name ending in {'.obj' if uv else '.obj or .ply'}")
     file_type = Path(path).suffix.lower().lstrip(".")
     if file_type not in ("obj", "ply"):
         raise MeshError(f"{path}: cannot write this mesh format; use .obj or .ply")

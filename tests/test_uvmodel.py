@@ -100,7 +100,7 @@ def test_uv_predict_refuses_a_ply_before_predicting(uv_work, tmp_path, monkeypat
     monkeypatch.setattr("njf.uvmodel.UVPredictor", lambda *a, **k: pytest.fail("predicted before the check"))
     for out, message in (("o.ply", "UV coordinates are written to .obj files, not .ply"),
                          ("o.stl", "cannot write this mesh format; use .obj or .ply"),
-                         ("out.obj", "is a folder; give a file name ending in .obj or .ply")):
+                         ("out.obj", "is a folder; give a file name ending in .obj")):
         (tmp_path / "out.obj").mkdir(exist_ok=True)
         with pytest.raises(NJFError, match=rf"^{tmp_path / out}: {message}$"):
             predict(result.path, tmp_path / "patch.obj", tmp_path / out)
