@@ -420,7 +420,7 @@ class Viewer:
                     if psim.Selectable(_open_as_label(choice), self._open_uv == choice):
                         self._open_uv = choice
                 psim.EndCombo()
-            if psim.Button("Open"):
+            if psim.Button("Open##file"):  # "Open" alone is the header's ID: the header took the button's clicks
                 if _is_preset(self._path):
                     self._open_preset(self._path)
                 else:

@@ -344,3 +344,25 @@ def test_egl_screenshot_after_a_drag(tmp_path):
 
     pixels = np.asarray(Image.open(out).convert("RGB"), dtype=np.float64)
     assert pixels.shape == (800, 1280, 3) and pixels.std() > 10  # something drawn, not a blank frame
+
+
+def test_every_widget_of_the_panel_has_its_own_id(app, monkeypatch):
+    """Dear ImGui tells widgets apart by their labels: the "Open" header and the "Open" button shared an ID, the
+    header took the button's clicks, and a typed file could not be opened (ImGui's "2 visible items with
+    conflicting ID" tooltip, seen under Xvfb). Every section is drawn open, and no two widgets share a label."""
+    seen = []
+    for name in ("Button", "SmallButton", "CollapsingHeader", "InputText", "RadioButton", "Checkbox", "SliderFloat",
+                 "Selectable", "Combo", "BeginCombo"):
+        real = getattr(psim, name)
+
+        def recorded(label, *args, real=real, name=name, **kwargs):
+            seen.append(label)
+            result = real(label, *args, **kwargs)
+            return True if name == "CollapsingHeader" else result  # every section drawn
+
+        monkeypatch.setattr(psim, name, recorded)
+    ticks(1)
+    seen.clear()
+    ticks(1)
+    assert len(seen) > 30
+    assert sorted(label for label in set(seen) if seen.count(label) > 1) == []
