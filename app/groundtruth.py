@@ -72,6 +72,8 @@ class Problem:
         The model file's rest positions of the handles (handles).
     parameters : tuple of str
         Pose parameter names in ``z`` order (pose).
+    energy : str
+        libigl's ARAP energy of the model's training data (:func:`njf.evaluate.arap_energy`).
     """
 
     V: np.ndarray
@@ -80,13 +82,14 @@ class Problem:
     regions: dict
     rests: np.ndarray
     parameters: tuple
+    energy: str = "spokes"
 
     @classmethod
     def of(cls, scene) -> "Problem":
         """The problem of an :class:`app.scene.Scene`."""
         return cls(scene.mesh.V, scene.mesh.F, scene.mode, scene.regions,
                    np.array([h.rest for h in scene.handles], dtype=np.float64).reshape(-1, 3),
-                   tuple(p.name for p in scene.parameters))
+                   tuple(p.name for p in scene.parameters), scene.arap_energy)
 
 
 class GroundTruthSolver:
@@ -121,7 +124,7 @@ class GroundTruthSolver:
             self._constrained = PoseProblem(p.V, opts.core_radius, opts.core_gap)
         defaults = SolverOptions()
         self.tolerance, self.max_iterations = defaults.tolerance, defaults.max_iterations
-        self._solver = ArapSolver(p.V, p.F, self._constrained.b, SolverOptions(self.chunk, self.tolerance))
+        self._solver = ArapSolver(p.V, p.F, self._constrained.b, SolverOptions(self.chunk, self.tolerance), p.energy)
 
     def _constraints(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Targets of the constrained vertices and the initial guess for the code ``z``."""

@@ -167,7 +167,8 @@ def _deformation_overlay(preset: Preset, mesh, X: np.ndarray, truth) -> overlays
 
 
 def _deformation_shapes(preset: Preset, models: dict, V: np.ndarray, F: np.ndarray, kind: str, say) -> dict:
-    from njf.evaluate import code_from, live_predictor, outside_training, place, prepare_for, regions_on
+    from njf.evaluate import (arap_energy, code_from, live_predictor, outside_training, place, prepare_for,
+                              regions_on)
     from njf.mesh import mesh_hash
 
     from .groundtruth import GroundTruthSolver, Problem
@@ -194,7 +195,8 @@ def _deformation_shapes(preset: Preset, models: dict, V: np.ndarray, F: np.ndarr
     if need_truth:
         rests = np.array([h["rest"] for h in ref_spec.get("handles", ())], dtype=np.float64).reshape(-1, 3)
         names = tuple(p["name"] for p in ref_spec.get("parameters", ()))
-        solver = GroundTruthSolver(Problem(V, F, kind, ref_regions if kind == "handles" else {}, rests, names))
+        solver = GroundTruthSolver(Problem(V, F, kind, ref_regions if kind == "handles" else {}, rests, names,
+                                           arap_energy(ref_desc)))
     shapes = {}
     for config, values in preset.configurations.items():
         truth = None

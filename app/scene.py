@@ -113,6 +113,9 @@ class Scene:
         (:func:`njf.evaluate.handle_reach`); ``None`` when the model records none.
     repaired : bool
         The mesh file was repaired on opening (it opens again only with repair).
+    arap_energy : str
+        libigl's ARAP energy of the model's training data, which the ground truth uses
+        (:func:`njf.evaluate.arap_energy`).
     """
 
     label: str
@@ -130,6 +133,7 @@ class Scene:
     mesh_label: str = "the mesh"
     handle_reach: float | None = None
     repaired: bool = False
+    arap_energy: str = "spokes"
 
     @property
     def mode(self) -> str:
@@ -277,7 +281,7 @@ def compile_note(predictor: Predictor) -> tuple[str, ...]:
 
 def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
     from njf.checkpoint import load_model, training_mesh
-    from njf.evaluate import handle_reach, prepare_for, regions_on
+    from njf.evaluate import arap_energy, handle_reach, prepare_for, regions_on
     from njf.mesh import mesh_hash
 
     say("reading model")
@@ -309,7 +313,8 @@ def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
                  str(model_path), (source.notes if source else ()) + cache_note(mesh) + compile_note(predictor),
                  resolution=source and source.resolution,
                  mesh_label=source.label if source else f"the training mesh of {Path(model_path).name}",
-                 handle_reach=handle_reach(desc, extras), repaired=bool(source and source.repaired is not None))
+                 handle_reach=handle_reach(desc, extras), repaired=bool(source and source.repaired is not None),
+                 arap_energy=arap_energy(desc))
 
 
 def _untrained_scene(source: _Mesh, inference, say) -> Scene:

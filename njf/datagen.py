@@ -170,8 +170,38 @@ class SolverOptions:
 MAX_DISPLACEMENT = 1.0
 
 
+#: libigl's ARAP energies (``--energy``): ``spokes`` fits each vertex's rotation to its own edges (the default, which
+#: every shipped data set used), ``spokes-and-rims`` to the edges of its triangles too (libigl's own default for
+#: surfaces), which keeps the rest shape on meshes with obtuse triangles where the spokes do not
+#: (:func:`check_rest_kept`).
+ARAP_ENERGIES = {"spokes": igl.ARAP_ENERGY_TYPE_SPOKES, "spokes-and-rims": igl.ARAP_ENERGY_TYPE_SPOKES_AND_RIMS}
+
+
 @dataclass(frozen=True)
-class ArapOptions(SolverOptions):
+class ArapEnergyOptions(SolverOptions):
+    """Options of the ARAP generators (``arap``, ``pose``).
+
+    Attributes
+    ----------
+    energy : {"spokes", "spokes-and-rims"}
+        See :data:`ARAP_ENERGIES`. Recorded in ``params`` only when it is not ``"spokes"``, so that the
+        data sets made before it existed keep their identity.
+    """
+
+    energy: str = "spokes"
+
+    def __post_init__(self):
+        super().__post_init__()
+        _require(self.energy in ARAP_ENERGIES, type(self).__name__,
+                 f"energy must be one of {', '.join(ARAP_ENERGIES)}, got {self.energy!r}")
+
+    def recorded(self) -> dict:
+        """The ``params`` entries of ``dataset.json``."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if (k, v) != ("energy", "spokes")}
+
+
+@dataclass(frozen=True)
+class ArapOptions(ArapEnergyOptions):
     """Options of the ``arap`` generator.
 
     Attributes
@@ -191,7 +221,7 @@ class ArapOptions(SolverOptions):
 
 
 @dataclass(frozen=True)
-class PoseOptions(SolverOptions):
+class PoseOptions(ArapEnergyOptions):
     """Options of the ``pose`` generator (see :func:`bone_cores`).
 
     Attributes
@@ -311,14 +341,21 @@ def _check_constrained(F: np.ndarray, n: int, b: np.ndarray) -> None:
 #: libigl's own decimated knight bends by 0.17 there, with 22 triangles turned inside out, fertility by 0.07 and
 #: the shared elephant by 0.036 with none, which the generator kept as "converged" samples.
 REST_DRIFT_MAX = 1e-3
+#: Iterations of the rest-shape check, whether or not the energy settles before: on spot, the rest shape is
+#: an unstable fixed point (2e-6 after 7 iterations, where the energy had settled, then 1e-2 after 50 and 1.8e-2
+#: after 200), so the parts of a sample far from the moved handles drifted while the rest converged; a sample
+#: takes a median of 132 iterations on the coarse critter, which stays at 2.3e-6 through 500.
+REST_ITERATIONS = 200
 
 
-def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options: SolverOptions, name: str) -> None:
+def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options, name: str) -> None:
     """Refuse a mesh on which libigl's ARAP deforms the rest shape with every handle (or bone) at rest.
 
     The spokes energy's local step fits each vertex's rotation to its cotangent-weighted edges; with
     negative weights (obtuse triangles) that fit can turn away from the identity at rest, so the solve
-    drifts off a shape nobody moved, and every sample's ground truth carries that drift.
+    drifts off a shape nobody moved, and every sample's ground truth carries that drift. The rims (each
+    vertex's rotation fitted to the edges of its triangles too) keep it on every mesh measured, so the
+    message says whether ``--energy spokes-and-rims`` does.
 
     Parameters
     ----------
@@ -326,7 +363,8 @@ def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options: SolverOption
     F : (m, 3) int64
     problem : HandleProblem or PoseProblem
         Its ``b``, ``rest_z`` and ``constraints``.
-    options : SolverOptions
+    options : ArapOptions or PoseOptions
+        Its ``energy`` is checked.
     name : str
         The mesh, for the message.
 
@@ -336,21 +374,33 @@ def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options: SolverOption
         A mesh component without a constrained vertex, or a drift above :data:`REST_DRIFT_MAX`.
     """
     try:
-        solver = ArapSolver(V, F, problem.b, options)
+        drift = rest_drift(V, F, problem, options.energy)
     except MeshError as err:
         raise MeshError(f"{name}: {err}") from None
-    solution = solver.solve(*problem.constraints(problem.rest_z))
-    if not np.isfinite(solution.X).all():
+    if drift <= REST_DRIFT_MAX:
+        return
+    if not np.isfinite(drift):
         raise MeshError(f"{name}: libigl's ARAP gives no finite solution on this mesh even with every handle at rest")
-    drift = nonrigid_drift(V, solution.X, F) / bbox_diagonal(V)
-    if not drift <= REST_DRIFT_MAX:
-        negative = int((solver.weights < 0).sum()) // 2
-        why = (f"{negative} edges have negative cotangent weights, from obtuse triangles" if negative else
-               "no cotangent weight is negative")
-        raise MeshError(f"{name}: libigl's ARAP does not keep this mesh's rest shape: with every handle at rest it "
-                        f"bends it by up to {drift:.2g} of the bounding-box diagonal ({why}), so every sample "
-                        "would carry that deformation; remesh it into well-shaped triangles (isotropic remeshing) "
-                        "first")
+    L = igl.cotmatrix(V, F).tocoo()
+    negative = int((L.data[L.row != L.col] < 0).sum()) // 2
+    why = (f"{negative} edges have negative cotangent weights, from obtuse triangles" if negative else
+           "no cotangent weight is negative")
+    fix = "remesh it into well-shaped triangles (isotropic remeshing) first"
+    if options.energy == "spokes":
+        rims = rest_drift(V, F, problem, "spokes-and-rims")
+        if rims <= REST_DRIFT_MAX:
+            fix = f"--energy spokes-and-rims keeps it (it bends by {rims:.2g}), or {fix}"
+    raise MeshError(f"{name}: libigl's ARAP ({options.energy}) does not keep this mesh's rest shape: with every "
+                    f"handle at rest it bends it by up to {drift:.2g} of the bounding-box diagonal ({why}), so every "
+                    f"sample would carry that deformation; {fix}")
+
+
+def rest_drift(V: np.ndarray, F: np.ndarray, problem, energy: str) -> float:
+    """How far :data:`REST_ITERATIONS` iterations of ARAP (``energy``) from the rest shape, every handle at rest,
+    bend it (:func:`nonrigid_drift`, as a fraction of the bounding-box diagonal; inf if not finite)."""
+    solver = ArapSolver(V, F, problem.b, SolverOptions(), energy)
+    X = solver.iterate(*problem.constraints(problem.rest_z), REST_ITERATIONS)
+    return nonrigid_drift(V, X, F) / bbox_diagonal(V)
 
 
 def nonrigid_drift(V: np.ndarray, X: np.ndarray, F: np.ndarray) -> float:
@@ -385,7 +435,7 @@ def nonrigid_drift(V: np.ndarray, X: np.ndarray, F: np.ndarray) -> float:
 
 
 class ArapSolver:
-    """libigl ARAP (spokes energy, cotangent weights) with fixed constrained vertices, run to convergence.
+    """libigl ARAP (cotangent weights) with fixed constrained vertices, run to convergence.
 
     Parameters
     ----------
@@ -395,40 +445,58 @@ class ArapSolver:
     b : (k,) int64
         Constrained vertices, distinct; every mesh component needs one.
     options : SolverOptions
+    energy : {"spokes", "spokes-and-rims"}
+        libigl's energy (:data:`ARAP_ENERGIES`).
     """
 
-    def __init__(self, V: np.ndarray, F: np.ndarray, b: np.ndarray, options: SolverOptions):
+    def __init__(self, V: np.ndarray, F: np.ndarray, b: np.ndarray, options: SolverOptions, energy: str = "spokes"):
         n = len(V)
         _check_constrained(F, n, b)
         self.b, self.options = b, options
         self._data = igl.ARAPData()
-        self._data.energy = igl.ARAP_ENERGY_TYPE_SPOKES
+        self._data.energy = ARAP_ENERGIES[energy]
         self._data.max_iter = 1
         igl.arap_precomputation(V, F, 3, b.astype(np.int32), self._data)
-        L = igl.cotmatrix(V, F).tocoo()
-        off = L.row != L.col
-        self._i, self._j, self._w = L.row[off], L.col[off], L.data[off]  # directed spokes i -> j
-        self._rest = V[self._i] - V[self._j]  # (e, 3)
-        e = len(self._i)
-        # Row a * n + i of (scatter @ spokes) is row a of vertex i's covariance sum_j w_ij rest_ij spoke_ij^T,
+        # The energy's terms w ||(U[a] - U[c]) - R_owner (V[a] - V[c])||^2: each directed edge of a vertex (its
+        # spokes), and with the rims each edge of each triangle for each of its three corners, weighted by half
+        # the cotangent of the angle it faces, as libigl's covariance_scatter_matrix sums them.
+        if energy == "spokes":
+            L = igl.cotmatrix(V, F).tocoo()
+            off = L.row != L.col
+            owner, a, c, self._w = L.row[off], L.row[off], L.col[off], L.data[off]
+        else:
+            C = igl.cotmatrix_entries(V, F)  # (m, 3): the edge opposite each corner
+            ea, ec = F[:, [1, 2, 0]], F[:, [2, 0, 1]]
+            owner = np.repeat(F, 3, axis=1).ravel()  # per triangle: each corner three times, once per edge
+            a, c, self._w = np.tile(ea, 3).ravel(), np.tile(ec, 3).ravel(), np.tile(C, 3).ravel()
+        self._owner, self._a, self._c = owner, a, c
+        self._rest = V[a] - V[c]  # (e, 3)
+        e = len(a)
+        # Row d * n + i of (scatter @ spokes) is row d of vertex i's covariance sum w rest spoke^T over its terms,
         # the stacking igl.fit_rotations reads.
         self._scatter = sp.csr_matrix(((self._w * self._rest.T).ravel(),
-                                       ((np.arange(3)[:, None] * n + self._i).ravel(), np.tile(np.arange(e), 3))),
+                                       ((np.arange(3)[:, None] * n + owner).ravel(), np.tile(np.arange(e), 3))),
                                       shape=(3 * n, e))
         self._floor = ENERGY_FLOOR * float(np.abs(self._w) @ np.sum(self._rest**2, axis=1))
 
-    @property
-    def weights(self) -> np.ndarray:
-        """(e,) the cotangent weights of the directed spokes (each edge twice)."""
-        return self._w
-
     def energy(self, U: np.ndarray) -> float:
-        """Spokes ARAP energy of ``U`` (n, 3) with per-vertex best-fit rotations."""
-        spokes = U[self._i] - U[self._j]
+        """The ARAP energy of ``U`` (n, 3) with per-vertex best-fit rotations."""
+        spokes = U[self._a] - U[self._c]
         n = U.shape[0]
         R = igl.fit_rotations(self._scatter @ spokes).reshape(3, n, 3).transpose(1, 0, 2)  # (n, 3, 3)
-        residual = spokes - np.einsum("eab,eb->ea", R[self._i], self._rest)
+        residual = spokes - np.einsum("eab,eb->ea", R[self._owner], self._rest)
         return float(self._w @ np.sum(residual * residual, axis=1))
+
+    def iterate(self, bc: np.ndarray, U0: np.ndarray, iterations: int) -> np.ndarray:
+        """``iterations`` ARAP iterations from ``U0`` (n, 3) with ``U[b] = bc`` (k, 3), whether or not the energy
+        settles before; returns (n, 3)."""
+        U = np.array(U0, dtype=np.float64)
+        U[self.b] = bc
+        self._data.max_iter = iterations
+        try:
+            return igl.arap_solve(bc, self._data, U)
+        finally:
+            self._data.max_iter = 1
 
     def solve(self, bc: np.ndarray, U0: np.ndarray) -> Solution:
         """Iterate ARAP from ``U0`` (n, 3) with ``U[b] = bc`` (k, 3) until converged or capped."""
@@ -919,9 +987,9 @@ def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, han
         problem = _problem(kind, V, handles, mesh, options)  # from the read-back mesh the samples use
         spec = {"format": ds.FORMAT, "version": ds.VERSION, "kind": kind, "source": ds.SOURCE_FILE,
                 "mesh_hash": mesh_hash(V, F), "z": problem.z_spec,
-                "params": {"mesh": label, **dataclasses.asdict(options)}, "seed": int(seed), "count": int(count)}
+                "params": {"mesh": label, **options.recorded()}, "seed": int(seed), "count": int(count)}
         _write_spec(out, spec)
-    return _ArapJob(spec, problem, ArapSolver(V, F, problem.b, options), V, F)
+    return _ArapJob(spec, problem, ArapSolver(V, F, problem.b, options, options.energy), V, F)
 
 
 def uv_sources(meshes: Sequence[str], target_faces: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -1152,6 +1220,8 @@ _OPTION_HELP = {
     "max_iterations": "ARAP iteration cap; unconverged samples are dropped",
     "tolerance": "stop when one iteration changes the ARAP energy by less than this, relatively",
     "max_displacement": "handle displacement radius, as a fraction of the bounding-box diagonal",
+    "energy": "libigl's ARAP energy: spokes, or spokes-and-rims (keeps the rest shape of meshes with obtuse "
+              "triangles where the spokes do not)",
     "core_radius": "largest distance of a bone's rigid core from the bone (mesh units)",
     "core_gap": "a core vertex is this much closer to its bone than to any other (mesh units)",
     "min_radius": "smallest patch radius, as a fraction of the source's bounding-box diagonal",
@@ -1231,7 +1301,8 @@ def add_parser(subparsers) -> None:
         helps_of = {**_OPTION_HELP, **(_UV_OPTION_HELP if kind == "uv" else {})}
         for f in dataclasses.fields(cls):
             p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=None,
-                           help=f"{helps_of[f.name]} (default {f.default:g})")
+                           help=f"{helps_of[f.name]} (default {f.default:g})" if not isinstance(f.default, str) else
+                           f"{helps_of[f.name]} (default {f.default})")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
         p.set_defaults(func=_cmd_generate, generator=kind)
 

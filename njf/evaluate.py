@@ -502,6 +502,13 @@ def code_from(z_spec: dict, z_dim: int, z=None, handles: dict | None = None, pos
     raise NJFError("this model takes a raw code: give --z")
 
 
+def arap_energy(description: dict) -> str:
+    """The libigl ARAP energy of a model's training data (``params.energy``; ``"spokes"`` where none is recorded,
+    as in every set made before the option existed): the viewer's and ``render``'s ground truth use it."""
+    params = (description.get("training") or {}).get("dataset", {}).get("params", {})
+    return params.get("energy", "spokes") if isinstance(params, dict) else "spokes"
+
+
 def handle_reach(description: dict, extras: dict) -> float | None:
     """How far a handle-code model's training moved its handles, in the training mesh's units.
 

@@ -682,3 +682,22 @@ def test_editing_follows_an_undo_model_under_random_operations(files):
 
     Editing.TestCase.settings = settings(max_examples=40, stateful_step_count=25, deadline=None)
     Editing.TestCase().runTest()
+
+
+def test_the_ground_truth_uses_the_energy_of_the_models_data(knight):
+    """A model trained on --energy spokes-and-rims data is shown against that energy's ARAP: the spokes, which the
+    viewer and render always used, bend the knight by 0.13 of its diagonal with every handle at rest."""
+    from app.groundtruth import GroundTruthSolver, Problem
+    from njf.evaluate import arap_energy
+
+    assert arap_energy({"training": {"dataset": {"params": {"energy": "spokes-and-rims"}}}}) == "spokes-and-rims"
+    assert arap_energy({"training": {"dataset": {"params": {}}}}) == arap_energy({}) == "spokes"
+    V, F = knight
+    regions = {"low": np.argsort(V[:, 1])[:20], "high": np.argsort(-V[:, 1])[:20]}
+    rests = np.array([V[r].mean(axis=0) for r in regions.values()])
+    diag = np.linalg.norm(np.ptp(V, axis=0))
+    moved = {}
+    for energy in ("spokes", "spokes-and-rims"):
+        truth = GroundTruthSolver(Problem(V, F, "handles", regions, rests, (), energy)).solve(rests.ravel())
+        moved[energy] = np.linalg.norm(truth.X - V, axis=1).max() / diag
+    assert moved["spokes-and-rims"] < 1e-4 < 0.01 < moved["spokes"]

@@ -234,11 +234,41 @@ def test_a_mesh_whose_rest_shape_arap_does_not_keep_is_refused(knight, tmp_path)
     V, F = knight
     save_mesh(tmp_path / "knight.obj", V, F)
     regions = {"low": np.argsort(V[:, 1])[:20].tolist(), "high": np.argsort(-V[:, 1])[:20].tolist()}
-    with pytest.raises(MeshError, match=r"knight\.obj: libigl's ARAP does not keep this mesh's rest shape: .* bends "
+    with pytest.raises(MeshError, match=r"knight\.obj: libigl's ARAP \(spokes\) does not keep this mesh's rest shape: .* bends "
                                         r"it by up to 0\.[1-9]\d* of the bounding-box diagonal \(\d+ edges have negative") as err:
         datagen.generate("arap", tmp_path / "out", 1, mesh=str(tmp_path / "knight.obj"), handles=json.dumps(regions),
                          progress=False)
     assert "\n" not in str(err.value) and not (tmp_path / "out").exists()
+
+
+def test_the_rims_keep_the_knights_rest_shape_and_their_energy_is_what_libigl_lowers(knight, tmp_path):
+    """--energy spokes-and-rims: the knight is kept (1e-5 against the spokes' 0.13), every iteration lowers the
+    energy the convergence test reads (so it is libigl's), a sample converges, and the set records its energy."""
+    V, F = knight
+    regions = {"low": np.argsort(V[:, 1])[:20], "high": np.argsort(-V[:, 1])[:20]}
+    problem = datagen.HandleProblem(V, regions, 0.25)
+    assert datagen.rest_drift(V, F, problem, "spokes-and-rims") < 1e-4 < 0.1 < datagen.rest_drift(V, F, problem,
+                                                                                                    "spokes")
+    bc, U = problem.constraints(problem.sample_z(np.random.default_rng(0)))
+    U = U.copy()
+    U[problem.b] = bc
+    solver = datagen.ArapSolver(V, F, problem.b, datagen.SolverOptions(), "spokes-and-rims")
+    energies = [solver.energy(U)]
+    for _ in range(30):
+        U = solver.iterate(bc, U, 1)
+        energies.append(solver.energy(U))
+    assert (np.diff(energies) <= 1e-9 * energies[0]).all() and energies[-1] < 0.1 * energies[0]
+    save_mesh(tmp_path / "knight.obj", V, F)
+    handles = json.dumps({k: v.tolist() for k, v in regions.items()})
+    out = tmp_path / "set"
+    datagen.generate("arap", out, 2, mesh=str(tmp_path / "knight.obj"), handles=handles,
+                     options={"energy": "spokes-and-rims", "max_displacement": 0.05}, progress=False)
+    assert Dataset(out).spec["params"]["energy"] == "spokes-and-rims" and len(Dataset(out).indices()) >= 1
+    with pytest.raises(MeshError, match=r"--energy spokes-and-rims keeps it \(it bends by 1(\.\d)?e-05\), or remesh"):
+        datagen.generate("arap", out, 2, mesh=str(tmp_path / "knight.obj"), handles=handles,
+                         options={"max_displacement": 0.05}, progress=False)
+    with pytest.raises(OptionsError, match="energy must be one of spokes, spokes-and-rims, got 'rims'"):
+        datagen.ArapOptions(energy="rims")
 
 
 def test_the_rest_shape_check_passes_the_critter_and_a_rigid_turn(monkeypatch):
@@ -246,7 +276,7 @@ def test_the_rest_shape_check_passes_the_critter_and_a_rigid_turn(monkeypatch):
 
     Vc, Fc = critter("coarse")
     problem = datagen.HandleProblem(Vc, critter_handle_regions(Vc), 0.25)
-    datagen.check_rest_kept(Vc, Fc, problem, datagen.SolverOptions(), "critter")  # no error
+    datagen.check_rest_kept(Vc, Fc, problem, datagen.ArapOptions(), "critter")  # no error
     X = datagen.ArapSolver(Vc, Fc, problem.b, datagen.SolverOptions()).solve(*problem.constraints(problem.rest_z)).X
     assert np.linalg.norm(X - Vc, axis=1).max() < 1e-5 * np.linalg.norm(np.ptp(Vc, axis=0))
     # Two single-vertex handles leave the axis through them free: round-off turns the sphere about it (1.6e-4 of
@@ -257,17 +287,16 @@ def test_the_rest_shape_check_passes_the_critter_and_a_rigid_turn(monkeypatch):
     diag = np.linalg.norm(np.ptp(Vs, axis=0))
     assert np.linalg.norm(X - Vs, axis=1).max() > 1e-4 * diag
     assert datagen.nonrigid_drift(Vs, X, Fs) < 0.1 * datagen.REST_DRIFT_MAX * diag
-    datagen.check_rest_kept(Vs, Fs, problem, datagen.SolverOptions(), "sphere")
+    datagen.check_rest_kept(Vs, Fs, problem, datagen.ArapOptions(), "sphere")
     R = np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))[0]
     assert datagen.nonrigid_drift(Vs, Vs @ (R * np.sign(np.linalg.det(R))).T + 1.0, Fs) < 1e-12
     assert datagen.nonrigid_drift(Vs * 1e200, Vs * 1e200, Fs) < 1e-12 * 1e200  # P.T @ Q overflowed at 1e154
     nan = X.copy()
     nan[3, 1] = np.nan
     assert datagen.nonrigid_drift(Vs, nan, Fs) == np.inf  # an SVD of NaN raised LinAlgError; a NaN drift passed
-    monkeypatch.setattr(datagen.ArapSolver, "solve", lambda self, bc, U0: datagen.Solution(nan, 3, np.nan, np.nan,
-                                                                                            False))
+    monkeypatch.setattr(datagen.ArapSolver, "iterate", lambda self, bc, U0, iterations: nan)
     with pytest.raises(MeshError, match="^sphere: libigl's ARAP gives no finite solution on this mesh"):
-        datagen.check_rest_kept(Vs, Fs, problem, datagen.SolverOptions(), "sphere")
+        datagen.check_rest_kept(Vs, Fs, problem, datagen.ArapOptions(), "sphere")
 
 
 # ---------------------------------------------------------------- folder conflicts and options
