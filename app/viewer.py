@@ -34,7 +34,7 @@ import torch
 from njf.errors import NJFError
 from njf.files import typed_path
 
-from . import overlays
+from . import overlays, views
 from .camera import Camera, Drag, fit_view, pick
 from .options import GROUND_TRUTH_LAYOUTS
 from .scene import UV_CHOICES, triangulations
@@ -105,6 +105,7 @@ class Viewer:
         self._region_owners: np.ndarray | None = None
         self._uv = UVView()
         self._framed: list[np.ndarray] = []  # what the camera was last fitted to
+        self._beside: list[np.ndarray] | None = None  # what it was fitted to before the ground truth came beside
         self._window: tuple[int, int] | None = None  # the window size the camera was fitted for
         self._press: tuple[float, float] | None = None  # where a click (not a drag) started
         self._picked: tuple[int, np.ndarray] | None = None  # the prediction's face clicked, barycentric point
@@ -205,6 +206,26 @@ class Viewer:
                 frame_view(self._framed, direction=-camera().look)
             self._window = size
 
+    def _unframe_beside(self) -> None:
+        """Fit the camera to what it framed before the ground truth came beside, keeping its direction: switched to
+        the overlay or hidden, the prediction stayed in the left half of a view fitted to both."""
+        if self._beside is not None:
+            self._framed, self._beside = self._beside, None
+            if self._framed and ps.get_view_projection_mode() == "perspective":
+                frame_view(self._framed, direction=-camera().look)
+
+    def preset_view(self) -> views.View:
+        """The camera a preset saves: with the ground truth beside, the same view fitted to the prediction alone
+        (``render`` draws each method in an image of its own, and the pair's framing put each off-centre)."""
+        if self._beside is None or not self._beside or ps.get_view_projection_mode() != "perspective":
+            return views.capture()
+        now = ps.get_view_as_json()
+        try:
+            frame_view(self._beside, direction=-camera().look)
+            return views.capture()
+        finally:
+            ps.set_view_from_json(now)
+
     def _frame_view(self, meshes: list[np.ndarray]) -> None:
         """:func:`frame_view` from the front, remembering ``meshes`` for a preset's view."""
         self._framed = meshes
@@ -213,6 +234,7 @@ class Viewer:
     def _register(self, scene) -> None:
         """A new scene: replace every structure and frame the camera on it."""
         self._end_drag()
+        self._beside = None
         ps.remove_all_structures()
         shadow = scene.mesh.ops.n_faces <= self.state.options.shadow_faces
         ps.set_ground_plane_mode("shadow_only" if shadow else "none")
@@ -276,11 +298,14 @@ class Viewer:
             if ps.has_surface_mesh(TRUTH):
                 ps.remove_surface_mesh(TRUTH)
             self._truth = None
+            self._unframe_beside()
             return
         key = (state.ground_truth, self.layout)
         if key == self._truth:
             return
         X, layout = state.ground_truth.X, self.layout
+        if layout != "beside":
+            self._unframe_beside()
         if layout == "beside":
             V = self._scene.mesh.V
             X = X + np.array([1.2 * (V[:, 0].max() - V[:, 0].min()), 0.0, 0.0])
@@ -290,6 +315,7 @@ class Viewer:
         else:
             truth = ps.register_surface_mesh(TRUTH, X, self._scene.mesh.F, color=_TRUTH_COLOR, smooth_shade=True)
             if layout == "beside":
+                self._beside = self._framed
                 self._frame_view([self._scene.mesh.V, X])
         truth.set_transparency(1.0 if layout == "beside" else 0.45)
         self._truth = key
@@ -555,7 +581,7 @@ class Viewer:
 
     def _preset_section(self) -> None:
         """Presets (:mod:`app.preset`): save the scene as one, open one; named camera views (:mod:`app.views`)."""
-        from . import preset, views
+        from . import preset
 
         state, session = self.state, preset.session(self.state)
         session.poll(state)  # a preset opened from here: apply it once its scene is shown
@@ -572,7 +598,7 @@ class Viewer:
         psim.EndDisabled()
         psim.SameLine()
         if psim.Button("Save scene as preset"):
-            self._saved(lambda: [p for p in [session.save(state, session.path or "presets/saved", views.capture())]
+            self._saved(lambda: [p for p in [session.save(state, session.path or "presets/saved", self.preset_view())]
                                  if p is not None])
             if session.confirming is not None:
                 state.say(f"{session.confirming} exists: press Save scene as preset again to replace it", WARNING)
@@ -580,7 +606,7 @@ class Viewer:
         psim.SameLine()
         if psim.Button("Save view"):
             try:
-                session.save_view(session.view_name, views.capture())
+                session.save_view(session.view_name, self.preset_view())
             except NJFError as e:
                 state.say(str(e), ERROR)
         for k, name in enumerate(list(session.views)):

@@ -366,3 +366,35 @@ def test_every_widget_of_the_panel_has_its_own_id(app, monkeypatch):
     ticks(1)
     assert len(seen) > 30
     assert sorted(label for label in set(seen) if seen.count(label) > 1) == []
+
+
+def test_the_ground_truth_beside_and_back_and_the_view_a_preset_saves(app):
+    """Beside, the camera is fitted to both meshes; switched to the overlay or hidden, the prediction stayed in the
+    left half of that view; and a preset saved the pair's framing, so render drew each method off-centre."""
+    import json
+
+    state, v = app
+    state.move_handle(5, [0.0, 0.05, 0.0])
+    v._layout = "beside"
+
+    def view_matrix(view=None):
+        return np.array(view.polyscope["viewMat"] if view else json.loads(ps.get_view_as_json())["viewMat"])
+
+    alone = view_matrix()
+    for leave in ("overlay", "hide"):
+        state.set_ground_truth(True)
+        state.wait()
+        ticks(2)
+        pair = view_matrix()
+        assert np.abs(pair - alone).max() > 0.05  # fitted to both
+        np.testing.assert_allclose(view_matrix(v.preset_view()), alone, atol=1e-5)
+        np.testing.assert_allclose(view_matrix(), pair)  # the window keeps its camera
+        if leave == "overlay":
+            v._layout = "overlay"
+        else:
+            state.set_ground_truth(False)
+        ticks(2)
+        np.testing.assert_allclose(view_matrix(), alone, atol=1e-5)
+        v._layout = "beside"
+        state.set_ground_truth(False)
+        ticks(1)
