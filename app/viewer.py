@@ -106,6 +106,7 @@ class Viewer:
         self._uv = UVView()
         self._framed: list[np.ndarray] = []  # what the camera was last fitted to
         self._beside: list[np.ndarray] | None = None  # what it was fitted to before the ground truth came beside
+        self._pair_camera: np.ndarray | None = None  # the view matrix right after fitting the pair
         self._window: tuple[int, int] | None = None  # the window size the camera was fitted for
         self._press: tuple[float, float] | None = None  # where a click (not a drag) started
         self._picked: tuple[int, np.ndarray] | None = None  # the prediction's face clicked, barycentric point
@@ -206,22 +207,46 @@ class Viewer:
                 frame_view(self._framed, direction=-camera().look)
             self._window = size
 
+    def _frame_beside(self, X: np.ndarray) -> None:
+        """Fit the camera to the prediction and the ground truth ``X`` beside it, remembering what it framed before."""
+        if self._beside is None:
+            self._beside = self._framed
+            self._frame_view([self._scene.mesh.V, X])
+            self._pair_camera = np.array(ps.get_camera_view_matrix())
+
+    def _camera_untouched(self) -> bool:
+        """Whether the camera is still where fitting the pair put it (polyscope stores it in float32)."""
+        return self._pair_camera is not None and np.allclose(ps.get_camera_view_matrix(), self._pair_camera,
+                                                             rtol=0.0, atol=1e-5)
+
     def _unframe_beside(self) -> None:
-        """Fit the camera to what it framed before the ground truth came beside, keeping its direction: switched to
-        the overlay or hidden, the prediction stayed in the left half of a view fitted to both."""
+        """Fit the camera to what it framed before the ground truth came beside, keeping its direction (switched to
+        the overlay or hidden, the prediction stayed in the left half of a view fitted to both) unless the user has
+        moved the camera since: then it stays theirs."""
         if self._beside is not None:
+            untouched = self._camera_untouched()
             self._framed, self._beside = self._beside, None
-            if self._framed and ps.get_view_projection_mode() == "perspective":
+            if untouched and self._framed and ps.get_view_projection_mode() == "perspective":
                 frame_view(self._framed, direction=-camera().look)
 
     def preset_view(self) -> views.View:
-        """The camera a preset saves: with the ground truth beside, the same view fitted to the prediction alone
-        (``render`` draws each method in an image of its own, and the pair's framing put each off-centre)."""
-        if self._beside is None or not self._beside or ps.get_view_projection_mode() != "perspective":
+        """The camera a preset or a named view saves: with the ground truth beside, the camera moved sideways from
+        the pair's centre to the prediction's, keeping its direction and zoom (``render`` draws each method in an
+        image of its own, and the pair's framing put each off-centre); fitted to the prediction alone if the
+        user has not moved it since the pair was framed. Perspective only; otherwise the camera as it is."""
+        if not self._beside or ps.get_view_projection_mode() != "perspective":
             return views.capture()
         now = ps.get_view_as_json()
         try:
-            frame_view(self._beside, direction=-camera().look)
+            cam = camera()
+            if self._camera_untouched():
+                frame_view(self._beside, direction=-cam.look)
+            else:
+                w, h = ps.get_window_size()
+                fits = [fit_view(np.concatenate(m), -cam.look, cam.fov_deg, w, h, left_px=_POLYSCOPE_PANEL_WIDTH,
+                                 right_px=PANEL_WIDTH + _PANEL_MARGIN)[1] for m in (self._framed, self._beside)]
+                eye = cam.position + fits[1] - fits[0]
+                ps.look_at(eye, eye + cam.look)
             return views.capture()
         finally:
             ps.set_view_from_json(now)
@@ -314,9 +339,8 @@ class Viewer:
             truth.update_vertex_positions(X)
         else:
             truth = ps.register_surface_mesh(TRUTH, X, self._scene.mesh.F, color=_TRUTH_COLOR, smooth_shade=True)
-            if layout == "beside":
-                self._beside = self._framed
-                self._frame_view([self._scene.mesh.V, X])
+        if layout == "beside":  # shown beside now, or again after the overlay
+            self._frame_beside(X)
         truth.set_transparency(1.0 if layout == "beside" else 0.45)
         self._truth = key
 

@@ -378,7 +378,7 @@ def test_the_ground_truth_beside_and_back_and_the_view_a_preset_saves(app):
     v._layout = "beside"
 
     def view_matrix(view=None):
-        return np.array(view.polyscope["viewMat"] if view else json.loads(ps.get_view_as_json())["viewMat"])
+        return np.array(view.polyscope["viewMat"] if view else json.loads(ps.get_view_as_json())["viewMat"]).reshape(4, 4)
 
     alone = view_matrix()
     for leave in ("overlay", "hide"):
@@ -395,6 +395,25 @@ def test_the_ground_truth_beside_and_back_and_the_view_a_preset_saves(app):
             state.set_ground_truth(False)
         ticks(2)
         np.testing.assert_allclose(view_matrix(), alone, atol=1e-5)
+        if leave == "overlay":  # and back beside: the pair is fitted again (it stayed hidden under the panel)
+            v._layout = "beside"
+            ticks(2)
+            np.testing.assert_allclose(view_matrix(), pair, atol=1e-5)
         v._layout = "beside"
         state.set_ground_truth(False)
         ticks(1)
+    # A camera the user moved while beside stays theirs when the ground truth leaves; a preset saved meanwhile
+    # keeps its direction and zoom, moved sideways onto the prediction.
+    state.set_ground_truth(True)
+    state.wait()
+    ticks(2)
+    cam = viewer.camera()
+    ps.look_at(cam.position + 0.3 * cam.look, cam.position + 1.3 * cam.look)  # zoomed in
+    zoomed = view_matrix()
+    saved = view_matrix(v.preset_view())
+    np.testing.assert_allclose(saved[:3, :3], zoomed[:3, :3], atol=1e-6)  # same direction
+    shift = np.linalg.solve(saved[:3, :3], saved[:3, 3]) - np.linalg.solve(zoomed[:3, :3], zoomed[:3, 3])
+    assert shift[0] > 0.05 and np.abs(shift[1:]).max() < 0.2 * shift[0]  # the camera moved to -x, to the prediction
+    state.set_ground_truth(False)
+    ticks(2)
+    np.testing.assert_allclose(view_matrix(), zoomed, atol=1e-6)
