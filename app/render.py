@@ -195,8 +195,13 @@ def _deformation_shapes(preset: Preset, models: dict, V: np.ndarray, F: np.ndarr
     if need_truth:
         rests = np.array([h["rest"] for h in ref_spec.get("handles", ())], dtype=np.float64).reshape(-1, 3)
         names = tuple(p["name"] for p in ref_spec.get("parameters", ()))
-        solver = GroundTruthSolver(Problem(V, F, kind, ref_regions if kind == "handles" else {}, rests, names,
-                                           arap_energy(ref_desc)))
+        energies = {m.name: arap_energy(runs[m.name][1], m.name) for m in preset.models}
+        energy = energies[preset.models[0].name]
+        for other, e in energies.items():
+            if e != energy:
+                say(f"note: the ground truth uses {preset.models[0].name}'s ARAP energy ({energy}); {other} was trained "
+                    f"on {e}")
+        solver = GroundTruthSolver(Problem(V, F, kind, ref_regions if kind == "handles" else {}, rests, names, energy))
     shapes = {}
     for config, values in preset.configurations.items():
         truth = None

@@ -314,7 +314,7 @@ def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
                  resolution=source and source.resolution,
                  mesh_label=source.label if source else f"the training mesh of {Path(model_path).name}",
                  handle_reach=handle_reach(desc, extras), repaired=bool(source and source.repaired is not None),
-                 arap_energy=arap_energy(desc))
+                 arap_energy=arap_energy(desc, str(model_path)))
 
 
 def _untrained_scene(source: _Mesh, inference, say) -> Scene:

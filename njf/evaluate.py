@@ -502,11 +502,25 @@ def code_from(z_spec: dict, z_dim: int, z=None, handles: dict | None = None, pos
     raise NJFError("this model takes a raw code: give --z")
 
 
-def arap_energy(description: dict) -> str:
+def arap_energy(description: dict, name: str) -> str:
     """The libigl ARAP energy of a model's training data (``params.energy``; ``"spokes"`` where none is recorded,
-    as in every set made before the option existed): the viewer's and ``render``'s ground truth use it."""
-    params = (description.get("training") or {}).get("dataset", {}).get("params", {})
-    return params.get("energy", "spokes") if isinstance(params, dict) else "spokes"
+    as in every set made before the option existed): the viewer's and ``render``'s ground truth use it.
+
+    Raises
+    ------
+    ModelFileError
+        ``name``'s description records an energy libigl does not have (a hand-edited file).
+    """
+    from .datagen import ARAP_ENERGIES
+
+    training = description.get("training")
+    dataset = training.get("dataset") if isinstance(training, dict) else None
+    params = dataset.get("params") if isinstance(dataset, dict) else None
+    energy = params.get("energy", "spokes") if isinstance(params, dict) else "spokes"
+    if not isinstance(energy, str) or energy not in ARAP_ENERGIES:
+        raise ModelFileError(f"{name}: its training data records the ARAP energy {energy!r}; valid energies are "
+                             f"{', '.join(ARAP_ENERGIES)}")
+    return energy
 
 
 def handle_reach(description: dict, extras: dict) -> float | None:

@@ -29,8 +29,9 @@ from njf.shapes import CRITTER_PARTS, critter, critter_handle_regions
 EAGER = inference_options(False)
 
 
-def write_model(path, V, F, kind: str = "handles", seed: int = 0, scale: float = 0.05) -> NJF:
-    """A model file as training writes it, with random weights (its prediction depends on ``z``)."""
+def write_model(path, V, F, kind: str = "handles", seed: int = 0, scale: float = 0.05, **extra) -> NJF:
+    """A model file as training writes it, with random weights (its prediction depends on ``z``); ``extra``
+    description entries (``training``) besides."""
     from njf import prepare
 
     mesh = prepare(V, F)
@@ -50,7 +51,7 @@ def write_model(path, V, F, kind: str = "handles", seed: int = 0, scale: float =
     net = JacobianMLP(mesh.features.shape[1], z_dim)
     torch.nn.init.normal_(net.last.weight, std=scale)
     model = NJF(net).eval()
-    save_model(path, model, describe(model, FeatureOptions(), z=z, mesh_hash=mesh.hash),
+    save_model(path, model, describe(model, FeatureOptions(), z=z, mesh_hash=mesh.hash, **extra),
                {"source_vertices": V, "source_faces": F, **extras})
     return model
 
@@ -690,8 +691,11 @@ def test_the_ground_truth_uses_the_energy_of_the_models_data(knight):
     from app.groundtruth import GroundTruthSolver, Problem
     from njf.evaluate import arap_energy
 
-    assert arap_energy({"training": {"dataset": {"params": {"energy": "spokes-and-rims"}}}}) == "spokes-and-rims"
-    assert arap_energy({"training": {"dataset": {"params": {}}}}) == arap_energy({}) == "spokes"
+    assert arap_energy({"training": {"dataset": {"params": {"energy": "spokes-and-rims"}}}}, "m") == "spokes-and-rims"
+    assert arap_energy({"training": {"dataset": {"params": {}}}}, "m") == arap_energy({}, "m") == "spokes"
+    assert arap_energy({"training": {"dataset": None}}, "m") == "spokes"  # was an AttributeError
+    with pytest.raises(ModelFileError, match="^m: its training data records the ARAP energy 'rims'; valid energies"):
+        arap_energy({"training": {"dataset": {"params": {"energy": "rims"}}}}, "m")
     V, F = knight
     regions = {"low": np.argsort(V[:, 1])[:20], "high": np.argsort(-V[:, 1])[:20]}
     rests = np.array([V[r].mean(axis=0) for r in regions.values()])
@@ -701,3 +705,14 @@ def test_the_ground_truth_uses_the_energy_of_the_models_data(knight):
         truth = GroundTruthSolver(Problem(V, F, "handles", regions, rests, (), energy)).solve(rests.ravel())
         moved[energy] = np.linalg.norm(truth.X - V, axis=1).max() / diag
     assert moved["spokes-and-rims"] < 1e-4 < 0.01 < moved["spokes"]
+
+
+def test_a_scene_takes_the_ground_truths_energy_from_its_models_data(tmp_path, coarse):
+    from app.groundtruth import Problem
+
+    training = {"dataset": {"kind": "arap", "params": {"energy": "spokes-and-rims"}}}
+    write_model(tmp_path / "rims.safetensors", *coarse, training=training)
+    scene = open_scene(model_path=tmp_path / "rims.safetensors", inference=EAGER)
+    assert scene.arap_energy == Problem.of(scene).energy == "spokes-and-rims"
+    write_model(tmp_path / "spokes.safetensors", *coarse)
+    assert Problem.of(open_scene(model_path=tmp_path / "spokes.safetensors", inference=EAGER)).energy == "spokes"

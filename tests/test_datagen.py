@@ -5,6 +5,7 @@ import os
 import shutil
 from pathlib import Path
 
+import igl
 import numpy as np
 import pytest
 
@@ -258,6 +259,28 @@ def test_the_rims_keep_the_knights_rest_shape_and_their_energy_is_what_libigl_lo
         U = solver.iterate(bc, U, 1)
         energies.append(solver.energy(U))
     assert (np.diff(energies) <= 1e-9 * energies[0]).all() and energies[-1] < 0.1 * energies[0]
+    # One libigl iteration is the minimizer of the monitored energy with its rotations fitted at the start: the
+    # monitor's terms are libigl's (a wrong corner-to-edge pairing of cotmatrix_entries still lowers it every step,
+    # but its minimizer is 0.05 of the diagonal away; the right one 5e-5, libigl fitting rotations in float32).
+    import scipy.sparse as sparse
+    import scipy.sparse.linalg as sparse_linalg
+
+    U0 = U + 0.02 * np.random.default_rng(1).normal(size=U.shape)
+    U0[problem.b] = bc
+    for energy in datagen.ARAP_ENERGIES:
+        solver = datagen.ArapSolver(V, F, problem.b, datagen.SolverOptions(), energy)
+        n, terms = len(V), len(solver._a)
+        R = igl.fit_rotations(solver._scatter @ (U0[solver._a] - U0[solver._c])).reshape(3, n, 3).transpose(1, 0, 2)
+        goal = np.einsum("eab,eb->ea", R[solver._owner], solver._rest)
+        G = sparse.csr_matrix((np.r_[np.ones(terms), -np.ones(terms)], (np.r_[np.arange(terms), np.arange(terms)],
+                                                                       np.r_[solver._a, solver._c])), shape=(terms, n))
+        A, B = (G.T @ sparse.diags(solver._w) @ G).tocsr(), G.T @ (solver._w[:, None] * goal)
+        free = np.setdiff1d(np.arange(n), problem.b)
+        X = np.zeros((n, 3))
+        X[problem.b] = bc
+        X[free] = sparse_linalg.spsolve(A[free][:, free].tocsc(), B[free] - A[free][:, problem.b] @ bc)
+        diag = np.linalg.norm(np.ptp(V, axis=0))
+        assert np.abs(solver.iterate(bc, U0, 1) - X).max() < 1e-3 * diag, energy
     save_mesh(tmp_path / "knight.obj", V, F)
     handles = json.dumps({k: v.tolist() for k, v in regions.items()})
     out = tmp_path / "set"
