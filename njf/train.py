@@ -1075,6 +1075,15 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
     out = Path(out)
     if init is not None and resume:
         raise OptionsError(f"--init {init}: --resume continues from the training state's weights; give one of them")
+    # A resumed run reads its state under the lock (a run ending meanwhile would leave it an older state); a new
+    # one takes it after the checks below, which refuse without creating --out's folder. The rank is torchrun's,
+    # known before the process group exists.
+    with _writing(out, resume and int(os.environ.get("RANK", "0")) == 0):
+        return _train(data, out, options, resume, apply_mesh, progress, mesh, set_lr, init)
+
+
+def _train(data, out: Path, options, resume: bool, apply_mesh, progress: bool, mesh, set_lr, init) -> TrainResult | None:
+    """:func:`train` with a resumed run's lock held."""
     info, tensors = read_state(state_path(out)) if resume else ({}, {})
     opts = (resumed_options(info["options"], options) if resume else
             options if isinstance(options, TrainOptions) else options_from_dict(TrainOptions, options, "train"))
@@ -1085,7 +1094,7 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
     if opts.arch == "global-mlp" and apply_mesh is not None:
         raise NJFError("--apply-mesh: the global-MLP baseline cannot be applied to another triangulation")
     _check_out(out, resume)
-    with processes(opts.device) as procs, _writing(out, procs):
+    with processes(opts.device) as procs, _writing(out, procs.main and not resume):
         run = _Run(data, out, opts, procs, info, tensors, progress, mesh, set_lr, init)
         if procs.main and not resume and state_path(out).is_file():  # a job script's rerun lost its run silently
             say(f"note: {state_path(out)}: replacing an earlier run's training state (--resume continues that run)",
@@ -1101,11 +1110,11 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
         return TrainResult(model, description, out, stopped)
 
 
-def _writing(out: Path, procs: Processes):
+def _writing(out: Path, main: bool):
     """Rank 0's lock on ``out`` for the whole run (:func:`njf.locks.held`): a second training into the same model
     file is refused at once. Two used to run side by side, and a later ``--resume`` wrote one run's weights
     under the other's description and history."""
-    if not procs.main:
+    if not main:
         return contextlib.nullcontext()
     target = Path(os.path.realpath(out))  # a link and its target are one model file, so one lock
     with contextlib.suppress(OSError):  # a new folder: created now, not by the first save, so the lock holds from the start

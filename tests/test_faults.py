@@ -272,20 +272,18 @@ def test_what_flock_errors_mean(tmp_path, monkeypatch, code, locked):
 def test_a_training_into_a_new_folder_is_locked_from_the_start(tmp_path):
     """The lock file beside the model could not be created before the first save made the folder, so a training
     into a new folder, the usual case, ran unlocked; a link to the model and the model are one lock."""
-    from types import SimpleNamespace
-
     from njf.locks import LockedError, held
     from njf.train import _writing
 
     out = tmp_path / "new" / "run" / "m.safetensors"
-    with _writing(out, SimpleNamespace(main=True)):
+    with _writing(out, True):
         assert (out.parent / ".m.safetensors.lock").exists()
         with pytest.raises(LockedError):
             with held(out.parent / ".m.safetensors.lock", "again"):
                 pass
         (tmp_path / "link.safetensors").symlink_to(out)
         with pytest.raises(LockedError):
-            with _writing(tmp_path / "link.safetensors", SimpleNamespace(main=True)):
+            with _writing(tmp_path / "link.safetensors", True):
                 pass
     assert not list(tmp_path.rglob(".*"))
 
@@ -313,6 +311,8 @@ def test_a_resubmitted_shard_and_a_second_training_into_one_model_are_refused(sm
         with pytest.raises(LockedError, match=rf"^{model}: another process is writing it now"):
             train(small / "data", model, {"epochs": 1, "wks_dim": 4, "n_eigen": 8, "hidden": 8, "layers": 3},
                   progress=False)
+        with pytest.raises(LockedError):  # before its state is read (there is none yet: that error came first)
+            train(small / "data", model, {}, resume=True, progress=False)
     assert not model.exists()
     options = {"epochs": 1, "wks_dim": 4, "n_eigen": 8, "hidden": 8, "layers": 3}
     train(small / "data", model, options, progress=False)
