@@ -183,17 +183,19 @@ class ArapEnergyOptions(SolverOptions):
 
     Attributes
     ----------
-    energy : {"spokes", "spokes-and-rims"}
-        See :data:`ARAP_ENERGIES`. Recorded in ``params`` only when it is not ``"spokes"``, so that the
-        data sets made before it existed keep their identity.
+    energy : {"auto", "spokes", "spokes-and-rims"}
+        See :data:`ARAP_ENERGIES`; ``"auto"`` (the default) is the spokes where they keep the mesh's
+        rest shape, else the rims (:func:`check_rest_kept` chooses, and the generator says so). What was
+        used is recorded in ``params``, and only when it is not ``"spokes"``, so that the data sets made
+        before the option existed keep their identity.
     """
 
-    energy: str = "spokes"
+    energy: str = "auto"
 
     def __post_init__(self):
         super().__post_init__()
-        _require(self.energy in ARAP_ENERGIES, type(self).__name__,
-                 f"energy must be one of {', '.join(ARAP_ENERGIES)}, got {self.energy!r}")
+        _require(self.energy in ("auto", *ARAP_ENERGIES), type(self).__name__,
+                 f"energy must be one of auto, {', '.join(ARAP_ENERGIES)}, got {self.energy!r}")
 
     def recorded(self) -> dict:
         """The ``params`` entries of ``dataset.json``."""
@@ -348,14 +350,15 @@ REST_DRIFT_MAX = 1e-3
 REST_ITERATIONS = 200
 
 
-def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options, name: str) -> None:
-    """Refuse a mesh on which libigl's ARAP deforms the rest shape with every handle (or bone) at rest.
+def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options, name: str) -> tuple[str, str | None]:
+    """The ARAP energy to generate with, refusing a mesh on which it deforms the rest shape with every handle (or
+    bone) at rest.
 
     The spokes energy's local step fits each vertex's rotation to its cotangent-weighted edges; with
     negative weights (obtuse triangles) that fit can turn away from the identity at rest, so the solve
     drifts off a shape nobody moved, and every sample's ground truth carries that drift. The rims (each
-    vertex's rotation fitted to the edges of its triangles too) keep it on every mesh measured, so the
-    message says whether ``--energy spokes-and-rims`` does.
+    vertex's rotation fitted to the edges of its triangles too) keep it on every mesh measured: ``"auto"``
+    takes them where the spokes fail, and a refusal of the spokes says whether the rims would do.
 
     Parameters
     ----------
@@ -364,35 +367,46 @@ def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options, name: str) -
     problem : HandleProblem or PoseProblem
         Its ``b``, ``rest_z`` and ``constraints``.
     options : ArapOptions or PoseOptions
-        Its ``energy`` is checked.
+        Its ``energy`` (``"auto"``, or one of :data:`ARAP_ENERGIES`).
     name : str
-        The mesh, for the message.
+        The mesh, for the messages.
+
+    Returns
+    -------
+    energy : str
+        One of :data:`ARAP_ENERGIES`.
+    note : str or None
+        What ``"auto"`` chose and why, when it chose the rims.
 
     Raises
     ------
     MeshError
         A mesh component without a constrained vertex, or a drift above :data:`REST_DRIFT_MAX`.
     """
+    first = "spokes" if options.energy == "auto" else options.energy
     try:
-        drift = rest_drift(V, F, problem, options.energy)
+        drift = rest_drift(V, F, problem, first)
     except MeshError as err:
         raise MeshError(f"{name}: {err}") from None
     if drift <= REST_DRIFT_MAX:
-        return
+        return first, None
     if not np.isfinite(drift):
         raise MeshError(f"{name}: libigl's ARAP gives no finite solution on this mesh even with every handle at rest")
     L = igl.cotmatrix(V, F).tocoo()
     negative = int((L.data[L.row != L.col] < 0).sum()) // 2
     why = (f"{negative} edges have negative cotangent weights, from obtuse triangles" if negative else
            "no cotangent weight is negative")
+    bend = (f"libigl's ARAP ({first}) does not keep this mesh's rest shape: with every handle at rest it bends it by "
+            f"up to {drift:.2g} of the bounding-box diagonal ({why})")
     fix = "remesh it into well-shaped triangles (isotropic remeshing) first"
-    if options.energy == "spokes":
+    if first == "spokes":
         rims = rest_drift(V, F, problem, "spokes-and-rims")
         if rims <= REST_DRIFT_MAX:
+            if options.energy == "auto":
+                return "spokes-and-rims", f"{name}: {bend}; generating with --energy spokes-and-rims, which keeps it " \
+                                          f"(it bends by {rims:.2g})"
             fix = f"--energy spokes-and-rims keeps it (it bends by {rims:.2g}), or {fix}"
-    raise MeshError(f"{name}: libigl's ARAP ({options.energy}) does not keep this mesh's rest shape: with every "
-                    f"handle at rest it bends it by up to {drift:.2g} of the bounding-box diagonal ({why}), so every "
-                    f"sample would carry that deformation; {fix}")
+    raise MeshError(f"{name}: {bend}, so every sample would carry that deformation; {fix}")
 
 
 def rest_drift(V: np.ndarray, F: np.ndarray, problem, energy: str) -> float:
@@ -935,8 +949,9 @@ def _drop_reason(solution: Solution, F: np.ndarray, V: np.ndarray, tolerance: fl
 class _ArapJob:
     """``arap`` and ``pose``: an ARAP solve of a drawn ``z`` on the source mesh."""
 
-    def __init__(self, spec: dict, problem, solver: ArapSolver, V: np.ndarray, F: np.ndarray):
+    def __init__(self, spec: dict, problem, solver: ArapSolver, V: np.ndarray, F: np.ndarray, note: str | None = None):
         self.spec, self._problem, self._solver, self._V, self._F = spec, problem, solver, V, F
+        self.notes = () if note is None else (note,)
         self._z_dim = ds.z_dim(spec["z"])
 
     def draw(self, rng: np.random.Generator) -> _Outcome:
@@ -977,7 +992,8 @@ def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, han
     """Write ``source.obj`` and set up the ARAP solves of an ``arap`` or ``pose`` data set."""
     V0, F0, label = _input_mesh(mesh, resolution)
     # Refuse a mesh without handles, or one whose ground truth would be wrong, before writing anything.
-    check_rest_kept(V0, F0, _problem(kind, V0, handles, mesh, options), options, mesh or label)
+    energy, note = check_rest_kept(V0, F0, _problem(kind, V0, handles, mesh, options), options, mesh or label)
+    options = dataclasses.replace(options, energy=energy)
     _make_folder(out)
     # source.obj and dataset.json are claimed together, one run at a time (the others wait a moment): a run with
     # another mesh rewrote source.obj after the first had written it and before its dataset.json, so the first's
@@ -989,7 +1005,7 @@ def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, han
                 "mesh_hash": mesh_hash(V, F), "z": problem.z_spec,
                 "params": {"mesh": label, **options.recorded()}, "seed": int(seed), "count": int(count)}
         _write_spec(out, spec)
-    return _ArapJob(spec, problem, ArapSolver(V, F, problem.b, options, options.energy), V, F)
+    return _ArapJob(spec, problem, ArapSolver(V, F, problem.b, options, options.energy), V, F, note)
 
 
 def uv_sources(meshes: Sequence[str], target_faces: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -1181,7 +1197,8 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
         ``shard`` ("i/n"), ``skipped`` (samples already done), ``computed``:
         per new sample ``{index, iterations, rel_change, seconds, dropped}``
         (``dropped``: the reason or None; ``uv`` patches that gave no disk
-        have 0 iterations) and ``seconds`` in all.
+        have 0 iterations), ``seconds`` in all, and ``notes`` (lines to tell
+        the user: the ARAP energy ``"auto"`` chose, when not the spokes).
 
     Raises
     ------
@@ -1209,7 +1226,7 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
     computed = _run(out, part, job, progress)
     n_mine = len(range(part[0], count, part[1]))
     return {"shard": f"{part[0] + 1}/{part[1]}", "skipped": n_mine - len(computed), "computed": computed,
-            "seconds": time.perf_counter() - start}
+            "seconds": time.perf_counter() - start, "notes": getattr(job, "notes", ())}
 
 
 # --------------------------------------------------------------------------
@@ -1220,8 +1237,8 @@ _OPTION_HELP = {
     "max_iterations": "ARAP iteration cap; unconverged samples are dropped",
     "tolerance": "stop when one iteration changes the ARAP energy by less than this, relatively",
     "max_displacement": "handle displacement radius, as a fraction of the bounding-box diagonal",
-    "energy": "libigl's ARAP energy: spokes, or spokes-and-rims (keeps the rest shape of meshes with obtuse "
-              "triangles where the spokes do not)",
+    "energy": "libigl's ARAP energy: spokes, spokes-and-rims (keeps the rest shape of meshes with obtuse "
+              "triangles where the spokes do not), or auto: the spokes where they keep it, else the rims",
     "core_radius": "largest distance of a bone's rigid core from the bone (mesh units)",
     "core_gap": "a core vertex is this much closer to its bone than to any other (mesh units)",
     "min_radius": "smallest patch radius, as a fraction of the source's bounding-box diagonal",
@@ -1259,6 +1276,8 @@ def _cmd_generate(args) -> int:
     summary = generate(args.generator, args.out, args.count, seed=args.seed, shard=args.shard, mesh=args.mesh,
                        handles=getattr(args, "handles", None), resolution=getattr(args, "resolution", None),
                        options=options, progress=not args.quiet)
+    for line in summary["notes"]:
+        say(f"note: {line}", file=sys.stderr)
     say(_summary_line(args.out, summary))
     done = summary["computed"]
     if done and all(r["dropped"] is not None for r in done):  # it exited 0, and train said "no training samples"

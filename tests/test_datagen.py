@@ -238,7 +238,7 @@ def test_a_mesh_whose_rest_shape_arap_does_not_keep_is_refused(knight, tmp_path)
     with pytest.raises(MeshError, match=r"knight\.obj: libigl's ARAP \(spokes\) does not keep this mesh's rest shape: .* bends "
                                         r"it by up to 0\.[1-9]\d* of the bounding-box diagonal \(\d+ edges have negative") as err:
         datagen.generate("arap", tmp_path / "out", 1, mesh=str(tmp_path / "knight.obj"), handles=json.dumps(regions),
-                         progress=False)
+                         options={"energy": "spokes"}, progress=False)
     assert "\n" not in str(err.value) and not (tmp_path / "out").exists()
 
 
@@ -289,8 +289,16 @@ def test_the_rims_keep_the_knights_rest_shape_and_their_energy_is_what_libigl_lo
     assert Dataset(out).spec["params"]["energy"] == "spokes-and-rims" and len(Dataset(out).indices()) >= 1
     with pytest.raises(MeshError, match=r"--energy spokes-and-rims keeps it \(it bends by 1(\.\d)?e-05\), or remesh"):
         datagen.generate("arap", out, 2, mesh=str(tmp_path / "knight.obj"), handles=handles,
-                         options={"max_displacement": 0.05}, progress=False)
-    with pytest.raises(OptionsError, match="energy must be one of spokes, spokes-and-rims, got 'rims'"):
+                         options={"max_displacement": 0.05, "energy": "spokes"}, progress=False)
+    # the default, auto, takes the rims here and says so: the same data set, resumed (nothing to compute)
+    summary = datagen.generate("arap", out, 2, mesh=str(tmp_path / "knight.obj"), handles=handles,
+                               options={"max_displacement": 0.05}, progress=False)
+    assert summary["skipped"] == 2 and summary["notes"] == (
+        f"{tmp_path / 'knight.obj'}: libigl's ARAP (spokes) does not keep this mesh's rest shape: with every handle "
+        "at rest it bends it by up to 0.13 of the bounding-box diagonal (137 edges have negative cotangent weights, "
+        "from obtuse triangles); generating with --energy spokes-and-rims, which keeps it (it bends by "
+        f"{datagen.rest_drift(V, F, problem, 'spokes-and-rims'):.2g})",)
+    with pytest.raises(OptionsError, match="energy must be one of auto, spokes, spokes-and-rims, got 'rims'"):
         datagen.ArapOptions(energy="rims")
 
 
