@@ -350,9 +350,9 @@ REST_DRIFT_MAX = 1e-3
 REST_ITERATIONS = 200
 
 
-def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options, name: str) -> tuple[str, str | None]:
-    """The ARAP energy to generate with, refusing a mesh on which it deforms the rest shape with every handle (or
-    bone) at rest.
+def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options, name: str) -> tuple[ArapSolver, str | None]:
+    """The ARAP solver to generate with, refusing a mesh on which its energy deforms the rest shape with every
+    handle (or bone) at rest.
 
     The spokes energy's local step fits each vertex's rotation to its cotangent-weighted edges; with
     negative weights (obtuse triangles) that fit can turn away from the identity at rest, so the solve
@@ -367,14 +367,14 @@ def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options, name: str) -
     problem : HandleProblem or PoseProblem
         Its ``b``, ``rest_z`` and ``constraints``.
     options : ArapOptions or PoseOptions
-        Its ``energy`` (``"auto"``, or one of :data:`ARAP_ENERGIES`).
+        Its ``energy`` (``"auto"``, or one of :data:`ARAP_ENERGIES`) and convergence settings.
     name : str
         The mesh, for the messages.
 
     Returns
     -------
-    energy : str
-        One of :data:`ARAP_ENERGIES`.
+    solver : ArapSolver
+        Of the energy to use (its ``energy``), precomputed for ``V, F, problem.b``.
     note : str or None
         What ``"auto"`` chose and why, when it chose the rims.
 
@@ -385,11 +385,12 @@ def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options, name: str) -
     """
     first = "spokes" if options.energy == "auto" else options.energy
     try:
-        drift = rest_drift(V, F, problem, first)
+        solver = ArapSolver(V, F, problem.b, options, first)
     except MeshError as err:
         raise MeshError(f"{name}: {err}") from None
+    drift = rest_drift(solver, V, F, problem)
     if drift <= REST_DRIFT_MAX:
-        return first, None
+        return solver, None
     if not np.isfinite(drift):
         raise MeshError(f"{name}: libigl's ARAP gives no finite solution on this mesh even with every handle at rest")
     L = igl.cotmatrix(V, F).tocoo()
@@ -400,19 +401,19 @@ def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options, name: str) -
             f"up to {drift:.2g} of the bounding-box diagonal ({why})")
     fix = "remesh it into well-shaped triangles (isotropic remeshing) first"
     if first == "spokes":
-        rims = rest_drift(V, F, problem, "spokes-and-rims")
+        rims_solver = ArapSolver(V, F, problem.b, options, "spokes-and-rims")
+        rims = rest_drift(rims_solver, V, F, problem)
         if rims <= REST_DRIFT_MAX:
             if options.energy == "auto":
-                return "spokes-and-rims", f"{name}: {bend}; generating with --energy spokes-and-rims, which keeps it " \
-                                          f"(it bends by {rims:.2g})"
+                return rims_solver, (f"{name}: {bend}; generating with --energy spokes-and-rims, which keeps it "
+                                     f"(it bends by {rims:.2g})")
             fix = f"--energy spokes-and-rims keeps it (it bends by {rims:.2g}), or {fix}"
     raise MeshError(f"{name}: {bend}, so every sample would carry that deformation; {fix}")
 
 
-def rest_drift(V: np.ndarray, F: np.ndarray, problem, energy: str) -> float:
-    """How far :data:`REST_ITERATIONS` iterations of ARAP (``energy``) from the rest shape, every handle at rest,
-    bend it (:func:`nonrigid_drift`, as a fraction of the bounding-box diagonal; inf if not finite)."""
-    solver = ArapSolver(V, F, problem.b, SolverOptions(), energy)
+def rest_drift(solver: ArapSolver, V: np.ndarray, F: np.ndarray, problem) -> float:
+    """How far :data:`REST_ITERATIONS` iterations of ``solver`` from the rest shape ``V``, every handle of ``problem``
+    at rest, bend it (:func:`nonrigid_drift`, as a fraction of the bounding-box diagonal; inf if not finite)."""
     X = solver.iterate(*problem.constraints(problem.rest_z), REST_ITERATIONS)
     return nonrigid_drift(V, X, F) / bbox_diagonal(V)
 
@@ -466,7 +467,7 @@ class ArapSolver:
     def __init__(self, V: np.ndarray, F: np.ndarray, b: np.ndarray, options: SolverOptions, energy: str = "spokes"):
         n = len(V)
         _check_constrained(F, n, b)
-        self.b, self.options = b, options
+        self.b, self.options, self.energy_type = b, options, energy
         self._data = igl.ARAPData()
         self._data.energy = ARAP_ENERGIES[energy]
         self._data.max_iter = 1
@@ -921,9 +922,11 @@ class _Outcome:
 
 
 class _Job(Protocol):
-    """What :func:`_run` needs of a generator: its ``dataset.json``, and how to make, write and check samples."""
+    """What :func:`_run` needs of a generator: its ``dataset.json``, and how to make, write and check samples;
+    and what :func:`generate` tells the user of it (``notes``)."""
 
     spec: dict
+    notes: tuple[str, ...]
 
     def draw(self, rng: np.random.Generator) -> _Outcome:
         """Draw sample parameters from ``rng`` (its only randomness) and solve."""
@@ -989,23 +992,46 @@ def _problem(kind: str, V: np.ndarray, handles: str | None, mesh: str | None, op
 
 def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, handles: str | None,
               resolution: str | None, options: SolverOptions) -> _ArapJob:
-    """Write ``source.obj`` and set up the ARAP solves of an ``arap`` or ``pose`` data set."""
+    """Claim ``out`` (``source.obj`` and ``dataset.json``) and set up the ARAP solves of an ``arap`` or ``pose`` set."""
     V0, F0, label = _input_mesh(mesh, resolution)
-    # Refuse a mesh without handles, or one whose ground truth would be wrong, before writing anything.
-    energy, note = check_rest_kept(V0, F0, _problem(kind, V0, handles, mesh, options), options, mesh or label)
-    options = dataclasses.replace(options, energy=energy)
+    problem = _problem(kind, V0, handles, mesh, options)  # a mesh without handles is refused before any writing
+    recorded = _recorded_energy(out, kind, V0, F0)
+    if recorded is None:
+        # A new set: refuse a mesh whose ground truth would be wrong, before writing anything.
+        solver, note = check_rest_kept(V0, F0, problem, options, mesh or label)
+    else:
+        # Resuming a set of this mesh: its energy was chosen (and checked) when the set was made; the check took
+        # 11 s at 100K triangles on every resume and every shard. Another explicit energy is refused below.
+        energy = recorded if options.energy == "auto" else options.energy
+        solver, note = ArapSolver(V0, F0, problem.b, options, energy), None
+    options = dataclasses.replace(options, energy=solver.energy_type)
     _make_folder(out)
     # source.obj and dataset.json are claimed together, one run at a time (the others wait a moment): a run with
     # another mesh rewrote source.obj after the first had written it and before its dataset.json, so the first's
     # set held the other's mesh and was refused ever after.
     with held(out / ".claim.lock", str(out), wait=True):
         V, F = _write_source(out, V0, F0)
-        problem = _problem(kind, V, handles, mesh, options)  # from the read-back mesh the samples use
+        if not (np.array_equal(V, V0) and np.array_equal(F, F0)):  # the samples use the read-back mesh exactly
+            problem = _problem(kind, V, handles, mesh, options)
+            solver = ArapSolver(V, F, problem.b, options, solver.energy_type)
         spec = {"format": ds.FORMAT, "version": ds.VERSION, "kind": kind, "source": ds.SOURCE_FILE,
                 "mesh_hash": mesh_hash(V, F), "z": problem.z_spec,
                 "params": {"mesh": label, **options.recorded()}, "seed": int(seed), "count": int(count)}
         _write_spec(out, spec)
-    return _ArapJob(spec, problem, ArapSolver(V, F, problem.b, options, options.energy), V, F, note)
+    return _ArapJob(spec, problem, solver, V, F, note)
+
+
+def _recorded_energy(out: Path, kind: str, V: np.ndarray, F: np.ndarray) -> str | None:
+    """The ARAP energy of the ``kind`` data set of mesh ``(V, F)`` that ``out`` holds already, or None (none there,
+    or one of another kind or mesh: :func:`_write_spec` refuses those)."""
+    path = out / ds.SPEC_FILE
+    if not path.is_file():
+        return None
+    spec = ds.read_spec(path)
+    if spec.get("kind") != kind or spec.get("mesh_hash") != mesh_hash(V, F):
+        return None
+    energy = spec["params"].get("energy", "spokes")
+    return energy if energy in ARAP_ENERGIES else None
 
 
 def uv_sources(meshes: Sequence[str], target_faces: int) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -1042,6 +1068,8 @@ def uv_sources(meshes: Sequence[str], target_faces: int) -> list[tuple[str, np.n
 
 class _UvJob:
     """``uv``: a disk patch of a drawn source, seed and radius, with its SLIM map (:func:`njf.uvdata.uv_sample`)."""
+
+    notes: tuple[str, ...] = ()
 
     def __init__(self, seed: int, count: int, meshes: Sequence[str], options: UvOptions):
         sources = uv_sources(meshes, options.target_faces)
@@ -1111,8 +1139,6 @@ def _run(out: Path, part: tuple[int, int], job: _Job, progress: bool) -> list[di
         The records of the samples computed (see :func:`generate`); their
         number and the shard's size give the skipped ones.
     """
-    _make_folder(out)
-    _write_spec(out, job.spec)
     samples = out / ds.SAMPLES_DIR
     with held(samples / f".shard-{part[0] + 1}-of-{part[1]}.lock", f"{out}: shard {part[0] + 1}/{part[1]}"), \
             shared(samples / ".running.lock") as alone:
@@ -1221,12 +1247,16 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
     start = time.perf_counter()
     out = Path(out)
     _check_folder(out)
-    job = (_UvJob(seed, count, meshes, options) if kind == "uv" else
-           _arap_job(kind, out, seed, count, next(iter(meshes), None), handles, resolution, options))
+    if kind == "uv":
+        job = _UvJob(seed, count, meshes, options)
+        _make_folder(out)
+        _write_spec(out, job.spec)
+    else:
+        job = _arap_job(kind, out, seed, count, next(iter(meshes), None), handles, resolution, options)
     computed = _run(out, part, job, progress)
     n_mine = len(range(part[0], count, part[1]))
     return {"shard": f"{part[0] + 1}/{part[1]}", "skipped": n_mine - len(computed), "computed": computed,
-            "seconds": time.perf_counter() - start, "notes": getattr(job, "notes", ())}
+            "seconds": time.perf_counter() - start, "notes": job.notes}
 
 
 # --------------------------------------------------------------------------
@@ -1319,9 +1349,9 @@ def add_parser(subparsers) -> None:
                                              "(default: the critter's feet, head and tail)")
         helps_of = {**_OPTION_HELP, **(_UV_OPTION_HELP if kind == "uv" else {})}
         for f in dataclasses.fields(cls):
+            default = f.default if isinstance(f.default, str) else f"{f.default:g}"
             p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=None,
-                           help=f"{helps_of[f.name]} (default {f.default:g})" if not isinstance(f.default, str) else
-                           f"{helps_of[f.name]} (default {f.default})")
+                           help=f"{helps_of[f.name]} (default {default})")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
         p.set_defaults(func=_cmd_generate, generator=kind)
 
