@@ -44,8 +44,8 @@ import numpy as np
 import torch
 
 from .checkpoint import load_model, training_mesh
-from .dataset import comparable
 from .cli import DefaultsHelpFormatter, say
+from .dataset import comparable
 from .errors import ModelFileError, NJFError
 from .features import FeatureOptions
 from .files import NotARegularFile, parse_json, read_regular
@@ -502,6 +502,15 @@ def code_from(z_spec: dict, z_dim: int, z=None, handles: dict | None = None, pos
     raise NJFError("this model takes a raw code: give --z")
 
 
+def training_params(description: dict) -> dict:
+    """The generator parameters (``params``) of the data set a model was trained on; empty where the description
+    records none (or, hand-edited, records something else there)."""
+    training = description.get("training")
+    dataset = training.get("dataset") if isinstance(training, dict) else None
+    params = dataset.get("params") if isinstance(dataset, dict) else None
+    return params if isinstance(params, dict) else {}
+
+
 def arap_energy(description: dict, name: str) -> str:
     """The libigl ARAP energy of a model's training data (``params.energy``; ``"spokes"`` where none is recorded,
     as in every set made before the option existed): the viewer's and ``render``'s ground truth use it.
@@ -513,10 +522,7 @@ def arap_energy(description: dict, name: str) -> str:
     """
     from .datagen import ARAP_ENERGIES
 
-    training = description.get("training")
-    dataset = training.get("dataset") if isinstance(training, dict) else None
-    params = dataset.get("params") if isinstance(dataset, dict) else None
-    energy = params.get("energy", "spokes") if isinstance(params, dict) else "spokes"
+    energy = training_params(description).get("energy", "spokes")
     if not isinstance(energy, str) or energy not in ARAP_ENERGIES:
         raise ModelFileError(f"{name}: its training data records the ARAP energy {energy!r}; valid energies are "
                              f"{', '.join(ARAP_ENERGIES)}")
@@ -537,7 +543,7 @@ def handle_reach(description: dict, extras: dict) -> float | None:
         The ``arap`` data set's ``max_displacement`` times the training mesh's bounding-box diagonal;
         ``None`` for other codes, or a model that records neither.
     """
-    params = (description.get("training") or {}).get("dataset", {}).get("params", {})
+    params = training_params(description)
     if (description.get("z") or {}).get("kind") != "handles" or "max_displacement" not in params \
             or "source_vertices" not in extras:
         return None
