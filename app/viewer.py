@@ -63,13 +63,17 @@ YIELD_SECONDS = 0.002
 FRONT = (0.0, 0.25, 1.0)
 
 
-def frame_view(meshes: list[np.ndarray], direction=FRONT) -> None:
-    """Look at the vertex sets ``meshes`` from ``direction`` (towards the camera) with the current field of
-    view, fitting them between the two panels (:func:`app.camera.fit_view`)."""
+def fitted(meshes: list[np.ndarray], direction=FRONT) -> tuple[np.ndarray, np.ndarray]:
+    """The ``eye, target`` (3,) that show the vertex sets ``meshes`` from ``direction`` (towards the camera) with the
+    current field of view, fitted between the two panels (:func:`app.camera.fit_view`)."""
     w, h = ps.get_window_size()
-    eye, target = fit_view(np.concatenate(meshes), direction, ps.get_vertical_fov_degrees(), w, h,
-                           left_px=_POLYSCOPE_PANEL_WIDTH, right_px=PANEL_WIDTH + _PANEL_MARGIN)
-    ps.look_at(eye, target)
+    return fit_view(np.concatenate(meshes), direction, ps.get_vertical_fov_degrees(), w, h,
+                    left_px=_POLYSCOPE_PANEL_WIDTH, right_px=PANEL_WIDTH + _PANEL_MARGIN)
+
+
+def frame_view(meshes: list[np.ndarray], direction=FRONT) -> None:
+    """Look at the vertex sets ``meshes`` from ``direction`` (towards the camera), as :func:`fitted` says."""
+    ps.look_at(*fitted(meshes, direction))
 
 
 def camera() -> Camera:
@@ -203,9 +207,14 @@ class Viewer:
         keeping the view's direction: at 900x600 the critter's head was under the NJF panel."""
         size = tuple(ps.get_window_size())
         if size != self._window and min(size) > 0:
-            if self._window is not None and self._framed and ps.get_view_projection_mode() == "perspective":
-                frame_view(self._framed, direction=-camera().look)
+            if self._window is not None:
+                self._refit()
             self._window = size
+
+    def _refit(self) -> None:
+        """Fit the camera to what it framed last, keeping its direction (perspective views only)."""
+        if self._framed and ps.get_view_projection_mode() == "perspective":
+            frame_view(self._framed, direction=-camera().look)
 
     def _frame_beside(self, X: np.ndarray) -> None:
         """Fit the camera to the prediction and the ground truth ``X`` beside it, remembering what it framed before."""
@@ -226,8 +235,8 @@ class Viewer:
         if self._beside is not None:
             untouched = self._camera_untouched()
             self._framed, self._beside = self._beside, None
-            if untouched and self._framed and ps.get_view_projection_mode() == "perspective":
-                frame_view(self._framed, direction=-camera().look)
+            if untouched:
+                self._refit()
 
     def preset_view(self) -> views.View:
         """The camera a preset or a named view saves: with the ground truth beside, the camera moved sideways from
@@ -242,10 +251,8 @@ class Viewer:
             if self._camera_untouched():
                 frame_view(self._beside, direction=-cam.look)
             else:
-                w, h = ps.get_window_size()
-                fits = [fit_view(np.concatenate(m), -cam.look, cam.fov_deg, w, h, left_px=_POLYSCOPE_PANEL_WIDTH,
-                                 right_px=PANEL_WIDTH + _PANEL_MARGIN)[1] for m in (self._framed, self._beside)]
-                eye = cam.position + fits[1] - fits[0]
+                (_, pair), (_, alone) = fitted(self._framed, -cam.look), fitted(self._beside, -cam.look)
+                eye = cam.position + alone - pair
                 ps.look_at(eye, eye + cam.look)
             return views.capture()
         finally:
@@ -611,8 +618,8 @@ class Viewer:
         session.poll(state)  # a preset opened from here: apply it once its scene is shown
         # After _sync framed a new scene. A preset's view is made for its renders (their size, no panels): keep
         # its direction and field of view, fitted to the band between the panels. The view buttons restore exactly.
-        if views.take_request() and self._framed and ps.get_view_projection_mode() == "perspective":
-            frame_view(self._framed, direction=-camera().look)
+        if views.take_request():
+            self._refit()
         if not psim.CollapsingHeader("Presets and views"):
             return
         _, session.path = psim.InputText("preset##path", session.path)
