@@ -1075,15 +1075,14 @@ def train(data, out, options: TrainOptions | dict | None = None, resume: bool = 
     out = Path(out)
     if init is not None and resume:
         raise OptionsError(f"--init {init}: --resume continues from the training state's weights; give one of them")
-    # A resumed run reads its state under the lock (a run ending meanwhile would leave it an older state); a new
-    # one takes it after the checks below, which refuse without creating --out's folder. The rank is torchrun's,
-    # known before the process group exists.
-    with _writing(out, resume and int(os.environ.get("RANK", "0")) == 0):
+    # Rank 0 holds the model's lock for the whole run, from before a resumed run reads its state (a run ending
+    # meanwhile would leave it an older one). The rank is torchrun's, known before the process group exists.
+    with _writing(out, int(os.environ.get("RANK", "0")) == 0):
         return _train(data, out, options, resume, apply_mesh, progress, mesh, set_lr, init)
 
 
 def _train(data, out: Path, options, resume: bool, apply_mesh, progress: bool, mesh, set_lr, init) -> TrainResult | None:
-    """:func:`train` with a resumed run's lock held."""
+    """:func:`train` with rank 0's lock held."""
     info, tensors = read_state(state_path(out)) if resume else ({}, {})
     opts = (resumed_options(info["options"], options) if resume else
             options if isinstance(options, TrainOptions) else options_from_dict(TrainOptions, options, "train"))
@@ -1094,7 +1093,7 @@ def _train(data, out: Path, options, resume: bool, apply_mesh, progress: bool, m
     if opts.arch == "global-mlp" and apply_mesh is not None:
         raise NJFError("--apply-mesh: the global-MLP baseline cannot be applied to another triangulation")
     _check_out(out, resume)
-    with processes(opts.device) as procs, _writing(out, procs.main and not resume):
+    with processes(opts.device) as procs:
         run = _Run(data, out, opts, procs, info, tensors, progress, mesh, set_lr, init)
         if procs.main and not resume and state_path(out).is_file():  # a job script's rerun lost its run silently
             say(f"note: {state_path(out)}: replacing an earlier run's training state (--resume continues that run)",
@@ -1201,7 +1200,8 @@ def add_parser(subparsers) -> None:
         p.add_argument("--" + name.replace("_", "-"), type=type(default), default=argparse.SUPPRESS,
                        help=f"{text} (default {default:g})" if isinstance(default, float) else
                        f"{text} (default {default})")
-    p.add_argument("--resume", action="store_true", help="continue the run whose state is in MODEL.train-state, with its options; only "
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run whose state is in MODEL.train-state, with its options; only "
                    f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE)} may be given anew (a resumed "
                    "run keeps the interrupted one's time limit unless --time-limit is given)")
     p.add_argument("--apply-mesh", metavar="FILE",

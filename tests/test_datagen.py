@@ -248,8 +248,9 @@ def test_the_rims_keep_the_knights_rest_shape_and_their_energy_is_what_libigl_lo
     V, F = knight
     regions = {"low": np.argsort(V[:, 1])[:20], "high": np.argsort(-V[:, 1])[:20]}
     problem = datagen.HandleProblem(V, regions, 0.25)
-    assert datagen.rest_drift(V, F, problem, "spokes-and-rims") < 1e-4 < 0.1 < datagen.rest_drift(V, F, problem,
-                                                                                                    "spokes")
+    drift = {e: datagen.rest_drift(datagen.ArapSolver(V, F, problem.b, datagen.SolverOptions(), e), V, F, problem)
+             for e in datagen.ARAP_ENERGIES}
+    assert drift["spokes-and-rims"] < 1e-4 < 0.1 < drift["spokes"]
     bc, U = problem.constraints(problem.sample_z(np.random.default_rng(0)))
     U = U.copy()
     U[problem.b] = bc
@@ -288,16 +289,23 @@ def test_the_rims_keep_the_knights_rest_shape_and_their_energy_is_what_libigl_lo
                      options={"energy": "spokes-and-rims", "max_displacement": 0.05}, progress=False)
     assert Dataset(out).spec["params"]["energy"] == "spokes-and-rims" and len(Dataset(out).indices()) >= 1
     with pytest.raises(MeshError, match=r"--energy spokes-and-rims keeps it \(it bends by 1(\.\d)?e-05\), or remesh"):
+        datagen.generate("arap", tmp_path / "new", 2, mesh=str(tmp_path / "knight.obj"), handles=handles,
+                         options={"max_displacement": 0.05, "energy": "spokes"}, progress=False)
+    with pytest.raises(DatasetError, match=r"different params\.energy"):  # the set of this mesh has another
         datagen.generate("arap", out, 2, mesh=str(tmp_path / "knight.obj"), handles=handles,
                          options={"max_displacement": 0.05, "energy": "spokes"}, progress=False)
-    # the default, auto, takes the rims here and says so: the same data set, resumed (nothing to compute)
+    # the default, auto, resumes the set with its energy (no check: it was made with it) ...
     summary = datagen.generate("arap", out, 2, mesh=str(tmp_path / "knight.obj"), handles=handles,
                                options={"max_displacement": 0.05}, progress=False)
-    assert summary["skipped"] == 2 and summary["notes"] == (
+    assert summary["skipped"] == 2 and summary["notes"] == ()
+    # ... and on a new folder takes the rims and says so
+    summary = datagen.generate("arap", tmp_path / "auto", 1, mesh=str(tmp_path / "knight.obj"), handles=handles,
+                               options={"max_displacement": 0.05}, progress=False)
+    assert Dataset(tmp_path / "auto").spec["params"]["energy"] == "spokes-and-rims" and summary["notes"] == (
         f"{tmp_path / 'knight.obj'}: libigl's ARAP (spokes) does not keep this mesh's rest shape: with every handle "
         "at rest it bends it by up to 0.13 of the bounding-box diagonal (137 edges have negative cotangent weights, "
         "from obtuse triangles); generating with --energy spokes-and-rims, which keeps it (it bends by "
-        f"{datagen.rest_drift(V, F, problem, 'spokes-and-rims'):.2g})",)
+        f"{drift['spokes-and-rims']:.2g})",)
     with pytest.raises(OptionsError, match="energy must be one of auto, spokes, spokes-and-rims, got 'rims'"):
         datagen.ArapOptions(energy="rims")
 
