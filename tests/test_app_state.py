@@ -789,3 +789,22 @@ def test_a_scene_takes_the_ground_truths_energy_from_its_models_data(tmp_path, c
     write_model(tmp_path / "spokes.safetensors", *coarse)
     spokes = Problem.of(open_scene(model_path=tmp_path / "spokes.safetensors", inference=EAGER))
     assert spokes.options.energy == "spokes"
+
+
+def test_stats_rates_and_means_over_their_window():
+    """The stats panel's numbers: a rate over the last ``window`` intervals (an off-by-one counted one event too
+    many and passed every other test), means and peaks over the last ``window`` samples."""
+    from app.stats import Stats
+
+    stats = Stats(window=4)
+    for k in range(10):  # a frame every 50 ms, then one every 20 ms: the window holds only the fast ones
+        stats.tick("frame", now=0.05 * k if k < 6 else 0.25 + 0.02 * (k - 5))
+    assert stats.rate("frame") == pytest.approx(50.0, rel=1e-9)
+    assert stats.rate("prediction") is None
+    stats.tick("prediction", now=1.0)
+    assert stats.rate("prediction") is None  # one event is no rate
+    for seconds in (0.5, 0.001, 0.002, 0.003, 0.010):
+        stats.record("mlp", seconds)
+    assert stats.mean("mlp") == pytest.approx(0.004) and stats.peak("mlp") == 0.010
+    assert stats.mean("solve") is None
+    assert stats.lines() == ["mlp           4.0 ms  (peak 10.0)", "frames               50.0 Hz"]

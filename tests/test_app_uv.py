@@ -585,6 +585,13 @@ def test_uv_scene_in_the_window_mock(flipped_file, monkeypatch):
         return add_checker(mesh, name, values, **kw)
 
     monkeypatch.setattr(ps.SurfaceMesh, "add_parameterization_quantity", record)
+    scalars, add_scalar = {}, ps.SurfaceMesh.add_scalar_quantity
+
+    def record_scalar(mesh, name, values, **kw):
+        scalars[mesh.get_name()] = np.array(values)
+        return add_scalar(mesh, name, values, **kw)
+
+    monkeypatch.setattr(ps.SurfaceMesh, "add_scalar_quantity", record_scalar)
     state = ViewerState(open_scene(flipped_file[0], uv="file"), ViewerOptions(shadow_faces=500), threaded=False)
     v = viewer.Viewer(state)
     ps.set_user_callback(v.callback)
@@ -610,6 +617,18 @@ def test_uv_scene_in_the_window_mock(flipped_file, monkeypatch):
         np.testing.assert_array_equal(shown[layout], shown[uvview.SURFACE])
         np.testing.assert_array_equal(shown[uvview.layout_name("slim")],
                                       state.uv.maps["slim"].uv.corners.reshape(-1, 2))
+        # coloured by distortion, the mesh and each layout carry their own map's values (drawn as zeros, it passed)
+        state.uv.set_style("distortion")
+        ps.frame_tick()
+        threshold = state.options.distortion_threshold
+        expected = {uvview.SURFACE: "file", layout: "file", uvview.layout_name("slim"): "slim"}
+        assert set(scalars) == set(expected)
+        for name, source in expected.items():
+            values = distortion_overlay(state.uv.maps[source], threshold).values
+            assert np.ptp(values) > 0
+            np.testing.assert_array_equal(scalars[name], values)
+        state.uv.set_style("checker")
+        ps.frame_tick()
         state.uv.select_face(7)
         ps.frame_tick()
         for name in (uvview.SURFACE, layout, uvview.layout_name("slim")):

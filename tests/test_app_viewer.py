@@ -299,14 +299,27 @@ def test_a_click_off_the_handles_grabs_nothing(app):
     np.testing.assert_array_equal(state.targets, targets)
 
 
-def test_overlays_ground_truth_and_a_bad_file_in_the_window(app, tmp_path):
+def test_overlays_ground_truth_and_a_bad_file_in_the_window(app, tmp_path, monkeypatch):
+    """Each overlay reaches polyscope with the frame's own values (values drawn as zeros passed every other test)."""
     state, v = app
+    drawn = {}
+    add = ps.SurfaceMesh.add_scalar_quantity
+
+    def recording(mesh, name, values, *args, **kwargs):
+        if mesh.get_name() == viewer.MESH:
+            drawn[name] = np.array(values)
+        return add(mesh, name, values, *args, **kwargs)
+
+    monkeypatch.setattr(ps.SurfaceMesh, "add_scalar_quantity", recording)
     state.move_handle(5, [0.0, 0.05, 0.0])
     state.set_ground_truth(True)
     for name in ("distortion", "vertex error", None):
         state.set_overlay(name)
         state.wait()
         ticks(2)
+        if name is not None:
+            assert state.frame.overlay.name == name and np.ptp(state.frame.overlay.values) > 0
+            np.testing.assert_array_equal(drawn.pop(name), state.frame.overlay.values)
     assert ps.has_surface_mesh(viewer.TRUTH)
     scene, frame = state.scene, state.frame
     state.open_path(str(tmp_path / "nowhere.obj"))

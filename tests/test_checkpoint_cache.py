@@ -118,6 +118,30 @@ def test_cache_hit_miss_and_corruption(tmp_path, knight):
     assert entry.exists()
 
 
+def test_a_valid_archive_with_other_arrays_under_the_header_is_a_miss(tmp_path, knight):
+    """The checksum in the header, not the zip CRC, vouches for the arrays: an entry rewritten as a well-formed
+    ``.npz`` with its original header and other values of the same shapes and dtypes was trusted without it."""
+    V, F = knight
+    feats, cdir = FeatureOptions(wks_dim=8, n_eigen=16), tmp_path / "c"
+    a = prepare(V, F, feats, cache_dir=cdir)
+    (entry,) = cdir.glob("*.npz")
+    with np.load(entry, allow_pickle=False) as z:
+        arrays = {name: z[name] for name in z.files}
+    assert json.loads(bytes(arrays["__header__"]).decode())["key"] == entry.stem
+    forged = {name: (x if name == "__header__" or x.dtype.kind != "f" else x + 1.0) for name, x in arrays.items()}
+    assert forged.keys() == arrays.keys() and not np.array_equal(forged["wks"], arrays["wks"])
+    np.savez(entry, **forged)
+    with np.load(entry, allow_pickle=False) as z:  # a valid archive: every member passes its CRC
+        assert all(np.array_equal(z[n], forged[n]) and z[n].dtype == forged[n].dtype for n in z.files)
+    b = prepare(V, F, feats, cache_dir=cdir)
+    assert not b.cache_hit
+    np.testing.assert_array_equal(b.wks, a.wks)
+    np.testing.assert_array_equal(b.ops.masses, a.ops.masses)
+    c = prepare(V, F, feats, cache_dir=cdir)  # rebuilt and stored again: the next open is a hit of the true arrays
+    assert c.cache_hit
+    np.testing.assert_array_equal(c.wks, a.wks)
+
+
 def test_cache_entry_with_wrong_key_is_not_trusted(tmp_path):
     calls = []
 

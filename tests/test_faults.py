@@ -248,6 +248,45 @@ def test_a_second_writer_is_refused_while_the_first_holds_the_lock(tmp_path):
     assert not lock.exists()
 
 
+@pytest.mark.parametrize("taken", [False, True])
+def test_a_lock_file_replaced_between_open_and_flock_is_not_the_lock(tmp_path, monkeypatch, taken):
+    """The holder removes the lock file as it ends; a newcomer that opened the old file just before then locks a
+    file no longer at the path. It must open the path again and lock the file there: the old one held nothing, so
+    a writer that had meanwhile created and locked the new file (``taken``) ran beside it."""
+    from njf import locks
+
+    lock, real, other = tmp_path / ".x.lock", locks.fcntl.flock, []
+
+    def flock(fd, operation):
+        if not other:  # the first lock: the file was removed, and maybe recreated and locked by another writer
+            lock.unlink()
+            other.append(os.open(lock, os.O_RDWR | os.O_CREAT, 0o644))
+            if taken:
+                real(other[0], locks.fcntl.LOCK_EX | locks.fcntl.LOCK_NB)
+        return real(fd, operation)
+
+    lock.write_text("")  # the old holder's file
+    monkeypatch.setattr(locks.fcntl, "flock", flock)
+    try:
+        if taken:
+            with pytest.raises(locks.LockedError, match="x: another process is writing it now"):
+                with locks.held(lock, "x"):
+                    pass
+            assert lock.exists()  # the other writer's file stays
+        else:
+            with locks.held(lock, "x"):
+                probe = os.open(lock, os.O_RDWR)  # the file at the path is the one held now
+                try:
+                    with pytest.raises(BlockingIOError):
+                        real(probe, locks.fcntl.LOCK_EX | locks.fcntl.LOCK_NB)
+                finally:
+                    os.close(probe)
+            assert not lock.exists()
+    finally:
+        os.close(other[0])
+    assert len(other) == 1
+
+
 @pytest.mark.parametrize("code, locked", [(errno.EACCES, True), (errno.EAGAIN, True), (errno.ENOLCK, False),
                                           (errno.EOPNOTSUPP, False)])
 def test_what_flock_errors_mean(tmp_path, monkeypatch, code, locked):
@@ -482,6 +521,23 @@ def test_every_writer_fails_cleanly_and_keeps_the_previous_file(small, tmp_path,
         assert text == f"{path}: cannot write ({reason})", (name, text)
         assert path.read_bytes() == b"previous " + name.encode(), name
     assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p, _ in writers.values())  # no temporaries
+
+
+def test_every_writer_leaves_an_ordinary_file_under_the_umask(small, tmp_path):
+    """The temporary file mkstemp makes is private (0600) and is renamed into place: without the chmod to
+    ``0o666 & ~umask`` a model, a sample or a mesh written with umask 022 was unreadable to the group and others."""
+    out = tmp_path / "out"
+    out.mkdir()
+    writers = _writers(small, out)
+    for mask, mode in ((0o022, 0o644), (0o027, 0o640)):
+        previous = os.umask(mask)
+        try:
+            for path, write in writers.values():
+                write()
+        finally:
+            os.umask(previous)
+        assert {name: stat.S_IMODE(os.stat(path).st_mode) for name, (path, _) in writers.items()} == \
+            {name: mode for name in writers}, oct(mask)
 
 
 def test_a_file_where_a_folder_should_be_is_named(tmp_path):

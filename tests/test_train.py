@@ -339,6 +339,23 @@ def test_plateau_drops_the_rate_once_then_stops():
     assert p.done
 
 
+def test_plateau_counts_an_improvement_below_the_threshold_as_a_bad_epoch():
+    """The rule is relative (``value < best * (1 - threshold)``): a gain of half the threshold is a stall and keeps
+    the old best; one of twice the threshold resets the count. A plain ``value < best`` took every gain."""
+    p = Plateau(1e-3, 1e-5, patience=2, threshold=0.01)
+    p.step(1.0)
+    p.step(1.0 * (1 - 0.005))
+    assert (p.best, p.bad_epochs) == (1.0, 1)
+    p.step(1.0 * (1 - 0.005))
+    assert (p.best, p.bad_epochs, p.lr) == (1.0, 2, 1e-3)
+    p.step(1.0 * (1 - 0.0099))  # still under the threshold: the third bad epoch drops the rate
+    assert p.lr == pytest.approx(1e-4) and p.bad_epochs == 0 and p.best == 1.0
+    p.step(0.999)
+    assert p.bad_epochs == 1
+    p.step(1.0 * (1 - 0.02))
+    assert (p.best, p.bad_epochs) == (0.98, 0) and not p.done
+
+
 def test_cosine_schedule_sets_each_epochs_rate_in_the_optimizer(work, pose_data):
     opts = TrainOptions(epochs=4, lr=1e-3, min_lr=1e-5, schedule="cosine")
     assert [opts.cosine_rate(e) for e in (0, 2, 4)] == pytest.approx([1e-3, 0.5 * (1e-3 + 1e-5), 1e-5])
@@ -772,6 +789,54 @@ def test_place_fits_handle_regions_or_keeps_the_centroid(kind):
     spec = {"kind": "handles", "handles": [{"name": n, "rest": r.tolist()} for n, r in zip(regions, rests)]}
     X = place(centered, mesh, spec, np.concatenate([r + d for r in rests]), regions)
     np.testing.assert_allclose(X, V + d, atol=1e-12)
+
+
+def test_place_is_the_mass_weighted_fit_per_component():
+    """Three components of unequal, jittered spheres (uneven lumped masses), one with two handles moved apart, one
+    with one, one with none: each component's shift is the mass-weighted mean of ``goal - X`` over its handle
+    vertices (all its vertices where it has none), not one global shift, an unweighted mean or 0/0."""
+    rng = np.random.default_rng(3)
+    parts = []
+    for k, (radius, x) in enumerate(((0.3, -0.8), (0.2, 0.0), (0.25, 0.8))):
+        Vk, Fk = sphere(1, radius=radius)
+        Vk = Vk * [1.0, 0.7, 1.3] + 0.03 * rng.standard_normal(Vk.shape) + [x, 0.1 * k, 0.0]
+        parts.append((Vk, Fk))
+    sizes = [len(Vk) for Vk, _ in parts]
+    starts = np.cumsum([0, *sizes[:-1]])
+    V = np.concatenate([Vk for Vk, _ in parts])
+    F = np.concatenate([Fk + s for (_, Fk), s in zip(parts, starts)])
+    comp = np.repeat(np.arange(3), sizes)  # component k is the k-th sphere
+    mesh = prepare(V, F, FeatureOptions(wks_dim=0), cache_dir=False)
+    m = mesh.ops.masses
+    assert mesh.ops.n_components == 3 and m.std() / m.mean() > 0.1  # masses vary: weighting matters
+    np.testing.assert_array_equal(mesh.ops.components[starts], [0, 1, 2])
+    # A prediction centred per component (lumped-mass mean zero), as the Poisson solve returns it.
+    P = V + 0.05 * rng.standard_normal(V.shape)
+    X = P.copy()
+    for c in range(3):
+        X[comp == c] -= m[comp == c] @ P[comp == c] / m[comp == c].sum()
+    regions = {"a": np.flatnonzero((comp == 0) & (V[:, 0] < -0.9)),  # two ends of the first component
+               "b": np.flatnonzero((comp == 0) & (V[:, 0] > -0.7)),
+               "c": np.flatnonzero((comp == 1) & (V[:, 1] > 0.15))}  # one handle on the second; none on the third
+    assert all(len(r) >= 3 for r in regions.values())
+    rest = {n: V[r].mean(0) for n, r in regions.items()}
+    offset = {"a": np.array([0.4, 0.0, -0.1]), "b": np.array([-0.2, 0.3, 0.0]), "c": np.array([0.0, -0.5, 0.2])}
+    spec = {"kind": "handles", "handles": [{"name": n, "rest": rest[n].tolist()} for n in regions]}
+    out = place(X, mesh, spec, np.concatenate([rest[n] + offset[n] for n in regions]), regions)
+    goal, use = V.copy(), np.zeros(len(V), dtype=bool)
+    for n, r in regions.items():
+        goal[r] += offset[n]
+        use[r] = True
+    use[comp == 2] = True  # no handle: the whole component, so its mass centroid is the source's
+    want = X.copy()
+    for c in range(3):
+        sel = use & (comp == c)
+        want[comp == c] += m[sel] @ (goal - X)[sel] / m[sel].sum()
+    np.testing.assert_allclose(out, want, atol=1e-12)
+    third = comp == 2
+    np.testing.assert_allclose(m[third] @ out[third] / m[third].sum(), m[third] @ V[third] / m[third].sum(),
+                               atol=1e-12)
+    assert all(np.ptp((out - X)[comp == c], axis=0).max() < 1e-12 for c in range(3))  # one shift each
 
 
 def test_pose_model_predicts_from_named_parameters(work, pose_data):

@@ -49,6 +49,38 @@ def test_uv_training_reduces_the_loss_and_writes_a_uv_model(uv_work):
     assert desc["training"]["dataset"]["alignment"] == UV_ALIGNMENT  # which plane alignment the model learned
 
 
+def test_uv_training_trains_the_point_encoder(uv_work, tmp_path, monkeypatch):
+    """The PointNet encoder learns with the jacobian network: its code is not detached from the loss and its
+    weights are in the optimizer. Either bug left it at its random initialisation, a fixed random code per patch."""
+    from njf import train as train_module
+    from njf.features import FeatureOptions
+    from njf.train import read_patches
+
+    work, data, _ = uv_work
+    made, build = [], train_module.untrained_model
+
+    def untrained_model(*args, **kwargs):
+        model = build(*args, **kwargs)
+        made.append({k: v.detach().clone() for k, v in model.encoder.named_parameters()})
+        return model
+
+    monkeypatch.setattr(train_module, "untrained_model", untrained_model)
+    result = train(data, tmp_path / "uv.safetensors", {**FAST, "epochs": 2}, progress=False)  # 4 Adam steps
+    monkeypatch.undo()
+    (initial,) = made
+    model, _, _ = load_model(result.path)
+    lr = 1e-3  # the default rate; an Adam step moves every weight with a gradient by about lr (0.74 lr here)
+    moved = {k: float((v.detach() - initial[k]).abs().max()) for k, v in model.encoder.named_parameters()}
+    assert moved.keys() == initial.keys() and len(moved) == 18  # 3 conv, 2 linear, 4 group norms
+    assert min(moved.values()) > 0.5 * lr, moved
+    ds = Dataset(data)
+    patches = read_patches(ds, ds.split(0.25, 0)[0][:2], FeatureOptions(wks_dim=8, n_eigen=16), torch.device("cpu"))
+    loss, _, _ = patches.loss(model, np.array([0, 1]))
+    loss.backward()
+    grads = {k: None if p.grad is None else float(p.grad.abs().max()) for k, p in model.encoder.named_parameters()}
+    assert all(g is not None and g > 0 for g in grads.values()), grads
+
+
 def test_a_model_of_differently_aligned_patches_has_no_split_of_this_set(uv_work, tmp_path):
     """A model whose training set recorded another plane alignment (or none: made before the in-plane sign was
     fixed) learned differently turned patches: its validation split of this set is refused."""
@@ -126,6 +158,10 @@ def test_uv_predict_writes_texture_coordinates(uv_work, tmp_path):
     assert vt.shape == UV.shape == (len(V), 2) and np.array_equal(vt, UV)
     model, desc, _ = load_model(result.path)
     assert np.allclose(UVPredictor(model, desc, V, s["F"]).predict(), UV)
+    # ... so the moved patch gets the stored (aligned) patch's own map: without the alignment every comparison
+    # above still passed, both sides sharing the bug.
+    aligned = UVPredictor(model, desc, s["V"], s["F"], align=False).predict()
+    assert np.abs(UV - aligned).max() <= 1e-9 * np.abs(aligned).max()
     # Patches are scaled to unit size before the network sees them: a 3x larger patch gets a 3x larger map.
     big = UVPredictor(model, desc, 3.0 * V, s["F"]).predict()
     assert np.allclose(big, 3.0 * UV, atol=1e-4 * np.abs(UV).max())
