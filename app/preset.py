@@ -62,7 +62,7 @@ import numpy as np
 
 from njf.atomic import write_bytes_atomic
 from njf.errors import NJFError, OptionsError
-from njf.files import read_json, typed_path
+from njf.files import read_json, typed_path, what_it_is
 from njf.options import check_keys, finite_number, finite_numbers, one_of, options_from_dict
 
 from . import ROOT, overlays
@@ -91,6 +91,8 @@ _TOP_KEYS = ("format", "version", "description", "mesh", "methods", "configurati
              "material", "color", "smooth", "edge_width", "ground", "background", "resolution", "supersample",
              "turntable", "extents")
 _MESH_KINDS = ("critter", "file", "patch", "training")
+#: The most triangles a preset's procedural patch may ask for (the benchmark's largest mesh; 10**12 ran out of memory).
+MAX_PATCH_FACES = 4_000_000
 
 
 @dataclass(frozen=True)
@@ -283,9 +285,20 @@ def _file(value, folder: Path, what: str) -> Path:
     if not isinstance(value, str) or not value:
         raise OptionsError(f"{what} must be a file name, got {value!r}")
     path = (folder / value).resolve()
+    if (kind := _what(path)) is not None:  # a folder or /dev/zero read as "no such file"
+        raise OptionsError(f"{what}: {value} is {kind}, not a file (looked for {path})")
     if not path.is_file():
         raise OptionsError(f"{what}: no such file {value} (looked for {path})")
     return path
+
+
+def _what(path: Path) -> str | None:
+    """What stands at ``path`` if it is not a regular file (``"a directory"``, ``"a named pipe"``), ``None`` if
+    nothing does (or a regular file)."""
+    try:
+        return what_it_is(path.stat().st_mode)
+    except OSError:
+        return None
 
 
 def _mesh(d, folder: Path) -> MeshSource:
@@ -308,9 +321,11 @@ def _mesh(d, folder: Path) -> MeshSource:
         return MeshSource(file=_file(d["file"], folder, "mesh.file"), repair=repair)
     if kind == "patch":
         patch = options_from_dict(Patch, _object(d["patch"], "mesh.patch"), "mesh.patch")
-        if patch.kind not in PATCH_KINDS or patch.n < 6:
-            raise OptionsError(f"mesh.patch: kind must be one of {', '.join(PATCH_KINDS)} and n at least 6, "
-                               f"got {patch.kind!r} and {patch.n}")
+        if patch.kind not in PATCH_KINDS or not 6 <= patch.n <= MAX_PATCH_FACES:
+            raise OptionsError(f"mesh.patch: kind must be one of {', '.join(PATCH_KINDS)} and n from 6 to "
+                               f"{MAX_PATCH_FACES:,}, got {patch.kind!r} and {patch.n}")
+        if not 0 <= patch.seed < 2**64:  # numpy's seeds (-1 was its ValueError traceback)
+            raise OptionsError(f"mesh.patch: seed must be an integer from 0 to 2**64 - 1, got {patch.seed}")
         return MeshSource(patch=patch)
     if d["training"] is not True:
         raise OptionsError(f"mesh.training must be true, got {d['training']!r}")
@@ -541,6 +556,8 @@ def load_preset(path_or_name) -> Preset:
         One line naming the file and the problem.
     """
     path = preset_file(path_or_name)
+    if (what := _what(path)) is not None:  # a named pipe read as "no such preset"
+        raise NJFError(f"{path}: not a preset file ({what})")
     if not path.is_file():
         shipped = sorted(p.name for p in PRESETS.iterdir() if (p / FILE_NAME).is_file()) if PRESETS.is_dir() else []
         raise NJFError(f"{path}: no such preset (shipped presets: {', '.join(shipped) or 'none'})")

@@ -304,12 +304,17 @@ def compute(preset: Preset, say=print) -> Figure:
 
     models = {m.name: load_model(m.model) for m in preset.models}
     V, F = source_mesh(preset, models[preset.models[0].name])
+    center, diagonal = (V.min(axis=0) + V.max(axis=0)) / 2.0, bbox_diagonal(V)
+    if preset.extents is not None:  # extents of 1e300 made every image blank, with exit status 0
+        reach = float(np.abs(np.array(preset.extents, dtype=np.float64) - center).max())
+        if not reach <= MAX_SPAN * diagonal:
+            raise NJFError(f"extents reach {reach:.3g} from the mesh's centre, more than {MAX_SPAN:g} times its "
+                           f"diagonal ({diagonal:.3g}); no view can frame them")
     kind = model_kind(preset)
     if kind == "pointnet":
         shapes = _uv_shapes(preset, models, V, F, say)
     else:
         shapes = _deformation_shapes(preset, models, V, F, kind, say)
-    center, diagonal = (V.min(axis=0) + V.max(axis=0)) / 2.0, bbox_diagonal(V)
     for (config, name), shape in shapes.items():
         reach = float(np.abs(shape.X - center).max())
         if not reach <= MAX_SPAN * diagonal:  # NaN too: polyscope's lookAt fails, every image is blank

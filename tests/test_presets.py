@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -175,6 +176,10 @@ def test_unknown_keys_are_refused_with_the_valid_ones(tmp_path, tiny, edit, key,
                                                         "got ['coarse']"),
     (lambda d: d.update(overlay={"name": {"a": 1}}), "overlay.name must be one of"),
     (lambda d: d.update(ground=[]), "ground must be one of none, tile"),
+    # numpy's ValueError traceback in render, and "out of memory"
+    (lambda d: d.update(mesh={"patch": {"seed": -1}}), "mesh.patch: seed must be an integer from 0 to 2**64 - 1, "
+                                                        "got -1"),
+    (lambda d: d.update(mesh={"patch": {"n": 10**12}}), "n from 6 to 4,000,000, got 'bumpy' and 1000000000000"),
 ])
 def test_bad_values_give_one_line(tmp_path, tiny, edit, expected):
     d = minimal(tiny["handles"])
@@ -194,6 +199,15 @@ def test_missing_files_are_named_before_anything_runs(tmp_path, tiny):
         load_preset(path)
     with pytest.raises(NJFError, match="no such preset .*shipped presets: .*critter-arap"):
         load_preset(tmp_path / "nowhere")
+    # a folder or a device given as a file, and a named pipe given as the preset, read as missing
+    for model, kind in ((tmp_path, "a directory"), ("/dev/zero", "a device")):
+        path = write_json(tmp_path / "s" / "preset.json", minimal(model))
+        with pytest.raises(NJFError, match=rf"s/preset.json: methods\[0\].model: {model} is {kind}, not a file "
+                                           rf"\(looked for {model}\)$"):
+            load_preset(path)
+    os.mkfifo(tmp_path / "pipe.json")
+    with pytest.raises(NJFError, match=r"pipe.json: not a preset file \(a named pipe\)$"):
+        load_preset(tmp_path / "pipe.json")
     (tmp_path / "r").mkdir()
     (tmp_path / "r" / "preset.json").write_text("{\"format\": ")
     with pytest.raises(NJFError, match="r/preset.json: not readable JSON"):

@@ -183,15 +183,21 @@ def test_the_colorbar_shows_the_overlay_colormap_and_range(rendered, tmp_path):
 
 
 def test_overlay_colours_are_the_colormap_colours(rendered):
-    """Flat shading draws the overlay's colours exactly: every opaque mesh pixel is a colour of the colormap."""
+    """Flat shading draws the overlay's colours exactly: every opaque mesh pixel is a colour of the colormap, and
+    the prediction's pixels spread over the colormap as its error does."""
     out, _, _ = rendered
     preset, folder = out["flat"]
     colors = np.round(255 * shaders.colormap_colors(preset.overlay.colormap)).astype(int)
     pixels = png(next(folder.glob("*_njf.png"))).astype(int)
     inside = pixels[..., 3] == 255
     inside[1:-1, 1:-1] &= inside[:-2, 1:-1] & inside[2:, 1:-1] & inside[1:-1, :-2] & inside[1:-1, 2:]
-    distance = np.abs(pixels[inside][:, None, :3] - colors[None]).sum(axis=2).min(axis=1)
+    distance = np.abs(pixels[inside][:, None, :3] - colors[None]).sum(axis=2)
+    index = distance.argmin(axis=1)
+    distance = distance.min(axis=1)
     assert inside.sum() > 300 and np.mean(distance <= 6) > 0.95, np.percentile(distance, [50, 90, 99])
+    # The colours follow the values: the tiny model's prediction is off the ARAP ground truth nearly everywhere
+    # (10th-90th percentile of the drawn colours 27-79 of 256); values drawn as zeros passed the check above.
+    assert np.mean(index == 0) < 0.5 and len(np.unique(index)) >= 20, (np.mean(index == 0), np.unique(index))
     gt = png(next(folder.glob("*_arap.png"))).astype(int)
     inside = gt[..., 3] == 255
     assert np.abs(gt[inside][:, :3] - colors[0]).sum(axis=1).max() <= 6  # ground truth: zero error everywhere
@@ -290,6 +296,24 @@ def test_a_handle_target_too_far_to_frame_is_refused(tiny, tmp_path):
     with pytest.raises(NJFError, match=r"^configuration 'far', method 'njf': the shape reaches .* from the mesh's "
                                        r"centre, more than 100 times its diagonal \(.*\); no view can frame it$"):
         render.compute(preset, say=lambda line: None)
+
+
+def test_extents_too_far_to_frame_are_refused_before_any_shape_is_computed(tiny, tmp_path, monkeypatch):
+    """Extents of +-1e300 rendered all-white images with exit status 0 (and overflow warnings)."""
+    folder, _ = filled_in("critter-arap", tiny, tmp_path)
+    d = json.loads((folder / "preset.json").read_text())
+    d["methods"] = d["methods"][:1]
+    for far, refused in ((1e300, True), (10.0, False)):
+        d["extents"] = {"low": [-far] * 3, "high": [far] * 3}
+        preset = load_preset(write_json(folder / "preset.json", d))
+        monkeypatch.setattr(render, "_deformation_shapes", lambda *a, **k: pytest.fail("computed first"))
+        if refused:
+            with pytest.raises(NJFError, match=r"^extents reach 1e\+300 from the mesh's centre, more than 100 "
+                                               r"times its diagonal \(.*\); no view can frame them$"):
+                render.compute(preset, say=lambda line: None)
+        else:  # within 100 diagonals of the critter (about 1.2): goes on to compute the shapes
+            with pytest.raises(pytest.fail.Exception, match="computed first"):
+                render.compute(preset, say=lambda line: None)
 
 
 def test_render_prints_one_line_each_with_long_numbers_shortened(tiny, tmp_path, capsys):
