@@ -183,7 +183,7 @@ def _deformation_shapes(preset: Preset, models: dict, V: np.ndarray, F: np.ndarr
     # Every model's regions first: they refuse a mesh that is not a triangulation of the training surface,
     # which should not wait for the mesh's preparation (20 s for a 270K-triangle scan).
     hash_ = mesh_hash(V, F)
-    regions = {m.name: regions_on(models[m.name][1], models[m.name][2], V, hash_, preset.mesh.label)
+    regions = {m.name: regions_on(models[m.name][1], models[m.name][2], V, hash_, preset.mesh.label, str(m.model))
                for m in preset.models}
     prepared, runs = {}, {}
     for m in preset.models:

@@ -296,12 +296,9 @@ def _model_scene(model_path, source: _Mesh | None, inference, say) -> Scene:
         V, F = training_mesh(model_path, extras, "open a mesh with it")
         label = name = Path(model_path).name
     if z_spec["kind"] == "handles":
-        # Regions are extra arrays of the model file, or (dataset-style descriptions) lists inside the handles.
-        extras = {**{f"region.{h['name']}": np.asarray(h["region"], dtype=np.int64)
-                     for h in z_spec["handles"] if "region" in h}, **extras}
         say("handle regions")
     # Before preprocessing, so that a mesh of another surface is refused at once (pose models too).
-    regions = regions_on(desc, extras, V, mesh_hash(V, F), name)
+    regions = regions_on(desc, extras, V, mesh_hash(V, F), name, str(model_path))
     say("preparing the mesh")
     mesh = prepare_for(desc, V, F)
     if desc.get("feature_dim", mesh.features.shape[1]) != mesh.features.shape[1]:

@@ -4,23 +4,30 @@ A model file is a ``.safetensors`` file whose metadata holds
 
 * ``format`` = ``"njf-model"`` and ``format_version``;
 * ``description``: JSON with ``arch`` (``"njf-mlp"`` or ``"global-mlp"``), the
-  architecture's sizes, ``features`` (:class:`njf.features.FeatureOptions`),
+  architecture's sizes, ``encoder`` (``null`` or the PointNet's ``in_dim`` and
+  ``code_dim``), ``features`` (:class:`njf.features.FeatureOptions`),
   ``z`` (what the code means: ``{"kind": "handles", "handles": [...]}``,
   ``{"kind": "pose", "parameters": [...]}``, ``{"kind": "pointnet", ...}`` or
-  ``{"kind": "raw"}``), ``mesh_hash`` of the training mesh and ``metrics``.
+  ``{"kind": "raw"}``), ``mesh_hash`` of the training mesh, ``metrics``, and from
+  training ``z_standardization`` and ``training`` (options, data set, history).
 
 Tensors are the model's ``state_dict`` under ``model.*`` and optional extra
 arrays (e.g. handle vertex regions) under ``extra.*``.
 
-Loading checks the file before trusting it: the description's sizes, feature
-settings and code description must agree with each other (a handle code has 3
-numbers per handle, a pose code one per parameter; the feature settings give
-``feature_dim`` numbers per triangle), every weight must have the shape the
-description implies (compared on torch's ``meta`` device before anything is
-allocated, so a hand-edited size cannot make the loader allocate gigabytes) and
-be finite, and the mesh arrays (``extra.source_vertices``, ``extra.source_faces``,
-``extra.region.<handle>``) must index each other. Any failure is one
-:class:`ModelFileError` line naming the file.
+Loading checks the file before trusting it: the description holds no key but
+those above (:data:`DESCRIPTION_KEYS`, :data:`CODE_KEYS`, :data:`ITEM_KEYS`), its
+sizes, feature settings, code description and encoder must agree with each other
+(a handle code has 3 numbers per handle, a pose code one per parameter; the
+feature settings give ``feature_dim`` numbers per triangle, a PointNet code's
+the encoder's ``in_dim`` numbers per point), what commands read of the training
+record must be as training writes it (:func:`_training_problem`), every weight
+must be float32, have the shape the description implies (compared on torch's
+``meta`` device before anything is allocated, so a hand-edited size cannot make
+the loader allocate gigabytes) and be finite, and the mesh arrays
+(``extra.source_vertices``, ``extra.source_faces``, ``extra.region.<handle>``)
+must index each other. Any failure is one :class:`ModelFileError` line naming
+the file. :func:`save_model` runs the same checks, so that no command writes a
+file that no command reads.
 """
 from __future__ import annotations
 
@@ -34,11 +41,12 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save
 
 from .atomic import write_bytes_atomic
-from .errors import ModelFileError, OptionsError
+from .errors import ModelFileError, NJFError, OptionsError
 from .features import FeatureOptions, point_code_problem
 from .files import NotARegularFile, parse_json, regular_size
 from .model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder
-from .options import MAX_NAME, is_finite_number, is_integer, is_name, is_number_list, options_from_dict
+from .options import (MAX_NAME, check_keys, is_finite_number, is_integer, is_name, is_number_list, options_from_dict,
+                      shown)
 
 FORMAT = "njf-model"
 FORMAT_VERSION = 1
@@ -48,6 +56,16 @@ SIZES = {"njf-mlp": ("feature_dim", "z_dim", "hidden", "n_layers", "groups"),
          "global-mlp": ("z_dim", "n_faces", "hidden", "n_layers", "groups")}
 #: What ``z`` can mean (see the module docstring).
 CODE_KINDS = ("handles", "pose", "pointnet", "raw")
+#: The keys of a description besides an architecture's :data:`SIZES` (what :func:`describe` and training write).
+DESCRIPTION_KEYS = ("arch", "encoder", "features", "z", "mesh_hash", "metrics", "training", "z_standardization")
+#: The keys of ``z`` of each kind, and of each of its handles or pose parameters (none for the other kinds).
+CODE_KEYS = {"handles": ("kind", "handles"), "pose": ("kind", "parameters"), "pointnet": ("kind", "points", "features"),
+             "raw": ("kind",)}
+ITEM_KEYS = {"handles": ("name", "rest"), "pose": ("name", "min", "max", "default")}
+#: The type of every weight (safetensors' name): what training writes, and what the model computes in.
+WEIGHT_DTYPE = "F32"
+#: What building a network from a description raises for sizes the layers refuse.
+_BUILD_ERRORS = (TypeError, ValueError, RuntimeError, NJFError)
 
 
 def describe(model: NJF, features: FeatureOptions, z: dict | None = None, **extra) -> dict:
@@ -90,10 +108,12 @@ def save_model(path, model: NJF, description: dict, extras: dict[str, np.ndarray
     Raises
     ------
     ModelFileError
-        The description is one :func:`load_model` would refuse (nothing is written).
+        The description, or a weight's type, is one :func:`load_model` would refuse (nothing is written).
     """
     _check_description(Path(path), description)
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    _check_dtypes(Path(path), {n: str(t.dtype).removeprefix("torch.") for n, t in tensors.items()
+                               if t.dtype != torch.float32})
     for k, v in (extras or {}).items():
         tensors[f"extra.{k}"] = torch.as_tensor(np.ascontiguousarray(v))
     meta = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "description": json.dumps(description)}
@@ -161,18 +181,31 @@ def _describe(path: Path, f) -> tuple[dict, list[str]]:
 
 
 def _check_description(path: Path, desc: dict) -> None:
-    """Raise :class:`ModelFileError` unless sizes, feature settings and the code description agree."""
+    """Raise :class:`ModelFileError` unless the description holds only known keys and its sizes, feature settings,
+    code description, encoder and training record agree (see the module docstring)."""
+    try:
+        check_keys(desc, (*SIZES[desc["arch"]], *DESCRIPTION_KEYS), "model description", "key")
+    except OptionsError as e:
+        raise ModelFileError(f"{path}: broken model description ({str(e).removeprefix('model description: ')})") \
+            from None
     bad = [key for key in SIZES[desc["arch"]] if not (is_integer(desc.get(key)) and desc[key] >= 1)]
     if bad:
         raise ModelFileError(f"{path}: broken model description ({', '.join(bad)} must be positive integers)")
+    if not isinstance(desc.get("features"), dict):  # predict and the viewer read it: no defaults in its place
+        raise ModelFileError(f"{path}: broken model description ('features' must be an object of feature settings)")
     try:
-        features = options_from_dict(FeatureOptions, desc.get("features"), "model features")
+        features = options_from_dict(FeatureOptions, desc["features"], "model features")
     except (OptionsError, TypeError, ValueError) as e:
         raise ModelFileError(f"{path}: broken model description ({e})") from None
     if desc["arch"] == "njf-mlp" and features.dim != desc["feature_dim"]:
         raise ModelFileError(f"{path}: the network takes {desc['feature_dim']} features per triangle, its "
                              f"feature settings make {features.dim}")
-    _check_code(path, desc.get("z") or {"kind": "raw"}, desc["z_dim"])
+    z = desc.get("z") or {"kind": "raw"}
+    _check_code(path, z, desc["z_dim"])
+    _check_encoder(path, desc.get("encoder"), z, desc["z_dim"])
+    problem = _training_problem(desc.get("training"))
+    if problem:
+        raise ModelFileError(f"{path}: broken training record in the model file ({problem})")
 
 
 def _check_code(path: Path, z, z_dim: int) -> None:
@@ -181,6 +214,7 @@ def _check_code(path: Path, z, z_dim: int) -> None:
     if kind not in CODE_KINDS:
         raise ModelFileError(f"{path}: broken model description ('z' must be an object with kind "
                              f"{', '.join(map(repr, CODE_KINDS))})")
+    _check_keys_of(path, kind, z, CODE_KEYS[kind], "'z'")
     if kind == "pointnet" and point_code_problem(z):
         raise ModelFileError(f"{path}: broken pointnet description in the model file ({point_code_problem(z)})")
     if kind in ("pointnet", "raw"):
@@ -199,21 +233,98 @@ def _check_code(path: Path, z, z_dim: int) -> None:
     if not (items and ok) or len({item["name"] for item in items}) != len(items):
         raise ModelFileError(f"{path}: broken {kind} description in the model file ('z.{key}' must be a non-empty "
                              f"list of {shape} with distinct names of 1 to {MAX_NAME} printable characters)")
+    for item in items:
+        _check_keys_of(path, kind, item, ITEM_KEYS[kind], f"{what[:-1]} {item['name']!r}")
     if size != z_dim:
         raise ModelFileError(f"{path}: the model's {len(items)} {what} make a code of length {size}, "
                              f"but the network takes {z_dim}")
 
 
+def _check_keys_of(path: Path, kind: str, entry: dict, valid, what: str) -> None:
+    """Raise :class:`ModelFileError` naming the unknown keys of a ``kind`` code description's ``entry`` (``what``)
+    and the valid ones, as a preset's unknown options are named."""
+    try:
+        check_keys(entry, valid, what, "key")
+    except OptionsError as e:
+        raise ModelFileError(f"{path}: broken {kind} description in the model file ({e})") from None
+
+
+def _check_encoder(path: Path, encoder, z: dict, z_dim: int) -> None:
+    """Raise :class:`ModelFileError` unless ``encoder`` is null or a PointNet's sizes that fit the network and, for a
+    PointNet code, the points its feature settings make (``predict`` samples them so, ``eval`` reads a set's)."""
+    if encoder is None:
+        return
+    if not (isinstance(encoder, dict) and set(encoder) == {"in_dim", "code_dim"}
+            and all(is_integer(v) and v >= 1 for v in encoder.values())):
+        raise ModelFileError(f"{path}: broken model description ('encoder' must be null or {{in_dim, code_dim}}, "
+                             f"positive integers, got {shown(encoder)})")
+    if encoder["code_dim"] != z_dim:
+        raise ModelFileError(f"{path}: the model's PointNet makes codes of length {encoder['code_dim']}, but the "
+                             f"network takes {z_dim}")
+    if z["kind"] == "pointnet":
+        point_dim = options_from_dict(FeatureOptions, z["features"]).dim  # checked by _check_code
+        if encoder["in_dim"] != point_dim:
+            raise ModelFileError(f"{path}: the model's PointNet takes {encoder['in_dim']} numbers per point, its "
+                                 f"code's feature settings make {point_dim}")
+
+
+#: The entries of a training record that commands read, where present: (where, key, valid?, what it must be).
+#: ``eval --split`` splits by ``options.val`` and ``.seed`` (:meth:`njf.dataset.Dataset.split`, as training did),
+#: ``train --init`` counts the ``history``, ``predict`` and the viewer measure moves against the handles' reach
+#: (:func:`njf.evaluate.handle_reach`). The ranges are those of ``train --val``, ``--seed`` and
+#: ``generate arap --max-displacement``.
+_TRAINING_ENTRIES = (
+    ("training", "options", lambda v: isinstance(v, dict), "an object"),
+    ("training", "dataset", lambda v: isinstance(v, dict), "an object"),
+    ("training", "history", lambda v: isinstance(v, list), "a list"),
+    ("training.options", "val", lambda v: is_finite_number(v) and 0 <= v < 1, "a number in [0, 1)"),
+    ("training.options", "seed", lambda v: is_integer(v) and 0 <= v < 2**64, "an integer from 0 to 2**64 - 1"),
+    ("training.dataset", "params", lambda v: isinstance(v, dict), "an object"),
+)
+
+
+def _training_problem(training) -> str | None:
+    """What is wrong with what commands read of a model's training record, or None (also for no record).
+
+    Every entry may be missing (a record written by hand, or by a test): those that are present must be as
+    training writes them (see :data:`_TRAINING_ENTRIES`).
+
+    Returns
+    -------
+    str or None
+        One clause naming the entry, what it must be and what it is.
+    """
+    from .datagen import MAX_DISPLACEMENT  # igl and scipy: not for every reader of a description
+
+    if training is None:
+        return None
+    if not isinstance(training, dict):
+        return f"'training' must be an object, got {shown(training)}"
+    reach = ("training.dataset.params", "max_displacement",
+             lambda v: is_finite_number(v) and 0 <= v <= MAX_DISPLACEMENT,
+             f"a number from 0 to {MAX_DISPLACEMENT:g} (bounding-box diagonals)")
+    records = {"training": training}  # the objects checked so far, by where they are (parents come first)
+    for where, key, ok, want in (*_TRAINING_ENTRIES, reach):
+        record = records.get(where, {})
+        if key not in record:
+            continue
+        if not ok(record[key]):
+            return f"'{where}.{key}' must be {want}, got {shown(record[key])}"
+        records[f"{where}.{key}"] = record[key]
+    return None
+
+
 def _check_shapes(path: Path, desc: dict, f) -> None:
     """Compare the file's ``model.*`` tensors with those the description implies, allocating nothing."""
     stored = {n: tuple(f.get_slice(n).get_shape()) for n in f.keys() if n.startswith("model.")}
+    _check_dtypes(path, {n: dtype for n in stored if (dtype := f.get_slice(n).get_dtype()) != WEIGHT_DTYPE})
     if desc["n_layers"] > len(stored):  # every layer stores a weight: a larger count is an edit (and slow to build)
         raise ModelFileError(f"{path}: weights do not match the description (n_layers {desc['n_layers']}, but the "
                              f"file holds {len(stored)} weight tensors)")
     try:
         with torch.device("meta"):
             expected = {f"model.{k}": tuple(v.shape) for k, v in build_model(desc).state_dict().items()}
-    except (TypeError, ValueError, RuntimeError) as e:
+    except _BUILD_ERRORS as e:  # e.g. "JacobianMLP needs at least 2 layers"
         raise ModelFileError(f"{path}: weights do not match the description ({_first_line(e)})") from None
     problems = ([f"{n} missing" for n in expected if n not in stored]
                 + [f"unexpected {n}" for n in stored if n not in expected]
@@ -222,6 +333,15 @@ def _check_shapes(path: Path, desc: dict, f) -> None:
     if problems:
         more = f" and {len(problems) - 1} more" if len(problems) > 1 else ""
         raise ModelFileError(f"{path}: weights do not match the description ({problems[0]}{more})")
+
+
+def _check_dtypes(path: Path, wrong: dict[str, str]) -> None:
+    """Raise :class:`ModelFileError` naming the first of the weights ``wrong`` (name to its type) that are not
+    float32: converted, an integer or boolean weight predicted another map (the same bytes relabelled ``I32``,
+    vertices 4e9 units off)."""
+    if wrong:
+        name, more = next(iter(wrong)), f" and {len(wrong) - 1} more" if len(wrong) > 1 else ""
+        raise ModelFileError(f"{path}: weights must be float32: {name} is {wrong[name]}{more}")
 
 
 def _check_extras(path: Path, desc: dict, extras: dict[str, np.ndarray]) -> None:
@@ -315,7 +435,7 @@ def load_model(path, z_dim: int | None = None, device: str = "cpu") -> tuple[NJF
     try:
         model = build_model(desc)
         model.load_state_dict(state, strict=True)
-    except (KeyError, TypeError, ValueError, RuntimeError, SafetensorError) as e:
+    except (KeyError, SafetensorError, *_BUILD_ERRORS) as e:
         raise ModelFileError(f"{path}: weights do not match the description ({_first_line(e)})") from None
     bad = [n for n, t in state.items() if t.is_floating_point() and not torch.isfinite(t).all()]
     if bad:

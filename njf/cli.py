@@ -20,6 +20,7 @@ import time
 
 from .errors import NJFError, OptionsError
 from .factorization import BACKENDS
+from .options import shorten_numbers
 
 
 class DefaultsHelpFormatter(argparse.HelpFormatter):
@@ -191,16 +192,22 @@ def build_parser(extra=()) -> argparse.ArgumentParser:
     return p
 
 
-def _command(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[str, list[argparse.Action]]:
-    """The words of the command ``args`` ran (``"generate uv"``) and the actions of the parsers that took them."""
-    words, actions = [], []
+def _parsers(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[argparse.ArgumentParser]:
+    """The parsers that took the command ``args`` ran, outermost first (``main.py``, ``generate``, ``uv``)."""
+    chain = []
     while parser is not None:
-        actions += [a for a in parser._actions if not isinstance(a, argparse._SubParsersAction)]
+        chain.append(parser)
         sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
         word = getattr(args, sub.dest, None) if sub is not None else None
         parser = sub.choices.get(word) if word else None
-        words += [word] if word else []
-    return " ".join(words), actions
+    return chain
+
+
+def _command(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[str, list[argparse.Action]]:
+    """The words of the command ``args`` ran (``"generate uv"``) and the actions of the parsers that took them."""
+    chain = _parsers(parser, args)
+    actions = [a for p in chain for a in p._actions if not isinstance(a, argparse._SubParsersAction)]
+    return " ".join(p.prog.split()[-1] for p in chain[1:]), actions
 
 
 def _refuse_empty_strings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
@@ -235,16 +242,11 @@ def _in_flags(message: str, parser: argparse.ArgumentParser, args: argparse.Name
     return re.sub(r"\b[a-z]\w*_\w+\b", lambda m: flags.get(m[0], m[0]), message)
 
 
-#: Runs of this many digits or more are shortened in messages (``--count`` given 400 nines echoed them all).
-_LONG_NUMBER = 32
-
-
 def _printable(text: str) -> str:
     """``text`` with control characters escaped (``\\n``, ``\\x1b``): a file named ``a<newline>b.obj`` made
     the one-line error two lines, and escape sequences in a name recoloured the terminal; and numbers of
-    :data:`_LONG_NUMBER` digits or more shortened to their first digits and their length."""
-    text = re.sub(rf"\d{{{_LONG_NUMBER},}}", lambda m: f"{m[0][:8]}... ({len(m[0]):,} digits)", text)
-    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+    :data:`njf.options.LONG_NUMBER` digits or more shortened to their first digits and their length."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in shorten_numbers(text))
 
 
 def say(text: str, file=None) -> None:
@@ -287,7 +289,9 @@ def _terminate_as_interrupt():
 def main(argv=None, extra=(), default=None) -> int:
     """Run one command; with none, run ``default()`` (the viewer, from ``main.py``) or print the help."""
     parser = build_parser(extra)
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # said by the command's own parser: argparse's top-level one pointed at `python main.py --help`
+        _parsers(parser, args)[-1].error(f"unrecognized arguments: {' '.join(unknown)}")
     if not getattr(args, "func", None) and default is None:
         parser.print_help()
         return 0

@@ -238,11 +238,13 @@ def live_predictor(model: NJF, description: dict, mesh: PreparedMesh, name: str)
     return Predictor(model.net, mesh) if isinstance(model.net, JacobianMLP) else _ForwardPredictor(model, mesh)
 
 
-def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name: str) -> dict[str, np.ndarray]:
+def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name: str,
+               model: str | None = None) -> dict[str, np.ndarray]:
     """A model's handle regions (``extra.region.<name>``) on the mesh with vertices ``V (n, 3)`` and
     :func:`njf.mesh.mesh_hash` ``hash_``, carried over by closest point if it is not the training mesh.
 
-    Called before the mesh is prepared, so that a mesh of another surface is refused at once.
+    Called before the mesh is prepared, so that a mesh of another surface is refused at once. ``name`` is the
+    mesh's name and ``model``, if given, the model file's, for messages.
 
     Returns
     -------
@@ -257,12 +259,14 @@ def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name:
         ``V`` is not a triangulation of the training surface (see :func:`transfer_to`; checked for
         every model that holds its training mesh, pose models too: their joint angles mean nothing on
         another shape), covers too little of it to hold a vertex of every handle, or the model file
-        holds no training mesh to carry its regions over with.
+        holds no training mesh to carry its regions over with, or its regions index vertices past those
+        of its training mesh ``V`` (which loading cannot bound in a file that holds no training mesh).
     """
     stored = {k[len("region."):]: v for k, v in extras.items() if k.startswith("region.")}
     order = [h["name"] for h in (description.get("z") or {}).get("handles", ()) if h["name"] in stored]
     regions = {name: stored[name] for name in [*order, *(n for n in stored if n not in order)]}
     if hash_ == description.get("mesh_hash"):
+        _check_regions_fit(regions, len(V), name, model)
         return regions
     if "source_vertices" not in extras:
         if regions:
@@ -276,6 +280,16 @@ def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name:
                            "on the training mesh): this mesh covers too little of the training surface, or is too "
                            "coarse, to hold a vertex of that handle's region")
     return carried
+
+
+def _check_regions_fit(regions: dict[str, np.ndarray], n: int, name: str, model: str | None) -> None:
+    """Raise :class:`ModelFileError` (naming ``model``, else the mesh ``name``) unless every region indexes
+    the ``n`` vertices of the mesh ``name`` it is applied to."""
+    for handle, idx in regions.items():
+        last = int(np.max(idx, initial=-1))
+        if last >= n:
+            raise ModelFileError(f"{model or name}: handle region {handle!r} holds vertex {last:,}, but {name}, the "
+                                 f"training mesh by its hash, has {n:,} vertices")
 
 
 # ---------------------------------------------------------------------------
@@ -297,8 +311,18 @@ def same_dataset(recorded, dataset) -> bool:
     return comparable(recorded) == comparable(dataset_identity(dataset))
 
 
-def split_indices(dataset, description: dict, split: str) -> list[int]:
-    """Sample indices of ``split`` ("all", or the model's own "val"/"train" split of this dataset)."""
+def split_indices(dataset, description: dict, split: str, name: str = "the model") -> list[int]:
+    """Sample indices of ``split`` ("all", or the model's own "val"/"train" split of this dataset).
+
+    ``description`` is one :func:`njf.checkpoint.load_model` accepted (its training record's split settings
+    checked), ``name`` its file's name for messages.
+
+    Raises
+    ------
+    NJFError
+        An unknown split, a data set the model was not trained on, or a training record without the
+        split's settings (``training.options.val`` and ``.seed``).
+    """
     if split not in SPLITS:
         raise NJFError(f"unknown split {split!r}; valid splits are {', '.join(SPLITS)}")
     if split == "all":
@@ -306,7 +330,11 @@ def split_indices(dataset, description: dict, split: str) -> list[int]:
     training = description.get("training") or {}
     if not same_dataset(training.get("dataset"), dataset):
         raise NJFError(f"--split {split}: this model was not trained on this dataset; use --split all")
-    train, val = dataset.split(training["options"]["val"], training["options"]["seed"])
+    options = training.get("options") or {}
+    if not {"val", "seed"} <= set(options):
+        raise ModelFileError(f"{name}: its training record holds no split of the data set (training.options.val "
+                             "and training.options.seed); use --split all")
+    train, val = dataset.split(options["val"], options["seed"])
     return [int(k) for k in (val if split == "val" else train)]
 
 
@@ -385,7 +413,7 @@ def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: boo
     unfinished = dataset.unfinished_note() if note is not None else None
     if unfinished:
         note(unfinished)
-    indices = split_indices(dataset, desc, split)
+    indices = split_indices(dataset, desc, split, str(model_path))
     if not indices:
         finished = len(dataset.indices())
         if split == "all" or not finished:
@@ -684,7 +712,7 @@ def predict(model_path, mesh_path, out, z=None, handles: dict | None = None, pos
     code = code_from(z_spec, desc["z_dim"], z, handles, pose)
     for line in outside_training(desc, extras, code) if note else ():
         note(line)
-    regions = regions_on(desc, extras, V, mesh_hash(V, F), str(mesh_path))  # refuse before preprocessing
+    regions = regions_on(desc, extras, V, mesh_hash(V, F), str(mesh_path), str(model_path))  # before preprocessing
     mesh = prepare_for(desc, V, F, note=note)
     predictor = live_predictor(model, desc, mesh, str(mesh_path))
     X = place(predictor.predict(code), mesh, z_spec, code, regions)
@@ -728,10 +756,11 @@ def _table(results: dict) -> str:
     """The human-readable form of :func:`evaluate`'s result."""
     keys = [k for k in ("L2-V", "L2-J", "L2-N", "flips_avg", "flips_pct", "distortion_gt10_avg",
                         "distortion_gt10_median") if k in results]
-    rows = [" " * 16 + "".join(f"{k:>21s}" for k in keys)]
+    width = max(12, *map(len, keys)) + 2  # "distortion_gt10_median" ran into its neighbour at a fixed 21
+    rows = [" " * 16 + "".join(f"{k:>{width}s}" for k in keys)]
     references = [("ground truth", results.get("ground_truth")), ("no deformation", results["no_deformation"])]
     for label, numbers in [("model", results)] + [r for r in references if r[1]]:
-        rows.append(f"{label:16s}" + "".join(f"{numbers[k]:21.4g}" for k in keys))
+        rows.append(f"{label:16s}" + "".join(f"{numbers[k]:{width}.4g}" for k in keys))
     size = (f"{results['vertices']} vertices, {results['faces']} faces" if "vertices" in results else
             f"patches of {results['faces']:.0f} faces on average (no deformation: projection to the plane)")
     return "\n".join([f"{results['samples']} sample(s) ({results['split']}) on {results['mesh'] or 'the source'}: "

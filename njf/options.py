@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from typing import Any, Mapping, TypeVar
 
 from .errors import OptionsError
@@ -113,10 +114,21 @@ def is_number_list(value, count: int, limit: float = math.inf) -> bool:
     return isinstance(value, list) and len(value) == count and all(is_finite_number(v, limit) for v in value)
 
 
+#: Runs of this many digits or more are shortened in messages (``--count`` given 400 nines echoed them all).
+LONG_NUMBER = 32
+
+
+def shorten_numbers(text: str) -> str:
+    """``text`` with every run of :data:`LONG_NUMBER` digits or more shortened to its first digits and its length,
+    ``99999999... (400 digits)``."""
+    return re.sub(rf"\d{{{LONG_NUMBER},}}", lambda m: f"{m[0][:8]}... ({len(m[0]):,} digits)", text)
+
+
 def shown(value, width: int = 60) -> str:
     """``repr(value)``, cut to about ``width`` characters for a one-line message (a list of 400 indices given
-    where 3 coordinates belong printed all 400)."""
-    text = repr(value)
+    where 3 coordinates belong printed all 400); long numbers shortened first (:func:`shorten_numbers`), so
+    that the cut does not hide their length."""
+    text = shorten_numbers(repr(value))
     if len(text) <= width:
         return text
     cut = text.rfind(", ", 0, width - 5)

@@ -282,11 +282,18 @@ def test_another_surface_is_refused_before_preprocessing(entry, model, tmp_path,
     assert calls == [] and not (tmp_path / "out.obj").exists()
 
 
-def test_a_single_triangle_prepares_to_finite_features(generated):
+def test_a_single_triangle_prepares_to_its_wave_kernel_signature(generated):
+    """One triangle has one distinct nonzero eigenvalue, where the general formula divides by a zero band width.
+    Every WKS column is a convex combination of M-orthonormal squared eigenvectors, so its mass-weighted sum is 1
+    (unit-area masses); with a triangle's three equal masses each column, and its centroid's mean, is 1."""
     from njf.preprocess import prepare
 
     V, F = load_mesh(generated["tri.obj"])
-    assert np.isfinite(prepare(V, F, FEATURES, cache_dir=False).features).all()
+    prepared = prepare(V, F, FEATURES, cache_dir=False)
+    masses = prepared.ops.masses / prepared.ops.masses.sum()
+    assert prepared.wks.shape == (3, FEATURES.wks_dim)
+    np.testing.assert_allclose(masses @ prepared.wks, 1.0, rtol=1e-12)
+    np.testing.assert_allclose(prepared.features[0, 6:], 1.0, rtol=1e-12)
 
 
 # ---------------------------------------------------------------------------
@@ -311,6 +318,30 @@ def _without_handles_rest(desc):
 
 def _nan_first_layer(tensors):
     return {k: v * float("nan") if k.endswith("first.weight") else v for k, v in tensors.items()}
+
+
+def _recorded(**training):
+    """An edit giving the description the training record ``training``."""
+    return dict(description=lambda d: {**d, "training": training})
+
+
+def _reach(value):
+    """An edit recording an ``arap`` training set whose handles moved ``value`` diagonals at most."""
+    return _recorded(dataset={"kind": "arap", "params": {"max_displacement": value}})
+
+
+def _retyped(suffix: str, convert):
+    """An edit storing the weight whose name ends in ``suffix`` as ``convert(weight)``."""
+    return dict(tensors=lambda t: {k: convert(v) if k.endswith(suffix) else v for k, v in t.items()})
+
+
+def _handle_with(**entries):
+    return dict(description=lambda d: {**d, "z": {**d["z"], "handles": [{**d["z"]["handles"][0], **entries},
+                                                                       *d["z"]["handles"][1:]]}})
+
+
+#: The reach of a handle as the generators take it (``generate arap --max-displacement``).
+REACH = "'training.dataset.params.max_displacement' must be a number from 0 to 1 (bounding-box diagonals), got"
 
 
 MODEL_CASES = {
@@ -345,6 +376,41 @@ MODEL_CASES = {
                             dict(tensors=lambda t: {**t, "extra.region.left": torch.tensor([10_000])})),
     "half_a_mesh": ("holds only one of extra.source_vertices and extra.source_faces",
                     dict(tensors=lambda t: {k: v for k, v in t.items() if k != "extra.source_faces"})),
+    # predict and render read the feature settings with a KeyError where the load check took their defaults
+    "no_features": ("broken model description ('features' must be an object of feature settings)",
+                    dict(description=lambda d: {k: v for k, v in d.items() if k != "features"})),
+    # the handles' reach: a traceback ("abc", [1]), no note of any move (NaN), notes of every move (-1)
+    "reach_text": (f"{REACH} 'abc'", _reach("abc")),
+    "reach_list": (f"{REACH} [1]", _reach([1])),
+    "reach_nan": (f"{REACH} nan", _reach(float("nan"))),
+    "reach_negative": (f"{REACH} -1", _reach(-1)),
+    "reach_too_far": (f"{REACH} 2", _reach(2)),
+    # what eval --split and train --init read: KeyError, TypeError, ValueError and AttributeError tracebacks
+    "training_a_list": ("broken training record in the model file ('training' must be an object, got [1, 2])",
+                        dict(description=lambda d: {**d, "training": [1, 2]})),
+    "options_a_list": ("'training.options' must be an object, got [1]", _recorded(options=[1])),
+    "val_text": ("'training.options.val' must be a number in [0, 1), got 'x'", _recorded(options={"val": "x"})),
+    "val_too_large": ("'training.options.val' must be a number in [0, 1), got 2.0", _recorded(options={"val": 2.0})),
+    "seed_negative": ("'training.options.seed' must be an integer from 0 to 2**64 - 1, got -1",
+                      _recorded(options={"val": 0.5, "seed": -1})),
+    "seed_text": ("'training.options.seed' must be an integer from 0 to 2**64 - 1, got 'a'",
+                  _recorded(options={"val": 0.5, "seed": "a"})),
+    "history_a_number": ("'training.history' must be a list, got 5", _recorded(history=5)),
+    # weights of another type were converted on load: vertices 74 (I64), 4e9 (F32 bytes read as I32) units off
+    "weights_i64": ("weights must be float32: model.net.last.weight is I64",
+                    _retyped("last.weight", lambda v: v.to(torch.int64))),
+    "weights_relabelled": ("weights must be float32: model.net.last.weight is I32",
+                           _retyped("last.weight", lambda v: v.view(torch.int32))),
+    "norm_bool": ("weights must be float32: model.net.norms.0.weight is BOOL",
+                  _retyped("norms.0.weight", lambda v: v.bool())),
+    # the network's own error, naming no file
+    "one_layer": ("JacobianMLP needs at least 2 layers", dict(description=lambda d: {**d, "n_layers": 1})),
+    # unknown keys were accepted silently, unlike a preset's
+    "unknown_key": ("broken model description (unknown key(s) 'colour'; valid keys are arch, encoder, feature_dim, "
+                    "features, groups, hidden, mesh_hash, metrics, n_layers, training, z, z_dim, z_standardization)",
+                    dict(description=lambda d: {**d, "colour": "red"})),
+    "unknown_handle_key": ("broken handles description in the model file (handle 'left': unknown key(s) 'color'; "
+                           "valid keys are name, rest)", _handle_with(color="red")),
 }
 
 
@@ -391,6 +457,100 @@ def test_a_huge_size_in_a_model_file_allocates_nothing(bad_models):
     with pytest.raises(ModelFileError, match="has shape"):
         load_model(bad_models["huge_hidden"])
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 200_000  # KiB
+
+
+def test_regions_past_the_mesh_of_a_model_without_its_mesh_are_refused(model, data, tmp_path, capsys, no_window):
+    """Without a stored training mesh the load cannot bound the regions: predict on a mesh of the model's hash
+    placed the prediction with an IndexError."""
+    path = _edited(model, tmp_path / "m.safetensors", tensors=lambda t: {
+        **{k: v for k, v in t.items() if not k.startswith("extra.source_")},
+        "extra.region.left": torch.tensor([5, 1_000_000])})
+    mesh = data / "source.obj"
+    expected = ("handle region 'left' holds vertex 1,000,000, but ", ", the training mesh by its hash, has "
+                f"{len(load_mesh(mesh)[0]):,} vertices")
+    for what, argv, name in (
+            ("predict", ["predict", "--model", path, "--mesh", mesh, "--out", tmp_path / "p.obj"], path.name),
+            ("eval", ["eval", "--model", path, "--data", data, "--json"], path.name),  # its regions are the set's
+            ("render", ["render", preset(tmp_path / "preset", mesh, path), "--out", tmp_path / "figure"], "source.obj"),
+            ("view", ["view", "--model", path, "--mesh", mesh, "--no-compile"], "source.obj")):
+        rc, err = run_main(argv, capsys)
+        line = assert_clean(rc, err, name, what)
+        assert what == "eval" and rc == 0 or rc == 2 and all(part in line for part in expected), f"{what}: {line}"
+    assert not (tmp_path / "p.obj").exists()
+
+
+def test_a_model_without_feature_settings_is_refused_on_load(tmp_path, capsys):
+    """The load check took a missing ``features`` entry for the defaults, which the shipped critter model has:
+    predict then read the entry itself, a KeyError."""
+    path = _edited(ROOT / "presets" / "critter-arap" / "model.safetensors", tmp_path / "m.safetensors",
+                   description=lambda d: {k: v for k, v in d.items() if k != "features"})
+    rc, err = run_main(["predict", "--model", path, "--out", tmp_path / "p.obj"], capsys)
+    assert assert_clean(rc, err, path.name, "predict") == (
+        f"error: {path}: broken model description ('features' must be an object of feature settings)")
+
+
+def test_eval_splits_only_by_a_recorded_split(model, data, tmp_path, capsys):
+    """eval --split val of a model whose training record lacks its split was a KeyError; a recorded one splits."""
+    from njf.dataset import Dataset
+    from njf.evaluate import dataset_identity
+
+    identity = dataset_identity(Dataset(data))
+    recorded = _edited(model, tmp_path / "recorded.safetensors",
+                       **_recorded(dataset=identity, options={"val": 0.5, "seed": 0}, history=[]))
+    unsplit = _edited(model, tmp_path / "unsplit.safetensors", **_recorded(dataset=identity))
+    for split in ("val", "train"):
+        rc, err = run_main(["eval", "--model", recorded, "--data", data, "--split", split, "--json"], capsys)
+        assert_clean(rc, err, recorded.name, f"eval --split {split}")
+        assert rc == 0
+        rc, err = run_main(["eval", "--model", unsplit, "--data", data, "--split", split, "--json"], capsys)
+        assert assert_clean(rc, err, unsplit.name, f"eval --split {split} unsplit") == (
+            f"error: {unsplit}: its training record holds no split of the data set (training.options.val and "
+            "training.options.seed); use --split all")
+    rc, err = run_main(["predict", "--model", unsplit, "--out", tmp_path / "p.obj"], capsys)
+    assert_clean(rc, err, unsplit.name, "predict unsplit")
+    assert rc == 0  # the rest of the file is whole
+
+
+def test_train_init_refuses_a_broken_training_record(bad_models, data, tmp_path, capsys):
+    """train --init counted the epochs of a history of 5: a TypeError traceback."""
+    path = bad_models["history_a_number"]
+    rc, err = run_main(["train", "--data", data, "--out", tmp_path / "m.safetensors", "--init", path, *TRAIN], capsys)
+    assert "'training.history' must be a list, got 5" in assert_clean(rc, err, path.name, "train --init") and rc == 2
+    assert not (tmp_path / "m.safetensors").exists()
+
+
+def test_a_uv_model_whose_points_do_not_fit_its_pointnet_is_refused(data, tmp_path, capsys):
+    """z.features.wks_dim edited against the encoder: predict sampled points the PointNet does not take (naming no
+    file) while eval, which reads the set's points, accepted the model."""
+    import dataclasses
+
+    from njf.checkpoint import load_model
+    from njf.errors import ModelFileError
+    from njf.model import PointNetEncoder
+
+    torch.manual_seed(0)
+    net = NJF(JacobianMLP(FEATURES.dim, 32, hidden=32, n_layers=3), PointNetEncoder(FEATURES.dim, 32))
+    z = {"kind": "pointnet", "points": 64, "features": dataclasses.asdict(FEATURES)}
+    good = tmp_path / "uv.safetensors"
+    save_model(good, net, describe(net, FEATURES, z))
+    load_model(good)
+    expected = "the model's PointNet takes 14 numbers per point, its code's feature settings make 6"
+    path = _edited(good, tmp_path / "edited.safetensors", description=lambda d: {
+        **d, "z": {**d["z"], "features": {**d["z"]["features"], "wks_dim": 0}}})
+    for what, argv in (("predict", ["predict", "--model", path, "--mesh", data / "source.obj", "--out",
+                                    tmp_path / "p.obj"]),
+                       ("eval", ["eval", "--model", path, "--data", data, "--json"])):
+        rc, err = run_main(argv, capsys)
+        assert expected in assert_clean(rc, err, path.name, what) and rc == 2
+    # the writer runs the same checks: no command writes what no command reads
+    for desc, message in (({**describe(net, FEATURES, z), "z": {**z, "features": {"wks_dim": 0}}}, expected),
+                          ({**describe(net, FEATURES, z), "encoder": {"in_dim": 14, "code_dim": 8}},
+                           "the model's PointNet makes codes of length 8, but the network takes 32")):
+        with pytest.raises(ModelFileError, match=re.escape(message)):
+            save_model(tmp_path / "refused.safetensors", net, desc)
+    with pytest.raises(ModelFileError, match=re.escape("weights must be float32: model.net.first.weight is float64")):
+        save_model(tmp_path / "refused.safetensors", net.double(), describe(net, FEATURES, z))
+    assert not (tmp_path / "refused.safetensors").exists()
 
 
 TRAIN = ["--epochs", 1, "--batch", 3, "--val", 0.0, "--wks-dim", 8, "--n-eigen", 16, "--hidden", 32, "--layers", 3]
@@ -565,6 +725,12 @@ def test_usage_errors_are_one_line_naming_the_command(capsys):
             (["train", "--data"], "error: main.py train: argument --data: expected one argument; see python main.py "
                                   "train --help"),
             (["bogus\nname"], "error: main.py: argument command: invalid choice: 'bogus\\nname' (choose from"),
+            # an unknown option was the top-level parser's error, pointing at `python main.py --help`
+            (["prepare", "x.obj", "--foo"],
+             "error: main.py prepare: unrecognized arguments: --foo; see python main.py prepare --help"),
+            (["generate", "uv", "--out", "o", "--bar", "3"],
+             "error: main.py generate uv: unrecognized arguments: --bar 3; see python main.py generate uv --help"),
+            (["--zap"], "error: main.py: unrecognized arguments: --zap; see python main.py --help"),
             (["generate", "arap", "--count", "9" * 100 + "x"],  # echoed all 100 digits
              "error: main.py generate arap: argument --count: invalid int value: '99999999... (100 digits)x'")):
         with pytest.raises(SystemExit) as exited:
@@ -580,6 +746,17 @@ def test_a_huge_number_is_shortened_in_its_error(tmp_path, capsys):
         assert err.splitlines() == [f"error: generate arap: --count must be an integer from 1 to 10,000,000, "
                                     f"got {shown}"]
         assert rc == 2
+
+
+def test_a_huge_number_in_a_code_is_counted_before_the_value_is_cut(model, tmp_path, capsys):
+    """`predict --z [400 nines]` said "(55 digits)": the value was cut to 60 characters before the digits were
+    counted."""
+    from njf.options import shown
+
+    nines = "9" * 400
+    assert shown([int(nines)] * 3) == "[99999999... (400 digits), 99999999... (400 digits), ...]"
+    rc, err = run_main(["predict", "--model", model, "--z", f"[{nines}]", "--out", tmp_path / "p.obj"], capsys)
+    assert rc == 2 and err.count("\n") == 1 and err.rstrip().endswith("got [99999999... (400 digits)]"), err
 
 
 def test_predict_and_bench_print_one_line_and_check_their_output_first(model, data, tmp_path, capsys):

@@ -646,6 +646,21 @@ def test_eval_json_has_the_required_keys(trained, handles_data):
     assert "no deformation" in text and "Hz" in text
 
 
+def test_eval_table_keeps_every_column_apart():
+    """A UV model's table printed `distortion_gt10_avgdistortion_gt10_median`: the columns were 21 wide."""
+    from njf.evaluate import _table
+
+    keys = ("L2-V", "L2-J", "flips_avg", "flips_pct", "distortion_gt10_avg", "distortion_gt10_median")
+    numbers = {k: 1234.5678 + i for i, k in enumerate(keys)}
+    results = {**numbers, "samples": 2, "split": "all", "mesh": None, "faces": 600.0, "hz": 99.0,
+               "ms_per_frame": 10.1, "no_deformation": numbers}
+    header, model, _ = _table(results).splitlines()[1:4]
+    assert header.split() == list(keys) and model.split()[1:] == [f"{numbers[k]:.4g}" for k in keys]
+    for k in keys:  # each number ends where its header does, at least two spaces after the column before
+        end = header.index(k) + len(k)
+        assert model[:end].endswith(f"{numbers[k]:.4g}") and header[header.index(k) - 2:header.index(k)] == "  "
+
+
 def test_eval_on_another_triangulation(trained, handles_data, other_sphere):
     res = evaluate(trained.path, handles_data, other_sphere)
     assert res["faces"] == 1280 and res["L2-V"] < res["no_deformation"]["L2-V"]
