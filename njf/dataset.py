@@ -72,7 +72,7 @@ import numpy as np
 from . import files
 from .atomic import atomic_path, write_bytes_atomic
 from .errors import NJFError, OptionsError
-from .options import MAX_NAME, is_integer, is_name, is_number_list
+from .options import MAX_NAME, check_keys, is_integer, is_name, is_number_list
 
 FORMAT = "njf-dataset"
 VERSION = 1
@@ -219,14 +219,17 @@ def _check_array(path: Path, name: str, array: np.ndarray, schema: dict) -> None
 def _load_npz(path: Path, names, schema: dict = SAMPLE_ARRAYS) -> dict[str, np.ndarray]:
     """The named members of a sample file, each checked against ``schema``; :class:`DatasetError` if unreadable."""
     try:
-        # Our own file handle: np.load leaks its handle when the archive is not a zip file.
-        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as archive:
+        # Our own file handle: np.load leaks its handle when the archive is not a zip file; and a regular file's
+        # only (files.open_regular): a named pipe in place of a sample blocked the reader forever.
+        with files.open_regular(path) as fh, np.load(fh, allow_pickle=False) as archive:
             missing = [name for name in names if name not in archive.files]
             if missing:
                 raise DatasetError(f"{path}: corrupt sample (missing {', '.join(missing)})")
             out = {name: archive[name] for name in names}
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):
         raise DatasetError(f"{path}: no such sample") from None
+    except files.NotARegularFile as err:
+        raise DatasetError(f"{path}: {err}, not a sample file") from None
     except DatasetError:
         raise
     except Exception as err:  # noqa: BLE001 - zipfile, zlib and numpy raise many kinds on a corrupt archive
@@ -257,7 +260,7 @@ def read_sample(path: str | os.PathLike, z_dim: int, n_vertices: int | None = No
     Raises
     ------
     DatasetError
-        Missing, truncated or corrupt file, wrong shapes or non-finite values.
+        Missing, truncated or corrupt file, wrong shapes or non-finite values (``z`` and ``X``: in float32).
     """
     path = Path(path)
     out = _load_npz(path, SAMPLE_ARRAYS)
@@ -265,9 +268,32 @@ def read_sample(path: str | os.PathLike, z_dim: int, n_vertices: int | None = No
     if out["z"].shape != (z_dim,) or out["X"].shape != (n, 3):
         raise DatasetError(f"{path}: z has shape {out['z'].shape} and X {out['X'].shape}, "
                            f"expected ({z_dim},) and ({n}, 3)")
-    if not all(np.isfinite(a).all() for a in out.values()):
-        raise DatasetError(f"{path}: corrupt sample (non-finite values)")
+    _check_values(path, out, ("z", "X"))
     return out
+
+
+def _check_values(path: Path, arrays: dict[str, np.ndarray], kept: tuple[str, ...]) -> None:
+    """Raise :class:`DatasetError` unless every float array of a sample's ``arrays`` is finite, and those named in
+    ``kept`` finite in float32 too, the type training keeps them in (a code of 1e300 trained an epoch on
+    infinities and wrote a model; a target of 1e300 gave NaN numbers, and ``eval --json`` printed ``NaN``)."""
+    if not all(np.isfinite(a).all() for a in arrays.values() if a.dtype.kind == "f"):
+        raise DatasetError(f"{path}: corrupt sample (non-finite values)")
+    with np.errstate(over="ignore"):
+        huge = [name for name in kept if not np.isfinite(arrays[name].astype(np.float32)).all()]
+    if huge:
+        raise DatasetError(f"{path}: corrupt sample ({' and '.join(huge)} not finite in float32: values beyond "
+                           "+-3.4e38)")
+
+
+def _check_extent(path: Path, arrays: dict[str, np.ndarray], names: tuple[str, ...]) -> None:
+    """Raise :class:`DatasetError` if a vertex array of ``arrays`` named in ``names`` has all its vertices at one
+    point (in float32, as training keeps it): a target or patch without extent. Errors are relative to the target's
+    extent (:func:`njf.metrics.unit_radius`) and patches are scaled to unit size (:func:`njf.uvmodel.unit_scale`):
+    such a sample made ``L2-V`` infinite and a ``ZeroDivisionError``."""
+    collapsed = [name for name in names
+                 if len(arrays[name]) < 2 or not np.ptp(arrays[name].astype(np.float32), axis=0).any()]
+    if collapsed:
+        raise DatasetError(f"{path}: corrupt sample ({' and '.join(collapsed)} with all vertices at one point)")
 
 
 def read_uv_sample(path: str | os.PathLike, point_shape: tuple[int, int]) -> dict[str, np.ndarray]:
@@ -288,7 +314,7 @@ def read_uv_sample(path: str | os.PathLike, point_shape: tuple[int, int]) -> dic
     ------
     DatasetError
         Missing, truncated or corrupt file, wrong shapes, face indices out of
-        range or non-finite values.
+        range or non-finite values (``V``, ``UV`` and ``points``: in float32).
     """
     path = Path(path)
     out = _load_npz(path, UV_SAMPLE_ARRAYS, UV_SAMPLE_ARRAYS)
@@ -300,8 +326,7 @@ def read_uv_sample(path: str | os.PathLike, point_shape: tuple[int, int]) -> dic
                            f"points {tuple(point_shape)})")
     if len(out["F"]) == 0 or out["F"].min() < 0 or out["F"].max() >= n:
         raise DatasetError(f"{path}: corrupt sample (no faces, or face indices outside 0..{n - 1})")
-    if not all(np.isfinite(a).all() for a in out.values() if a.dtype.kind == "f"):
-        raise DatasetError(f"{path}: corrupt sample (non-finite values)")
+    _check_values(path, out, ("V", "UV", "points"))
     return out
 
 
@@ -357,9 +382,14 @@ def _check_z_spec(path: Path, z, kind: str) -> None:
         return
     key, fields = entries[z["kind"]]
     items = z.get(key)
-    if not isinstance(items, list) or not items or not all(isinstance(i, dict) and set(fields) <= set(i)
+    if not isinstance(items, list) or not items or not all(isinstance(i, dict) and set(fields) == set(i)
                                                           for i in items):
+        # exactly these keys: training copies the entries into its model file, whose reader refuses any other
         raise DatasetError(f"{path}: corrupt 'z' entry ({key!r} must be a non-empty list of {{{', '.join(fields)}}})")
+    try:
+        check_keys(z, ("kind", key), "'z'", "key")
+    except OptionsError as e:
+        raise DatasetError(f"{path}: corrupt 'z' entry ({e})") from None
     if z["kind"] == "handles":
         ok = all(is_number_list(h["rest"], 3) and isinstance(h["region"], list) and h["region"]
                  and all(is_integer(i) and i >= 0 for i in h["region"]) for h in items)
@@ -543,11 +573,17 @@ class Dataset:
         ``arap`` and ``pose``: see :func:`read_sample`; ``X`` is checked
         against the source's vertex count once :meth:`source` has been
         called. ``uv``: see :func:`read_uv_sample` (``V, F, UV, points`` and
-        the scalars of :data:`UV_SAMPLE_ARRAYS`).
+        the scalars of :data:`UV_SAMPLE_ARRAYS`). A target ``X`` or ``UV``, or
+        a patch ``V``, with all its vertices at one point is refused too
+        (:func:`_check_extent`; a sample file itself may hold any positions).
         """
+        path = sample_path(self.path, k)
         if self.kind == "uv":
-            return read_uv_sample(sample_path(self.path, k), self.point_shape)
-        return read_sample(sample_path(self.path, k), self.z_dim, self._n_vertices)
+            out = read_uv_sample(path, self.point_shape)
+        else:
+            out = read_sample(path, self.z_dim, self._n_vertices)
+        _check_extent(path, out, ("V", "UV") if self.kind == "uv" else ("X",))
+        return out
 
     def manifest(self) -> dict:
         """Counts and solver records of every sample, read from the sample files.

@@ -101,7 +101,7 @@ from .files import parse_json
 from .locks import held
 from .losses import total_loss
 from .model import GROUPS, NJF, JacobianMLP
-from .options import options_from_dict
+from .options import is_finite_number, is_integer, is_number_list, options_from_dict, shown
 from .preprocess import PreparedMesh, prepare
 from .runtime import native_bf16
 
@@ -641,32 +641,176 @@ def read_state(path) -> tuple[dict, dict[str, torch.Tensor]]:
 
 #: The JSON entries of a training state and their types (``None`` allowed where listed twice).
 _STATE_ENTRIES = {"epoch": (int,), "options": (dict,), "dataset": (dict,), "samples": (dict,), "history": (list,),
-                  "best": (dict, type(None)), "plateau": (dict,), "z_standardization": (dict, type(None)),
+                  "best": (dict,), "plateau": (dict,), "z_standardization": (dict, type(None)),
                   "param_groups": (list,)}
 
 
+def _number(low: float = -math.inf, high: float = math.inf, above: bool = False):
+    """A test of a JSON value: a finite number from ``low`` (exclusive with ``above``) to ``high``."""
+    return lambda v: is_finite_number(v) and (v > low if above else v >= low) and v <= high
+
+
+def _count(v) -> bool:
+    """A JSON integer at least 0."""
+    return is_integer(v) and v >= 0
+
+
+def _flag(v) -> bool:
+    """A JSON ``true`` or ``false``."""
+    return isinstance(v, bool)
+
+
+_NUMBER, _RATE = (_number(), "a number"), (_number(0.0, MAX_LR, above=True), f"a rate in (0, {MAX_LR:g}]")
+_OPTIONAL = (lambda v: v is None or is_finite_number(v), "a number or null")
+#: The entries of each epoch's record in a training state's ``history``, and their tests.
+_HISTORY_ENTRY = {"seconds": (_number(0.0), "at least 0"), "lr": _RATE, "train_loss": _NUMBER,
+                  "train_vertex": _NUMBER, "train_jacobian": _NUMBER, "val_loss": _OPTIONAL, "val_L2-V": _OPTIONAL,
+                  "val_L2-J": _OPTIONAL}
+#: The fields of a :class:`Plateau` record, and their tests.
+_PLATEAU = {"lr": _RATE, "min_lr": _RATE, "patience": (_count, "an integer at least 0"),
+            "factor": (_number(0.0, 1.0, above=True), "in (0, 1]"), "threshold": (_number(0.0), "at least 0"),
+            "best": _OPTIONAL, "bad_epochs": (_count, "an integer at least 0"), "done": (_flag, "true or false")}
+#: The entries of an Adam parameter group, and their tests (Adam's flags may be missing: torch versions differ).
+_ADAM_GROUP = {"lr": _RATE, "betas": (lambda v: is_number_list(v, 2) and all(0 <= b < 1 for b in v),
+                                      "two numbers in [0, 1)"),
+               "eps": (_number(0.0), "at least 0"), "weight_decay": (_number(0.0), "at least 0"),
+               "params": (lambda v: isinstance(v, list) and all(map(_count, v)), "a list of parameter ids"),
+               **{k: (lambda v: v is None or _flag(v), "true or false") for k in
+                  ("amsgrad", "maximize", "capturable", "differentiable", "decoupled_weight_decay")},
+               **{k: (lambda v: v is None or _flag(v), "true, false or null") for k in ("foreach", "fused")}}
+
+
+def _check_entries(record, checks: dict, what: str) -> None:
+    """Raise ``ValueError`` naming the first entry of the JSON object ``record`` that fails its test in ``checks``
+    (``{key: (test, what it must be)}``)."""
+    if not isinstance(record, dict):
+        raise ValueError(f"{what} must be a JSON object, got {shown(record)}")
+    for key, (test, wanted) in checks.items():
+        if not test(record.get(key)):
+            raise ValueError(f"{what}: {key!r} must be {wanted}, got {shown(record.get(key))}")
+
+
 def _check_state(info) -> None:
-    """Raise ``ValueError`` naming what is wrong in a training state's JSON (hand edits, other versions)."""
+    """Raise ``ValueError`` naming what is wrong in a training state's JSON (hand edits, other versions).
+
+    Every entry a resumed run uses is checked here, before any data is read: an edited ``best``, ``epoch``,
+    ``history``, rate or standardization used to end in a traceback, some of them after an epoch of training.
+    """
     if not isinstance(info, dict):
         raise ValueError("its description is not a JSON object")
     for key, types in _STATE_ENTRIES.items():
-        if not isinstance(info.get(key), types):
+        if not isinstance(info.get(key), types) or isinstance(info.get(key), bool):
             raise ValueError(f"entry {key!r} is missing or not a {' or '.join(t.__name__ for t in types)}")
     counts = info["samples"]
-    if not all(isinstance(counts.get(k), int) for k in ("train", "val")):
+    if not all(_count(counts.get(k)) for k in ("train", "val")):
         raise ValueError("entry 'samples' needs integer 'train' and 'val' counts")
+    epoch = info["epoch"]
+    if epoch < 1:  # the state is written after an epoch
+        raise ValueError(f"entry 'epoch' must be at least 1, got {epoch}")
+    _check_entries(info["best"], {"epoch": (lambda v: is_integer(v) and 1 <= v <= epoch, f"1 to {epoch}"),
+                                  "value": _NUMBER}, "entry 'best'")
+    history = info["history"]
+    for i, record in enumerate(history):
+        _check_entries(record, {"epoch": (lambda v, n=i + 1: is_integer(v) and v == n, str(i + 1)), **_HISTORY_ENTRY},
+                       f"entry 'history' item {i}")
+    if len(history) != epoch:
+        raise ValueError(f"entry 'history' records {len(history)} epochs, entry 'epoch' is {epoch}")
+    try:
+        plateau = dataclasses.asdict(Plateau(**info["plateau"]))
+    except TypeError:
+        raise ValueError(f"entry 'plateau' must hold {', '.join(_PLATEAU)} (lr, min_lr and patience at least), "
+                         f"got {shown(info['plateau'])}") from None
+    _check_entries(plateau, _PLATEAU, "entry 'plateau'")
+    _check_standardization(info["z_standardization"])
+    for i, group in enumerate(info["param_groups"]):
+        _check_entries(group, _ADAM_GROUP, f"entry 'param_groups' item {i}")
+    options_from_dict(TrainOptions, info["options"], "entry 'options'")
+
+
+def _check_standardization(record: dict | None) -> None:
+    """Raise ``ValueError`` unless ``record`` is ``None`` or a :meth:`Standardization.to_json` (its length is
+    checked against the data set's code by :func:`stored_standardization`)."""
+    if record is None:
+        return
+    mean, std = record.get("mean"), record.get("std")
+    n = len(mean) if isinstance(mean, list) else 0
+    if not (n and is_number_list(mean, n) and is_number_list(std, n) and all(v > 0 for v in std)):
+        raise ValueError("entry 'z_standardization' must hold lists 'mean' and 'std' of as many numbers, 'std' "
+                         f"above 0, got {shown(record)}")
+
+
+def stored_standardization(info: dict, z_dim: int | None) -> Standardization | None:
+    """The code standardization of a training state (:func:`read_state`), for a data set whose code has ``z_dim``
+    entries (``None``: a ``uv`` set's PointNet code, which has none).
+
+    Raises
+    ------
+    ValueError
+        The state has none where the code has entries, or one of another length (a hand edit: a shorter one was
+        broadcast over the code and trained on).
+    """
+    record = info["z_standardization"]
+    if record is None and z_dim is not None:
+        raise ValueError(f"it has no code standardization, which the data set's code of {z_dim} entries needs")
+    if record is not None and z_dim is None:
+        raise ValueError("it has a code standardization, which a uv data set's PointNet code has not")
+    if record is not None and len(record["mean"]) != z_dim:
+        raise ValueError(f"its code standardization is of length {len(record['mean'])}, the data set's code of "
+                         f"length {z_dim}")
+    return None if record is None else Standardization.from_json(record)
 
 
 def restore_state(info: dict, tensors: dict, model: NJF, optimizer: torch.optim.Optimizer) -> None:
-    """Load weights, Adam state and the torch RNG state from :func:`read_state`'s output."""
+    """Load weights, Adam state and the torch RNG state from :func:`read_state`'s output.
+
+    Raises
+    ------
+    RuntimeError, KeyError, ValueError, TypeError
+        The tensors do not fit ``model`` and ``optimizer`` (see :func:`_adam_state`).
+    """
     model.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")})
+    optimizer.load_state_dict({"state": _adam_state(info, tensors, optimizer), "param_groups": info["param_groups"]})
+    torch.set_rng_state(tensors["rng.torch"])
+
+
+def _adam_state(info: dict, tensors: dict, optimizer: torch.optim.Optimizer) -> dict[int, dict]:
+    """The ``optim.<id>.<key>`` tensors of a training state as an Adam ``state`` of ``optimizer``'s parameters.
+
+    Adam reads its state only at its next step: a missing or misshapen tensor ended the first step of a resumed
+    run in a ``KeyError`` or ``RuntimeError`` traceback, so every parameter's state is checked here.
+
+    Raises
+    ------
+    ValueError
+        A parameter without its complete state, a tensor of another shape or type, non-finite values, or a state
+        for a parameter the stored groups do not list.
+    """
     state: dict[int, dict] = {}
     for name, v in tensors.items():
         if name.startswith("optim."):
             _, pid, key = name.split(".", 2)
             state.setdefault(int(pid), {})[key] = v
-    optimizer.load_state_dict({"state": state, "param_groups": info["param_groups"]})
-    torch.set_rng_state(tensors["rng.torch"])
+    groups = info["param_groups"]
+    ids = [(pid, g) for g in groups for pid in g["params"]]
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    if len(ids) != len(params) or len(groups) != len(optimizer.param_groups):
+        raise ValueError(f"its optimizer has {len(ids)} parameters in {len(groups)} groups, the model "
+                         f"{len(params)} in {len(optimizer.param_groups)}")
+    unknown = sorted(set(state) - {pid for pid, _ in ids})
+    if unknown:
+        raise ValueError(f"optimizer state of parameter {unknown[0]}, which its parameter groups do not list")
+    for (pid, group), param in zip(ids, params):
+        keys = {"step", "exp_avg", "exp_avg_sq"} | ({"max_exp_avg_sq"} if group.get("amsgrad") else set())
+        entry = state.get(pid, {})
+        if set(entry) != keys:
+            raise ValueError(f"optimizer state of parameter {pid} holds {', '.join(sorted(entry)) or 'nothing'}, "
+                             f"expected {', '.join(sorted(keys))}")
+        for key, v in entry.items():
+            shape = torch.Size([]) if key == "step" else param.shape
+            if v.shape != shape or not v.dtype.is_floating_point or not torch.isfinite(v).all():
+                raise ValueError(f"optim.{pid}.{key} has shape {tuple(v.shape)} and dtype {v.dtype}, expected "
+                                 f"finite floats of shape {tuple(shape)}")
+    return state
 
 
 def resumed_options(stored: dict, given) -> TrainOptions:
@@ -769,6 +913,12 @@ def _model_files(mesh: PreparedMesh, z_spec: dict, transfer=None) -> tuple[dict,
     return z_spec, extras
 
 
+def _does_not_fit(out: Path, err: Exception) -> NJFError:
+    """The one-line error of a training state next to ``out`` that does not fit the run resuming it."""
+    detail = (str(err).splitlines() or [type(err).__name__])[0][:200]
+    return NJFError(f"{state_path(out)}: the training state does not fit this run ({detail})")
+
+
 class _Run:
     """One training run in one process: data and model set up (or restored), then :meth:`epochs` and :meth:`finish`.
 
@@ -819,6 +969,10 @@ class _Run:
         if info and info["samples"] != counts:
             raise NJFError(f"--resume: {data} now holds {counts['train']} + {counts['val']} finished samples, the "
                            f"interrupted run had {info['samples']['train']} + {info['samples']['val']}")
+        try:  # before any sample is read
+            stored_norm = stored_standardization(info, self.dataset.z_dim) if info else None
+        except ValueError as e:
+            raise _does_not_fit(out, e) from None
         splits = [(name, idx) for name, idx in (("train", self.train_idx), ("val", self.val_idx)) if len(idx)]
         torch.manual_seed(opts.seed)
         if self.patches:
@@ -831,8 +985,7 @@ class _Run:
             self.z_spec, self.extras = self.dataset.z_spec, {}
         else:
             raw = {name: read_samples(self.dataset, idx, self.mesh, self.transfer, self.say) for name, idx in splits}
-            self.norm = (Standardization.from_json(info["z_standardization"]) if info else
-                         Standardization.fit(raw["train"][0]))
+            self.norm = stored_norm if info else Standardization.fit(raw["train"][0])
             f32 = dict(dtype=torch.float32, device=procs.device)
             loss_fn = _Loss(self.mesh, procs.device)
             self.sets = {name: Samples(self.mesh, loss_fn, torch.as_tensor(self.norm(Z), **f32),
@@ -859,8 +1012,7 @@ class _Run:
                 restore_state(info, tensors, self.model, self.optimizer)
                 self.plateau = Plateau(**info["plateau"])
             except (RuntimeError, KeyError, ValueError, TypeError) as e:  # tensors or entries edited or truncated
-                detail = (str(e).splitlines() or [type(e).__name__])[0][:200]
-                raise NJFError(f"{state_path(out)}: the training state does not fit this run ({detail})") from None
+                raise _does_not_fit(out, e) from None
             self.history, self.best, self.start = info["history"], info["best"], info["epoch"]
             if set_lr is not None:  # a manual drop: the plateau rule goes on from this rate
                 self._set_rate(set_lr)
@@ -1229,8 +1381,9 @@ def add_parser(subparsers) -> None:
                        f"{text} (default {default})")
     p.add_argument("--resume", action="store_true",
                    help="continue the run whose state is in MODEL.train-state, with its options; only "
-                   f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE)} may be given anew (a resumed "
-                   "run keeps the interrupted one's time limit unless --time-limit is given)")
+                   f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE)} may be given anew, and "
+                   "--threads, which is not part of the run (a resumed run keeps the interrupted one's time limit "
+                   "unless --time-limit is given)")
     p.add_argument("--apply-mesh", metavar="FILE",
                    help="also evaluate the final model on this other triangulation of the source surface")
     p.add_argument("--mesh", metavar="FILE",

@@ -15,6 +15,8 @@ from njf.errors import MeshError, NJFError, OptionsError
 from njf.mesh import load_checked
 from njf.shapes import critter, save_mesh, sphere
 
+from conftest import time_limit
+
 FAST = {"tolerance": 1e-4}  # for tests about files, not about convergence
 
 
@@ -564,6 +566,49 @@ def test_reader_errors_name_the_file(arap_set, tmp_path):
     save_mesh(out / "source.obj", V * 2.0, F)
     with pytest.raises(DatasetError, match="does not match the mesh_hash"):
         data.source()
+
+
+def test_a_sample_that_is_a_named_pipe_is_refused(arap_set, tmp_path):
+    """A named pipe in place of a sample file: the sample reader opened it with a plain ``open()``, and
+    ``eval --data`` blocked forever waiting for a writer. It is refused unread, as a corrupt sample naming the file."""
+    out = tmp_path / "set"
+    shutil.copytree(arap_set[0], out)
+    data = Dataset(out)
+    k = int(data.indices()[0])
+    path = sample_path(out, k)
+    path.unlink()
+    os.mkfifo(path)
+    with time_limit(20), pytest.raises(DatasetError) as err:
+        data.sample(k)
+    assert str(err.value) == f"{path}: not a regular file (a named pipe), not a sample file"
+    with time_limit(20):
+        assert data.manifest()["corrupt"] == [{"index": k, "error": str(err.value)}]
+
+
+def test_samples_training_cannot_use_are_refused_naming_the_file(arap_set, tmp_path):
+    """A code or target of 1e300 is finite in float64 but not in float32, the type training keeps: a code of 1e300
+    trained an epoch on infinities and wrote a model, a target of 1e300 made ``eval --json`` print ``NaN``. A target
+    with all its vertices at one point has no extent, and its L2-V (relative to it) was infinite. Each is refused
+    when the data set's sample is read, naming the file; a target that only lies in a plane is a target."""
+    out = tmp_path / "set"
+    shutil.copytree(arap_set[0], out)
+    data = Dataset(out)
+    k = int(data.indices()[0])
+    path = sample_path(out, k)
+    good = data.sample(k)
+    flat = good["X"] * [1.0, 1.0, 0.0]
+    for z, X, problem in ((np.r_[1e300, good["z"][1:]], good["X"], "z not finite in float32: values beyond +-3.4e38"),
+                          (good["z"], np.r_[[[1e300, 0.0, 0.0]], good["X"][1:]],
+                           "X not finite in float32: values beyond +-3.4e38"),
+                          (good["z"], np.full_like(good["X"], 0.25), "X with all vertices at one point"),
+                          (good["z"], flat, None)):
+        write_sample(path, z, X, 1, 0.0, 0.0)
+        if problem is None:
+            assert np.array_equal(data.sample(k)["X"], X)
+            continue
+        with pytest.raises(DatasetError) as err:
+            data.sample(k)
+        assert str(err.value) == f"{path}: corrupt sample ({problem})"
 
 
 def test_sample_files_are_checked(tmp_path):

@@ -892,6 +892,13 @@ def _dataset_variants(data: Path, root: Path) -> dict[str, tuple[Path, str, str]
                                "dataset.json", "not a regular file (a named pipe)"),
         "rest_not_3d": ({**spec, "z": {"kind": "handles", "handles": [{**handles[0], "rest": [0, 0]}, handles[1]]}},
                         "dataset.json", "corrupt 'z' entry"),
+        # unknown keys: training copied them into the model file, which its reader refused after the first epoch
+        "unknown_handle_key": ({**spec, "z": {"kind": "handles", "handles": [{**handles[0], "colour": "red"},
+                                                                             handles[1]]}},
+                               "dataset.json", "corrupt 'z' entry ('handles' must be a non-empty list of {name, rest, "
+                                               "region})"),
+        "unknown_z_key": ({**spec, "z": {**spec["z"], "note": "mine"}}, "dataset.json",
+                          "corrupt 'z' entry ('z': unknown key(s) 'note'; valid keys are handles, kind)"),
         "region_past_the_mesh": ({**spec, "z": {"kind": "handles", "handles": [{**handles[0], "region": [500]},
                                                                                handles[1]]}},
                                  "dataset.json", "vertex indices outside 0..161"),

@@ -356,6 +356,77 @@ def test_plateau_counts_an_improvement_below_the_threshold_as_a_bad_epoch():
     assert (p.best, p.bad_epochs) == (0.98, 0) and not p.done
 
 
+@pytest.fixture(scope="module")
+def one_epoch(work, handles_data):
+    """A model trained for one epoch on ``handles_data``, with its training state (read only)."""
+    out = work / "one-epoch.safetensors"
+    train(handles_data, out, {**FAST, "epochs": 1, "hidden": 32, "layers": 2}, progress=False)
+    return out
+
+
+def _edit_state(state: dict, tensors: dict, edit: str) -> None:
+    """Edit a training state's JSON ``state`` and ``tensors`` in place, as a hand edit would (see STATE_EDITS)."""
+    if edit == "best without its value":
+        state["best"] = {}
+    elif edit == "a negative epoch":
+        state["epoch"] = -5
+    elif edit == "a history of numbers":
+        state["history"] = [1, 2]
+    elif edit == "a rate that is a word":
+        state["param_groups"][0]["lr"] = "fast"
+    elif edit == "a mean that is a word":
+        state["z_standardization"]["mean"] = "x"
+    elif edit == "a standardization of length 1":
+        state["z_standardization"] = {"mean": [0.0], "std": [1.0]}
+    elif edit == "an Adam moment missing":
+        del tensors["optim.0.exp_avg"]
+    else:  # "an Adam moment of another shape"
+        tensors["optim.0.exp_avg"] = tensors["optim.0.exp_avg"][:1].copy()
+
+
+#: ``{edit: what the one-line error says after the state's name}``.
+STATE_EDITS = {
+    "best without its value": "not a readable training state (entry 'best': 'epoch' must be 1 to 1, got None)",
+    "a negative epoch": "not a readable training state (entry 'epoch' must be at least 1, got -5)",
+    "a history of numbers": "not a readable training state (entry 'history' item 0 must be a JSON object, got 1)",
+    "a rate that is a word": "not a readable training state (entry 'param_groups' item 0: 'lr' must be a rate in "
+                             "(0, 1], got 'fast')",
+    "a mean that is a word": "not a readable training state (entry 'z_standardization' must hold lists 'mean' and "
+                             "'std' of as many numbers, 'std' above 0, got {'mean': 'x', ",
+    "a standardization of length 1": "the training state does not fit this run (its code standardization is of "
+                                     "length 1, the data set's code of length 6)",
+    "an Adam moment missing": "the training state does not fit this run (optimizer state of parameter 0 holds "
+                              "exp_avg_sq, step, expected exp_avg, exp_avg_sq, step)",
+    "an Adam moment of another shape": "the training state does not fit this run (optim.0.exp_avg has shape (1, 20) "
+                                       "and dtype torch.float32, expected finite floats of shape (32, 20))",
+}
+
+
+@pytest.mark.parametrize("edit", list(STATE_EDITS))
+def test_a_hand_edited_training_state_is_refused_naming_it(one_epoch, handles_data, tmp_path, edit):
+    """``train --resume`` with a hand-edited ``MODEL.train-state`` ended in a traceback: ``best: {}`` a KeyError
+    after an epoch, ``epoch: -5`` a ValueError, ``history: [1, 2]`` a TypeError once training was over, a missing or
+    misshapen Adam moment a KeyError or RuntimeError at the first step, a rate ``"fast"`` a TypeError, a mean
+    ``"x"`` a ValueError; and a standardization of length 1 was broadcast over the 18 numbers of the code and
+    trained on. Each is refused before any epoch, in one line naming the state file."""
+    from safetensors import safe_open
+    from safetensors.numpy import load_file, save_file
+
+    from njf.train import state_path
+
+    model = tmp_path / "m.safetensors"
+    shutil.copy(one_epoch, model)
+    with safe_open(str(state_path(one_epoch)), "np") as f:
+        meta = f.metadata()
+    tensors, state = load_file(str(state_path(one_epoch))), json.loads(meta["state"])
+    _edit_state(state, tensors, edit)
+    save_file(tensors, str(state_path(model)), metadata={**meta, "state": json.dumps(state)})
+    with pytest.raises(NJFError) as err:
+        train(handles_data, model, {"epochs": 2}, resume=True, progress=False)
+    assert str(err.value).startswith(f"{state_path(model)}: {STATE_EDITS[edit]}") and "\n" not in str(err.value)
+    assert model.read_bytes() == one_epoch.read_bytes()
+
+
 def test_cosine_schedule_sets_each_epochs_rate_in_the_optimizer(work, pose_data):
     opts = TrainOptions(epochs=4, lr=1e-3, min_lr=1e-5, schedule="cosine")
     assert [opts.cosine_rate(e) for e in (0, 2, 4)] == pytest.approx([1e-3, 0.5 * (1e-3 + 1e-5), 1e-5])

@@ -430,3 +430,28 @@ def test_reader_checks_uv_files(uv_set, tmp_path):
         (out / "dataset.json").write_text(json.dumps(bad))
         with pytest.raises(DatasetError, match=message):
             Dataset(out)
+
+
+def test_uv_samples_without_extent_or_beyond_float32_are_refused(uv_set, tmp_path):
+    """A patch with all its vertices at one point ended ``eval`` and ``train`` in a ``ZeroDivisionError`` (scaling it
+    to unit size, njf.uvmodel.unit_scale); a UV map of 1e300 (finite in float64, not in the float32 training keeps)
+    made ``eval --json`` print ``NaN``, and a map collapsed to a point an infinite L2-V. Each is refused when the
+    sample is read, naming its file."""
+    out = tmp_path / "set"
+    shutil.copytree(uv_set[0], out)
+    data = Dataset(out)
+    k = int(data.indices()[0])
+    path = sample_path(out, k)
+    with np.load(path) as archive:
+        good = {name: archive[name] for name in archive.files}
+    huge = good["UV"].copy()
+    huge[0, 0] = 1e300
+    for name, value, problem in (("V", np.full_like(good["V"], 0.5), "V with all vertices at one point"),
+                                 ("UV", np.zeros_like(good["UV"]), "UV with all vertices at one point"),
+                                 ("UV", huge, "UV not finite in float32: values beyond +-3.4e38")):
+        np.savez(path, **{**good, name: value})
+        with pytest.raises(DatasetError) as err:
+            data.sample(k)
+        assert str(err.value) == f"{path}: corrupt sample ({problem})"
+    np.savez(path, **good)
+    assert np.array_equal(data.sample(k)["UV"], good["UV"])
