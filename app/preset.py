@@ -91,8 +91,6 @@ _TOP_KEYS = ("format", "version", "description", "mesh", "methods", "configurati
              "material", "color", "smooth", "edge_width", "ground", "background", "resolution", "supersample",
              "turntable", "extents")
 _MESH_KINDS = ("critter", "file", "patch", "training")
-#: The most triangles a preset's procedural patch may ask for (the benchmark's largest mesh; 10**12 ran out of memory).
-MAX_PATCH_FACES = 4_000_000
 
 
 @dataclass(frozen=True)
@@ -302,7 +300,7 @@ def _what(path: Path) -> str | None:
 
 
 def _mesh(d, folder: Path) -> MeshSource:
-    from njf.shapes import CRITTER_RESOLUTIONS, PATCH_KINDS
+    from njf.shapes import CRITTER_RESOLUTIONS, patch_problem
 
     d = _object(d, "mesh")
     check_keys(d, (*_MESH_KINDS, "repair"), "mesh")
@@ -321,11 +319,9 @@ def _mesh(d, folder: Path) -> MeshSource:
         return MeshSource(file=_file(d["file"], folder, "mesh.file"), repair=repair)
     if kind == "patch":
         patch = options_from_dict(Patch, _object(d["patch"], "mesh.patch"), "mesh.patch")
-        if patch.kind not in PATCH_KINDS or not 6 <= patch.n <= MAX_PATCH_FACES:
-            raise OptionsError(f"mesh.patch: kind must be one of {', '.join(PATCH_KINDS)} and n from 6 to "
-                               f"{MAX_PATCH_FACES:,}, got {patch.kind!r} and {patch.n}")
-        if not 0 <= patch.seed < 2**64:  # numpy's seeds (-1 was its ValueError traceback)
-            raise OptionsError(f"mesh.patch: seed must be an integer from 0 to 2**64 - 1, got {patch.seed}")
+        problem = patch_problem(patch.kind, patch.n, patch.seed)  # a seed of -1 was numpy's traceback in render
+        if problem:
+            raise OptionsError(f"mesh.patch: {problem}")
         return MeshSource(patch=patch)
     if d["training"] is not True:
         raise OptionsError(f"mesh.training must be true, got {d['training']!r}")

@@ -304,29 +304,35 @@ def compute(preset: Preset, say=print) -> Figure:
 
     models = {m.name: load_model(m.model) for m in preset.models}
     V, F = source_mesh(preset, models[preset.models[0].name])
-    center, diagonal = (V.min(axis=0) + V.max(axis=0)) / 2.0, bbox_diagonal(V)
+    within = _within_reach(V)
     if preset.extents is not None:  # extents of 1e300 made every image blank, with exit status 0
-        reach = float(np.abs(np.array(preset.extents, dtype=np.float64) - center).max())
-        if not reach <= MAX_SPAN * diagonal:
-            raise NJFError(f"extents reach {reach:.3g} from the mesh's centre, more than {MAX_SPAN:g} times its "
-                           f"diagonal ({diagonal:.3g}); no view can frame them")
+        within(np.array(preset.extents, dtype=np.float64), "extents reach", "them")
     kind = model_kind(preset)
     if kind == "pointnet":
         shapes = _uv_shapes(preset, models, V, F, say)
     else:
         shapes = _deformation_shapes(preset, models, V, F, kind, say)
-    for (config, name), shape in shapes.items():
-        reach = float(np.abs(shape.X - center).max())
-        if not reach <= MAX_SPAN * diagonal:  # NaN too: polyscope's lookAt fails, every image is blank
-            raise NJFError(f"configuration {config!r}, method {name!r}: the shape reaches {reach:.3g} from the "
-                           f"mesh's centre, more than {MAX_SPAN:g} times its diagonal ({diagonal:.3g}); no view can "
-                           f"frame it")
+    for (config, name), shape in shapes.items():  # NaN too: polyscope's lookAt fails, every image is blank
+        within(shape.X, f"configuration {config!r}, method {name!r}: the shape reaches", "it")
     if preset.extents is not None:
         low, high = (np.array(e, dtype=np.float64) for e in preset.extents)
     else:
         P = np.concatenate([p for s in shapes.values() for p in (s.X, s.layout) if p is not None])
         low, high = P.min(axis=0), P.max(axis=0)
     return Figure(preset, shapes, low, high)
+
+
+def _within_reach(V: np.ndarray):
+    """A check that points ``(k, 3)`` lie within :data:`MAX_SPAN` diagonals of the mesh ``V``'s centre: called with
+    the points, the start of the message and what the view cannot frame, it raises :class:`NJFError` if they do not."""
+    center, diagonal = (V.min(axis=0) + V.max(axis=0)) / 2.0, bbox_diagonal(V)
+
+    def within(P: np.ndarray, what: str, them: str) -> None:
+        reach = float(np.abs(P - center).max())
+        if not reach <= MAX_SPAN * diagonal:
+            raise NJFError(f"{what} {reach:.3g} from the mesh's centre, more than {MAX_SPAN:g} times its diagonal "
+                           f"({diagonal:.3g}); no view can frame {them}")
+    return within
 
 
 # ---------------------------------------------------------------------------

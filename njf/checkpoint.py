@@ -41,6 +41,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save
 
 from .atomic import write_bytes_atomic
+from .dataset import KINDS as DATASET_KINDS, Z_ITEMS
 from .errors import ModelFileError, NJFError, OptionsError
 from .features import FeatureOptions, point_code_problem
 from .files import NotARegularFile, parse_json, regular_size
@@ -58,10 +59,11 @@ SIZES = {"njf-mlp": ("feature_dim", "z_dim", "hidden", "n_layers", "groups"),
 CODE_KINDS = ("handles", "pose", "pointnet", "raw")
 #: The keys of a description besides an architecture's :data:`SIZES` (what :func:`describe` and training write).
 DESCRIPTION_KEYS = ("arch", "encoder", "features", "z", "mesh_hash", "metrics", "training", "z_standardization")
-#: The keys of ``z`` of each kind, and of each of its handles or pose parameters (none for the other kinds).
-CODE_KEYS = {"handles": ("kind", "handles"), "pose": ("kind", "parameters"), "pointnet": ("kind", "points", "features"),
-             "raw": ("kind",)}
-ITEM_KEYS = {"handles": ("name", "rest"), "pose": ("name", "min", "max", "default")}
+#: The keys of ``z`` of each kind, and of each of its handles or pose parameters (none for the other kinds): a data
+#: set's (:data:`njf.dataset.Z_ITEMS`), less the handles' regions, which training stores as ``extra.region.*``.
+CODE_KEYS = {**{kind: ("kind", items) for kind, (items, _) in Z_ITEMS.items()},
+             "pointnet": ("kind", "points", "features"), "raw": ("kind",)}
+ITEM_KEYS = {kind: tuple(k for k in keys if k != "region") for kind, (_, keys) in Z_ITEMS.items()}
 #: The type of every weight (safetensors' name): what training writes, and what the model computes in.
 WEIGHT_DTYPE = "F32"
 #: What building a network from a description raises for sizes the layers refuse.
@@ -268,49 +270,41 @@ def _check_encoder(path: Path, encoder, z: dict, z_dim: int) -> None:
                                  f"code's feature settings make {point_dim}")
 
 
-#: The entries of a training record that commands read, where present: (where, key, valid?, what it must be).
-#: ``eval --split`` splits by ``options.val`` and ``.seed`` (:meth:`njf.dataset.Dataset.split`, as training did),
-#: ``train --init`` counts the ``history``, ``predict`` and the viewer measure moves against the handles' reach
-#: (:func:`njf.evaluate.handle_reach`). The ranges are those of ``train --val``, ``--seed`` and
-#: ``generate arap --max-displacement``.
-_TRAINING_ENTRIES = (
-    ("training", "options", lambda v: isinstance(v, dict), "an object"),
-    ("training", "dataset", lambda v: isinstance(v, dict), "an object"),
-    ("training", "history", lambda v: isinstance(v, list), "a list"),
-    ("training.options", "val", lambda v: is_finite_number(v) and 0 <= v < 1, "a number in [0, 1)"),
-    ("training.options", "seed", lambda v: is_integer(v) and 0 <= v < 2**64, "an integer from 0 to 2**64 - 1"),
-    ("training.dataset", "params", lambda v: isinstance(v, dict), "an object"),
-)
-
-
 def _training_problem(training) -> str | None:
-    """What is wrong with what commands read of a model's training record, or None (also for no record).
+    """What is wrong with a model's training record, or None (also for no record).
 
-    Every entry may be missing (a record written by hand, or by a test): those that are present must be as
-    training writes them (see :data:`_TRAINING_ENTRIES`).
+    The record is what :mod:`njf.train` writes, and each entry may be missing (a record written by hand, or by a
+    test): its ``options`` must be training options (``eval --split`` splits by their ``val`` and ``seed``), its
+    data set's ``params`` options of that set's generator (the viewer's and ``predict``'s notes measure handle
+    moves against ``max_displacement``), its ``history`` a list (``train --init`` counts it). The options classes
+    check them, as they check the command lines.
 
     Returns
     -------
     str or None
-        One clause naming the entry, what it must be and what it is.
+        One clause naming the entry and what is wrong with it.
     """
-    from .datagen import MAX_DISPLACEMENT  # igl and scipy: not for every reader of a description
+    from .datagen import recorded_options  # both modules import this one
+    from .train import TrainOptions
 
     if training is None:
         return None
     if not isinstance(training, dict):
         return f"'training' must be an object, got {shown(training)}"
-    reach = ("training.dataset.params", "max_displacement",
-             lambda v: is_finite_number(v) and 0 <= v <= MAX_DISPLACEMENT,
-             f"a number from 0 to {MAX_DISPLACEMENT:g} (bounding-box diagonals)")
-    records = {"training": training}  # the objects checked so far, by where they are (parents come first)
-    for where, key, ok, want in (*_TRAINING_ENTRIES, reach):
-        record = records.get(where, {})
-        if key not in record:
-            continue
-        if not ok(record[key]):
-            return f"'{where}.{key}' must be {want}, got {shown(record[key])}"
-        records[f"{where}.{key}"] = record[key]
+    for key, kind, what in (("options", dict, "an object"), ("dataset", dict, "an object"), ("history", list, "a list")):
+        if key in training and not isinstance(training[key], kind):
+            return f"'training.{key}' must be {what}, got {shown(training[key])}"
+    dataset = training.get("dataset", {})
+    if "params" in dataset and not (isinstance(dataset["params"], dict) and dataset.get("kind") in DATASET_KINDS):
+        return (f"'training.dataset' must name its kind, {', '.join(DATASET_KINDS)}, and its params, got "
+                f"{shown(dataset)}")
+    try:
+        if "options" in training:
+            options_from_dict(TrainOptions, training["options"], "'training.options'")
+        if "params" in dataset:
+            recorded_options(dataset["kind"], dataset["params"], "'training.dataset.params'")
+    except OptionsError as e:
+        return str(e)
     return None
 
 

@@ -293,6 +293,20 @@ class UvOptions(SolverOptions):
 _OPTIONS = {"arap": ArapOptions, "pose": PoseOptions, "uv": UvOptions}
 
 
+def recorded_options(kind: str, params: dict, what: str = "params"):
+    """The options a data set of ``kind`` records in its ``params`` (the source's ``mesh`` label aside), which
+    messages call ``what``.
+
+    Raises
+    ------
+    OptionsError
+        ``params`` holds an option the generator does not take or a value it refuses (a hand edit, or a set made
+        before a bound existed): ``max_displacement: 1.5`` read every sample and trained an epoch before the
+        model file's writer refused it.
+    """
+    return options_from_dict(_OPTIONS[kind], {k: v for k, v in params.items() if k != "mesh"}, what)
+
+
 def parse_shard(text: str) -> tuple[int, int]:
     """``"i/n"`` (1-based, ``1 <= i <= n``) -> ``(i - 1, n)``; :class:`OptionsError` otherwise."""
     match = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text))

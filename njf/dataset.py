@@ -370,10 +370,14 @@ def _check_pointnet_spec(path: Path, z: dict) -> None:
         raise DatasetError(f"{path}: corrupt 'z' entry ({problem})")
 
 
+#: The list each deformation code of a ``"z"`` entry holds, and the keys of its items (model files keep a
+#: handle's ``region`` as an array of their own).
+Z_ITEMS = {"handles": ("handles", ("name", "rest", "region")), "pose": ("parameters", ("name", "min", "max", "default"))}
+
+
 def _check_z_spec(path: Path, z, kind: str) -> None:
     """Raise :class:`DatasetError` unless ``z`` is a valid ``"z"`` entry for a data set of ``kind``."""
-    entries = {"handles": ("handles", ("name", "rest", "region")),
-               "pose": ("parameters", ("name", "min", "max", "default"))}
+    entries = Z_ITEMS
     expected = ("pointnet",) if kind == "uv" else tuple(entries)
     if not isinstance(z, dict) or z.get("kind") not in expected:
         raise DatasetError(f"{path}: corrupt 'z' entry (expected kind {' or '.join(map(repr, expected))})")
@@ -387,9 +391,9 @@ def _check_z_spec(path: Path, z, kind: str) -> None:
         # exactly these keys: training copies the entries into its model file, whose reader refuses any other
         raise DatasetError(f"{path}: corrupt 'z' entry ({key!r} must be a non-empty list of {{{', '.join(fields)}}})")
     try:
-        check_keys(z, ("kind", key), "'z'", "key")
+        check_keys(z, ("kind", key), "z", "key")
     except OptionsError as e:
-        raise DatasetError(f"{path}: corrupt 'z' entry ({e})") from None
+        raise DatasetError(f"{path}: corrupt 'z' entry ({str(e).removeprefix('z: ')})") from None
     if z["kind"] == "handles":
         ok = all(is_number_list(h["rest"], 3) and isinstance(h["region"], list) and h["region"]
                  and all(is_integer(i) and i >= 0 for i in h["region"]) for h in items)
@@ -437,6 +441,12 @@ def read_spec(path: str | os.PathLike) -> dict:
                            f"{spec.get('alignment', 'before the in-plane sign was fixed')!r}; this version: "
                            f"{UV_ALIGNMENT!r}); generate the set again")
     _check_z_spec(path, spec.get("z"), spec["kind"])
+    from .datagen import recorded_options  # datagen writes data sets with this module: imported when read
+
+    try:
+        recorded_options(spec["kind"], spec["params"])
+    except OptionsError as e:
+        raise DatasetError(f"{path}: corrupt data set description ({e})") from None
     return spec
 
 

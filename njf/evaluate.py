@@ -239,12 +239,12 @@ def live_predictor(model: NJF, description: dict, mesh: PreparedMesh, name: str)
 
 
 def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name: str,
-               model: str | None = None) -> dict[str, np.ndarray]:
+               model: str) -> dict[str, np.ndarray]:
     """A model's handle regions (``extra.region.<name>``) on the mesh with vertices ``V (n, 3)`` and
     :func:`njf.mesh.mesh_hash` ``hash_``, carried over by closest point if it is not the training mesh.
 
     Called before the mesh is prepared, so that a mesh of another surface is refused at once. ``name`` is the
-    mesh's name and ``model``, if given, the model file's, for messages.
+    mesh's name and ``model`` the model file's, for messages.
 
     Returns
     -------
@@ -282,13 +282,13 @@ def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name:
     return carried
 
 
-def _check_regions_fit(regions: dict[str, np.ndarray], n: int, name: str, model: str | None) -> None:
-    """Raise :class:`ModelFileError` (naming ``model``, else the mesh ``name``) unless every region indexes
-    the ``n`` vertices of the mesh ``name`` it is applied to."""
+def _check_regions_fit(regions: dict[str, np.ndarray], n: int, name: str, model: str) -> None:
+    """Raise :class:`ModelFileError` naming ``model`` unless every region indexes the ``n`` vertices of the mesh
+    ``name`` it is applied to."""
     for handle, idx in regions.items():
         last = int(np.max(idx, initial=-1))
         if last >= n:
-            raise ModelFileError(f"{model or name}: handle region {handle!r} holds vertex {last:,}, but {name}, the "
+            raise ModelFileError(f"{model}: handle region {handle!r} holds vertex {last:,}, but {name}, the "
                                  f"training mesh by its hash, has {n:,} vertices")
 
 
@@ -311,7 +311,7 @@ def same_dataset(recorded, dataset) -> bool:
     return comparable(recorded) == comparable(dataset_identity(dataset))
 
 
-def split_indices(dataset, description: dict, split: str, name: str = "the model") -> list[int]:
+def split_indices(dataset, description: dict, split: str, name: str) -> list[int]:
     """Sample indices of ``split`` ("all", or the model's own "val"/"train" split of this dataset).
 
     ``description`` is one :func:`njf.checkpoint.load_model` accepted (its training record's split settings
@@ -537,11 +537,8 @@ def code_from(z_spec: dict, z_dim: int, z=None, handles: dict | None = None, pos
 
 def training_params(description: dict) -> dict:
     """The generator parameters (``params``) of the data set a model was trained on; empty where the description
-    records none (or, hand-edited, records something else there)."""
-    training = description.get("training")
-    dataset = training.get("dataset") if isinstance(training, dict) else None
-    params = dataset.get("params") if isinstance(dataset, dict) else None
-    return params if isinstance(params, dict) else {}
+    records none (:func:`njf.checkpoint.load_model` checked the record's types)."""
+    return ((description.get("training") or {}).get("dataset") or {}).get("params") or {}
 
 
 def ground_truth_options(description: dict, name: str):

@@ -59,7 +59,8 @@ def options_from_dict(cls: type[T], values: Mapping[str, Any] | None, what: str 
                 conv = type(default)(val)
             except (TypeError, ValueError, OverflowError):  # OverflowError: an integer too large for a float
                 raise OptionsError(
-                    f"{what or cls.__name__}: option {name!r} must be a {type(default).__name__}, got {val!r}"
+                    f"{what or cls.__name__}: option {name!r} must be "
+                    f"{'an integer' if isinstance(default, int) else 'a float'}, got {val!r}"
                 ) from None
             if isinstance(default, int) and conv != val:
                 raise OptionsError(f"{what or cls.__name__}: option {name!r} must be an integer, got {val!r}")

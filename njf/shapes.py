@@ -586,6 +586,21 @@ def _disk(n_faces: int) -> tuple[np.ndarray, np.ndarray]:
     return P, F.astype(np.int64)
 
 
+#: The most triangles :func:`patch` makes (10**12 ran out of memory).
+MAX_PATCH_FACES = 4_000_000
+
+
+def patch_problem(kind, n, seed) -> str | None:
+    """What :func:`patch` would refuse in these arguments (checked before anything is built), or ``None``."""
+    if kind not in PATCH_KINDS:
+        return f"unknown kind {kind!r}; valid kinds are {', '.join(PATCH_KINDS)}"
+    if not (isinstance(n, (int, np.integer)) and 1 <= n <= MAX_PATCH_FACES):
+        return f"n must be a number of faces from 1 to {MAX_PATCH_FACES:,}, got {n!r}"
+    if not (isinstance(seed, (int, np.integer)) and 0 <= seed < 2**64):  # numpy's seeds
+        return f"seed must be an integer from 0 to 2**64 - 1, got {seed!r}"
+    return None
+
+
 def patch(kind: str = "bumpy", n: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """A disk-topology surface patch (one boundary loop) for UV experiments.
 
@@ -610,10 +625,9 @@ def patch(kind: str = "bumpy", n: int = 2000, seed: int = 0) -> tuple[np.ndarray
     V : (k, 3) float64 ndarray
     F : (m, 3) int64 ndarray
     """
-    if kind not in PATCH_KINDS:
-        raise OptionsError(f"patch: unknown kind {kind!r}; valid kinds are {', '.join(PATCH_KINDS)}")
-    if not isinstance(n, (int, np.integer)) or n < 1:
-        raise OptionsError(f"patch: n must be a positive number of faces, got {n!r}")
+    problem = patch_problem(kind, n, seed)
+    if problem:
+        raise OptionsError(f"patch: {problem}")
     P, F = _disk(n)
     if kind == "cap":
         half_angle = np.pi / 3.0

@@ -687,7 +687,8 @@ def _check_entries(record, checks: dict, what: str) -> None:
         raise ValueError(f"{what} must be a JSON object, got {shown(record)}")
     for key, (test, wanted) in checks.items():
         if not test(record.get(key)):
-            raise ValueError(f"{what}: {key!r} must be {wanted}, got {shown(record.get(key))}")
+            got = f"got {shown(record[key])}" if key in record else "it is missing"
+            raise ValueError(f"{what}: {key!r} must be {wanted}, {got}")
 
 
 def _check_state(info) -> None:
@@ -788,7 +789,9 @@ def _adam_state(info: dict, tensors: dict, optimizer: torch.optim.Optimizer) -> 
     state: dict[int, dict] = {}
     for name, v in tensors.items():
         if name.startswith("optim."):
-            _, pid, key = name.split(".", 2)
+            _, pid, key = (*name.split(".", 2), "")[:3]
+            if not (pid.isdigit() and key):
+                raise ValueError(f"{name} names no parameter's state (optim.<parameter number>.<entry>)")
             state.setdefault(int(pid), {})[key] = v
     groups = info["param_groups"]
     ids = [(pid, g) for g in groups for pid in g["params"]]
@@ -807,9 +810,11 @@ def _adam_state(info: dict, tensors: dict, optimizer: torch.optim.Optimizer) -> 
                              f"expected {', '.join(sorted(keys))}")
         for key, v in entry.items():
             shape = torch.Size([]) if key == "step" else param.shape
-            if v.shape != shape or not v.dtype.is_floating_point or not torch.isfinite(v).all():
-                raise ValueError(f"optim.{pid}.{key} has shape {tuple(v.shape)} and dtype {v.dtype}, expected "
-                                 f"finite floats of shape {tuple(shape)}")
+            if v.shape != shape or not v.dtype.is_floating_point:
+                raise ValueError(f"optim.{pid}.{key} holds {str(v.dtype).removeprefix('torch.')} of shape "
+                                 f"{tuple(v.shape)}, expected floats of shape {tuple(shape)}")
+            if not torch.isfinite(v).all():
+                raise ValueError(f"optim.{pid}.{key} holds values that are not finite")
     return state
 
 

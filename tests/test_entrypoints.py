@@ -341,7 +341,8 @@ def _handle_with(**entries):
 
 
 #: The reach of a handle as the generators take it (``generate arap --max-displacement``).
-REACH = "'training.dataset.params.max_displacement' must be a number from 0 to 1 (bounding-box diagonals), got"
+REACH = "ArapOptions: max_displacement must be from 0 to 1 bounding-box diagonals, got"
+REACH_TYPE = "'training.dataset.params': option 'max_displacement' must be a float, got"
 
 
 MODEL_CASES = {
@@ -380,21 +381,24 @@ MODEL_CASES = {
     "no_features": ("broken model description ('features' must be an object of feature settings)",
                     dict(description=lambda d: {k: v for k, v in d.items() if k != "features"})),
     # the handles' reach: a traceback ("abc", [1]), no note of any move (NaN), notes of every move (-1)
-    "reach_text": (f"{REACH} 'abc'", _reach("abc")),
-    "reach_list": (f"{REACH} [1]", _reach([1])),
+    "reach_text": (f"{REACH_TYPE} 'abc'", _reach("abc")),
+    "reach_list": (f"{REACH_TYPE} [1]", _reach([1])),
     "reach_nan": (f"{REACH} nan", _reach(float("nan"))),
-    "reach_negative": (f"{REACH} -1", _reach(-1)),
-    "reach_too_far": (f"{REACH} 2", _reach(2)),
+    "reach_negative": (f"{REACH} -1.0", _reach(-1)),
+    "reach_too_far": (f"{REACH} 2.0", _reach(2)),
+    "reach_of_no_kind": ("'training.dataset' must name its kind, arap, pose, uv, and its params",
+                         _recorded(dataset={"params": {"max_displacement": 0.1}})),
     # what eval --split and train --init read: KeyError, TypeError, ValueError and AttributeError tracebacks
     "training_a_list": ("broken training record in the model file ('training' must be an object, got [1, 2])",
                         dict(description=lambda d: {**d, "training": [1, 2]})),
     "options_a_list": ("'training.options' must be an object, got [1]", _recorded(options=[1])),
-    "val_text": ("'training.options.val' must be a number in [0, 1), got 'x'", _recorded(options={"val": "x"})),
-    "val_too_large": ("'training.options.val' must be a number in [0, 1), got 2.0", _recorded(options={"val": 2.0})),
-    "seed_negative": ("'training.options.seed' must be an integer from 0 to 2**64 - 1, got -1",
+    "val_text": ("'training.options': option 'val' must be a float, got 'x'", _recorded(options={"val": "x"})),
+    "val_too_large": ("train: option 'val' must be in [0, 1), got 2.0", _recorded(options={"val": 2.0})),
+    "seed_negative": ("train: option 'seed' must be an integer from 0 to 2**64 - 1 (torch's seed range), got -1",
                       _recorded(options={"val": 0.5, "seed": -1})),
-    "seed_text": ("'training.options.seed' must be an integer from 0 to 2**64 - 1, got 'a'",
+    "seed_text": ("'training.options': option 'seed' must be an integer, got 'a'",
                   _recorded(options={"val": 0.5, "seed": "a"})),
+    "unknown_training_option": ("'training.options': unknown option(s) 'colour'", _recorded(options={"colour": 1})),
     "history_a_number": ("'training.history' must be a list, got 5", _recorded(history=5)),
     # weights of another type were converted on load: vertices 74 (I64), 4e9 (F32 bytes read as I32) units off
     "weights_i64": ("weights must be float32: model.net.last.weight is I64",
@@ -471,11 +475,15 @@ def test_regions_past_the_mesh_of_a_model_without_its_mesh_are_refused(model, da
     for what, argv, name in (
             ("predict", ["predict", "--model", path, "--mesh", mesh, "--out", tmp_path / "p.obj"], path.name),
             ("eval", ["eval", "--model", path, "--data", data, "--json"], path.name),  # its regions are the set's
-            ("render", ["render", preset(tmp_path / "preset", mesh, path), "--out", tmp_path / "figure"], "source.obj"),
-            ("view", ["view", "--model", path, "--mesh", mesh, "--no-compile"], "source.obj")):
+            ("render", ["render", preset(tmp_path / "preset", mesh, path), "--out", tmp_path / "figure"], path.name),
+            ("view", ["view", "--model", path, "--mesh", mesh, "--no-compile"], path.name)):
         rc, err = run_main(argv, capsys)
         line = assert_clean(rc, err, name, what)
-        assert what == "eval" and rc == 0 or rc == 2 and all(part in line for part in expected), f"{what}: {line}"
+        if what == "eval":  # scored on the data set's own regions
+            assert rc == 0, line
+        else:
+            assert rc == 2 and line.startswith(f"error: {path}: ") and all(part in line for part in expected), \
+                f"{what}: {line}"
     assert not (tmp_path / "p.obj").exists()
 
 
@@ -898,7 +906,7 @@ def _dataset_variants(data: Path, root: Path) -> dict[str, tuple[Path, str, str]
                                "dataset.json", "corrupt 'z' entry ('handles' must be a non-empty list of {name, rest, "
                                                "region})"),
         "unknown_z_key": ({**spec, "z": {**spec["z"], "note": "mine"}}, "dataset.json",
-                          "corrupt 'z' entry ('z': unknown key(s) 'note'; valid keys are handles, kind)"),
+                          "corrupt 'z' entry (unknown key(s) 'note'; valid keys are handles, kind)"),
         "region_past_the_mesh": ({**spec, "z": {"kind": "handles", "handles": [{**handles[0], "region": [500]},
                                                                                handles[1]]}},
                                  "dataset.json", "vertex indices outside 0..161"),

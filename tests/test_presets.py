@@ -179,7 +179,7 @@ def test_unknown_keys_are_refused_with_the_valid_ones(tmp_path, tiny, edit, key,
     # numpy's ValueError traceback in render, and "out of memory"
     (lambda d: d.update(mesh={"patch": {"seed": -1}}), "mesh.patch: seed must be an integer from 0 to 2**64 - 1, "
                                                         "got -1"),
-    (lambda d: d.update(mesh={"patch": {"n": 10**12}}), "n from 6 to 4,000,000, got 'bumpy' and 1000000000000"),
+    (lambda d: d.update(mesh={"patch": {"n": 10**12}}), "mesh.patch: n must be a number of faces from 1 to 4,000,000, got 1000000000000"),
 ])
 def test_bad_values_give_one_line(tmp_path, tiny, edit, expected):
     d = minimal(tiny["handles"])

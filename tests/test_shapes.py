@@ -254,8 +254,11 @@ def test_patch_seed():
     assert not np.array_equal(a[0], shapes.patch("bumpy", seed=4)[0])
     with pytest.raises(OptionsError, match="saddle"):
         shapes.patch("torus")
-    with pytest.raises(OptionsError, match="positive"):
-        shapes.patch("cap", n=0)
+    for n in (0, 10**12):  # 10**12 ran out of memory
+        with pytest.raises(OptionsError, match=rf"^patch: n must be a number of faces from 1 to 4,000,000, got {n}$"):
+            shapes.patch("cap", n=n)
+    with pytest.raises(OptionsError, match=r"^patch: seed must be an integer from 0 to 2\*\*64 - 1, got -1$"):
+        shapes.patch("bumpy", seed=-1)  # numpy's ValueError
 
 
 def test_sphere_and_two_spheres():

@@ -380,13 +380,17 @@ def _edit_state(state: dict, tensors: dict, edit: str) -> None:
         state["z_standardization"] = {"mean": [0.0], "std": [1.0]}
     elif edit == "an Adam moment missing":
         del tensors["optim.0.exp_avg"]
+    elif edit == "an Adam moment not finite":
+        tensors["optim.0.exp_avg"] = np.full_like(tensors["optim.0.exp_avg"], np.nan)
+    elif edit == "an Adam tensor of no parameter":
+        tensors["optim.x.step"] = tensors["optim.0.step"]
     else:  # "an Adam moment of another shape"
         tensors["optim.0.exp_avg"] = tensors["optim.0.exp_avg"][:1].copy()
 
 
 #: ``{edit: what the one-line error says after the state's name}``.
 STATE_EDITS = {
-    "best without its value": "not a readable training state (entry 'best': 'epoch' must be 1 to 1, got None)",
+    "best without its value": "not a readable training state (entry 'best': 'epoch' must be 1 to 1, it is missing)",
     "a negative epoch": "not a readable training state (entry 'epoch' must be at least 1, got -5)",
     "a history of numbers": "not a readable training state (entry 'history' item 0 must be a JSON object, got 1)",
     "a rate that is a word": "not a readable training state (entry 'param_groups' item 0: 'lr' must be a rate in "
@@ -397,8 +401,12 @@ STATE_EDITS = {
                                      "length 1, the data set's code of length 6)",
     "an Adam moment missing": "the training state does not fit this run (optimizer state of parameter 0 holds "
                               "exp_avg_sq, step, expected exp_avg, exp_avg_sq, step)",
-    "an Adam moment of another shape": "the training state does not fit this run (optim.0.exp_avg has shape (1, 20) "
-                                       "and dtype torch.float32, expected finite floats of shape (32, 20))",
+    "an Adam moment of another shape": "the training state does not fit this run (optim.0.exp_avg holds float32 of "
+                                       "shape (1, 20), expected floats of shape (32, 20))",
+    "an Adam moment not finite": "the training state does not fit this run (optim.0.exp_avg holds values that are "
+                                 "not finite)",
+    "an Adam tensor of no parameter": "the training state does not fit this run (optim.x.step names no parameter's "
+                                      "state (optim.<parameter number>.<entry>))",
 }
 
 
@@ -852,7 +860,7 @@ def test_predict_on_another_triangulation_transfers_regions(trained, other_spher
     model, desc, extras = load_model(trained.path)
     V, F = load_mesh(other_sphere)
     mesh = prepare_for(desc, V, F)
-    regions = regions_on(desc, extras, mesh.V, mesh.hash, "sphere3")
+    regions = regions_on(desc, extras, mesh.V, mesh.hash, "sphere3", "m.safetensors")
     assert (V[regions["right"], 0] > 0.28).all() and (V[regions["left"], 0] < -0.28).all()
     assert len(regions["right"]) > 2 * len(extras["region.right"])
     X = predict(trained.path, other_sphere, work / "pred3.obj", z=np.concatenate(
@@ -958,9 +966,9 @@ def test_regions_on_returns_the_regions_in_code_order(trained, other_sphere):
     V, F = load_mesh(other_sphere)
     for mesh_V, hash_ in ((extras["source_vertices"], desc["mesh_hash"]), (V, mesh_hash(V, F))):
         for d, names in ((desc, ["left", "right"]), (swapped, ["right", "left"])):
-            regions = regions_on(d, extras, mesh_V, hash_, "sphere")
+            regions = regions_on(d, extras, mesh_V, hash_, "sphere", "m.safetensors")
             assert list(regions) == names
-    same = regions_on(swapped, extras, extras["source_vertices"], desc["mesh_hash"], "sphere")
+    same = regions_on(swapped, extras, extras["source_vertices"], desc["mesh_hash"], "sphere", "m.safetensors")
     np.testing.assert_array_equal(same["right"], extras["region.right"])
 
 
