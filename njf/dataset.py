@@ -61,6 +61,7 @@ hidden (``.000123.npz.*.tmp``) and never match the sample names.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -71,7 +72,7 @@ import numpy as np
 
 from . import files
 from .atomic import atomic_path, write_bytes_atomic
-from .errors import NJFError, OptionsError
+from .errors import MeshError, NJFError, OptionsError
 from .options import MAX_NAME, check_keys, is_integer, is_name, is_number_list
 
 FORMAT = "njf-dataset"
@@ -576,6 +577,16 @@ class Dataset:
             return None
         return (f"{self.path}: {done:,} of its {self.count:,} samples are finished, {self.count - done:,} not generated "
                 f"yet (rerun generate to finish them); using the {written:,} there")
+
+    @contextlib.contextmanager
+    def patch_of(self, k: int):
+        """Around the preparation of sample ``k``'s patch (``uv`` sets): its mesh problems are said as the sample
+        file's (they read ``mesh: 292 zero-area faces; ...``, naming no file)."""
+        try:
+            yield
+        except MeshError as e:
+            raise DatasetError(f"{sample_path(self.path, k)}: corrupt sample (its patch: "
+                               f"{str(e).removeprefix('mesh: ')})") from None
 
     def sample(self, k: int) -> dict[str, np.ndarray]:
         """Sample ``k``; :class:`DatasetError` names a missing or corrupt file.

@@ -514,7 +514,8 @@ def read_patches(dataset, indices, features: FeatureOptions, device: torch.devic
     for k in tqdm(indices, desc="preparing patches", disable=not progress, leave=False):
         sample = dataset.sample(k)
         scale = unit_scale(sample["V"])  # every patch at unit size (see njf.uvmodel)
-        mesh = prepare(scale * sample["V"], sample["F"], features)
+        with dataset.patch_of(k):
+            mesh = prepare(scale * sample["V"], sample["F"], features)
         target = scale * sample["UV"]
         meshes.append(mesh)
         losses.append(_Loss(mesh, device))

@@ -208,7 +208,8 @@ def evaluate_uv(model: NJF, description: dict, dataset, indices, progress: bool 
     per_sample, truth, flat, seconds, faces = [], [], [], 0.0, []
     for k in tqdm(indices, desc="evaluating", disable=not progress, leave=False):
         s = dataset.sample(k)
-        predictor = UVPredictor(model, description, s["V"], s["F"], align=False, points=s["points"])
+        with dataset.patch_of(k):
+            predictor = UVPredictor(model, description, s["V"], s["F"], align=False, points=s["points"])
         mesh = predictor.mesh
         predictor.predict()  # warm-up: first-call allocations stay out of the timing
         t = time.perf_counter()

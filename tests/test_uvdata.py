@@ -455,3 +455,31 @@ def test_uv_samples_without_extent_or_beyond_float32_are_refused(uv_set, tmp_pat
         assert str(err.value) == f"{path}: corrupt sample ({problem})"
     np.savez(path, **good)
     assert np.array_equal(data.sample(k)["UV"], good["UV"])
+
+
+def test_a_patch_that_cannot_be_solved_on_is_named_by_its_sample(uv_set, tmp_path):
+    """A patch whose vertices lie on a line has only zero-area triangles: training and evaluation said
+    ``mesh: 292 zero-area faces; ...``, naming no file."""
+    from njf.evaluate import evaluate
+    from njf.train import train
+
+    out = tmp_path / "set"
+    shutil.copytree(uv_set[0], out)
+    data = Dataset(out)
+    k = int(data.indices()[0])
+    path = sample_path(out, k)
+    with np.load(path) as archive:
+        good = {name: archive[name] for name in archive.files}
+    t = np.linspace(0.0, 1.0, len(good["V"]))
+    np.savez(path, **{**good, "V": np.stack([t, 2 * t, 0.5 * t], axis=1)})
+    expected = rf"^{path}: corrupt sample \(its patch: \d+ zero-area faces; "
+    with pytest.raises(DatasetError, match=expected):
+        train(out, tmp_path / "uv.safetensors", {"wks_dim": 8, "n_eigen": 16, "hidden": 32, "layers": 2,
+                                                 "epochs": 1, "val": 0.0}, progress=False)
+    assert not (tmp_path / "uv.safetensors").exists()
+    np.savez(path, **good)
+    model = train(out, tmp_path / "uv.safetensors", {"wks_dim": 8, "n_eigen": 16, "hidden": 32, "layers": 2,
+                                                     "epochs": 1, "val": 0.0}, progress=False).path
+    np.savez(path, **{**good, "V": np.stack([t, 2 * t, 0.5 * t], axis=1)})
+    with pytest.raises(DatasetError, match=expected):
+        evaluate(model, out)
