@@ -26,14 +26,14 @@ import numpy as np
 import polyscope as ps
 
 from njf.errors import OptionsError
-from njf.options import check_keys, finite_number, finite_numbers, shown
+from njf.options import FLOAT32_MAX, check_keys, finite_number, finite_numbers, shown
 
 from .camera import box_corners, fit_view
 
 #: Polyscope view-JSON keys that are not part of a view (restoring them would resize the window).
 _WINDOW_KEYS = ("windowWidth", "windowHeight")
 #: polyscope's camera is float32: larger coordinates would become infinite there.
-_LIMIT = float(np.finfo(np.float32).max)
+_LIMIT = FLOAT32_MAX
 _VIEW_KEYS = ("polyscope", "eye", "target", "direction", "fov")
 #: The names in polyscope's view JSON (polyscope 2.x, ``ps.get_view_as_json``).
 _POLYSCOPE_NAMES = ("frontDir", "navigateStyle", "projectionMode", "upDir", "viewRelativeMode")

@@ -46,7 +46,7 @@ from .errors import ModelFileError, NJFError, OptionsError
 from .features import FeatureOptions, point_code_problem
 from .files import NotARegularFile, parse_json, regular_size
 from .model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder
-from .options import (MAX_NAME, check_keys, is_finite_number, is_integer, is_name, is_number_list, options_from_dict,
+from .options import (FLOAT32_MAX, MAX_NAME, check_keys, is_finite_number, is_integer, is_name, is_number_list, options_from_dict,
                       shown)
 
 FORMAT = "njf-model"
@@ -224,14 +224,14 @@ def _check_code(path: Path, z, z_dim: int) -> None:
     key, what = ("handles", "handles") if kind == "handles" else ("parameters", "pose parameters")
     items = z.get(key) if isinstance(z.get(key), list) else []
     if kind == "handles":
-        ok = all(isinstance(h, dict) and is_name(h.get("name")) and is_number_list(h.get("rest"), 3)
+        ok = all(isinstance(h, dict) and is_name(h.get("name")) and is_number_list(h.get("rest"), 3, FLOAT32_MAX)
                  for h in items)
-        size, shape = 3 * len(items), "{name, rest: [x, y, z]}"
+        size, shape = 3 * len(items), "{name, rest: [x, y, z]} (numbers finite in float32)"
     else:
         ok = all(isinstance(p, dict) and is_name(p.get("name"))
-                 and all(is_finite_number(p.get(k)) for k in ("min", "max", "default"))
+                 and all(is_finite_number(p.get(k), FLOAT32_MAX) for k in ("min", "max", "default"))
                  and p["min"] <= p["default"] <= p["max"] for p in items)
-        size, shape = len(items), "{name, min <= default <= max}"
+        size, shape = len(items), "{name, min <= default <= max} (numbers finite in float32)"
     if not (items and ok) or len({item["name"] for item in items}) != len(items):
         raise ModelFileError(f"{path}: broken {kind} description in the model file ('z.{key}' must be a non-empty "
                              f"list of {shape} with distinct names of 1 to {MAX_NAME} printable characters)")

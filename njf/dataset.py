@@ -73,7 +73,7 @@ import numpy as np
 from . import files
 from .atomic import atomic_path, write_bytes_atomic
 from .errors import MeshError, NJFError, OptionsError
-from .options import MAX_NAME, check_keys, is_integer, is_name, is_number_list
+from .options import FLOAT32_MAX, MAX_NAME, check_keys, is_integer, is_name, is_number_list
 
 FORMAT = "njf-dataset"
 VERSION = 1
@@ -396,13 +396,13 @@ def _check_z_spec(path: Path, z, kind: str) -> None:
     except OptionsError as e:
         raise DatasetError(f"{path}: corrupt 'z' entry ({str(e).removeprefix('z: ')})") from None
     if z["kind"] == "handles":
-        ok = all(is_number_list(h["rest"], 3) and isinstance(h["region"], list) and h["region"]
+        ok = all(is_number_list(h["rest"], 3, FLOAT32_MAX) and isinstance(h["region"], list) and h["region"]
                  and all(is_integer(i) and i >= 0 for i in h["region"]) for h in items)
-        what = "each handle needs a 3D 'rest' and a non-empty 'region' of vertex indices"
+        what = "each handle needs a 3D 'rest' (numbers finite in float32) and a non-empty 'region' of vertex indices"
     else:
-        ok = all(is_number_list([p["min"], p["default"], p["max"]], 3) and p["min"] <= p["default"] <= p["max"]
-                 for p in items)
-        what = "each parameter needs numbers min <= default <= max"
+        ok = all(is_number_list([p["min"], p["default"], p["max"]], 3, FLOAT32_MAX)
+                 and p["min"] <= p["default"] <= p["max"] for p in items)
+        what = "each parameter needs numbers min <= default <= max, finite in float32"
     if not ok or not all(is_name(i["name"]) for i in items) or len({i["name"] for i in items}) != len(items):
         raise DatasetError(f"{path}: corrupt 'z' entry ({what}, and distinct printable names of 1 to {MAX_NAME} "
                            "characters)")

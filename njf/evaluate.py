@@ -53,7 +53,7 @@ from .inference import Predictor, finite_prediction, outside_compilation
 from .metrics import distortion_stats, inverted_3d, l2_j, l2_n, l2_v
 from .model import NJF, JacobianMLP
 from .operators import bbox_diagonal
-from .options import check_keys, finite_number, finite_numbers, options_from_dict
+from .options import FLOAT32_MAX, check_keys, finite_number, finite_numbers, options_from_dict
 from .preprocess import PreparedMesh, prepare
 
 DISTORTION_THRESHOLD = 10.0
@@ -470,7 +470,6 @@ def _code_meaning(z_spec: dict) -> tuple[str, tuple[str, ...]]:
 
 
 #: The largest code value: the model computes in float32.
-_FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def _numbers(value, count: int, what: str) -> np.ndarray:
@@ -480,8 +479,8 @@ def _numbers(value, count: int, what: str) -> np.ndarray:
     """
     if count == 1:
         one = value[0] if isinstance(value, list) and len(value) == 1 else value
-        return np.array([finite_number(one, what, _FLOAT32_MAX)])
-    return np.array(finite_numbers(value, count, what, _FLOAT32_MAX))
+        return np.array([finite_number(one, what, FLOAT32_MAX)])
+    return np.array(finite_numbers(value, count, what, FLOAT32_MAX))
 
 
 def code_from(z_spec: dict, z_dim: int, z=None, handles: dict | None = None, pose: dict | None = None) -> np.ndarray:
@@ -530,7 +529,7 @@ def code_from(z_spec: dict, z_dim: int, z=None, handles: dict | None = None, pos
             if not isinstance(pose, dict):
                 raise NJFError(f"--pose must be a JSON object mapping parameter names to numbers, got {pose!r}")
             check_keys(pose, names, "--pose", "pose parameter")
-            values |= {name: finite_number(v, f"--pose {name!r}", _FLOAT32_MAX) for name, v in pose.items()}
+            values |= {name: finite_number(v, f"--pose {name!r}", FLOAT32_MAX) for name, v in pose.items()}
         return np.array([values[name] for name in names])
     raise NJFError("this model takes a raw code: give --z")
 

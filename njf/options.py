@@ -115,6 +115,9 @@ def is_number_list(value, count: int, limit: float = math.inf) -> bool:
     return isinstance(value, list) and len(value) == count and all(is_finite_number(v, limit) for v in value)
 
 
+#: The largest float32 (numbers the networks compute in): codes, rest positions and views beyond it are refused.
+FLOAT32_MAX = 3.4028234663852886e38
+
 #: Runs of this many digits or more are shortened in messages (``--count`` given 400 nines echoed them all).
 LONG_NUMBER = 32
 

@@ -415,6 +415,9 @@ MODEL_CASES = {
                     dict(description=lambda d: {**d, "colour": "red"})),
     "unknown_handle_key": ("broken handles description in the model file (handle 'left': unknown key(s) 'color'; "
                            "valid keys are name, rest)", _handle_with(color="red")),
+    # a rest of 1e300 made every code "not finite in float32", blaming the code, not the file
+    "rest_beyond_float32": ("'z.handles' must be a non-empty list of {name, rest: [x, y, z]} (numbers finite in "
+                            "float32)", _handle_with(rest=[1e300, 0.0, 0.0])),
 }
 
 
@@ -898,6 +901,9 @@ def _dataset_variants(data: Path, root: Path) -> dict[str, tuple[Path, str, str]
                              "dataset.json", "not readable JSON"),
         "description_a_pipe": (lambda p: (p / "dataset.json").unlink() or os.mkfifo(p / "dataset.json"),
                                "dataset.json", "not a regular file (a named pipe)"),
+        "rest_beyond_float32": ({**spec, "z": {"kind": "handles", "handles": [{**handles[0], "rest": [1e300, 0, 0]},
+                                                                              handles[1]]}},
+                                "dataset.json", "a 3D 'rest' (numbers finite in float32)"),
         "rest_not_3d": ({**spec, "z": {"kind": "handles", "handles": [{**handles[0], "rest": [0, 0]}, handles[1]]}},
                         "dataset.json", "corrupt 'z' entry"),
         # unknown keys: training copied them into the model file, which its reader refused after the first epoch
