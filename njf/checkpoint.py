@@ -45,6 +45,7 @@ from .dataset import KINDS as DATASET_KINDS, Z_ITEMS
 from .errors import ModelFileError, NJFError, OptionsError
 from .features import FeatureOptions, point_code_problem
 from .files import NotARegularFile, parse_json, regular_size
+from .mesh import solve_blockers
 from .model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder
 from .options import (FLOAT32_MAX, MAX_NAME, check_keys, is_finite_number, is_integer, is_name, is_number_list, options_from_dict,
                       shown)
@@ -386,11 +387,17 @@ def training_mesh(path, extras: dict[str, np.ndarray], remedy: str) -> tuple[np.
     Raises
     ------
     ModelFileError
-        ``"<path>: the model file holds no training mesh; <remedy>"`` (UV models hold none).
+        ``"<path>: the model file holds no training mesh; <remedy>"`` (UV models hold none), or one that
+        cannot be solved on (zero-area or duplicate faces, non-finite or unreferenced vertices).
     """
     if "source_vertices" not in extras or "source_faces" not in extras:
         raise ModelFileError(f"{path}: the model file holds no training mesh; {remedy}")
-    return extras["source_vertices"].astype(np.float64), extras["source_faces"].astype(np.int64)
+    V, F = extras["source_vertices"].astype(np.float64), extras["source_faces"].astype(np.int64)
+    problems = solve_blockers(V, F)  # said as the file's: they read "mesh: 1 zero-area face; ..."
+    if problems:
+        raise ModelFileError(f"{path}: its training mesh (extra.source_vertices, extra.source_faces) has "
+                             f"{', '.join(problems)}; {remedy}")
+    return V, F
 
 
 def load_model(path, z_dim: int | None = None, device: str = "cpu") -> tuple[NJF, dict, dict[str, np.ndarray]]:

@@ -432,15 +432,26 @@ def check_solvable(V, F, name: str = "mesh") -> None:
     before anything is factorized, so arrays that bypassed :func:`load_checked`
     get the same one-line message instead of NaNs or a failed factorization.
     """
+    problems = solve_blockers(V, F, name)
+    if problems:
+        raise MeshError(f"{name}: {', '.join(problems)}; cannot build a Poisson system "
+                        "(repair the mesh first: njf.mesh.repair_mesh or `main.py check --repair`)")
+
+
+def solve_blockers(V, F, name: str = "mesh") -> list[str]:
+    """What :func:`check_solvable` refuses in ``(V, F)``, with counts (``["1 zero-area face"]``); empty if nothing.
+
+    Raises
+    ------
+    MeshError
+        ``V`` or ``F`` is not an array of the right shape.
+    """
     V, F = _as_mesh_arrays(V, F, name)
     Fr = F[_in_range(F, len(V))]
     counts = _element_counts(V, F, Fr)
-    report = MeshReport(name=name, n_vertices=len(V), n_faces=len(F), non_triangle_faces=0, **counts,
-                        nonmanifold_edges=0, nonmanifold_vertices=0, inconsistent_orientation=0, components=0,
-                        boundary_loops=0)
-    if report.blocking:
-        raise MeshError(f"{name}: {', '.join(report.blocking)}; cannot build a Poisson system "
-                        "(repair the mesh first: njf.mesh.repair_mesh or `main.py check --repair`)")
+    return MeshReport(name=name, n_vertices=len(V), n_faces=len(F), non_triangle_faces=0, **counts,
+                      nonmanifold_edges=0, nonmanifold_vertices=0, inconsistent_orientation=0, components=0,
+                      boundary_loops=0).blocking
 
 
 def repair_mesh(V, F) -> tuple[np.ndarray, np.ndarray, RepairReport]:

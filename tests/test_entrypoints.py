@@ -490,6 +490,22 @@ def test_regions_past_the_mesh_of_a_model_without_its_mesh_are_refused(model, da
     assert not (tmp_path / "p.obj").exists()
 
 
+def test_a_training_mesh_that_cannot_be_solved_on_is_the_model_files_problem(model, tmp_path, capsys, no_window):
+    """A degenerate face in a model's stored training mesh read ``mesh: 1 zero-area face; ...``, naming no file."""
+    def degenerate(t):
+        F = t["extra.source_faces"].clone()
+        F[0] = torch.stack([F[0, 0], F[0, 0], F[0, 1]])
+        return {**t, "extra.source_faces": F}
+
+    path = _edited(model, tmp_path / "m.safetensors", tensors=degenerate)
+    for what, argv in (("predict", ["predict", "--model", path, "--out", tmp_path / "p.obj"]),
+                       ("view", ["view", "--model", path, "--no-compile"])):
+        rc, err = run_main(argv, capsys)
+        line = assert_clean(rc, err, path.name, what)
+        assert rc == 2 and line.startswith(f"error: {path}: its training mesh (extra.source_vertices, "
+                                           "extra.source_faces) has 1 zero-area face; "), f"{what}: {line}"
+
+
 def test_a_model_without_feature_settings_is_refused_on_load(tmp_path, capsys):
     """The load check took a missing ``features`` entry for the defaults, which the shipped critter model has:
     predict then read the entry itself, a KeyError."""
