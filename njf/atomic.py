@@ -13,7 +13,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
-import tempfile
+import secrets
 from pathlib import Path
 
 from .errors import NJFError
@@ -60,13 +60,18 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None, exclusive: b
     try:
         _refuse_non_regular(path, target)
         target.parent.mkdir(parents=True, exist_ok=True)
-        # The temporary name is shortened: a destination name near the 255-byte limit is valid, ".name.XXXX.tmp" not.
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name[:100]}.",
-                                   suffix=suffix if suffix is not None else target.suffix + ".tmp", dir=target.parent)
-        os.close(fd)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; the result should be an ordinary file
+        for _ in range(100):
+            # Named before it exists (not tempfile.mkstemp, which names it after creating it): a signal, Ctrl+C or
+            # SIGTERM, arriving as the file is created cannot leave it behind unnamed (.MODEL.XXXX.safetensors.tmp
+            # was left once in CI). Mode 0o666 less the umask, an ordinary file's (mkstemp makes 0o600).
+            tmp = _temporary_name(target, suffix if suffix is not None else target.suffix + ".tmp")
+            try:
+                os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+                break
+            except FileExistsError:  # another writer's temporary file: not ours to remove
+                tmp = None
+        else:
+            raise FileExistsError(errno.EEXIST, "no free temporary file name", str(target.parent))
         yield Path(tmp)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
@@ -88,6 +93,12 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None, exclusive: b
                 reason = blocker
             raise WriteError(f"{path}: cannot write ({reason})") from None
         raise
+
+
+def _temporary_name(target: Path, suffix: str) -> str:
+    """A fresh temporary file name beside ``target``, shortened: a destination name near the 255-byte limit is
+    valid, ``.name.XXXX.tmp`` not."""
+    return str(target.parent / f".{target.name[:100]}.{secrets.token_hex(6)}{suffix}")
 
 
 def file_in_the_way(folder: Path) -> str | None:

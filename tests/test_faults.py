@@ -439,14 +439,14 @@ def _disk_full(monkeypatch):
 
 def _read_only(monkeypatch, folder: Path):
     """Creating a file in ``folder`` fails as in a read-only folder."""
-    real = atomic.tempfile.mkstemp
+    real = atomic.os.open
 
-    def mkstemp(*args, dir=None, **kwargs):
-        if dir is not None and Path(dir).resolve() == folder.resolve():
-            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(Path(dir) / kwargs.get("prefix", "")))
-        return real(*args, dir=dir, **kwargs)
+    def open_(path, flags, *args, **kwargs):
+        if flags & os.O_CREAT and Path(path).parent.resolve() == folder.resolve():
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
+        return real(path, flags, *args, **kwargs)
 
-    monkeypatch.setattr(atomic.tempfile, "mkstemp", mkstemp)
+    monkeypatch.setattr(atomic.os, "open", open_)
 
 
 @pytest.fixture(scope="module")
@@ -538,6 +538,25 @@ def test_every_writer_leaves_an_ordinary_file_under_the_umask(small, tmp_path):
             os.umask(previous)
         assert {name: stat.S_IMODE(os.stat(path).st_mode) for name, (path, _) in writers.items()} == \
             {name: mode for name in writers}, oct(mask)
+
+
+def test_an_interrupt_as_the_temporary_file_is_created_leaves_nothing(tmp_path, monkeypatch):
+    """tempfile.mkstemp creates its file before it returns the name: a SIGTERM arriving in between (seen once in CI,
+    a train killed while it wrote its model) left ``.killed.safetensors.XXXX.safetensors.tmp`` behind unnamed."""
+    real = os.open
+
+    def open_then_interrupted(path, flags, *args, **kwargs):
+        fd = real(path, flags, *args, **kwargs)
+        if flags & os.O_EXCL and os.path.basename(path).startswith(".m.safetensors."):
+            os.close(fd)
+            raise KeyboardInterrupt  # what Ctrl+C, or SIGTERM through njf.cli, raises just after the file exists
+        return fd
+
+    monkeypatch.setattr(atomic.os, "open", open_then_interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        atomic.write_bytes_atomic(tmp_path / "m.safetensors", b"weights")
+    monkeypatch.undo()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
 def test_a_file_where_a_folder_should_be_is_named(tmp_path):
