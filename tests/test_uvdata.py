@@ -432,18 +432,23 @@ def test_reader_checks_uv_files(uv_set, tmp_path):
             Dataset(out)
 
 
-def test_uv_samples_without_extent_or_beyond_float32_are_refused(uv_set, tmp_path):
-    """A patch with all its vertices at one point ended ``eval`` and ``train`` in a ``ZeroDivisionError`` (scaling it
-    to unit size, njf.uvmodel.unit_scale); a UV map of 1e300 (finite in float64, not in the float32 training keeps)
-    made ``eval --json`` print ``NaN``, and a map collapsed to a point an infinite L2-V. Each is refused when the
-    sample is read, naming its file."""
+def _a_copy_and_its_first_sample(uv_set, tmp_path):
+    """A copy of ``uv_set``: ``(folder, Dataset, k, sample file, arrays)`` of its first sample."""
     out = tmp_path / "set"
     shutil.copytree(uv_set[0], out)
     data = Dataset(out)
     k = int(data.indices()[0])
     path = sample_path(out, k)
     with np.load(path) as archive:
-        good = {name: archive[name] for name in archive.files}
+        return out, data, k, path, {name: archive[name] for name in archive.files}
+
+
+def test_uv_samples_without_extent_or_beyond_float32_are_refused(uv_set, tmp_path):
+    """A patch with all its vertices at one point ended ``eval`` and ``train`` in a ``ZeroDivisionError`` (scaling it
+    to unit size, njf.uvmodel.unit_scale); a UV map of 1e300 (finite in float64, not in the float32 training keeps)
+    made ``eval --json`` print ``NaN``, and a map collapsed to a point an infinite L2-V. Each is refused when the
+    sample is read, naming its file."""
+    out, data, k, path, good = _a_copy_and_its_first_sample(uv_set, tmp_path)
     huge = good["UV"].copy()
     huge[0, 0] = 1e300
     for name, value, problem in (("V", np.full_like(good["V"], 0.5), "V with all vertices at one point"),
@@ -463,23 +468,17 @@ def test_a_patch_that_cannot_be_solved_on_is_named_by_its_sample(uv_set, tmp_pat
     from njf.evaluate import evaluate
     from njf.train import train
 
-    out = tmp_path / "set"
-    shutil.copytree(uv_set[0], out)
-    data = Dataset(out)
-    k = int(data.indices()[0])
-    path = sample_path(out, k)
-    with np.load(path) as archive:
-        good = {name: archive[name] for name in archive.files}
+    out, _, _, path, good = _a_copy_and_its_first_sample(uv_set, tmp_path)
     t = np.linspace(0.0, 1.0, len(good["V"]))
-    np.savez(path, **{**good, "V": np.stack([t, 2 * t, 0.5 * t], axis=1)})
+    on_a_line = {**good, "V": np.stack([t, 2 * t, 0.5 * t], axis=1)}
+    options = {"wks_dim": 8, "n_eigen": 16, "hidden": 32, "layers": 2, "epochs": 1, "val": 0.0}
+    np.savez(path, **on_a_line)
     expected = rf"^{path}: corrupt sample \(its patch: \d+ zero-area faces; "
     with pytest.raises(DatasetError, match=expected):
-        train(out, tmp_path / "uv.safetensors", {"wks_dim": 8, "n_eigen": 16, "hidden": 32, "layers": 2,
-                                                 "epochs": 1, "val": 0.0}, progress=False)
+        train(out, tmp_path / "uv.safetensors", options, progress=False)
     assert not (tmp_path / "uv.safetensors").exists()
     np.savez(path, **good)
-    model = train(out, tmp_path / "uv.safetensors", {"wks_dim": 8, "n_eigen": 16, "hidden": 32, "layers": 2,
-                                                     "epochs": 1, "val": 0.0}, progress=False).path
-    np.savez(path, **{**good, "V": np.stack([t, 2 * t, 0.5 * t], axis=1)})
+    model = train(out, tmp_path / "uv.safetensors", options, progress=False).path
+    np.savez(path, **on_a_line)
     with pytest.raises(DatasetError, match=expected):
         evaluate(model, out)
