@@ -62,7 +62,7 @@ import numpy as np
 
 from njf.atomic import write_bytes_atomic
 from njf.errors import NJFError, OptionsError
-from njf.files import read_json, typed_path, what_it_is
+from njf.files import read_json, typed_path, what_is_at
 from njf.options import check_keys, finite_number, finite_numbers, one_of, options_from_dict
 
 from . import ROOT, overlays
@@ -283,20 +283,11 @@ def _file(value, folder: Path, what: str) -> Path:
     if not isinstance(value, str) or not value:
         raise OptionsError(f"{what} must be a file name, got {value!r}")
     path = (folder / value).resolve()
-    if (kind := _what(path)) is not None:  # a folder or /dev/zero read as "no such file"
+    if (kind := what_is_at(path)) is not None:  # a folder or /dev/zero read as "no such file"
         raise OptionsError(f"{what}: {value} is {kind}, not a file (looked for {path})")
     if not path.is_file():
         raise OptionsError(f"{what}: no such file {value} (looked for {path})")
     return path
-
-
-def _what(path: Path) -> str | None:
-    """What stands at ``path`` if it is not a regular file (``"a directory"``, ``"a named pipe"``), ``None`` if
-    nothing does (or a regular file)."""
-    try:
-        return what_it_is(path.stat().st_mode)
-    except OSError:
-        return None
 
 
 def _mesh(d, folder: Path) -> MeshSource:
@@ -552,7 +543,7 @@ def load_preset(path_or_name) -> Preset:
         One line naming the file and the problem.
     """
     path = preset_file(path_or_name)
-    if (what := _what(path)) is not None:  # a named pipe read as "no such preset"
+    if (what := what_is_at(path)) is not None:  # a named pipe read as "no such preset"
         raise NJFError(f"{path}: not a preset file ({what})")
     if not path.is_file():
         shipped = sorted(p.name for p in PRESETS.iterdir() if (p / FILE_NAME).is_file()) if PRESETS.is_dir() else []

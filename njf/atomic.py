@@ -17,7 +17,7 @@ import secrets
 from pathlib import Path
 
 from .errors import NJFError
-from .files import what_it_is
+from .files import what_is_at
 
 
 class WriteError(NJFError, OSError):
@@ -107,7 +107,7 @@ def file_in_the_way(folder: Path) -> str | None:
     for candidate in (folder, *folder.parents):
         if candidate.exists():
             return None if candidate.is_dir() else \
-                f"{candidate} is {what_it_is(os.stat(candidate).st_mode) or 'a file'}, not a folder"
+                f"{candidate} is {what_is_at(candidate) or 'a file'}, not a folder"
     return None
 
 
@@ -142,10 +142,9 @@ def check_destination(path: str | os.PathLike, folder: bool = False) -> None:
 def _refuse_non_regular(path: Path, target: Path) -> None:
     """:class:`WriteError` naming ``path`` if ``target`` (``path`` or its link's target) exists and is not a
     regular file (a folder, a device, a named pipe)."""
-    with contextlib.suppress(FileNotFoundError, NotADirectoryError):
-        kind = what_it_is(os.stat(target).st_mode)
-        if kind is not None:
-            raise WriteError(f"{path}: cannot write (it is {kind}, not a regular file)")
+    kind = what_is_at(target)
+    if kind is not None:
+        raise WriteError(f"{path}: cannot write (it is {kind}, not a regular file)")
 
 
 def _link_new(tmp: Path, target: Path) -> None:

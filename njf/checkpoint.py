@@ -311,8 +311,9 @@ def _training_problem(training) -> str | None:
 
 def _check_shapes(path: Path, desc: dict, f) -> None:
     """Compare the file's ``model.*`` tensors with those the description implies, allocating nothing."""
-    stored = {n: tuple(f.get_slice(n).get_shape()) for n in f.keys() if n.startswith("model.")}
-    _check_dtypes(path, {n: dtype for n in stored if (dtype := f.get_slice(n).get_dtype()) != WEIGHT_DTYPE})
+    slices = {n: f.get_slice(n) for n in f.keys() if n.startswith("model.")}
+    stored = {n: tuple(s.get_shape()) for n, s in slices.items()}
+    _check_dtypes(path, {n: dtype for n, s in slices.items() if (dtype := s.get_dtype()) != WEIGHT_DTYPE})
     if desc["n_layers"] > len(stored):  # every layer stores a weight: a larger count is an edit (and slow to build)
         raise ModelFileError(f"{path}: weights do not match the description (n_layers {desc['n_layers']}, but the "
                              f"file holds {len(stored)} weight tensors)")

@@ -378,14 +378,13 @@ Z_ITEMS = {"handles": ("handles", ("name", "rest", "region")), "pose": ("paramet
 
 def _check_z_spec(path: Path, z, kind: str) -> None:
     """Raise :class:`DatasetError` unless ``z`` is a valid ``"z"`` entry for a data set of ``kind``."""
-    entries = Z_ITEMS
-    expected = ("pointnet",) if kind == "uv" else tuple(entries)
+    expected = ("pointnet",) if kind == "uv" else tuple(Z_ITEMS)
     if not isinstance(z, dict) or z.get("kind") not in expected:
         raise DatasetError(f"{path}: corrupt 'z' entry (expected kind {' or '.join(map(repr, expected))})")
     if kind == "uv":
         _check_pointnet_spec(path, z)
         return
-    key, fields = entries[z["kind"]]
+    key, fields = Z_ITEMS[z["kind"]]
     items = z.get(key)
     if not isinstance(items, list) or not items or not all(isinstance(i, dict) and set(fields) == set(i)
                                                           for i in items):

@@ -469,9 +469,6 @@ def _code_meaning(z_spec: dict) -> tuple[str, tuple[str, ...]]:
     return z_spec.get("kind", "raw"), tuple(item["name"] for item in items)  # validated when the file was read
 
 
-#: The largest code value: the model computes in float32.
-
-
 def _numbers(value, count: int, what: str) -> np.ndarray:
     """``value`` (a number, or a list of ``count`` numbers) as a float64 array, or a one-line error.
 

@@ -130,6 +130,15 @@ def what_it_is(mode: int) -> str | None:
             "not a file")
 
 
+def what_is_at(path: str | os.PathLike) -> str | None:
+    """What stands at ``path`` (symbolic links followed) if it is not a regular file (``"a directory"``, ``"a named
+    pipe"``, see :func:`what_it_is`); ``None`` for a regular file, or where nothing can be found."""
+    try:
+        return what_it_is(os.stat(path).st_mode)
+    except OSError:
+        return None
+
+
 def _kind(mode: int) -> str | None:
     """Why a non-regular file cannot be read, or ``None`` for a regular file."""
     what = what_it_is(mode)

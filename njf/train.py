@@ -268,8 +268,21 @@ class Standardization:
         return {"mean": self.mean.tolist(), "std": self.std.tolist()}
 
     @classmethod
-    def from_json(cls, d: dict) -> "Standardization":
-        return cls(np.asarray(d["mean"], dtype=np.float64), np.asarray(d["std"], dtype=np.float64))
+    def from_json(cls, d) -> "Standardization":
+        """From :meth:`to_json`'s record.
+
+        Raises
+        ------
+        ValueError
+            ``d`` does not hold lists ``mean`` and ``std`` of as many numbers, ``std`` above 0 (a hand-edited
+            training state: a mean ``"x"`` was a traceback).
+        """
+        mean, std = (d.get("mean"), d.get("std")) if isinstance(d, dict) else (None, None)
+        n = len(mean) if isinstance(mean, list) else 0
+        if not (n and is_number_list(mean, n) and is_number_list(std, n) and all(v > 0 for v in std)):
+            raise ValueError("entry 'z_standardization' must hold lists 'mean' and 'std' of as many numbers, 'std' "
+                             f"above 0, got {shown(d)}")
+        return cls(np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64))
 
     def fold(self, model: NJF) -> NJF:
         """A copy of ``model`` taking raw codes: the first layer's ``W_z / std`` and ``b - W_z mean / std``."""
@@ -723,27 +736,16 @@ def _check_state(info) -> None:
         raise ValueError(f"entry 'plateau' must hold {', '.join(_PLATEAU)} (lr, min_lr and patience at least), "
                          f"got {shown(info['plateau'])}") from None
     _check_entries(plateau, _PLATEAU, "entry 'plateau'")
-    _check_standardization(info["z_standardization"])
+    if info["z_standardization"] is not None:
+        Standardization.from_json(info["z_standardization"])
     for i, group in enumerate(info["param_groups"]):
         _check_entries(group, _ADAM_GROUP, f"entry 'param_groups' item {i}")
     options_from_dict(TrainOptions, info["options"], "entry 'options'")
 
 
-def _check_standardization(record: dict | None) -> None:
-    """Raise ``ValueError`` unless ``record`` is ``None`` or a :meth:`Standardization.to_json` (its length is
-    checked against the data set's code by :func:`stored_standardization`)."""
-    if record is None:
-        return
-    mean, std = record.get("mean"), record.get("std")
-    n = len(mean) if isinstance(mean, list) else 0
-    if not (n and is_number_list(mean, n) and is_number_list(std, n) and all(v > 0 for v in std)):
-        raise ValueError("entry 'z_standardization' must hold lists 'mean' and 'std' of as many numbers, 'std' "
-                         f"above 0, got {shown(record)}")
-
-
 def stored_standardization(info: dict, z_dim: int | None) -> Standardization | None:
-    """The code standardization of a training state (:func:`read_state`), for a data set whose code has ``z_dim``
-    entries (``None``: a ``uv`` set's PointNet code, which has none).
+    """The code standardization of a training state (:func:`read_state`, which checked it), for a data set whose
+    code has ``z_dim`` entries (``None``: a ``uv`` set's PointNet code, which has none).
 
     Raises
     ------
