@@ -6,8 +6,9 @@ vertical field of view and the window size in pixels, with ``(0, 0)`` the top-le
 corner as in ImGui's mouse position. :func:`pick` finds what is under the mouse on
 screen (a sphere within a few pixels of its outline, the one nearest to the camera
 first); :class:`Drag` moves a grabbed handle in the plane through it facing the
-camera, or, with the depth modifier, towards or away from the camera. :func:`fit_view` places
-the camera so that a point set fills the part of the window that the panels leave free.
+camera, or, with the depth modifier, towards or away from the camera. :func:`label_anchors` says where the
+spheres' names go on screen, and :func:`fit_view` places the camera so that a point set fills the part of the
+window that the panels leave free.
 """
 from __future__ import annotations
 
@@ -113,6 +114,35 @@ def pick(camera: Camera, points: np.ndarray, radius: float, x: float, y: float, 
         return None
     k = int(np.flatnonzero(hit)[np.argmin(depth[hit])])
     return k if owners is None else int(owners[k])
+
+
+def label_anchors(camera: Camera, points: np.ndarray, radius: float, gap_px: float = 4.0
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Where the names of spheres go on screen: ``gap_px`` right of each sphere's outline, at its centre's height.
+
+    Parameters
+    ----------
+    camera : Camera
+    points : (k, 3) float
+        Sphere centres.
+    radius : float
+        Sphere radius (world units).
+    gap_px : float
+
+    Returns
+    -------
+    anchors : (k, 2) float
+        The left end of each name's line, vertically centred on it (pixels).
+    shown : (k,) bool
+        In front of the camera with its anchor inside the window (a sphere behind the camera projects
+        mirrored: its name would stand where it is not).
+    """
+    px, depth = camera.project(points)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        anchors = px + np.stack([radius / camera.pixel_size(depth) + gap_px, np.zeros(len(px))], axis=1)
+        shown = (depth > 0) & np.isfinite(anchors).all(axis=1) & (anchors >= 0).all(axis=1) \
+            & (anchors[:, 0] < camera.width) & (anchors[:, 1] < camera.height)
+    return anchors, shown
 
 
 class Drag:

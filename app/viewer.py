@@ -36,7 +36,7 @@ from njf.files import typed_path
 
 from . import overlays, views
 from .shaders import colormap_colors
-from .camera import Camera, Drag, fit_view, pick
+from .camera import Camera, Drag, fit_view, label_anchors, pick
 from .options import GROUND_TRUTH_LAYOUTS
 from .scene import UV_CHOICES, triangulations
 from .screenshots import ScreenshotSettings, save_screenshot, straight_alpha
@@ -51,6 +51,7 @@ _PANEL_MARGIN = 10  # pixels between the NJF panel and the window's right edge
 _POLYSCOPE_PANEL_WIDTH = 320
 _SURFACE_COLOR, _REGION_COLOR, _TRUTH_COLOR = (0.86, 0.82, 0.75), (0.55, 0.7, 0.95), (0.6, 0.85, 0.6)
 _HANDLE_COLOR, _SELECTED_COLOR = (0.15, 0.45, 0.95), (1.0, 0.55, 0.05)
+_NAME_COLOR = (1.0, 1.0, 1.0)
 _MESSAGE_COLORS = {ERROR: (1.0, 0.4, 0.35, 1.0), WARNING: (1.0, 0.8, 0.3, 1.0)}
 _INFO_COLOR = (0.9, 0.9, 0.9, 1.0)
 _UNTRAINED_COLOR = (1.0, 0.8, 0.3, 1.0)
@@ -125,6 +126,7 @@ class Viewer:
         self._picked: tuple[int, np.ndarray] | None = None  # the prediction's face clicked, barycentric point
         self._open_uv: str | None = None  # how meshes open (ViewerState.open_path's uv): like this scene
         self._triangulation = 0
+        self.handle_names = True  # each handle's name beside its sphere (the Handles section's checkbox)
         self.screenshots = ScreenshotSettings()
         self.mesh_folder, self.mesh_type = MESH_FOLDER, MESH_FILE_TYPES[0]  # what "Save mesh" writes
 
@@ -195,6 +197,7 @@ class Viewer:
         self._refit_on_resize()
         self._mouse()
         self._keys()
+        self._names()
         self._panel()
         self.state.stats.record("callback", time.perf_counter() - t)
 
@@ -348,6 +351,22 @@ class Viewer:
                 colors[state.selected] = _SELECTED_COLOR
             cloud.add_color_quantity("selection", colors, enabled=True)
             self._selected = state.selected
+
+    def _names(self) -> None:
+        """Each handle's name beside its sphere, behind the panels (the selected one in its colour); perspective
+        views only, like dragging (:class:`app.camera.Camera` is a perspective camera)."""
+        state = self.state
+        if not (self.handle_names and state.mode == "handles" and state.scene.handles) \
+                or ps.get_view_projection_mode() != "perspective":
+            return
+        anchors, shown = label_anchors(camera(), state.targets, state.options.handle_radius * self._scene.diagonal)
+        draw, half = psim.GetBackgroundDrawList(), 0.5 * psim.GetTextLineHeight()
+        for i in np.flatnonzero(shown):
+            x, y = anchors[i, 0], anchors[i, 1] - half
+            name = state.scene.handles[i].name
+            color = _SELECTED_COLOR if i == state.selected else _NAME_COLOR
+            draw.AddText((x + 1.0, y + 1.0), psim.GetColorU32((0.0, 0.0, 0.0, 0.8)), name)  # a shadow, legible on white
+            draw.AddText((x, y), psim.GetColorU32((*color, 1.0)), name)
 
     def _sync_truth(self) -> None:
         """Show the ground truth beside the prediction (its left end a fifth of the rest shape's width right of
@@ -584,6 +603,7 @@ class Viewer:
             return
         psim.TextWrapped("Drag a sphere (or its blue region) to move it; hold Shift to move it towards or away "
                          "from you.")
+        _, self.handle_names = psim.Checkbox("names in the view", self.handle_names)
         for i, h in enumerate(state.scene.handles):
             if psim.RadioButton(f"{h.name}##select{i}", state.selected == i):
                 state.select(i)

@@ -5,7 +5,7 @@ import numpy as np
 
 import pytest
 
-from app.camera import MIN_BAND_PX, Camera, Drag, fit_view, pick
+from app.camera import MIN_BAND_PX, Camera, Drag, fit_view, label_anchors, pick
 from njf.shapes import critter
 
 
@@ -33,6 +33,18 @@ def test_project_and_ray_agree():
         d = (p - CAM.position) / np.linalg.norm(p - CAM.position)
         np.testing.assert_allclose(CAM.ray(x, y), d, atol=1e-12)
     np.testing.assert_allclose(CAM.project(np.zeros(3))[0], [[640.0, 400.0]], atol=1e-9)  # looks at the origin
+
+
+def test_a_name_stands_right_of_its_spheres_outline_and_only_in_view():
+    r = 0.05
+    inside = np.array([[0.1, 0.2, 0.0], [-0.3, 0.0, 0.4]])
+    behind = CAM.position - 1.0 * CAM.look  # would project mirrored onto the window
+    beyond = CAM.position + 1.0 * CAM.look + 10.0 * np.cross(CAM.look, [0.0, 1.0, 0.0])  # off the window's side
+    anchors, shown = label_anchors(CAM, np.vstack([inside, behind, beyond]), r, gap_px=4.0)
+    assert shown.tolist() == [True, True, False, False]
+    px, depth = CAM.project(inside)
+    np.testing.assert_allclose(anchors[:2, 1], px[:, 1], atol=1e-9)  # at the centre's height
+    np.testing.assert_allclose(anchors[:2, 0] - px[:, 0], CAM._focal * r / depth + 4.0, atol=1e-9)
 
 
 def test_pick_takes_the_nearest_sphere_under_the_mouse():

@@ -19,6 +19,7 @@ ps = pytest.importorskip("polyscope")
 psim = pytest.importorskip("polyscope.imgui")
 
 from app import overlays, viewer  # noqa: E402
+from app.camera import label_anchors  # noqa: E402
 from app.scene import inference_options, open_scene  # noqa: E402
 from app.state import ERROR, ViewerState  # noqa: E402
 from njf.shapes import critter  # noqa: E402
@@ -244,6 +245,40 @@ def test_the_overlay_panel_draws_its_colorbar_with_the_range_and_unit(app, monke
     state.set_overlay(None)
     state.wait()
     ticks(1)
+
+
+def test_each_handle_is_named_beside_its_sphere(app, monkeypatch):
+    """The spheres of six handles looked alike: only the panel said which was which."""
+    state, v = app
+    texts = []
+    real_list = psim.GetBackgroundDrawList
+
+    class Recorder:
+        def __init__(self):
+            self.real = real_list()
+
+        def AddText(self, pos, col, text):
+            texts.append((pos, psim.ColorConvertU32ToFloat4(col), text))
+            self.real.AddText(pos, col, text)
+
+    monkeypatch.setattr(psim, "GetBackgroundDrawList", Recorder)
+    state.select(2)
+    ticks(1)
+    names = [h.name for h in state.scene.handles]
+    anchors, shown = label_anchors(viewer.camera(), state.targets, state.options.handle_radius * state.scene.diagonal)
+    assert shown.all()
+    half = 0.5 * psim.GetTextLineHeight()
+    drawn = texts[1::2]  # each name after its shadow
+    assert [t for _, _, t in drawn] == names and [t for _, _, t in texts[0::2]] == names
+    for (pos, color, _), anchor in zip(drawn, anchors):
+        assert pos == pytest.approx((anchor[0], anchor[1] - half), abs=1e-3)
+    colors = [viewer._SELECTED_COLOR if i == 2 else viewer._NAME_COLOR for i in range(len(names))]
+    assert [c[:3] for _, c, _ in drawn] == [pytest.approx(c, abs=1 / 255) for c in colors]  # the selected one orange
+    texts.clear()
+    v.handle_names = False
+    ticks(1)
+    assert texts == []
+    v.handle_names = True
 
 
 def test_shift_drag_moves_in_depth_and_ctrl_z_undoes(app):
