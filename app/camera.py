@@ -7,7 +7,7 @@ corner as in ImGui's mouse position. :func:`pick` finds what is under the mouse 
 screen (a sphere within a few pixels of its outline, the one nearest to the camera
 first); :class:`Drag` moves a grabbed handle in the plane through it facing the
 camera, or, with the depth modifier, towards or away from the camera. :func:`label_anchors` says where the
-spheres' names go on screen, and :func:`fit_view` places the camera so that a point set fills the part of the
+spheres' names go on screen (:func:`spread_labels` keeps them apart), and :func:`fit_view` places the camera so that a point set fills the part of the
 window that the panels leave free.
 """
 from __future__ import annotations
@@ -143,6 +143,26 @@ def label_anchors(camera: Camera, points: np.ndarray, radius: float, gap_px: flo
         shown = (depth > 0) & np.isfinite(anchors).all(axis=1) & (anchors >= 0).all(axis=1) \
             & (anchors[:, 0] < camera.width) & (anchors[:, 1] < camera.height)
     return anchors, shown
+
+
+def spread_labels(corners: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """Top-left corners ``(k, 2)`` of text boxes ``sizes`` ``(k, 2)`` (pixels), moved down until none overlaps another.
+
+    Boxes are placed from the top of the screen down; one that overlaps a placed box moves just below it (the
+    names of a zoomed-out critter's feet were drawn over each other). A box that overlaps nothing stays.
+    """
+    placed = np.array(corners, dtype=np.float64)
+    order = np.lexsort((placed[:, 0], placed[:, 1]))
+    for n, i in enumerate(order):
+        moved = True
+        while moved:
+            moved = False
+            for j in order[:n]:
+                if (placed[j, 0] - sizes[i, 0] < placed[i, 0] < placed[j, 0] + sizes[j, 0]
+                        and placed[j, 1] - sizes[i, 1] < placed[i, 1] < placed[j, 1] + sizes[j, 1]):
+                    placed[i, 1] = placed[j, 1] + sizes[j, 1]
+                    moved = True
+    return placed
 
 
 class Drag:

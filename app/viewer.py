@@ -36,7 +36,7 @@ from njf.files import typed_path
 
 from . import overlays, views
 from .shaders import colormap_colors
-from .camera import Camera, Drag, fit_view, label_anchors, pick
+from .camera import Camera, Drag, fit_view, label_anchors, pick, spread_labels
 from .options import GROUND_TRUTH_LAYOUTS
 from .scene import UV_CHOICES, triangulations
 from .screenshots import ScreenshotSettings, save_screenshot, straight_alpha
@@ -360,10 +360,12 @@ class Viewer:
                 or ps.get_view_projection_mode() != "perspective":
             return
         anchors, shown = label_anchors(camera(), state.targets, state.options.handle_radius * self._scene.diagonal)
-        draw, half = psim.GetBackgroundDrawList(), 0.5 * psim.GetTextLineHeight()
-        for i in np.flatnonzero(shown):
-            x, y = anchors[i, 0], anchors[i, 1] - half
-            name = state.scene.handles[i].name
+        shown = np.flatnonzero(shown)
+        names = [state.scene.handles[i].name for i in shown]
+        sizes = np.array([psim.CalcTextSize(name) for name in names]).reshape(-1, 2)
+        corners = spread_labels(anchors[shown] - np.stack([np.zeros(len(shown)), 0.5 * sizes[:, 1]], axis=1), sizes)
+        draw = psim.GetBackgroundDrawList()
+        for i, name, (x, y) in zip(shown, names, corners):
             color = _SELECTED_COLOR if i == state.selected else _NAME_COLOR
             draw.AddText((x + 1.0, y + 1.0), psim.GetColorU32((0.0, 0.0, 0.0, 0.8)), name)  # a shadow, legible on white
             draw.AddText((x, y), psim.GetColorU32((*color, 1.0)), name)

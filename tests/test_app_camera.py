@@ -5,7 +5,7 @@ import numpy as np
 
 import pytest
 
-from app.camera import MIN_BAND_PX, Camera, Drag, fit_view, label_anchors, pick
+from app.camera import MIN_BAND_PX, Camera, Drag, fit_view, label_anchors, pick, spread_labels
 from njf.shapes import critter
 
 
@@ -45,6 +45,18 @@ def test_a_name_stands_right_of_its_spheres_outline_and_only_in_view():
     px, depth = CAM.project(inside)
     np.testing.assert_allclose(anchors[:2, 1], px[:, 1], atol=1e-9)  # at the centre's height
     np.testing.assert_allclose(anchors[:2, 0] - px[:, 0], CAM._focal * r / depth + 4.0, atol=1e-9)
+
+
+def test_overlapping_names_move_down_until_none_overlaps():
+    corners = np.array([[0.0, 0.0], [10.0, 5.0], [100.0, 0.0], [12.0, 9.0], [5.0, 60.0]])
+    sizes = np.tile([40.0, 14.0], (5, 1))
+    placed = spread_labels(corners, sizes)
+    # the second and fourth overlapped the first: each moves just below the boxes above it, x kept
+    np.testing.assert_array_equal(placed, [[0, 0], [10, 14], [100, 0], [12, 28], [5, 60]])
+    for i in range(5):
+        for j in range(i):
+            apart = (np.abs(placed[i] - placed[j]) >= sizes[0]).any()
+            assert apart, (i, j)
 
 
 def test_pick_takes_the_nearest_sphere_under_the_mouse():
