@@ -7,8 +7,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import re
 from typing import Any, Mapping, TypeVar
+
+import numpy as np
 
 from .errors import OptionsError
 
@@ -43,7 +46,9 @@ def options_from_dict(cls: type[T], values: Mapping[str, Any] | None, what: str 
 
     Values are converted to the type of the field's default where that is a
     plain scalar (``int``, ``float``, ``bool``, ``str``), so JSON/TOML input
-    with ``1`` for a float field works while ``"abc"`` for an int fails.
+    with ``1`` for a float field works, while ``"abc"`` or ``"6"`` for a number, ``true``
+    for a number (Python's ``bool`` is an ``int``), ``1.5`` for an int and a float that is
+    not finite (Python's JSON reader takes ``NaN`` and ``Infinity``) fail.
     """
     values = dict(values or {})
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -54,16 +59,19 @@ def options_from_dict(cls: type[T], values: Mapping[str, Any] | None, what: str 
         if isinstance(default, bool):
             if not isinstance(val, bool):
                 raise OptionsError(f"{what or cls.__name__}: option {name!r} must be true or false, got {val!r}")
-        elif isinstance(default, (int, float)) and not isinstance(default, bool):
-            try:
-                conv = type(default)(val)
-            except (TypeError, ValueError, OverflowError):  # OverflowError: an integer too large for a float
-                raise OptionsError(
-                    f"{what or cls.__name__}: option {name!r} must be "
-                    f"{'an integer' if isinstance(default, int) else 'a float'}, got {val!r}"
-                ) from None
-            if isinstance(default, int) and conv != val:
-                raise OptionsError(f"{what or cls.__name__}: option {name!r} must be an integer, got {val!r}")
+        elif isinstance(default, (int, float)):
+            integer = isinstance(default, int)
+            conv = None
+            if isinstance(val, numbers.Real) and not isinstance(val, (bool, np.bool_)):  # numpy's numbers too
+                try:
+                    conv = type(default)(val)
+                except (ValueError, OverflowError):  # int(nan), int(inf); an integer too large for a float
+                    pass
+            if conv is not None and not integer and not math.isfinite(conv):
+                raise OptionsError(f"{what or cls.__name__}: option {name!r} must be finite, got {val!r}")
+            if conv is None or conv != val:
+                raise OptionsError(f"{what or cls.__name__}: option {name!r} must be "
+                                   f"{'an integer' if integer else 'a float'}, got {val!r}")
             val = conv
         elif isinstance(default, str) and not isinstance(val, str):
             raise OptionsError(f"{what or cls.__name__}: option {name!r} must be a string, got {val!r}")
