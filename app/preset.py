@@ -401,6 +401,9 @@ def _overlay(d) -> Overlay | None:
         rng = finite_numbers(d["range"], 2, "overlay.range")
         if not rng[0] < rng[1]:
             raise OptionsError(f"overlay.range must be [low, high] with low < high, got {d['range']!r}")
+        if name == "distortion" and rng[0] != 1.0:  # render drew [2, 5] where the viewer showed and saved [1, 5]
+            raise OptionsError(f"overlay.range of distortion must be [1, threshold] (max(s1, 1/s2) is at least 1, "
+                               f"and the viewer draws it from 1), got {d['range']!r}")
     return Overlay(name, colormap, rng)
 
 

@@ -59,6 +59,14 @@ def test_overlapping_names_move_down_until_none_overlaps():
             assert apart, (i, j)
 
 
+def test_on_plane_meets_only_planes_in_front_across_the_ray():
+    cam = Camera(np.eye(4), 90.0, 100, 100)  # at the origin looking down -z: the centre's ray is exactly (0, 0, -1)
+    np.testing.assert_array_equal(cam.on_plane(50, 50, np.array([0.0, 0.0, -2.0]), np.array([0.0, 0.0, 1.0])),
+                                  [0.0, 0.0, -2.0])
+    assert cam.on_plane(50, 50, np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 1.0])) is None  # behind the camera
+    assert cam.on_plane(50, 50, np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0])) is None  # along the ray
+
+
 def test_pick_takes_the_nearest_sphere_under_the_mouse():
     near = CAM.position + 1.0 * CAM.look
     far = CAM.position + 2.0 * CAM.look
@@ -89,7 +97,8 @@ def test_drag_follows_the_mouse_in_the_plane_and_in_depth():
 
 
 @pytest.mark.parametrize("size, panels", [((1280, 720), (320, 390)), ((1920, 1080), (320, 390)), ((800, 800), (0, 0)),
-                                          ((600, 700), (320, 390)), ((900, 600), (320, 390))])
+                                          ((600, 700), (320, 390)), ((900, 600), (320, 390)),
+                                          ((470, 600), (160, 160)), ((469, 600), (160, 160))])  # bands of 150, 149
 def test_fit_view_fills_the_band_between_the_panels(size, panels):
     """Every vertex projects inside the free band less its margin, some touch its bounds (as close as it
     goes), and the points are centred in the band: the viewer's default framing of the critter."""

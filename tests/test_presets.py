@@ -165,7 +165,10 @@ def test_unknown_keys_are_refused_with_the_valid_ones(tmp_path, tiny, edit, key,
     (lambda d: d.update(views={"v": {"eye": [0, 3, 0], "target": [0, 0, 0]}}), "cannot be vertical"),
     (lambda d: d.update(views={"v": {"eye": [1, 2, 3], "target": [1, 2, 3]}}), "no line of sight"),
     (lambda d: d.update(views={"v": {"eye": [1e300, 0, 0], "target": [0, 0, 0]}}), "magnitude at most 3.4e+38"),
-    (lambda d: d.update(turntable={"degrees": float("nan")}), "turntable.degrees must be a number"),
+    (lambda d: d.update(turntable={"degrees": float("nan")}), "turntable: option 'degrees' must be finite, got nan"),
+    # a bool is an int to Python and "90" a float to float(): both loaded
+    (lambda d: d.update(turntable={"frames": True}), "turntable: option 'frames' must be an integer, got True"),
+    (lambda d: d.update(turntable={"degrees": "90"}), "turntable: option 'degrees' must be a float, got '90'"),
     (lambda d: d.update(turntable={"frames": 10**12}), "frames must be 0 to 3,600"),
     (lambda d: d.update(turntable={"frames": 10, "fps": 10**9}), "fps 1 to 240"),
     (lambda d: d.update(views={"v": {"eye": [0, 0, 1]}}), "views.v.target must be a list of 3 numbers"),
@@ -180,6 +183,42 @@ def test_unknown_keys_are_refused_with_the_valid_ones(tmp_path, tiny, edit, key,
     (lambda d: d.update(mesh={"patch": {"seed": -1}}), "mesh.patch: seed must be an integer from 0 to 2**64 - 1, "
                                                         "got -1"),
     (lambda d: d.update(mesh={"patch": {"n": 10**12}}), "mesh.patch: n must be a number of faces from 1 to 4,000,000, got 1000000000000"),
+    (lambda d: d.update(mesh={}), "mesh must name exactly one of critter, file, patch, training, got none"),
+    (lambda d: d.update(mesh={"critter": "coarse", "repair": True}), "mesh: 'repair' applies to a mesh file only"),
+    (lambda d: d.update(configurations={}), "configurations must name at least one configuration (or be left out)"),
+    (lambda d: d.update(views={"v": {"fov": 30}}), "views.v: give one of polyscope (view JSON), eye and target, or "
+                                                   "direction; got none"),
+    (lambda d: d.update(views={"v": {"direction": [0, 0, 1], "fov": True}}), "views.v: fov must be a number of "
+                                                                             "degrees between 1 and 170, got True"),
+    (lambda d: d.update(overlay={"name": "distortion", "range": [2, 2]}), "overlay.range must be [low, high] with "
+                                                                          "low < high, got [2, 2]"),
+    # render drew [2, 5] where the viewer showed [1, 5] and saved it so
+    (lambda d: d.update(overlay={"name": "distortion", "range": [2, 5]}), "overlay.range of distortion must be "
+                                                                          "[1, threshold] (max(s1, 1/s2) is at least "
+                                                                          "1, and the viewer draws it from 1), got "
+                                                                          "[2, 5]"),
+    # one axis flat or upside down: the other two below high do not make a box
+    (lambda d: d.update(extents={"low": [0, 0, 0], "high": [1, 1, 0]}), "extents: low must be below high on every "
+                                                                        "axis, got (0.0, 0.0, 0.0) and (1.0, 1.0, 0.0)"),
+    (lambda d: d.update(extents={"low": [0, 0, 0], "high": [1, -1, 1]}), "extents: low must be below high on every "
+                                                                         "axis, got (0.0, 0.0, 0.0) and (1.0, -1.0, 1.0)"),
+    # just past each limit (test_values_at_their_limits_are_taken: at them)
+    (lambda d: d.update(resolution=[15, 100]), "resolution must be [width, height] in pixels, each 16 to 8192, "
+                                               "got [15, 100]"),
+    (lambda d: d.update(resolution=[100, 8193]), "resolution must be [width, height] in pixels, each 16 to 8192, "
+                                                 "got [100, 8193]"),
+    (lambda d: d.update(supersample=0), "supersample must be an integer from 1 to 4, got 0"),
+    (lambda d: d.update(supersample=5), "supersample must be an integer from 1 to 4, got 5"),
+    (lambda d: d.update(turntable={"frames": 3601}), "turntable: frames must be 0 to 3,600 (at least 2 for an mp4; "
+                                                     "render --turntable N sets them) and fps 1 to 240, got 3601 "
+                                                     "frames at 24 fps"),
+    (lambda d: d.update(turntable={"frames": 10, "fps": 241}), "fps 1 to 240, got 10 frames at 241 fps"),
+    (lambda d: d.update(turntable={"frames": 10, "fps": 0}), "fps 1 to 240, got 10 frames at 0 fps"),
+    (lambda d: d.update(turntable={"frames": 1, "mp4": True}), "fps 1 to 240, got 1 frames at 24 fps (mp4)"),
+    (lambda d: d.update(views={"v": {"direction": [0, 0, 1], "fov": 170.5}}), "views.v: fov must be a number of "
+                                                                              "degrees between 1 and 170, got 170.5"),
+    (lambda d: d.update(views={"v": {"direction": [0, 0, 1], "fov": 0.99}}), "views.v: fov must be a number of "
+                                                                             "degrees between 1 and 170, got 0.99"),
 ])
 def test_bad_values_give_one_line(tmp_path, tiny, edit, expected):
     d = minimal(tiny["handles"])
@@ -188,6 +227,21 @@ def test_bad_values_give_one_line(tmp_path, tiny, edit, expected):
     with pytest.raises(NJFError) as err:
         load_preset(path)
     assert expected in str(err.value) and "\n" not in str(err.value), str(err.value)
+
+
+@pytest.mark.parametrize("more, read, expected", [
+    ({"resolution": [16, 8192]}, lambda p: p.resolution, (16, 8192)),
+    ({"resolution": [8192, 16]}, lambda p: p.resolution, (8192, 16)),
+    ({"supersample": 1}, lambda p: p.supersample, 1),
+    ({"supersample": 4}, lambda p: p.supersample, 4),
+    ({"turntable": {"frames": 3600, "fps": 240}}, lambda p: p.turntable, Turntable(3600, False, 240, 360.0)),
+    ({"turntable": {"frames": 2, "fps": 1, "mp4": True}}, lambda p: p.turntable, Turntable(2, True, 1, 360.0)),
+    ({"views": {"a": {"direction": [0, 0, 1], "fov": 1}, "b": {"direction": [0, 0, 1], "fov": 170}}},
+     lambda p: {name: (v.fov, v.direction) for name, v in p.views.items()},
+     {"a": (1.0, (0.0, 0.0, 1.0)), "b": (170.0, (0.0, 0.0, 1.0))}),
+])
+def test_values_at_their_limits_are_taken(tmp_path, tiny, more, read, expected):
+    assert read(load_preset(write_json(tmp_path / "p" / "preset.json", minimal(tiny["handles"], **more)))) == expected
 
 
 def test_missing_files_are_named_before_anything_runs(tmp_path, tiny):
@@ -225,6 +279,10 @@ def test_a_configuration_must_fit_every_model(tmp_path, tiny):
     d = {**minimal(tiny["uv"]), "configurations": {"x": {}}}
     with pytest.raises(NJFError, match="UV models take no handles or pose"):
         load_preset(write_json(tmp_path / "c" / "preset.json", d))
+    d = {**minimal(tiny["uv"]), "overlay": {"name": "vertex error"}}  # no ARAP ground truth for a UV map
+    with pytest.raises(NJFError, match=r"preset\.json: overlay\.name: UV presets show distortion, inverted, got "
+                                       r"'vertex error'$"):
+        load_preset(write_json(tmp_path / "d" / "preset.json", d))
 
 
 def test_save_and_load_round_trip_every_field(tmp_path, tiny):
@@ -285,8 +343,11 @@ def test_viewer_state_to_preset_and_back(tmp_path, tiny, kind):
     args = scene_arguments(preset)
     assert args["model_path"] == Path(tiny[kind]).resolve() and args["mesh_path"] is None
     fresh = ViewerState(open_scene(**args, inference=inference_options(False)), threaded=False)
+    selected = 2 if kind == "handles" else None
+    fresh.select(selected)
     assert session(fresh).adopt(fresh, preset) == view
     fresh.wait()
+    assert fresh.selected == selected  # setting every handle's target keeps the user's selection
     np.testing.assert_allclose(fresh.z(), state.z(), rtol=0, atol=1e-12)
     assert (fresh.overlay, fresh.threshold, fresh.show_ground_truth) == ("distortion", 6.5, True)
     assert fresh.can_undo  # the preset's configuration is one undo step
@@ -370,6 +431,11 @@ def test_views_save_and_restore_the_field_of_view(mock_polyscope):
     views.restore(View.from_dict(json.loads(json.dumps(saved.to_dict()))))
     assert ps.get_vertical_fov_degrees() == 27.0 and ps.get_window_size() == (300, 200)
     np.testing.assert_allclose(np.array(ps.get_camera_view_matrix()), matrix, atol=1e-6)
+    # polyscope's own JSON holds the window size, which set_view_from_json applies: a view read from it drops it
+    windowed = View.from_dict({"polyscope": {**saved.polyscope, "windowWidth": 900, "windowHeight": 700}, "fov": 27})
+    assert windowed == saved
+    views.restore(windowed)
+    assert ps.get_window_size() == (300, 200)
     ps.set_window_size(640, 480)
 
 
@@ -393,6 +459,14 @@ def test_a_hand_written_polyscope_view_is_restored_and_a_broken_one_refused(mock
                          ({"nearClip": -1.0}, r"nearClip must be positive"),
                          ({"viewMat": [0.0] * 16}, r"viewMat is not a camera"),
                          ({"viewMat": (2 * matrix).flatten().tolist()}, r"viewMat is not a camera"),
+                         # a mirror (det -1: left and right swapped), a projective last row
+                         ({"viewMat": (np.diag([-1.0, 1.0, 1.0, 1.0]) @ matrix).flatten().tolist()},
+                          r"viewMat is not a camera"),
+                         ({"viewMat": (matrix + np.outer([0, 0, 0, 1], [0.5, 0, 0, 0])).flatten().tolist()},
+                          r"viewMat is not a camera"),
+                         ({"nearClip": 0.0}, r"^views.v.polyscope.nearClip must be positive, got 0.0$"),
+                         ({"nearClip": 20.0}, r"^views.v.polyscope: nearClip must be less than farClip, got 20.0 and "
+                                              r"20.0$"),
                          ({"viewMat": [1.0] * 15}, r"viewMat must be a list of 16 numbers"),
                          ({"viewCenter": [0, "a", 0]}, r"viewCenter must be a list of 3 numbers"),
                          ({"upDir": 1}, r"upDir must be a string"),
@@ -433,6 +507,26 @@ def test_a_direction_view_frames_the_box(mock_polyscope):
 
     np.testing.assert_allclose(ps.get_bounding_box()[0], low)
     assert ps.get_length_scale() == pytest.approx(np.linalg.norm(high - low))
+    ps.register_point_cloud("far", np.array([[10.0, 10.0, 10.0], [11.0, 11.0, 11.0]]))  # pinned: it stays
+    np.testing.assert_allclose(ps.get_bounding_box(), (low, high))
+    assert ps.get_length_scale() == pytest.approx(np.linalg.norm(high - low))
+    ps.remove_all_structures()
+    # restored, a direction view frames polyscope's scene box in the window (640 x 480)
+    w, h = ps.get_window_size()
+    views.restore(views.framing(low, high, 30.0, w / h, (0.35, 0.3, 1.0)))
+    framed = np.array(ps.get_camera_view_matrix())
+    ps.look_at((3.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    views.restore(View(30.0, direction=(0.35, 0.3, 1.0)))
+    np.testing.assert_allclose(np.array(ps.get_camera_view_matrix()), framed, atol=1e-6)
+    # a requested view is restored once: the camera is the user's again after that frame
+    ps.look_at((3.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    views.request(View(30.0, direction=(0.35, 0.3, 1.0)))
+    assert views.take_request()
+    np.testing.assert_allclose(np.array(ps.get_camera_view_matrix()), framed, atol=1e-6)
+    ps.look_at((3.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    moved = np.array(ps.get_camera_view_matrix())
+    assert not views.take_request()
+    np.testing.assert_array_equal(np.array(ps.get_camera_view_matrix()), moved)
 
 
 # ---------------------------------------------------------------------------
@@ -601,6 +695,9 @@ def test_saving_over_an_existing_preset_asks_first(tmp_path, tiny):
     view = View(30.0, eye=(0.0, 0.0, 2.0), target=(0.0, 0.0, 0.0))
     assert s.save(state, s.path, view) is None and s.confirming == path.resolve()
     assert path.read_bytes() == original
+    other = write_json(tmp_path / "q" / "preset.json", d)  # another existing preset: asked about in its turn
+    assert s.save(state, other.parent, view) is None and s.confirming == other
+    assert other.read_bytes() == original
     assert s.save(state, tmp_path / "new", view) == tmp_path / "new" / "preset.json"  # a new folder: no question
     assert s.save(state, path.parent, view) is None  # asked again: the last save was elsewhere
     assert s.save(state, path.parent, view) == path and s.confirming is None
@@ -696,4 +793,56 @@ def test_a_pose_outside_its_slider_range_is_said_when_a_preset_is_applied(tmp_pa
     assert state.values[0] == p.max
     assert state.messages[-1].level == WARNING and state.messages[-1].text == (
         f"far: pose {p.name!r} = 2 is outside its slider range [{p.min:.4g}, {p.max:.4g}]; shown at {p.max:.4g}")
+    state.close()
+
+
+def test_applying_a_preset_shows_the_ground_truth_only_where_it_has_arap(tmp_path, tiny):
+    """Applying a preset without an ARAP column turns the shown ground truth off, and a scene without it is saved
+    without one; an unknown configuration is named with the valid ones."""
+    d = minimal(tiny["handles"], configurations={"up": {"head": [0.36, 0.42, 0.0]}})
+    preset = load_preset(write_json(tmp_path / "p" / "preset.json", d))
+    state = ViewerState(open_scene(**scene_arguments(preset), inference=inference_options(False)), threaded=False)
+    state.set_ground_truth(True)
+    session(state).adopt(state, preset)
+    assert not state.show_ground_truth
+    view = View(30.0, eye=(0.0, 0.0, 2.0), target=(0.0, 0.0, 0.0))
+    assert [m.name for m in preset_from_state(state, {"current": view}).methods] == ["njf"]
+    with pytest.raises(OptionsError, match=r"^unknown configuration 'down'; valid configurations are up$"):
+        presets.apply_preset(state, preset, "down")
+    state.close()
+
+
+def test_a_distortion_preset_sets_the_threshold_its_colours_then_follow(tmp_path, tiny):
+    """A distortion overlay's range is [1, threshold]: the preset's top sets the threshold, the colours follow the
+    threshold moved afterwards (and the saved range with it); without a range, the viewer's default threshold."""
+    from app.options import ViewerOptions
+
+    d = minimal(tiny["handles"], overlay={"name": "distortion", "range": [1, 4]})
+    state = ViewerState(open_scene(model_path=tiny["handles"], resolution="coarse",
+                                   inference=inference_options(False)), threaded=False)
+    session(state).adopt(state, load_preset(write_json(tmp_path / "p" / "preset.json", d)))
+    state.wait()
+    assert state.threshold == 4.0 and state.frame.overlay.vminmax == (1.0, 4.0)
+    state.set_threshold(6.0)
+    state.wait()
+    assert state.frame.overlay.vminmax == (1.0, 6.0) and state.frame.overlay.summary.split(" (")[0].endswith("above 6")
+    view = View(30.0, eye=(0.0, 0.0, 2.0), target=(0.0, 0.0, 0.0))
+    assert preset_from_state(state, {"current": view}).overlay == Overlay("distortion", "njf-reds", (1.0, 6.0))
+    d["overlay"] = {"name": "distortion"}
+    session(state).adopt(state, load_preset(write_json(tmp_path / "q" / "preset.json", d)))
+    assert state.threshold == ViewerOptions().distortion_threshold == 10.0
+    state.close()
+
+
+def test_an_overlay_saved_over_a_matcap_preset_gets_a_blendable_material(tmp_path, tiny):
+    """A single-image matcap drops an overlay's colours (load_preset refuses the pair): a scene with an overlay,
+    saved with the look of a preset in such a material, takes the default material and loads again."""
+    state = ViewerState(open_scene(model_path=tiny["handles"], resolution="coarse",
+                                   inference=inference_options(False)), threaded=False)
+    base, view = Preset(MeshSource(critter="coarse"), (), material="jade"), View(30.0, direction=(0.0, 0.0, 1.0))
+    assert preset_from_state(state, {"current": view}, base).material == "jade"  # no overlay: the look is kept
+    state.set_overlay("inverted")
+    saved = preset_from_state(state, {"current": view}, base)
+    assert saved.material == Preset.material == "njf-figure"
+    assert load_preset(save_preset(tmp_path / "saved", saved)).material == "njf-figure"
     state.close()

@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 
 from app import overlays, render, shaders
-from app.preset import COMPOSITE, load_preset
+from app.preset import COMPOSITE, MeshSource, Overlay, Preset, Turntable, load_preset
 from njf.errors import NJFError
+from njf.shapes import critter, sphere
 from test_presets import SHIPPED, filled_in, tiny, write_json  # noqa: F401 - the fixture is used here
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -268,8 +269,19 @@ def test_sizes_beyond_the_renderer_are_refused(tiny, tmp_path):
                                        r"1200\), more than 8192; give both --width and --height$"):
         render.with_overrides(preset, height=8000)  # "got [10667, 8000]"
 
+    # at the limits: 16 pixels (a side computed below it is raised to it) and 8192 (one computed there is taken)
+    assert render.with_overrides(preset, width=16).resolution == (16, 16)
+    assert render.with_overrides(preset, height=16).resolution == (21, 16)
+    assert render.with_overrides(preset, width=8192).resolution == (8192, 6144)
+    assert render.with_overrides(preset, height=6144).resolution == (8192, 6144)
+    with pytest.raises(NJFError, match=r"^--width must be 16 to 8192 pixels, got 15$"):
+        render.with_overrides(preset, width=15)
+
     with pytest.raises(NJFError, match="--mp4 needs turntable frames"):
         render.with_overrides(preset, mp4=True)
+    with pytest.raises(NJFError, match=r"^--mp4 needs turntable frames: add --turntable N \(N >= 2\)$"):
+        render.with_overrides(preset, turntable=1, mp4=True)
+    assert render.with_overrides(preset, turntable=2, mp4=True).turntable == Turntable(2, True, 24, 360.0)
     assert render.with_overrides(preset, turntable=3600).turntable.frames == 3600
     for frames in (-5, 3601):  # -5 used to say 'wrote -5 frames' and render none; 10**6, for days
         with pytest.raises(NJFError, match=rf"frames must be 0 to 3,600 .*, got {frames} frames at 24 fps$"):
@@ -330,6 +342,33 @@ def test_render_prints_one_line_each_with_long_numbers_shortened(tiny, tmp_path,
         render._cmd_render(args)
     notes = [line for line in capsys.readouterr().out.splitlines() if line.startswith("note: far, njf: ")]
     assert len(notes) == 1 and re.search(r"moved 1e\+30, \d{8}\.\.\. \(33 digits\)% of the farthest", notes[0])
+
+
+def test_a_shape_that_is_not_finite_is_refused_like_one_too_far():
+    """polyscope's lookAt fails on a NaN scene box and every image comes out blank: NaN is not within reach."""
+    V, _ = critter("coarse")
+    within = render._within_reach(V)
+    within(V * 50.0, "the shape reaches", "it")  # well within 100 diagonals
+    with pytest.raises(NJFError, match=r"^the shape reaches nan from the mesh's centre, more than 100 times its "
+                                       r"diagonal \(.*\); no view can frame it$"):
+        within(np.array([[np.nan, 0.0, 0.0]]), "the shape reaches", "it")
+
+
+def test_figure_views_frame_the_scene_box_at_the_image_aspect():
+    """Direction views are fitted to the box at the preset's width over height; other views are kept; no views:
+    one ``default`` view framing the box."""
+    from types import SimpleNamespace
+
+    from app.views import DEFAULT_DIRECTION, View, framing
+
+    box = SimpleNamespace(low=np.array([-1.0, -0.5, -0.2]), high=np.array([1.0, 0.5, 0.2]))
+    eye = View(20.0, eye=(0.0, 1.0, 4.0), target=(0.0, 0.0, 0.0))
+    preset = Preset(MeshSource(critter="coarse"), (), resolution=(1600, 800),
+                    views={"side": View(25.0, direction=(1.0, 0.2, 0.1)), "eye": eye})
+    assert render.figure_views(preset, box) == {"side": framing(box.low, box.high, 25.0, 2.0, (1.0, 0.2, 0.1)),
+                                                "eye": eye}
+    assert render.figure_views(Preset(preset.mesh, (), resolution=(1600, 800)), box) == {
+        render.DEFAULT_VIEW: framing(box.low, box.high, 30.0, 2.0, DEFAULT_DIRECTION)}
 
 
 def test_a_turntable_that_would_look_straight_down_is_refused_before_any_still():
@@ -398,6 +437,67 @@ def test_error_overlays_of_a_figure_measure_the_map_against_the_ground_truth(nam
     else:
         assert shown.summary.startswith(f"L2-V {metrics.l2_v(X, X_gt, mesh.ops.masses):.4g} ")
     assert shown.values.min() >= 0 and shown.values.max() > 0
+
+
+@pytest.mark.parametrize("name", overlays.OVERLAYS)
+def test_a_figure_overlay_has_the_preset_colormap_and_range_and_counts_what_it_says(name):
+    """The preset's colormap and range are the drawn overlay's; distortion counts the triangles above the range's
+    top (its threshold), inverted its folds in percent."""
+    from types import SimpleNamespace
+
+    from njf import metrics, prepare
+
+    V, F = sphere(2)
+    mesh = prepare(V, F, cache_dir=False)
+    X = V * np.array([1.0, 1.5, 0.7])
+    X[0] *= -0.5  # folds the triangles around vertex 0
+    shown = render._deformation_overlay(SimpleNamespace(overlay=Overlay(name, "njf-viridis", (1.0, 1.45))), mesh, X,
+                                        SimpleNamespace(X=V))
+    assert (shown.name, shown.cmap, shown.vminmax) == (name, "njf-viridis", (1.0, 1.45))
+    if name == "distortion":
+        d = metrics.distortion(mesh.solver.jacobians(X))
+        above = int((d > 1.45).sum())
+        assert 0 < above < int((d > 1.0).sum()) and shown.summary == f"{above} triangles above 1.45 (max {d.max():.3g})"
+    elif name == "inverted":
+        flips = metrics.inverted_3d(F, X, V)
+        assert shown.summary == f"{int(flips.sum())} inverted triangles ({100.0 * flips.mean():.2f}%)"
+        assert flips.sum() == 3 and shown.summary.endswith(f"({100 * 3 / len(F):.2f}%)")
+
+
+def test_distortion_counts_the_triangles_strictly_above_the_threshold():
+    """A triangle at the threshold has the top colour but is not counted as above it."""
+    from types import SimpleNamespace
+
+    J = np.array([[[2.0, 0.0], [0.0, 1.0], [0.0, 0.0]], [[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]],
+                  [[3.0, 0.0], [0.0, 1.0], [0.0, 0.0]]])  # distortions 2, 1, 3
+    mesh = SimpleNamespace(solver=SimpleNamespace(jacobians=lambda X: J))
+    shown = overlays.distortion(mesh, None, 2.0)
+    np.testing.assert_array_equal(shown.values, [2.0, 1.0, 3.0])
+    assert (shown.vminmax, shown.summary) == ((1.0, 2.0), "1 triangles above 2 (max 3)")
+
+
+@pytest.mark.parametrize("width, gap", [(40, 2), (79, 2), (80, 2), (160, 4)])
+def test_composite_images_are_apart_by_a_gap_of_background(width, gap):
+    images = [np.zeros((30, width, 3), np.uint8)] * 3
+    pixels = render.composite(images, ["a", "b", "c"], (1.0, 1.0, 1.0))
+    assert pixels.shape == (30 + render.label_band(30), 3 * width + 2 * gap, 3)
+    for k in (1, 2):  # the gap before image k is white, the images themselves black
+        x = k * (width + gap)
+        assert (pixels[:30, x - gap:x] == 255).all() and (pixels[:30, x:x + width] == 0).all()
+
+
+def test_rendered_pixels_become_straight_alpha_and_video_frames_lie_over_white():
+    """Premultiplied pixels (rendered over transparent black) to PNG's straight alpha, clipped where a blend left
+    more colour than coverage; RGBA over white for MP4 frames."""
+    from app.screenshots import straight_alpha
+
+    premultiplied = np.array([[[100, 50, 0, 128], [200, 10, 0, 100], [0, 0, 0, 0], [50, 50, 50, 255]]], np.uint8)
+    np.testing.assert_array_equal(straight_alpha(premultiplied),
+                                  [[[199, 100, 0, 128], [255, 26, 0, 100], [0, 0, 0, 0], [50, 50, 50, 255]]])
+    straight = np.array([[[200, 100, 0, 0], [200, 100, 0, 255], [100, 50, 0, 128]]], np.uint8)
+    np.testing.assert_array_equal(render._opaque(straight), [[[255, 255, 255], [200, 100, 0], [177, 152, 127]]])
+    rgb = straight[..., :3]
+    assert render._opaque(rgb) is rgb
 
 
 def test_two_images_of_one_file_name_are_refused_before_anything_is_computed(tiny, tmp_path, monkeypatch):
