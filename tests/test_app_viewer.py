@@ -639,3 +639,306 @@ def test_the_ground_truth_beside_and_back_and_the_view_a_preset_saves(app):
     state.set_ground_truth(False)
     ticks(2)
     np.testing.assert_allclose(view_matrix(), zoomed, atol=1e-6)
+
+
+def keys(*names: str) -> None:
+    """Press and release ``names`` (``"Ctrl"``, ``"Shift"``, ``"Z"``, ...) together, one frame each way."""
+    io = psim.GetIO()
+    codes = [getattr(psim, f"ImGuiMod_{n}" if n in ("Ctrl", "Shift") else f"ImGuiKey_{n}") for n in names]
+    for code in codes:
+        io.AddKeyEvent(code, True)
+    ticks(1)
+    for code in reversed(codes):
+        io.AddKeyEvent(code, False)
+    ticks(1)
+
+
+def test_ctrl_shift_z_and_ctrl_y_redo_and_z_alone_does_nothing(app):
+    """Only Ctrl+Z was tried: the redo keys the module names (Ctrl+Y, Ctrl+Shift+Z) and a bare Z (typed while no
+    field has the keyboard) went untested."""
+    state, v = app
+    rest = state.targets[4].copy()
+    state.move_handle(4, [0.0, 0.05, 0.0])
+    moved = state.targets[4].copy()
+    keys("Z")
+    np.testing.assert_array_equal(state.targets[4], moved)
+    for redo in (("Ctrl", "Shift", "Z"), ("Ctrl", "Y")):
+        keys("Ctrl", "Z")
+        np.testing.assert_array_equal(state.targets[4], rest)
+        keys(*redo)
+        np.testing.assert_array_equal(state.targets[4], moved)
+        assert state.can_undo and not state.can_redo
+
+
+def test_a_handle_is_not_grabbed_in_an_orthographic_view(app):
+    """The drag maps the mouse through a perspective camera: an orthographic view says so instead of grabbing."""
+    state, v = app
+    (x, y), = viewer.camera().project(state.targets[4])[0]
+    io = psim.GetIO()
+    ps.set_view_projection_mode("orthographic")
+    try:
+        io.AddMousePosEvent(x, y)
+        ticks(1)
+        io.AddMouseButtonEvent(0, True)
+        ticks(1)
+        grabbed = v.dragging
+        io.AddMouseButtonEvent(0, False)
+        ticks(1)
+    finally:
+        ps.set_view_projection_mode("perspective")
+    assert not grabbed and not state.can_undo
+    assert (state.messages[-1].level, state.messages[-1].text) == (
+        viewer.WARNING, "handles can be dragged in the perspective view only")
+
+
+def test_a_click_reads_the_mesh_only_if_the_mouse_moved_at_most_pick_pixels(app, monkeypatch):
+    """A press and release farther apart is a camera turn, not a click on the mesh."""
+    state, v = app
+    probes = []
+    monkeypatch.setattr(v, "_probe", lambda x, y: probes.append((x, y)))
+    px = viewer.camera().project(state.targets)[0]
+    x, y = 700.0, 790.0  # below the critter, clear of every handle sphere and of the panels
+    assert np.hypot(*(px - [x, y]).T).min() > 100
+    slack = state.options.pick_pixels
+    io = psim.GetIO()
+    for dx in (slack + 2.0, slack):
+        io.AddMousePosEvent(x, y)
+        ticks(1)
+        io.AddMouseButtonEvent(0, True)
+        ticks(1)
+        io.AddMousePosEvent(x + dx, y)
+        io.AddMouseButtonEvent(0, False)
+        ticks(1)
+    assert probes == [(x + slack, y)] and not state.can_undo
+
+
+def test_the_messages_panel_shows_the_last_eight_lines_oldest_first(app, monkeypatch):
+    state, v = app
+    for k in range(12):
+        state.say(f"line {k}")
+    drawn = []
+    real = psim.TextColored
+    monkeypatch.setattr(psim, "TextColored", lambda color, text: (drawn.append(text), real(color, text)))
+    ticks(1)
+    assert [t for t in drawn if t.startswith("line ")] == [f"line {k}" for k in range(4, 12)]
+
+
+def test_a_write_that_wrote_nothing_says_nothing_and_a_refused_one_is_an_error_line(app):
+    """``_saved`` runs the panel's writes: an empty result (a preset save waiting for its confirmation) said
+    "saved " with no file; an OSError must become a message, not a traceback out of the frame."""
+    state, v = app
+    before = list(state.messages)
+    assert v._saved(lambda: []) == [] and state.messages == before
+
+    def full():
+        raise OSError(28, "No space left on device", "/data/shot.png")
+
+    assert v._saved(full) == []
+    assert (state.messages[-1].level, state.messages[-1].text) == (
+        ERROR, "[Errno 28] No space left on device: '/data/shot.png'")
+
+
+@pytest.mark.parametrize("choice, label", [(None, "like this scene"), ("deformation", "deformation"),
+                                           ("file", "UV inspection (file (vt))"), ("slim", "UV inspection (SLIM)"),
+                                           ("lscm", "UV inspection (LSCM)")])
+def test_the_open_as_choices_are_labelled(choice, label):
+    assert viewer._open_as_label(choice) == label
+
+
+@pytest.mark.parametrize("name, is_preset", [("look.json", True), ("LOOK.JSON", True), ("with-preset", True),
+                                             ("without-preset", False), ("mesh.obj", False)])
+def test_what_names_a_preset(tmp_path, name, is_preset):
+    """A ``.json`` file (any case), or a folder holding ``preset.json``."""
+    (tmp_path / "with-preset").mkdir()
+    (tmp_path / "with-preset" / "preset.json").write_text("{}")
+    (tmp_path / "without-preset").mkdir()
+    assert viewer._is_preset(str(tmp_path / name)) is is_preset
+
+
+def test_a_preset_dropped_with_other_files_is_not_opened_as_a_preset(app, monkeypatch, tmp_path):
+    state, v = app
+    presets, dropped = [], []
+    monkeypatch.setattr(v, "_open_preset", presets.append)
+    monkeypatch.setattr(state, "open_dropped", lambda paths, repair: dropped.append(paths))
+    look, model = str(tmp_path / "look.json"), str(tmp_path / "m.safetensors")
+    v.files_dropped([look, model])
+    v.files_dropped([Path(look)])
+    assert dropped == [[look, model]] and presets == [look]
+
+
+def test_the_ground_shadow_and_the_handle_spheres_follow_the_options(window, scene, monkeypatch):
+    """The shadow is drawn under meshes of at most ``shadow_faces`` triangles; the spheres' radius is
+    ``handle_radius`` bounding-box diagonals, in scene units."""
+    from app.options import ViewerOptions
+
+    grounds = []
+    monkeypatch.setattr(ps, "set_ground_plane_mode", grounds.append)
+    n = scene.mesh.ops.n_faces
+    for limit in (n, n - 1):
+        state = ViewerState(scene, ViewerOptions(shadow_faces=limit, handle_radius=0.05), threaded=False)
+        ps.set_user_callback(viewer.Viewer(state).callback)
+        try:
+            ticks(1)
+            assert ps.get_point_cloud(viewer.HANDLES).get_radius() == pytest.approx(0.05 * scene.diagonal,
+                                                                                     rel=1e-6)
+        finally:
+            ps.clear_user_callback()
+            state.close()
+    assert grounds == ["shadow_only", "none"]
+
+
+def test_a_window_that_cannot_open_is_one_line_and_polyscope_is_left_initialized(window, monkeypatch):
+    """polyscope's exit hook aborts the interpreter unless it initialized: a failed backend falls back to the
+    windowless mock, and the error is one line of at most 160 characters of polyscope's message."""
+    from app import shaders
+    from njf.errors import NJFError
+
+    backends, loaded = [], []
+
+    def init(backend):
+        backends.append(backend)
+        if backend != "openGL_mock":
+            raise RuntimeError("[polyscope] [EXCEPTION] GLFW could not\n  open a window: " + "x" * 300)
+
+    monkeypatch.setattr(ps, "init", init)
+    monkeypatch.setattr(shaders, "load", lambda: loaded.append(True))
+    try:
+        with pytest.raises(NJFError) as err:
+            viewer.init("openGL3_glfw")
+    finally:
+        ps.set_frame_tick_limit_fps_mode("ignore_limits")  # as the window fixture leaves it
+    detail = ("GLFW could not open a window: " + "x" * 300)[:160]
+    assert str(err.value) == ("cannot open the viewer window (no display? run it in a desktop session or under "
+                              f"xvfb-run): {detail}")
+    assert backends == ["openGL3_glfw", "openGL_mock"] and loaded == []
+
+
+def test_run_gives_back_polyscopes_callbacks_and_stops_the_workers_when_the_loop_fails(window, scene, monkeypatch):
+    """Ctrl+C in the window's loop: the state's worker threads must stop, or the interpreter waits on them."""
+    state = ViewerState(scene, threaded=False)
+    calls = []
+    monkeypatch.setattr(state, "close", lambda: calls.append("close"))
+    for name in ("clear_user_callback", "clear_files_dropped_callback"):
+        monkeypatch.setattr(ps, name, lambda name=name: calls.append(name))
+
+    def interrupted(stop):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(viewer, "loop", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        viewer.run(state)
+    assert calls == ["clear_user_callback", "clear_files_dropped_callback", "close"]
+    monkeypatch.undo()
+    ps.clear_user_callback()
+    ps.clear_files_dropped_callback()
+    state.close()
+
+
+def test_the_stats_panel_rates_over_window_intervals_peaks_and_stage_order():
+    """A rate over the last ``window`` intervals (``window + 1`` events), the largest sample as the peak (the
+    window's last one passed the other test), two events at one instant as no rate (not a ZeroDivisionError in the
+    frame), and the stages in the panel's order, not the order they were first timed."""
+    from app.stats import Stats
+
+    stats = Stats(window=2)
+    for now in (0.0, 1.0, 1.2, 2.0):
+        stats.tick("frame", now=now)
+    assert stats.rate("frame") == pytest.approx(2.0, rel=1e-12)
+    stats.tick("prediction", now=5.0)
+    stats.tick("prediction", now=5.0)
+    assert stats.rate("prediction") is None
+    stats.record("callback", 0.004)
+    for seconds in (0.003, 0.001):
+        stats.record("mlp", seconds)
+    assert stats.lines() == ["mlp           2.0 ms  (peak 3.0)", "callback      4.0 ms  (peak 4.0)",
+                             "frames                2.0 Hz"]
+
+
+@pytest.mark.parametrize("config, home, expected", [
+    ("cfg", None, "cfg/recent.json"),  # NJF_CONFIG_DIR needs no home folder
+    (None, "home", "home/.config/njf-viewer/recent.json"),
+    (None, None, None)])  # kept in memory only
+def test_where_the_recent_files_list_is_kept(tmp_path, monkeypatch, config, home, expected):
+    from app import recent
+
+    if config is None:
+        monkeypatch.delenv("NJF_CONFIG_DIR")
+    else:
+        monkeypatch.setenv("NJF_CONFIG_DIR", str(tmp_path / config))
+    monkeypatch.setattr(recent, "home_folder", lambda: None if home is None else tmp_path / home)
+    assert recent.default_path() == (None if expected is None else tmp_path / expected)
+
+
+@pytest.mark.parametrize("blob, detail", [
+    (b'{"format": "njf-preset", "version": 1, "files": ["/a.obj"]}', "not a recent-files list"),
+    (b'{"format": "njf-viewer-recent", "version": 1, "files": "/a.obj"}', "not a recent-files list"),
+    (b"\xff\xfe", "'utf-8' codec can't decode byte 0xff in position 0: invalid start byte")])
+def test_a_file_that_is_not_a_recent_files_list_is_ignored_with_one_line(tmp_path, blob, detail):
+    from app import recent
+
+    path = tmp_path / "recent.json"
+    path.write_bytes(blob)
+    assert recent.load(path) == ([], f"recent files: ignored {path} ({detail}); a new list starts")
+
+
+def test_the_recent_files_list_of_a_scene_its_cap_and_its_file(scene, tmp_path):
+    """A missing file is an empty list and no problem; ``recent=0`` keeps (and writes) nothing; a scene of a model
+    on a mesh file puts both before the older entries, once each; the file holds the format, version and list."""
+    import dataclasses
+    import json
+
+    from app import recent
+    from app.options import ViewerOptions
+
+    path = tmp_path / "recent.json"
+    assert recent.load(path) == ([], None)
+    mesh, model = str(tmp_path / "critter.obj"), str(tmp_path / "handles.safetensors")
+    both = dataclasses.replace(scene, mesh_path=mesh, model_path=model)
+    ViewerState(both, ViewerOptions(recent=0), threaded=False, recent_file=path).close()
+    assert not path.exists()
+    recent.save(path, ["/old.obj", mesh])
+    state = ViewerState(both, ViewerOptions(recent=3), threaded=False, recent_file=path)
+    state.close()
+    assert sorted(state.recent[:2]) == sorted([mesh, model]) and state.recent[2:] == ["/old.obj"]
+    assert json.loads(path.read_text()) == {"format": "njf-viewer-recent", "version": 1, "files": state.recent}
+
+
+_VALID = ("arap_chunk, compile, distortion_threshold, ground_truth_layout, handle_radius, history, pick_pixels, "
+          "recent, resolution, shadow_faces, threads")
+
+
+@pytest.mark.parametrize("values, message", [
+    ({"threads": 1025}, "viewer options: threads must be from 0 to 1024, got 1025"),
+    ({"distortion_threshold": 1.0}, "viewer options: distortion_threshold must be > 1, got 1.0"),
+    ({"handle_radius": 0.0}, "viewer options: handle_radius must be in (0, 1), got 0.0"),
+    ({"handle_radius": 1.0}, "viewer options: handle_radius must be in (0, 1), got 1.0"),
+    ({"pick_pixels": -0.5}, "viewer options: pick_pixels must be >= 0, got -0.5"),
+    ({"arap_chunk": 0}, "viewer options: arap_chunk must be >= 1, got 0"),
+    ({"history": 0}, "viewer options: history must be >= 1, got 0"),
+    ({"recent": -1}, "viewer options: recent must be >= 0, got -1"),
+    ({"shadow_faces": -1}, "viewer options: shadow_faces must be >= 0, got -1"),
+    ({"resolution": "gigantic"}, "viewer options: resolution must be one of coarse, medium, fine, huge, got "
+                                 "'gigantic'"),
+    ({"compile": 1}, "view: option 'compile' must be true or false, got 1"),
+    ({"threads": 1.5}, "view: option 'threads' must be an integer, got 1.5"),
+    ({"distortion_threshold": 10**400}, f"view: option 'distortion_threshold' must be a float, got {10**400}"),
+    ({"handle_size": 0.1, "colour": 1}, f"view: unknown option(s) 'colour', 'handle_size'; valid options are {_VALID}"),
+])
+def test_viewer_options_bounds_types_and_unknown_keys_in_one_line(values, message):
+    from app.options import ViewerOptions
+    from njf.errors import OptionsError
+    from njf.options import options_from_dict
+
+    with pytest.raises(OptionsError) as err:
+        options_from_dict(ViewerOptions, values, "view")
+    assert str(err.value) == message
+
+
+def test_viewer_options_accept_their_bounds():
+    from app.options import ViewerOptions
+    from njf.options import options_from_dict
+
+    edges = {"threads": 1024, "distortion_threshold": 1.0001, "handle_radius": 1e-6, "pick_pixels": 0, "arap_chunk": 1,
+             "history": 1, "recent": 0, "shadow_faces": 0, "resolution": "huge", "ground_truth_layout": "overlay"}
+    options = options_from_dict(ViewerOptions, edges, "view")
+    assert {k: getattr(options, k) for k in edges} == edges and isinstance(options.pick_pixels, float)

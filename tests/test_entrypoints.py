@@ -383,7 +383,7 @@ MODEL_CASES = {
     # the handles' reach: a traceback ("abc", [1]), no note of any move (NaN), notes of every move (-1)
     "reach_text": (f"{REACH_TYPE} 'abc'", _reach("abc")),
     "reach_list": (f"{REACH_TYPE} [1]", _reach([1])),
-    "reach_nan": (f"{REACH} nan", _reach(float("nan"))),
+    "reach_nan": ("'training.dataset.params': option 'max_displacement' must be finite, got nan", _reach(float("nan"))),
     "reach_negative": (f"{REACH} -1.0", _reach(-1)),
     "reach_too_far": (f"{REACH} 2.0", _reach(2)),
     "reach_of_no_kind": ("'training.dataset' must name its kind, arap, pose, uv, and its params",
@@ -730,6 +730,12 @@ def test_option_errors_name_the_flags_the_user_typed(tmp_path, capsys):
             (["generate", "arap", "--out", tmp_path / "g", "--mesh", tmp_path / "m.obj", "--handles", '{"seed": [7]}'],
              "--handles: handle 'seed' has vertex indices outside 0..2"),  # a handle's name is left alone
             (["generate", "arap", "--out", tmp_path / "g", "--mesh", tmp_path / "m.obj", "--handles",
+              json.dumps({"h" * 64: [7]})],  # the longest name is a name
+             f"--handles: handle '{'h' * 64}' has vertex indices outside 0..2"),
+            (["generate", "arap", "--out", tmp_path / "g", "--mesh", tmp_path / "m.obj", "--handles",
+              json.dumps({"h" * 65: [7]})],
+             f"--handles: handle names must be 1 to 64 printable characters, got '{'h' * 65}'"),
+            (["generate", "arap", "--out", tmp_path / "g", "--mesh", tmp_path / "m.obj", "--handles",
               '{"a": [99999999999999999999999]}'],  # an OverflowError traceback
              "--handles: handle 'a' has vertex indices outside 0..2"),
             (["generate", "arap", "--out", tmp_path / "g", "--mesh", tmp_path / "m.obj", "--handles", "[1, 2]"],
@@ -767,8 +773,9 @@ def test_usage_errors_are_one_line_naming_the_command(capsys):
 
 
 def test_a_huge_number_is_shortened_in_its_error(tmp_path, capsys):
-    """`--count` given 400 nines echoed all 400 digits; a number of up to 31 digits is shown whole."""
-    for count, shown in (("9" * 400, "99999999... (400 digits)"), ("9" * 31, "9" * 31)):
+    """`--count` given 400 nines echoed all 400 digits; a number of up to 31 digits is shown whole, of 32 cut."""
+    for count, shown in (("9" * 400, "99999999... (400 digits)"), ("9" * 32, "99999999... (32 digits)"),
+                         ("9" * 31, "9" * 31)):
         rc, err = run_main(["generate", "arap", "--out", tmp_path / "g", "--count", count], capsys)
         assert err.splitlines() == [f"error: generate arap: --count must be an integer from 1 to 10,000,000, "
                                     f"got {shown}"]
@@ -1026,3 +1033,82 @@ def test_real_processes_exit_with_one_line(generated, bad_models, data, work, tm
     assert run.returncode == 2 and run.stderr.strip().splitlines() == [
         "error: cannot open the viewer window (no display: neither DISPLAY nor WAYLAND_DISPLAY is set; run it in a "
         "desktop session or under xvfb-run)"], run.stderr
+
+
+@pytest.mark.parametrize("error, status, said", [
+    (cli.Terminated(), 143, "terminated"),
+    (KeyboardInterrupt(), 130, "interrupted"),
+    (MemoryError(), 2, "error: out of memory"),
+    (OSError(28, "No space left on device", "/data/a\nb.npz"), 2, "error: /data/a\\nb.npz: No space left on device"),
+    (OSError("the disk\n  went away"), 2, "error: the disk went away"),  # no strerror: its words, on one line
+], ids=["sigterm", "ctrl-c", "memory", "os-error-of-a-file", "os-error-bare"])
+def test_how_a_command_ends_is_its_exit_status_and_one_line(error, status, said, capsys):
+    """What ``main`` makes of each way a command (here the default one) can end; only ``terminated`` and
+    ``interrupted`` ran as real processes (test_faults), and a MemoryError or an OSError without a file name,
+    not at all."""
+    def fail():
+        raise error
+
+    assert cli.main([], default=fail) == status
+    assert capsys.readouterr() == ("", f"{said}\n")
+
+
+def test_sigterm_ends_a_command_as_terminated_and_the_handlers_are_given_back(capsys):
+    """SIGTERM raises in the command, so that its files are finished or removed; afterwards the default handler
+    is back, and a handler someone else installed is left alone throughout. No command and no default: the help,
+    status 0."""
+    import signal
+
+    def command():
+        if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:  # not caught: the signal would end the test run
+            return 5
+        signal.raise_signal(signal.SIGTERM)
+        return 0
+
+    def theirs(signum, frame):
+        pass
+
+    previous = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        assert cli.main([], default=command) == 143
+        assert capsys.readouterr().err == "terminated\n" and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+        signal.signal(signal.SIGTERM, theirs)
+        assert cli.main([], default=lambda: 0 if signal.getsignal(signal.SIGTERM) is theirs else 5) == 0
+        assert signal.getsignal(signal.SIGTERM) is theirs
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert cli.main([]) == 0 and capsys.readouterr().out.startswith("usage: main.py [-h] command ...")
+
+
+@pytest.mark.parametrize("flag, edge, past, refused", [
+    ("--sizes", "4000000", "4000001", "--sizes must be triangle counts from 2,000 to 4,000,000, got 4000001"),
+    ("--repeat", "1000", "1001", "--repeat must be 1 to 1,000, got 1001"),
+    ("--soak", "604800", "604800.5", "--soak must be more than 0 and at most 604,800 seconds (a week), got 604800.5")])
+def test_bench_takes_the_upper_edges_of_its_ranges(flag, edge, past, refused, tmp_path, capsys):
+    """The edge is taken (the run then stops at its --json folder, before any timing); one past it is refused."""
+    rc, err = run_main(["bench", flag, edge, "--json", tmp_path], capsys)
+    assert (rc, err.strip()) == (2, f"error: {tmp_path}: cannot write (it is a directory, not a regular file)")
+    rc, err = run_main(["bench", flag, past, "--json", tmp_path], capsys)
+    assert (rc, err.strip()) == (2, f"error: bench: {refused}")
+
+
+def test_the_default_scene_opens_at_the_options_resolution(monkeypatch):
+    """``ViewerOptions.resolution`` names the default scene's critter (none given: no mesh, model, resolution or
+    UV map); a given mesh opens as it is."""
+    from app import cli as app_cli
+    from app import scene as app_scene
+    from app import viewer
+    from app.options import ViewerOptions
+
+    opened = []
+
+    def open_scene(*args, **kwargs):
+        opened.append(args[:4])
+        raise NJFError(NO_WINDOW)
+
+    monkeypatch.setattr(app_scene, "open_scene", open_scene)
+    monkeypatch.setattr(viewer, "check_display", lambda backend="auto": None)
+    for mesh in (None, "m.obj"):
+        with pytest.raises(NJFError, match=re.escape(NO_WINDOW)):
+            app_cli.start(ViewerOptions(resolution="coarse", compile=False, threads=1), mesh=mesh)
+    assert opened == [(None, None, "coarse", False), ("m.obj", None, None, False)]
