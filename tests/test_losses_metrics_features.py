@@ -98,6 +98,9 @@ def test_distortion_and_inversions():
     np.testing.assert_array_equal(metrics.inverted_2d(J), [False, False, True, False])
     stats = metrics.distortion_stats(J)
     assert stats == {"distortion_gt": 1, "flips": 1, "distortion_max": 20.0}
+    # At the threshold is not above it (σ1 = 2, 1/σ2 = 2); a collapsed triangle (det 0) is not a flip.
+    J = np.array([np.diag([2.0, 1.0]), np.diag([1.0, 0.5]), [[1.0, 0.0], [0.0, 0.0]]])
+    assert metrics.distortion_stats(J, 2.0) == {"distortion_gt": 1, "flips": 0, "distortion_max": np.inf}
 
 
 def test_inverted_3d_against_source(knight):
@@ -193,3 +196,103 @@ def test_feature_settings_out_of_range_are_refused(settings, message):
     with pytest.raises(OptionsError, match=message):
         FeatureOptions(**settings)
     assert FeatureOptions(wks_dim=0, n_eigen=1).dim == 6 and FeatureOptions(wks_dim=1024, n_eigen=1024).dim == 1030
+
+
+# ---------------------------------------------------------------------------
+# njf.evaluate: the numbers of one map and the tolerances at its boundaries (the rest of eval is tested in
+# test_train.py)
+
+
+def solved(V, F):
+    """What :func:`njf.evaluate.map_metrics` takes of a prepared mesh: its operators and its solver."""
+    from types import SimpleNamespace
+
+    solver = PoissonSolver(V, F)
+    return SimpleNamespace(ops=solver.ops, solver=solver)
+
+
+@pytest.mark.parametrize("corner", [2, 6])
+def test_a_triangle_folded_onto_its_neighbour_is_the_one_flip(corner):
+    """The 2 x 2 unit squares of a 3 x 3 grid, 8 triangles; the one triangle at a corner folded over its inner edge
+    (the corner reflected across it): it is the only flip, 1 of 8; it turned by 180 degrees (L2-N 180 / 8), its
+    jacobian by a reflection (|R - I| = 2: L2-J 10 * 2 / 8), and the corner moved by sqrt(2) (L2-V 100 * 31 / 216)."""
+    from njf.evaluate import map_metrics
+
+    V = np.array([[x, y, 0.0] for y in range(3) for x in range(3)])
+    F = np.array([f for j in range(2) for i in range(2)
+                  for f in ([3 * j + i, 3 * j + i + 1, 3 * j + i + 4], [3 * j + i, 3 * j + i + 4, 3 * j + i + 3])])
+    (face,) = np.flatnonzero((F == corner).any(axis=1))
+    a, b = (v for v in F[face] if v != corner)
+    X = V.copy()
+    X[corner] = V[a] + V[b] - V[corner]
+    assert np.flatnonzero(metrics.inverted_3d(F, X, V)).tolist() == [face]
+    mesh = solved(V, F)
+    numbers = map_metrics(mesh, X, V, mesh.solver.jacobians(V))
+    assert numbers["flips"] == 1 and numbers["flips_pct"] == 12.5 and numbers["distortion_gt10"] == 0
+    assert numbers["L2-N"] == pytest.approx(22.5) and numbers["L2-J"] == pytest.approx(2.5)
+    assert numbers["L2-V"] == pytest.approx(100 * 31 / 216)
+
+
+@pytest.mark.parametrize("scale, above", [(9.99, 0), (10.01, 1)])
+def test_map_metrics_count_triangles_stretched_beyond_ten(scale, above):
+    """A uniform scale by s stretches every triangle by s (distortion s), counted only above 10. The second sphere
+    moved as well: each component's placement is free, so the map equals its ground truth (no error, no flip)."""
+    from njf.evaluate import map_metrics
+    from njf.shapes import two_spheres
+
+    mesh = solved(*two_spheres(1))
+    X_gt = scale * mesh.ops.V
+    X = X_gt + (mesh.ops.components == 1)[:, None] * np.array([5.0, 0.0, 0.0])
+    numbers = map_metrics(mesh, X, X_gt, mesh.solver.jacobians(X_gt))
+    assert numbers["distortion_gt10"] == above * mesh.ops.n_faces and numbers["flips"] == numbers["flips_pct"] == 0
+    for key in ("L2-V", "L2-J", "L2-N"):  # L2-N: cosines of equal normals round past 1 (NaN without the clip)
+        assert numbers[key] == pytest.approx(0.0, abs=1e-5), key
+
+
+@pytest.mark.parametrize("height, refused", [(1.0, False), (1.001, True)])
+def test_another_mesh_may_lie_five_percent_of_the_diagonal_away(height, refused):
+    """The source's bounding-box diagonal is 20 (12 x 16): a vertex 1 above its triangle lies exactly 5% of it
+    away and is accepted, one 1.001 above (5.005%) is refused."""
+    from njf.errors import NJFError
+    from njf.evaluate import transfer_to
+
+    V, F = np.array([[0.0, 0.0, 0.0], [12.0, 0.0, 0.0], [0.0, 16.0, 0.0]]), np.array([[0, 1, 2]])
+    point = np.array([[1.0, 1.0, height]])
+    if refused:
+        with pytest.raises(NJFError, match=r"^m\.obj: not a triangulation of the training surface \(a vertex lies "
+                                           r"5\.0% of the source's diagonal away, more than 5%\)$"):
+            transfer_to(V, F, point, "m.obj")
+    else:
+        assert transfer_to(V, F, point, "m.obj").distance.tolist() == [1.0]
+
+
+@pytest.mark.parametrize("move, named", [([1.0, 0.0, 0.0], False),  # exactly the reach
+                                         ([0.6, 0.0, 0.8], False),  # the reach, 1 + 2e-16 after rounding
+                                         ([1.0 + 1e-7, 0.0, 0.0], True)])
+def test_a_handle_moved_just_past_its_training_reach_is_named(move, named):
+    from njf.evaluate import handle_reach, outside_training
+
+    rest = [2.1, -2.8, 1.4]
+    description = {"z": {"kind": "handles", "handles": [{"name": "a", "rest": rest}]},
+                   "training": {"dataset": {"kind": "arap", "params": {"max_displacement": 0.2}}}}
+    extras = {"source_vertices": np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 4.0, 0.0]])}  # diagonal 5
+    assert handle_reach(description, extras) == 1.0
+    expected = ["handle 'a' moved 1, 100% of the farthest move it was trained on (1)"] if named else []
+    assert outside_training(description, extras, np.add(rest, move)) == expected
+
+
+@pytest.mark.parametrize("last", [3, 4])
+def test_regions_on_the_training_mesh_index_its_vertices(last):
+    """A region of the training mesh (by its hash) may hold its last vertex, not one past it."""
+    from njf.errors import ModelFileError
+    from njf.evaluate import regions_on
+
+    description = {"mesh_hash": "h", "z": {"kind": "handles", "handles": [{"name": "a", "rest": [0, 0, 0]}]}}
+    extras = {"region.a": np.array([0, last])}
+    if last == 4:
+        with pytest.raises(ModelFileError, match=r"^m\.safetensors: handle region 'a' holds vertex 4, but mesh\.obj, "
+                                                 r"the training mesh by its hash, has 4 vertices$"):
+            regions_on(description, extras, np.zeros((4, 3)), "h", "mesh.obj", "m.safetensors")
+    else:
+        regions = regions_on(description, extras, np.zeros((4, 3)), "h", "mesh.obj", "m.safetensors")
+        assert list(regions) == ["a"] and regions["a"].tolist() == [0, 3]

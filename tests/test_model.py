@@ -15,7 +15,7 @@ from njf.inference import InferenceOptions, Predictor, outside_compilation
 from njf.model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder, group_norm_rows, restrict
 from njf.preprocess import prepare
 from njf.runtime import cpu_flags, native_bf16
-from tests.conftest import shared_mesh
+from tests.conftest import shared_mesh, time_limit
 
 FEATS = FeatureOptions(wks_dim=16, n_eigen=24)
 
@@ -114,8 +114,56 @@ def test_predictor_matches_the_model(spot, opts, tol):
     diag = np.linalg.norm(spot.V.max(0) - spot.V.min(0))
     assert np.abs(Y - X[0].detach().numpy()).max() <= tol * diag
     assert set(pred.timings) == {"mlp", "solve", "total"}
-    with pytest.raises(NJFError, match="length 18"):
-        pred.predict(np.zeros(5))
+    for n in (5, 19):  # too short or too long
+        with pytest.raises(NJFError, match=f"^the model expects a code of length 18, got {n}$"):
+            pred.predict(np.zeros(n))
+
+
+@pytest.mark.parametrize("m, chunk, rows, calls", [
+    (100_152, 4096, 4032, 25),  # the docstring's example: padded to 100,800, not 102,400
+    (4096, 4096, 4096, 1), (4097, 4096, 2112, 2), (1000, 777, 512, 2), (130, 64, 64, 3),
+    (50, 4096, 50, 1),  # fewer triangles than one 64-row step: one chunk of exactly the mesh
+])
+def test_rows_go_through_evenly_sized_chunks_of_one_shape(m, chunk, rows, calls):
+    """As many chunks as ``chunk`` asks for, evened out to a multiple of 64 rows (at most the mesh's), the last
+    padded: every call of the chunk network sees one shape."""
+    from types import SimpleNamespace
+
+    features = np.random.default_rng(0).standard_normal((m, 6)).astype(np.float32)
+    net = random_net(6, 3)
+    pred = Predictor(net, SimpleNamespace(ops=SimpleNamespace(n_faces=m), features=features),
+                     InferenceOptions(chunk=chunk))
+    shapes, forward, check = [], pred._run, m <= 4097  # the large mesh: the shapes only
+
+    def recorded(h0, zb):
+        shapes.append(tuple(h0.shape))
+        return forward(h0, zb) if check else torch.zeros(len(h0), 9)
+
+    pred._run = recorded
+    z = np.array([0.3, -0.2, 0.5], dtype=np.float32)
+    P = pred.matrices(z)
+    assert shapes == [(rows, net.hidden)] * calls
+    if check:  # and every row is the model's, the padded chunk's too
+        with torch.no_grad():
+            want = net(torch.as_tensor(z)[None], torch.as_tensor(features))[0].transpose(1, 2).numpy()
+        np.testing.assert_allclose(P, want, atol=1e-5)
+
+
+@pytest.mark.parametrize("bad", [-np.inf, np.inf, np.nan])
+def test_a_prediction_with_one_entry_not_finite_is_refused(bad):
+    """Each of -inf alone, +inf alone and NaN: the two reductions (max and min) see every one."""
+    X = np.zeros((4, 3))
+    assert inference.finite_prediction(X) is X
+    X[2, 1] = bad
+    with pytest.raises(NJFError, match="^the prediction is not finite: the code is far outside what the model"):
+        inference.finite_prediction(X)
+
+
+def test_predictor_refuses_other_models_and_dtypes(critter_mesh):
+    with pytest.raises(NJFError, match="^the live predictor needs a per-triangle JacobianMLP model$"):
+        Predictor(GlobalMLP(3, critter_mesh.ops.n_faces), critter_mesh)
+    with pytest.raises(NJFError, match="^inference dtype must be float32 or bfloat16, got 'float16'$"):
+        Predictor(random_net(critter_mesh.features.shape[1], 3), critter_mesh, InferenceOptions(dtype="float16"))
 
 
 def test_predictor_refuses_codes_that_are_not_finite(critter_mesh):
@@ -179,6 +227,54 @@ def test_frames_and_model_calls_keep_clear_of_a_compilation_in_another_thread(cr
     caller.join(30)
     with pytest.raises(AssertionError, match="a compiled function ran"):  # and after it, the compiled one again
         pred.predict(z)
+
+
+def test_the_compile_gate_holds_only_what_it_took():
+    """A frame beside a compilation takes nothing, so the next compilation starts at once (counted as a call in
+    flight, or released without having been taken, it left the gate unbalanced and the next compilation waited
+    forever); and a compilation waits for the calls in flight. A fresh gate: a broken one cannot stall other tests."""
+    gate = inference._CompileGate()
+    with time_limit(10):
+        with gate.compiling():
+            with gate.calls(wait=False) as free:
+                assert free is False
+        with gate.calls(wait=False) as free:
+            assert free is True
+        with gate.compiling():
+            pass
+    order = []
+
+    def compilation():
+        with gate.compiling():
+            order.append("compiled")
+
+    with gate.calls():
+        compiler = threading.Thread(target=compilation, daemon=True)
+        compiler.start()
+        compiler.join(0.3)
+        order.append("call ended")
+    compiler.join(10)
+    assert order == ["call ended", "compiled"]
+
+
+@pytest.mark.parametrize("limit, raised", [(8, 256), (1000, 1000)])
+def test_compiling_predictors_raise_dynamos_recompile_limit(critter_mesh, monkeypatch, limit, raised):
+    """Dynamo guards on the module instance, so every compiled Predictor is a new graph; past the default limit
+    (8) the next ones silently ran eager. The limit is raised to 256 before compiling, never lowered."""
+    import torch._dynamo as dynamo
+
+    monkeypatch.setattr(dynamo.config, "recompile_limit", limit)
+    seen = []
+
+    def compile_(module, **kwargs):  # instead of compiling: what the limit is when torch.compile is called
+        seen.append(dynamo.config.recompile_limit)
+        return lambda *args: module.forward(*args)
+
+    monkeypatch.setattr(torch, "compile", compile_)
+    net = random_net(critter_mesh.features.shape[1], 3)
+    for _ in range(2):
+        assert Predictor(net, critter_mesh, InferenceOptions(compile=True)).compiled
+    assert seen == [raised, raised] and dynamo.config.recompile_limit == raised
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the CPU's flags from /proc/cpuinfo")
@@ -296,16 +392,20 @@ def test_training_steps_reduce_the_loss(spot):
     assert losses[-1] < 0.2 * losses[0]
 
 
-def test_compile_failure_falls_back_to_eager(spot, monkeypatch):
+@pytest.mark.parametrize("message, said", [("no C++ compiler", "no C++ compiler"),
+                                            ("no\n   C++\tcompiler\n", "no C++ compiler"),  # one line
+                                            ("x" * 400, "x" * 300), ("", "RuntimeError")],
+                         ids=["message", "lines", "long", "empty"])
+def test_compile_failure_falls_back_to_eager(spot, monkeypatch, message, said):
     net = random_net(spot.features.shape[1], 3)
 
     def broken(*a, **k):
         def fail(*a, **k):
-            raise RuntimeError("no C++ compiler")
+            raise RuntimeError(message)
         return fail
 
     monkeypatch.setattr(torch, "compile", broken)
     pred = Predictor(net, spot, InferenceOptions(compile=True))
-    assert pred.compile_error == "no C++ compiler"
+    assert pred.compile_error == said and not pred.compiled
     ref = Predictor(net, spot, InferenceOptions())
     np.testing.assert_array_equal(pred.predict(np.ones(3)), ref.predict(np.ones(3)))

@@ -131,6 +131,23 @@ def test_small_patches_and_bad_input_are_rejected():
         "2 components", "2 boundary loops", "Euler characteristic 2"]
 
 
+SQUARE_UV = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+SQUARE_F = np.array([[0, 1, 2], [0, 2, 3]])  # the unit square split along its diagonal 0-2
+
+
+def test_distances_start_at_the_seeds_centroid_and_a_triangle_is_as_far_as_its_farthest_corner():
+    """From the centroid (2/3, 1/3) of triangle 0: its corners at their straight distances, vertex 3 through the
+    nearer of corners 0 and 2, 1 + sqrt(5)/3 away. Triangle 1 is as far as vertex 3: a radius of exactly that takes
+    it in, any less leaves the seed alone."""
+    grower = uvdata.PatchGrower(np.c_[SQUARE_UV, np.zeros(4)], SQUARE_F)
+    r5, r2 = np.sqrt(5) / 3, np.sqrt(2) / 3
+    distance = grower.distances(0, np.inf)
+    np.testing.assert_allclose(distance, [r5, r2, r5, 1 + r5], rtol=1e-12)
+    assert len(grower.grow(0, distance[3])[1]) == 2
+    assert len(grower.grow(0, np.nextafter(distance[3], 0.0))[1]) == 1
+    assert np.isinf(grower.distances(0, 0.5)[3])  # beyond the radius
+
+
 def test_face_neighbours():
     F = np.array([[0, 1, 2], [2, 1, 3], [1, 0, 4], [0, 1, 5]])  # edge 0-1 has three faces: a wall
     nbr = uvdata.face_neighbours(F)
@@ -179,6 +196,56 @@ def test_slim_of_a_flat_disk_is_an_isometry():
     UV, stats = uvdata.slim_uv(V, F)
     assert stats.energy == pytest.approx(4.0, abs=1e-4)
     assert np.abs(uvdata.procrustes_2d(V[:, [0, 2]] * [1, -1], UV) - V[:, [0, 2]] * [1, -1]).max() < 1e-2
+
+
+def test_symmetric_dirichlet_of_known_jacobians():
+    """|J|² + |J⁻¹|², area-weighted: 4 for a rotation, 2 (4 + 1/4) = 8.5 for diag(2, 1/2); infinite as soon as one
+    triangle is mirrored or collapsed (det 0; also J = 0, where |J⁻¹|² = |J|² / det² reads 0/0)."""
+    c, s = np.cos(0.3), np.sin(0.3)
+    rotation = np.array([[c, -s], [s, c]])
+    assert uvdata.symmetric_dirichlet(np.stack([rotation, np.diag([2.0, 0.5])]), np.array([3.0, 1.0])) == \
+        pytest.approx((3 * 4.0 + 8.5) / 4, rel=1e-12)
+    for bad in (np.diag([1.0, -1.0]), np.diag([1.0, 0.0]), np.zeros((2, 2))):
+        assert uvdata.symmetric_dirichlet(np.stack([rotation, bad]), np.ones(2)) == np.inf
+
+
+def test_slims_start_is_scaled_to_its_least_energy(critter_patch):
+    """E(s UV) = s² a + b / s² is least at s⁴ = b / a: the start SLIM iterates from is scaled there."""
+    from njf.operators import MeshOperators, jacobians
+
+    ops = MeshOperators.build(*critter_patch)
+    UV, _ = uvdata._start(ops)
+
+    def energy(s):
+        return uvdata.symmetric_dirichlet(jacobians(ops.grad2, s * UV, 2), ops.areas)
+
+    assert energy(1.0) < min(energy(0.999), energy(1.001))
+
+
+# ---------------------------------------------------------------- UV maps (njf.uvmap)
+
+@pytest.mark.parametrize("scale", [1e-3, 1.0, 1e3])
+def test_seams_are_told_relative_to_the_maps_extent(scale):
+    """Corners of one vertex less than 1e-9 of the map's extent apart are one coordinate, farther apart a seam, at
+    any scale of the map; a vertex no triangle uses has no coordinate."""
+    from njf.uvmap import UVMap
+
+    corners = scale * SQUARE_UV[SQUARE_F]
+    for apart, seams in ((1e-10, False), (1e-8, True)):
+        moved = corners.copy()
+        moved[1, 0, 0] += apart * scale  # vertex 0's corner in the second triangle
+        uv = UVMap.from_corners(SQUARE_F, moved, 4)
+        assert uv.seams is seams
+        if not seams:
+            np.testing.assert_allclose(uv.vertices, scale * SQUARE_UV, rtol=0, atol=1e-9 * scale)
+    assert UVMap.from_corners(SQUARE_F, corners, 5).seams
+
+
+def test_uv_stats_count_distortion_above_the_threshold_only():
+    from njf.uvmap import UVStats
+
+    stats = UVStats(np.zeros((3, 2, 2)), np.array([10.0, np.nextafter(10.0, 11.0), np.inf]), np.array([0, 1, 1], bool))
+    assert stats.above(10.0) == 2 and stats.flips == 2
 
 
 # ---------------------------------------------------------------- alignment
