@@ -151,8 +151,8 @@ class GroundTruthSolver:
         z = np.array(z, dtype=np.float64)
         bc, U = self._constraints(z)
         iterations = 0
-        while not cancelled():
-            solution = self._solver.solve(bc, U)
+        while not cancelled():  # chunks of at most ``chunk`` iterations, the last one cut at the cap
+            solution = self._solver.solve(bc, U, min(self.chunk, self.max_iterations - iterations))
             U, iterations = solution.X, iterations + solution.iterations
             if not np.isfinite(solution.energy):
                 raise NJFError(f"ground truth: ARAP diverged after {iterations} iterations")

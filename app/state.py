@@ -692,7 +692,7 @@ class ViewerState:
             return False
         if done.error is not None:
             self.say(done.error, ERROR)
-            self.show_ground_truth = False
+            self.set_ground_truth(False)  # and an overlay measured against it (it stayed selected, never drawn)
             return False
         solver, truth = done.value
         if solver is not self._truth or truth is None:  # another scene's, or the solver was closed

@@ -527,12 +527,14 @@ class ArapSolver:
         finally:
             self._data.max_iter = 1
 
-    def solve(self, bc: np.ndarray, U0: np.ndarray) -> Solution:
-        """Iterate ARAP from ``U0`` (n, 3) with ``U[b] = bc`` (k, 3) until converged or capped."""
+    def solve(self, bc: np.ndarray, U0: np.ndarray, max_iterations: int | None = None) -> Solution:
+        """Iterate ARAP from ``U0`` (n, 3) with ``U[b] = bc`` (k, 3) until converged or capped (at
+        ``max_iterations``, default the options')."""
         U = np.array(U0, dtype=np.float64)
         U[self.b] = bc
         energy, rel = self.energy(U), np.nan
-        for k in range(1, self.options.max_iterations + 1):
+        cap = self.options.max_iterations if max_iterations is None else max_iterations
+        for k in range(1, cap + 1):
             U = igl.arap_solve(bc, self._data, U)
             previous, energy = energy, self.energy(U)
             if not np.isfinite(energy):
@@ -540,7 +542,7 @@ class ArapSolver:
             rel = abs(previous - energy) / max(previous, self._floor)
             if rel < self.options.tolerance:
                 return Solution(U, k, rel, energy, True)
-        return Solution(U, self.options.max_iterations, rel, energy, False)
+        return Solution(U, cap, rel, energy, False)
 
 
 # --------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import threading
 import time
@@ -14,8 +15,8 @@ import torch
 
 from app import overlays
 from app.options import ViewerOptions
-from app.scene import inference_options, open_scene
-from app.state import ERROR, WARNING, ViewerState
+from app.scene import DECIMATED, inference_options, open_scene, retriangulated
+from app.state import ERROR, INFO, WARNING, ViewerState
 from app.worker import LatestWorker
 from njf import metrics
 from njf.checkpoint import FORMAT, FORMAT_VERSION, describe, save_model, write_safetensors
@@ -24,7 +25,7 @@ from njf.evaluate import map_metrics, place
 from njf.features import FeatureOptions
 from njf.model import NJF, JacobianMLP
 from njf.options import options_from_dict
-from njf.shapes import CRITTER_PARTS, critter, critter_handle_regions, save_mesh
+from njf.shapes import CRITTER_PARTS, critter, critter_handle_regions, patch, save_mesh
 
 EAGER = inference_options(False)
 
@@ -199,6 +200,40 @@ def test_undo_redo_reset_one_step_per_gesture(files):
     assert state.selected == 0
 
 
+def test_undo_waits_for_the_gesture_to_end_and_the_ground_truth_follows_undo_and_redo(files):
+    """Undo (Ctrl+Z) while a handle is held is refused: it would put back a code under the hand still dragging."""
+    state = ViewerState(files["handles"][2], threaded=False)
+    rest = state.targets.copy()
+    state.move_handle(0, [0.05, 0.0, 0.0])
+    moved = state.targets.copy()
+    state.begin_drag(1)
+    state.drag_by([0.0, 0.05, 0.0])
+    assert not state.undo() and not state.redo()
+    np.testing.assert_array_equal(state.targets[:2], rest[:2] + [[0.05, 0.0, 0.0], [0.0, 0.05, 0.0]])
+    state.end_drag()
+    assert state.undo() and state.undo() and not state.undo()
+    np.testing.assert_array_equal(state.targets, rest)
+    state.set_ground_truth(True)
+    assert state.redo()
+    state.wait()
+    np.testing.assert_array_equal(state.targets, moved)
+    np.testing.assert_array_equal(state.ground_truth.z, moved.ravel())  # solved again for the redone code
+    state.close()
+
+
+def test_handle_indices_outside_the_model_are_refused(files):
+    state = ViewerState(files["handles"][2], threaded=False)
+    targets = state.targets.copy()
+    for i in (6, -1):
+        with pytest.raises(IndexError, match=f"^no handle {i}; there are 6$"):
+            state.select(i)
+        with pytest.raises(IndexError, match=f"^no handle {i}; there are 6$"):
+            state.move_handle(i, [0.0, 0.1, 0.0])
+    np.testing.assert_array_equal(state.targets, targets)
+    assert state.selected == 0 and not state.can_undo
+    state.close()
+
+
 def test_pose_sliders_ranges_from_the_model_file(files):
     _, model, scene = files["pose"]
     state = ViewerState(scene, threaded=False)
@@ -213,6 +248,9 @@ def test_pose_sliders_ranges_from_the_model_file(files):
     state.end_gesture()
     state.set_parameter(0, 10.0)  # clamped to the range
     assert state.values[0] == pytest.approx(scene.parameters[0].max)
+    state.set_parameter(1, -10.0)  # at both ends
+    assert state.values[1] == pytest.approx(scene.parameters[1].min)
+    assert state.undo() and state.values[1] == 0.0
     z = np.zeros(len(POSE_PARAMETERS))
     z[3], z[0] = 0.3, scene.parameters[0].max
     np.testing.assert_allclose(state.z(), z)
@@ -252,6 +290,50 @@ def test_worker_runs_only_the_latest_request():
     worker.wait(10)
     assert worker.poll().error == "internal error: ZeroDivisionError: division by zero"
     worker.close()
+
+
+def test_worker_cancels_only_what_it_is_asked_to():
+    """A plain request waits for the running job, whose result is still handed out (a drag shows each prediction
+    as the next one computes); ``supersede`` cancels the running job; ``cancel`` drops the waiting one unrun."""
+    gates, ran = [threading.Event() for _ in range(4)], []
+    worker = LatestWorker("test")
+
+    def job(k):
+        def run(cancelled):
+            ran.append(k)
+            deadline = time.monotonic() + 5
+            while not (gates[k].is_set() or cancelled()) and time.monotonic() < deadline:
+                time.sleep(0.001)
+            return k
+        return run
+
+    def until(condition):
+        deadline = time.monotonic() + 10
+        while not condition() and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert condition()
+
+    worker.submit(job(0))
+    until(lambda: ran == [0])
+    worker.submit(job(1))
+    gates[0].set()
+    until(lambda: worker.ran == 1)
+    first = worker.poll()
+    assert (first.value, first.cancelled, worker.cancelled) == (0, False, 0)  # job 1 runs meanwhile
+    gates[2].set()
+    worker.submit(job(2), supersede=True)  # cancels job 1, which returns at once
+    assert worker.wait(10)
+    assert ran == [0, 1, 2] and worker.cancelled == 1 and worker.poll().value == 2 and worker.poll() is None
+    worker.submit(job(3))
+    until(lambda: ran[-1] == 3)
+    worker.submit(job(0))
+    worker.cancel()  # job 0 waiting: dropped; job 3 running: cancelled
+    assert worker.wait(10)
+    assert ran == [0, 1, 2, 3] and worker.ran == 4 and worker.cancelled == 2 and worker.poll() is None
+    worker.close()
+    with pytest.raises(RuntimeError, match="^worker 'test' is closed$"):
+        worker.submit(job(3))
+    assert ran == [0, 1, 2, 3]
 
 
 def test_state_coalesces_predictions_and_shows_the_latest(files):
@@ -304,7 +386,109 @@ def test_ground_truth_is_cancelled_when_handles_move(files):
     state.end_drag()
     assert state.wait(60)
     assert state.ground_truth_current and state.ground_truth.converged
+    state.move_handle(1, [0.0, -0.05, 0.0])  # solving for these handles...
+    state.set_ground_truth(False)  # ...stops when the ground truth is turned off
+    assert state.wait(60)
+    assert not state.ground_truth_current and state.ground_truth_worker.ran == state.ground_truth_worker.cancelled + 1
     state.close()
+
+
+def test_the_ground_truth_is_solved_once_per_code_and_not_during_a_gesture(files):
+    state = ViewerState(files["handles"][2], threaded=False)
+    state.set_ground_truth(True)
+    state.wait()
+    truth, solves = state.ground_truth, state.ground_truth_worker.submitted
+    state.set_ground_truth(False)
+    state.set_ground_truth(True)  # shown again for the same handles: nothing to solve
+    state.wait()
+    assert state.ground_truth is truth and state.ground_truth_worker.submitted == solves
+    state.set_ground_truth(False)
+    state.begin_drag(2)
+    state.drag_by([0.0, 0.04, 0.0])
+    state.set_ground_truth(True)  # turned on while dragging: solved when the handle is released
+    state.wait()
+    assert state.ground_truth is truth and state.ground_truth_worker.submitted == solves
+    state.end_drag()
+    state.wait()
+    assert state.ground_truth_current and state.ground_truth_worker.submitted == solves + 1
+    state.close()
+
+
+def test_a_failing_ground_truth_is_said_once_and_turned_off(files, monkeypatch):
+    state = ViewerState(files["handles"][2], threaded=False)
+
+    def diverge(z, cancelled):
+        raise NJFError("ground truth: ARAP diverged after 3 iterations")
+
+    monkeypatch.setattr(state._truth, "solve", diverge)
+    state.move_handle(4, [0.0, 0.05, 0.0])
+    state.set_overlay("vertex error")  # turns the ground truth on
+    state.wait()
+    assert not state.show_ground_truth and state.ground_truth is None
+    assert state.overlay is None and state.frame.overlay is None  # it stayed selected, never drawn
+    state.move_handle(4, [0.0, 0.05, 0.0])  # not asked again for every later edit
+    state.wait()
+    assert state.ground_truth_worker.submitted == 1
+    assert [(m.level, m.shown) for m in state.messages] == [(ERROR, "ground truth: ARAP diverged after 3 iterations")]
+    state.close()
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 10])
+def test_a_ground_truth_stopped_at_the_iteration_cap_says_it_did_not_converge(files, chunk):
+    """The cap of the model's data (``max_iterations``), met exactly whatever the iterations between checks (the
+    cap was checked between chunks only: a cap of 4 ran 10 iterations with the default chunk of 10, 25 ran 30)."""
+    from app.groundtruth import GroundTruthSolver, Problem
+    from njf.datagen import ArapEnergyOptions
+
+    scene = dataclasses.replace(files["handles"][2], ground_truth_options=ArapEnergyOptions(energy="spokes",
+                                                                                            max_iterations=4))
+    state = ViewerState(scene, ViewerOptions(arap_chunk=chunk), threaded=False)
+    state.move_handle(4, [0.0, 0.1, 0.0])
+    state.set_ground_truth(True)
+    state.wait()
+    truth = state.ground_truth
+    assert state.ground_truth_current and not truth.converged and truth.iterations == 4
+    assert [(m.level, m.text) for m in state.messages] == [
+        (WARNING, "ground truth: ARAP stopped after 4 iterations without converging")]
+    uninterrupted = GroundTruthSolver(Problem.of(scene), chunk=4).solve(state.z())  # the same 4 iterations at once
+    assert uninterrupted.iterations == 4 and not uninterrupted.converged
+    np.testing.assert_allclose(truth.X, uninterrupted.X, rtol=0, atol=1e-12 * scene.diagonal)
+    state.close()
+
+
+def test_the_ground_truth_on_another_triangulation_moves_each_region_by_its_handles_offset(files):
+    """The model's rest positions are its training mesh's region centroids; on another triangulation the regions'
+    centroids differ a little, and a region is moved by ``target - rest``, not put with its centroid at the target."""
+    from app.groundtruth import GroundTruthSolver, Problem
+
+    scene = retriangulated(files["handles"][2], DECIMATED, EAGER)
+    V, offset = scene.mesh.V, np.array([0.0, 0.06, 0.02])
+    centroids = np.array([V[h.region].mean(axis=0) for h in scene.handles])
+    assert np.abs(centroids - [h.rest for h in scene.handles]).max() > 1e-4 * scene.diagonal  # they differ
+    z = scene.rest_code().reshape(-1, 3)
+    z[4] += offset
+    truth = GroundTruthSolver(Problem.of(scene)).solve(z.ravel())
+    assert truth.converged
+    for i, h in enumerate(scene.handles):
+        np.testing.assert_allclose(truth.X[h.region], V[h.region] + (offset if i == 4 else 0.0), rtol=0, atol=1e-12)
+    at_rest = GroundTruthSolver(Problem.of(scene)).solve(scene.rest_code())
+    np.testing.assert_allclose(at_rest.X, V, rtol=0, atol=1e-6 * scene.diagonal)  # nothing moves
+    assert at_rest.converged
+
+
+def test_a_cancelled_ground_truth_solve_stops_at_the_next_check(files):
+    """Checked between two chunks of iterations: a superseded solve in the ARAP child would otherwise run to the
+    end before the child takes the next request."""
+    from app.groundtruth import GroundTruthSolver, Problem
+
+    scene = files["handles"][2]
+    z = scene.rest_code().reshape(-1, 3)
+    z[4] += [0.0, 0.03, 0.0]
+    checks = []
+    solver = GroundTruthSolver(Problem.of(scene), chunk=1)
+    assert solver.solve(z.ravel(), lambda: checks.append(1) or len(checks) > 3) is None and len(checks) == 4
+    truth = solver.solve(z.ravel())  # not cancelled: many more iterations
+    assert truth.converged and truth.iterations > 10
 
 
 def test_non_finite_input_is_refused_and_nothing_changes(files):
@@ -339,6 +523,18 @@ def test_non_finite_input_is_refused_and_nothing_changes(files):
         assert state.messages[-1].shown == "threshold: inf is not finite; kept the previous value (x60)"
         assert state.messages[-2].count == 1 and state.messages[-2].shown == state.messages[-2].text
         state.close()
+
+
+def test_messages_keep_the_newest_50_lines_and_count_up_only_the_same_line_at_the_same_level(files):
+    state = ViewerState(files["default"][2], threaded=False)
+    for k in range(60):
+        state.say(f"line {k}")
+    assert [m.text for m in state.messages] == [f"line {k}" for k in range(10, 60)]  # the oldest 10 pushed out
+    state.say("line 59", WARNING)  # the same text as a warning is a line of its own
+    state.say("line 59", WARNING)
+    assert [(m.level, m.shown) for m in state.messages[-2:]] == [(INFO, "line 59"), (WARNING, "line 59 (x2)")]
+    assert len(state.messages) == 50
+    state.close()
 
 
 def test_turning_the_ground_truth_off_turns_off_the_overlay_measured_against_it(files):
@@ -403,6 +599,79 @@ def test_overlays_equal_njf_metrics(files):
     assert f"{int((metrics.distortion(J) > 1.05).sum())} triangles above 1.05" in state.frame.overlay.summary
 
 
+def test_a_threshold_at_or_below_1_is_raised_just_above_it(files):
+    state = ViewerState(files["handles"][2], threaded=False)
+    state.set_overlay("distortion")
+    for typed in (0.5, 1.0, -3.0):
+        state.set_threshold(typed)
+        state.wait()
+        assert state.threshold == 1.0 + 1e-6 and state.frame.overlay.vminmax == (1.0, 1.0 + 1e-6)
+    state.set_threshold(4)
+    assert state.threshold == 4.0
+    state.close()
+
+
+def test_a_colormap_range_belongs_to_the_overlay_it_was_set_for(files):
+    state = ViewerState(files["handles"][2], threaded=False)
+    state.set_overlay("distortion", "viridis", (1.0, 3.0))
+    state.set_overlay("distortion")  # the same overlay again keeps its range
+    state.wait()
+    assert state.overlay_range == (1.0, 3.0) and state.frame.overlay.vminmax == (1.0, 3.0)
+    state.set_overlay("inverted")  # another overlay: its own range, the colormap kept
+    state.wait()
+    assert state.overlay_range is None and state.frame.overlay.vminmax == (0.0, 1.0)
+    assert state.frame.overlay.cmap == "viridis"
+    state.close()
+
+
+def test_every_frame_shown_gets_its_own_fold_over_count(tmp_path, coarse):
+    """A larger random network folds the critter, differently for different handles."""
+    write_model(tmp_path / "folds.safetensors", *coarse, scale=2.0)
+    state = ViewerState(open_scene(model_path=tmp_path / "folds.safetensors", inference=EAGER), threaded=False)
+    counts = []
+    for delta in ([0.0, 0.0, 0.0], [0.0, 0.3, 0.0], [0.3, 0.0, 0.3]):
+        state.move_handle(4, delta)
+        state.wait()
+        counts.append(state.flips)
+        assert state.flips == metrics.inverted_3d(state.scene.mesh.F, state.frame.X, state.scene.mesh.V).sum()
+    assert len(set(counts)) > 1 and state.analysis.submitted == 3, counts
+    state.close()
+
+
+def test_a_fold_over_count_that_finishes_after_the_next_frame_is_not_shown_for_it(files, monkeypatch):
+    """The counting thread is still counting the previous frame when the next one is shown."""
+    from app import state as state_module
+
+    gates, counted, count = [threading.Event(), threading.Event()], [], state_module._count_flips
+
+    def held(scene, X):
+        counted.append(X)
+        gates[len(counted) - 1].wait(10)
+        return count(scene, X)
+
+    def until(condition):
+        deadline = time.monotonic() + 30
+        while not condition() and time.monotonic() < deadline:
+            state.poll()
+            time.sleep(0.001)
+        assert condition()
+
+    monkeypatch.setattr(state_module, "_count_flips", held)
+    state = ViewerState(files["handles"][2], threaded=True)
+    until(lambda: len(counted) == 1)  # the first frame shown, its count held up
+    state.move_handle(4, [0.0, 0.1, 0.0])
+    until(lambda: state.frame.z[13] != state.scene.handles[4].rest[1])  # the second frame shown, its count waits
+    gates[0].set()
+    until(lambda: len(counted) == 2)  # the first count finished, the second one held up
+    state.poll()
+    assert state.flips is None
+    gates[1].set()
+    until(lambda: state.flips is not None)
+    mesh = state.scene.mesh
+    assert counted[1] is state.frame.X and state.flips == metrics.inverted_3d(mesh.F, state.frame.X, mesh.V).sum()
+    state.close()
+
+
 def test_model_on_another_triangulation_transfers_regions(tmp_path, files):
     from njf.shapes import save_mesh
 
@@ -435,18 +704,78 @@ def test_bad_files_leave_a_message_and_the_scene(tmp_path, files):
                        "description": json.dumps(describe(model, FeatureOptions(), z=scene.z_spec))})
     with pytest.raises(ModelFileError, match="6 handles make a code of length 18, but the network takes 9"):
         save_model(tmp_path / "refused.safetensors", model, describe(model, FeatureOptions(), z=scene.z_spec))
+    pose = files["pose"][2].z_spec  # a pose parameter whose default is outside its range, edited in
+    pose = {**pose, "parameters": [{**p, "default": p["max"] + 0.5} for p in pose["parameters"]]}
+    model = NJF(JacobianMLP(scene.mesh.features.shape[1], len(pose["parameters"])))
+    write_safetensors(tmp_path / "bad_default.safetensors", {f"model.{k}": v for k, v in model.state_dict().items()},
+                      {"format": FORMAT, "format_version": str(FORMAT_VERSION),
+                       "description": json.dumps(describe(model, FeatureOptions(), z=pose))})
     assert not (tmp_path / "refused.safetensors").exists()
     attempts = [(state.open_path, (str(tmp_path / "missing.obj"),), "missing.obj"),
                 (state.open_path, (str(tmp_path / "junk.safetensors"),), "not a model file"),
                 (state.open_path, (str(tmp_path / "broken.obj"),), "broken.obj"),
                 (state.open_path, (str(wrong_z),), "6 handles make a code of length 18, but the network takes 9"),
-                (state.open, (None, None, "gigantic"), "unknown resolution")]
+                (state.open_path, (str(tmp_path / "bad_default.safetensors"),),
+                 "broken pose description in the model file ("),
+                (state.open, (None, None, "gigantic"), "unknown resolution"),
+                (state.open, (str(tmp_path / "broken.obj"), None, "coarse"),
+                 "open a mesh file or the critter at a resolution, not both")]
     for call, args, expected in attempts:
         call(*args)
         assert state.wait(60)
         last = state.messages[-1]
         assert last.level == ERROR and expected in last.text and "\n" not in last.text, last.text
         assert state.scene is scene and state.frame is frame
+    state.close()
+
+
+def test_a_file_opened_again_starts_at_rest(files):
+    """Only a triangulation swap keeps the handles and the undo history; opening a model file, even the same one,
+    is a new scene."""
+    path, _, scene = files["handles"]
+    state = ViewerState(scene, ViewerOptions(compile=False), threaded=False)
+    state.move_handle(4, [0.0, 0.05, 0.0])
+    state.select(2)
+    state.open_path(str(path))
+    state.wait()
+    assert state.scene is not scene and state.messages[-1].text == f"opened {state.scene.label}"
+    np.testing.assert_array_equal(state.targets.ravel(), state.scene.rest_code())
+    assert state.selected == 0 and not state.can_undo and not state.can_redo
+    np.testing.assert_array_equal(state.frame.z, state.scene.rest_code())
+    state.close()
+
+
+def test_a_prediction_that_finishes_after_the_scene_changed_is_not_shown(files, tmp_path, monkeypatch):
+    """The prediction thread is still computing the old scene's frame when another file opens."""
+    scene = files["handles"][2]
+    gate, predict = threading.Event(), scene.predictor.predict
+    monkeypatch.setattr(scene.predictor, "predict", lambda z: gate.wait(10) and predict(z))
+    save_mesh(tmp_path / "disk.obj", *patch("cap", 200))
+    state = ViewerState(scene, threaded=True)  # its first frame is held up
+    state.open(tmp_path / "disk.obj", uv="slim")
+    assert state.loading_worker.wait(60)
+    state.poll()
+    assert state.scene is not scene and state.predictions.running
+    gate.set()
+    assert state.predictions.wait(30)
+    state.poll()
+    assert state.predictions.ran == 1 and state.frame is None and state.stats.mean("mlp") is None
+    state.close()
+
+
+def test_a_ground_truth_left_over_from_the_previous_scene_is_dropped(files):
+    """A solve finished but not yet taken when the mesh is swapped (here: turned off before the swap): it is
+    the old mesh's vertices, and with the handles kept it would have passed for the new mesh's."""
+    state = ViewerState(files["handles"][2], ViewerOptions(compile=False), threaded=False)
+    state.move_handle(4, [0.0, 0.05, 0.0])
+    state.set_ground_truth(True)  # solved, left in the worker until the next poll
+    state.set_ground_truth(False)
+    state.retriangulate(DECIMATED)
+    state.poll()
+    assert state.scene.label.endswith("decimated") and state.ground_truth is None
+    state.set_ground_truth(True)
+    state.wait()
+    assert state.ground_truth_current and state.ground_truth.X.shape == state.scene.mesh.V.shape
     state.close()
 
 

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 from pathlib import Path
+from types import SimpleNamespace
 
 import igl
 import numpy as np
@@ -16,7 +17,7 @@ import pytest
 
 from app import overlays, recent
 from app.options import ViewerOptions
-from app.scene import DECIMATED, SUBDIVIDED, open_scene, retriangulated, triangulations
+from app.scene import DECIMATED, MAX_SUBDIVIDED, MIN_DECIMATED, SUBDIVIDED, open_scene, retriangulated, triangulations
 from app.state import ERROR, WARNING, ViewerState
 from app.uvstate import distortion_overlay
 from njf import metrics
@@ -182,6 +183,11 @@ def test_uv_scene_switches_source_and_compares(flipped_file, small_patch):
         e1, e2 = (layout.points[layout.faces[:, k]] - layout.points[layout.faces[:, 0]] for k in (1, 2))
         area = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum() / 2
         assert area == pytest.approx(ops.areas.sum(), rel=1e-9), source
+    state.uv.set_compare("slim")  # the map shown is no comparison
+    assert state.uv.compare is None and state.uv.shown == ["slim"]
+    state.uv.set_compare("lscm")
+    state.uv.set_source("lscm")  # the compared map shown instead: nothing left to compare
+    assert state.uv.compare is None and state.uv.shown == ["lscm"] and list(state.uv.layouts()) == ["lscm"]
     with pytest.raises(ValueError, match="unknown UV source 'model'; this mesh has file, slim, lscm"):
         state.uv.set_source("model")
     state.set_ground_truth(True)  # no ground truth in UV scenes
@@ -228,8 +234,9 @@ def test_selecting_a_face_gives_its_triangle_in_every_view(flipped_file):
         np.testing.assert_allclose(ratio, ratio[0], rtol=1e-9)
     assert h.flipped == {"file": True, "slim": False}
     assert h.distortion["file"] == state.uv.maps["file"].stats.distortion[face]
-    with pytest.raises(IndexError, match=f"no face {len(F)}"):
-        state.uv.select_face(len(F))
+    for face in (len(F), -1):
+        with pytest.raises(IndexError, match=f"^no face {face}; the mesh has {len(F)}$"):
+            state.uv.select_face(face)
     state.uv.select_face(None)
     assert state.uv.highlight() is None
     state.close()
@@ -300,7 +307,7 @@ class _StubPredictor:
     """Stands in for ``njf.uvmodel.UVPredictor`` (the lead's module): SLIM's map, scaled by 1.1."""
 
     def __init__(self, model, description, V, F, name):
-        assert description["z"]["kind"] == "pointnet" and name.endswith("p.obj")  # errors name the file
+        assert description["z"]["kind"] == "pointnet" and "p.obj" in name  # errors name the file
         self.V, self.F, self.name = V, F, name
 
     def predict(self):
@@ -334,6 +341,9 @@ def test_uv_model_scene_compares_the_prediction_with_slim(tmp_path, monkeypatch,
             slim.stats.jacobians)[:, 1])), rtol=1e-9)
     assert model_map.stats.flips == slim.stats.flips == 0
     state.close()
+    again = retriangulated(scene, SUBDIVIDED)  # the same UV model, showing its map first again
+    assert again.model_path == scene.model_path and again.uv.initial == "model" and again.uv.model is not None
+    assert again.label == "uv.safetensors on p.obj, subdivided: UV inspection"
 
 
 def test_a_trained_uv_model_is_shown_as_njf_uvmodel_predicts(tmp_path, monkeypatch):
@@ -380,6 +390,13 @@ def test_triangulations_offered(small_patch, tmp_path):
     assert triangulations(open_scene(tmp_path / "p.obj", uv="slim")) == (SUBDIVIDED,)  # 600 faces: no 150
     with pytest.raises(NJFError, match="cannot swap this mesh for 'critter \\(huge\\)'; offered: critter"):
         retriangulated(scene, "critter (huge)")
+
+    def offered(faces):  # only the triangle count and the resolution decide
+        return triangulations(dataclasses.replace(scene, mesh=SimpleNamespace(ops=SimpleNamespace(n_faces=faces)),
+                                                  resolution=None))
+
+    assert offered(4 * MIN_DECIMATED) == offered(MAX_SUBDIVIDED // 4) == (DECIMATED, SUBDIVIDED)  # both bounds in
+    assert offered(4 * MIN_DECIMATED - 1) == (SUBDIVIDED,) and offered(MAX_SUBDIVIDED // 4 + 1) == (DECIMATED,)
 
 
 def _agreement(old_scene, X_old, new_scene, X_new) -> tuple[float, float]:
@@ -456,6 +473,52 @@ def test_a_drag_open_across_a_swap_stays_one_undo_step_and_the_ground_truth_foll
     state.close()
 
 
+def test_a_swap_during_a_drag_solves_no_ground_truth_until_the_release(files_models):
+    """Threaded: the new scene asks for the ground truth of its rest pose before the kept drag is put back; that
+    solve is cancelled (the drag's handles are solved for on release, the rest pose never)."""
+    state = ViewerState(open_scene(model_path=files_models["handles"], inference=EAGER),
+                        ViewerOptions(compile=False), threaded=True)
+    state.begin_drag(4)
+    state.drag_by([0.0, 0.05, 0.0])
+    state.set_ground_truth(True)  # nothing solved while dragging
+    state.retriangulate(DECIMATED)
+    assert state.loading_worker.wait(60)
+    state.poll()
+    assert state.scene.label.endswith("decimated") and state.in_gesture
+    assert state.ground_truth_worker.wait(60)
+    state.poll()
+    assert state.ground_truth is None
+    state.end_drag()
+    assert state.wait(60)
+    np.testing.assert_array_equal(state.ground_truth.z, state.targets.ravel())
+    assert state.ground_truth_current and state.targets[4, 1] == state.scene.handles[4].rest[1] + 0.05
+    state.close()
+
+
+def test_a_files_map_swapped_to_another_triangulation_shows_slim(flipped_file):
+    """The file's texture coordinates belong to its own triangles: the new mesh has none to show."""
+    scene = open_scene(flipped_file[0], uv="file")
+    again = retriangulated(scene, SUBDIVIDED)
+    assert again.mesh.ops.n_faces == 4 * scene.mesh.ops.n_faces and again.uv.file is None
+    assert again.label == "flipped.obj, subdivided: UV inspection" and again.notes == ()
+    state = ViewerState(again, threaded=False)
+    assert state.uv.sources == ("slim", "lscm") and state.uv.source == "slim"
+    state.close()
+
+
+def test_uv_maps_of_the_previous_mesh_are_dropped(flipped_file, tmp_path):
+    """A map computed but not yet taken when another mesh opens belongs to the old mesh."""
+    state = ViewerState(open_scene(flipped_file[0], uv="slim"), threaded=False)
+    state.poll()  # SLIM of the first mesh computed, taken at the next poll
+    save_mesh(tmp_path / "other.obj", *patch("cap", 200))
+    state.open_path(str(tmp_path / "other.obj"))
+    state.wait()
+    mesh = state.scene.mesh
+    assert state.scene.label == "other.obj: UV inspection" and list(state.uv.maps) == ["slim"]
+    np.testing.assert_array_equal(state.uv.maps["slim"].uv.vertices, reference_uv(mesh.V, mesh.F, "slim"))
+    state.close()
+
+
 # ------------------------------------------------------------------ recent files, dropped files
 
 
@@ -476,6 +539,10 @@ def test_recent_files_persist_and_a_corrupt_list_is_ignored(tmp_path, monkeypatc
     state.close()
     again = ViewerState(scene, ViewerOptions(recent=2), threaded=False, recent_file=path)
     assert again.recent == [expected[1], expected[0]]  # read back, then the scene opened goes first
+    again.close()
+    recent.save(path, [str(tmp_path / f"{k}.obj") for k in range(3)])  # kept by a longer list
+    again = ViewerState(scene, ViewerOptions(recent=2), threaded=False, recent_file=path)
+    assert again.recent == recent.load(path)[0] == [expected[1], str(tmp_path / "0.obj")]
     again.close()
     for text in ("{not json", '{"format": "njf-viewer-recent", "files": [1, 2]}', "[]", "[" * 100_000):
         path.write_text(text)
