@@ -194,6 +194,7 @@ class GroundTruthProcess:
     def __init__(self, problem: Problem, chunk: int = 10):
         self.problem, self.chunk = problem, chunk
         self._process = None
+        self._closed = False
         self._request = 0
         self._lock = threading.Lock()  # the pipe is shared by solve (worker thread) and close (any thread)
 
@@ -207,8 +208,11 @@ class GroundTruthProcess:
         child.close()
 
     def solve(self, z, cancelled: Callable[[], bool] = lambda: False) -> GroundTruth | None:
-        """Solve in the child; ``None`` as soon as ``cancelled()`` or :meth:`close` (the child drops the work)."""
+        """Solve in the child; ``None`` as soon as ``cancelled()`` or :meth:`close` (the child drops the work), and
+        at once after :meth:`close` (a solve taken up after it started a child no one would close)."""
         with self._lock:
+            if self._closed:
+                return None
             if self._process is None:
                 self._start()
             self._request += 1
@@ -232,8 +236,9 @@ class GroundTruthProcess:
                     raise NJFError(f"ground truth: the ARAP process ended (exit code {self._process.exitcode})")
 
     def close(self) -> None:
-        """Stop the child process (a solve under way returns ``None``)."""
+        """Stop the child process (a solve under way returns ``None``, and later ones do at once)."""
         with self._lock:
+            self._closed = True
             if self._process is None:
                 return
             self._wanted.value = 0

@@ -743,6 +743,8 @@ class ViewerState:
                     return False
             if not self.poll() and not any(w.busy for w in self._workers):
                 return True
+            if time.monotonic() >= end:  # inline workers: every poll may hand out new work
+                return False
 
     def _remember(self, scene: Scene) -> None:
         before = list(self.recent)

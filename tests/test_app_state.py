@@ -26,6 +26,7 @@ from njf.features import FeatureOptions
 from njf.model import NJF, JacobianMLP
 from njf.options import options_from_dict
 from njf.shapes import CRITTER_PARTS, critter, critter_handle_regions, patch, save_mesh
+from tests.conftest import time_limit
 
 EAGER = inference_options(False)
 
@@ -1137,3 +1138,24 @@ def test_stats_rates_and_means_over_their_window():
     assert stats.mean("mlp") == pytest.approx(0.004) and stats.peak("mlp") == 0.010
     assert stats.mean("solve") is None
     assert stats.lines() == ["mlp           4.0 ms  (peak 10.0)", "frames               50.0 Hz"]
+
+
+def test_a_closed_ground_truth_process_starts_no_child(files):
+    """A solve taken up after the scene changed (the old solver closed) started a child process no one would close."""
+    from app.groundtruth import GroundTruthProcess, Problem
+
+    problem = Problem.of(files["handles"][2])
+    solver = GroundTruthProcess(problem)
+    solver.close()
+    assert solver.solve(problem.rests.ravel()) is None and solver._process is None
+
+
+def test_wait_gives_up_at_its_timeout_even_while_every_poll_hands_out_work(files, monkeypatch):
+    state = ViewerState(files["handles"][2], threaded=False)
+    state.wait()
+    monkeypatch.setattr(state, "poll", lambda: True)  # inline workers: new work after every poll
+    t = time.monotonic()
+    with time_limit(10):
+        assert state.wait(0.2) is False
+    assert time.monotonic() - t < 2.0
+    state.close()
