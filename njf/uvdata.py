@@ -159,7 +159,8 @@ class PatchGrower:
         self._faces = F.tolist()
 
     def distances(self, seed_face: int, radius: float) -> np.ndarray:
-        """(n,) edge-path distances from the seed triangle's centroid, ``inf`` beyond ``radius``."""
+        """(n,) edge-path distances from the seed triangle's centroid, ``inf`` where the path from the nearest corner
+        alone is longer than ``radius`` (a finite one may exceed ``radius`` by the corner's offset: compare with it)."""
         corners = self.F[seed_face]
         offset = np.linalg.norm(self.V[corners] - self.V[corners].mean(axis=0), axis=1)
         D = dijkstra(self._graph, directed=False, indices=corners, limit=radius)
