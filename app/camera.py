@@ -7,8 +7,8 @@ corner as in ImGui's mouse position. :func:`pick` finds what is under the mouse 
 screen (a sphere within a few pixels of its outline, the one nearest to the camera
 first); :class:`Drag` moves a grabbed handle in the plane through it facing the
 camera, or, with the depth modifier, towards or away from the camera. :func:`label_anchors` says where the
-spheres' names go on screen (:func:`spread_labels` keeps them apart), and :func:`fit_view` places the camera so that a point set fills the part of the
-window that the panels leave free.
+spheres' names go on screen (:func:`spread_labels` keeps them apart), and :func:`fit_view` places the camera so
+that a point set fills the part of the window that the panels leave free.
 """
 from __future__ import annotations
 

@@ -52,6 +52,9 @@ _POLYSCOPE_PANEL_WIDTH = 320
 _SURFACE_COLOR, _REGION_COLOR, _TRUTH_COLOR = (0.86, 0.82, 0.75), (0.55, 0.7, 0.95), (0.6, 0.85, 0.6)
 _HANDLE_COLOR, _SELECTED_COLOR = (0.15, 0.45, 0.95), (1.0, 0.55, 0.05)
 _NAME_COLOR = (1.0, 1.0, 1.0)
+# The names' colours as ImGui draws them: the selected one's, the others', the shadow's (converted once, not per frame).
+_NAME_U32 = tuple(psim.ColorConvertFloat4ToU32(c) for c in ((*_SELECTED_COLOR, 1.0), (*_NAME_COLOR, 1.0),
+                                                             (0.0, 0.0, 0.0, 0.8)))
 _MESSAGE_COLORS = {ERROR: (1.0, 0.4, 0.35, 1.0), WARNING: (1.0, 0.8, 0.3, 1.0)}
 _INFO_COLOR = (0.9, 0.9, 0.9, 1.0)
 _UNTRAINED_COLOR = (1.0, 0.8, 0.3, 1.0)
@@ -364,11 +367,10 @@ class Viewer:
         names = [state.scene.handles[i].name for i in shown]
         sizes = np.array([psim.CalcTextSize(name) for name in names]).reshape(-1, 2)
         corners = spread_labels(anchors[shown] - np.stack([np.zeros(len(shown)), 0.5 * sizes[:, 1]], axis=1), sizes)
-        draw = psim.GetBackgroundDrawList()
-        for i, name, (x, y) in zip(shown, names, corners):
-            color = _SELECTED_COLOR if i == state.selected else _NAME_COLOR
-            draw.AddText((x + 1.0, y + 1.0), psim.GetColorU32((0.0, 0.0, 0.0, 0.8)), name)  # a shadow, legible on white
-            draw.AddText((x, y), psim.GetColorU32((*color, 1.0)), name)
+        draw, (selected, other, shadow) = psim.GetBackgroundDrawList(), _NAME_U32
+        for i, name, (x, y) in zip(shown, names, corners.tolist()):
+            draw.AddText((x + 1.0, y + 1.0), shadow, name)  # legible on white
+            draw.AddText((x, y), selected if i == state.selected else other, name)
 
     def _sync_truth(self) -> None:
         """Show the ground truth beside the prediction (its left end a fifth of the rest shape's width right of

@@ -11,8 +11,6 @@ import numbers
 import re
 from typing import Any, Mapping, TypeVar
 
-import numpy as np
-
 from .errors import OptionsError
 
 T = TypeVar("T")
@@ -62,7 +60,7 @@ def options_from_dict(cls: type[T], values: Mapping[str, Any] | None, what: str 
         elif isinstance(default, (int, float)):
             integer = isinstance(default, int)
             conv = None
-            if isinstance(val, numbers.Real) and not isinstance(val, (bool, np.bool_)):  # numpy's numbers too
+            if is_number(val):
                 try:
                     conv = type(default)(val)
                 except (ValueError, OverflowError):  # int(nan), int(inf); an integer too large for a float
@@ -104,6 +102,11 @@ def is_name(value) -> bool:
     return isinstance(value, str) and 0 < len(value) <= MAX_NAME and value.isprintable() and bool(value.strip())
 
 
+def is_number(value) -> bool:
+    """A real number, not a bool (Python's bool is an int): JSON's numbers, and numpy's."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
 def is_integer(value) -> bool:
     """A JSON integer (not a bool)."""
     return isinstance(value, int) and not isinstance(value, bool)
@@ -112,8 +115,7 @@ def is_integer(value) -> bool:
 def is_finite_number(value, limit: float = math.inf) -> bool:
     """A finite JSON number (not a bool) of magnitude at most ``limit``."""
     try:
-        return (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(float(value))
-                and abs(float(value)) <= limit)
+        return is_number(value) and math.isfinite(float(value)) and abs(float(value)) <= limit
     except OverflowError:  # an integer too large for a float
         return False
 
