@@ -263,7 +263,6 @@ def test_compiling_predictors_raise_dynamos_recompile_limit(critter_mesh, monkey
     (8) the next ones silently ran eager. The limit is raised to 256 before compiling, never lowered."""
     import torch._dynamo as dynamo
 
-    monkeypatch.setattr(dynamo.config, "recompile_limit", limit)
     seen = []
 
     def compile_(module, **kwargs):  # instead of compiling: what the limit is when torch.compile is called
@@ -272,9 +271,12 @@ def test_compiling_predictors_raise_dynamos_recompile_limit(critter_mesh, monkey
 
     monkeypatch.setattr(torch, "compile", compile_)
     net = random_net(critter_mesh.features.shape[1], 3)
-    for _ in range(2):
-        assert Predictor(net, critter_mesh, InferenceOptions(compile=True)).compiled
-    assert seen == [raised, raised] and dynamo.config.recompile_limit == raised
+    # torch's own patch, which restores the limit after: pytest 9.2's monkeypatch deleted the config entry on undo,
+    # and every later compiling Predictor failed ("recompile_limit does not exist")
+    with dynamo.config.patch(recompile_limit=limit):
+        for _ in range(2):
+            assert Predictor(net, critter_mesh, InferenceOptions(compile=True)).compiled
+        assert seen == [raised, raised] and dynamo.config.recompile_limit == raised
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the CPU's flags from /proc/cpuinfo")
