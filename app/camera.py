@@ -1,9 +1,9 @@
 """Screen-space picking and dragging of handles, and framing a mesh, as plain camera math (no polyscope import).
 
-:class:`Camera` is a snapshot of polyscope's perspective view: the 4x4 world-to-view
-matrix (``ps.get_camera_view_matrix()``, the camera looking down its ``-z``), the
-vertical field of view and the window size in pixels, with ``(0, 0)`` the top-left
-corner as in ImGui's mouse position. :func:`pick` finds what is under the mouse on
+:class:`Camera` is a snapshot of polyscope's view, perspective or orthographic: the 4x4
+world-to-view matrix (``ps.get_camera_view_matrix()``, the camera looking down its ``-z``),
+the vertical field of view (or, orthographic, the view's height in world units) and the
+window size in pixels, with ``(0, 0)`` the top-left corner as in ImGui's mouse position. :func:`pick` finds what is under the mouse on
 screen (a sphere within a few pixels of its outline, the one nearest to the camera
 first); :class:`Drag` moves a grabbed handle in the plane through it facing the
 camera, or, with the depth modifier, towards or away from the camera. :func:`label_anchors` says where the
@@ -19,22 +19,27 @@ import numpy as np
 
 @dataclass(frozen=True, eq=False)
 class Camera:
-    """A perspective camera.
+    """A perspective or an orthographic camera.
 
     Attributes
     ----------
     view : (4, 4) float64
         World to view coordinates.
     fov_deg : float
-        Vertical field of view in degrees.
+        Vertical field of view in degrees (perspective).
     width, height : int
         Window size in pixels.
+    ortho_half_height : float or None
+        ``None``: a perspective camera. Otherwise an orthographic one, whose window spans
+        ``2 * ortho_half_height`` world units from bottom to top (polyscope's orthographic
+        projection: ``2 * length_scale * tan(fov / 2)``, see :func:`ortho_half_height`).
     """
 
     view: np.ndarray
     fov_deg: float
     width: int
     height: int
+    ortho_half_height: float | None = None
 
     @property
     def position(self) -> np.ndarray:
@@ -48,38 +53,70 @@ class Camera:
         return -self.view[2, :3] / np.linalg.norm(self.view[2, :3])
 
     @property
+    def orthographic(self) -> bool:
+        """Whether this is an orthographic camera."""
+        return self.ortho_half_height is not None
+
+    @property
     def _focal(self) -> float:
-        """Pixels per unit of ``x / depth`` (and ``y / depth``)."""
+        """Pixels per unit of ``x / depth`` (and ``y / depth``); orthographic: per world unit of ``x`` (and ``y``)."""
+        if self.orthographic:
+            return 0.5 * self.height / self.ortho_half_height
         return 0.5 * self.height / np.tan(np.radians(self.fov_deg) / 2.0)
+
+    def _offset(self, x: float, y: float) -> np.ndarray:
+        """Pixel ``(x, y)`` in view coordinates ``(3,)`` on the plane one unit in front (perspective) or on the
+        camera's own plane (orthographic)."""
+        return np.array([(x - 0.5 * self.width) / self._focal, -(y - 0.5 * self.height) / self._focal,
+                         0.0 if self.orthographic else -1.0])
 
     def project(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixel positions ``(k, 2)`` and depths ``(k,)`` (positive in front) of world points ``P`` ``(k, 3)``."""
         P = np.atleast_2d(np.asarray(P, dtype=np.float64))
         C = P @ self.view[:3, :3].T + self.view[:3, 3]
         depth = -C[:, 2]
+        scale = 1.0 if self.orthographic else depth
         with np.errstate(divide="ignore", invalid="ignore"):
-            px = np.stack([0.5 * self.width + self._focal * C[:, 0] / depth,
-                           0.5 * self.height - self._focal * C[:, 1] / depth], axis=1)
+            px = np.stack([0.5 * self.width + self._focal * C[:, 0] / scale,
+                           0.5 * self.height - self._focal * C[:, 1] / scale], axis=1)
         return px, depth
 
+    def origin(self, x: float, y: float) -> np.ndarray:
+        """Where the ray through pixel ``(x, y)`` starts ``(3,)``: the camera centre, or (orthographic) the pixel's
+        point on the camera's plane."""
+        if self.orthographic:
+            return self.position + self.view[:3, :3].T @ self._offset(x, y)
+        return self.position
+
     def ray(self, x: float, y: float) -> np.ndarray:
-        """Unit world direction from the camera through pixel ``(x, y)``."""
-        c = np.array([(x - 0.5 * self.width) / self._focal, -(y - 0.5 * self.height) / self._focal, -1.0])
-        d = self.view[:3, :3].T @ c
+        """Unit world direction of the ray through pixel ``(x, y)`` (orthographic: the viewing direction)."""
+        if self.orthographic:
+            return self.look
+        d = self.view[:3, :3].T @ self._offset(x, y)
         return d / np.linalg.norm(d)
 
     def pixel_size(self, depth):
-        """World length of one pixel at ``depth`` (float or array) in front of the camera."""
+        """World length of one pixel at ``depth`` (float or array) in front of the camera (orthographic: the
+        same at every depth)."""
+        if self.orthographic:
+            return np.full(np.shape(depth), 1.0 / self._focal)[()]
         return depth / self._focal
 
     def on_plane(self, x: float, y: float, point: np.ndarray, normal: np.ndarray) -> np.ndarray | None:
         """Where the ray through ``(x, y)`` meets the plane through ``point`` with ``normal`` (None: none in front)."""
-        d, o = self.ray(x, y), self.position
+        d, o = self.ray(x, y), self.origin(x, y)
         denom = float(d @ normal)
         if abs(denom) < 1e-9:
             return None
         s = float((np.asarray(point) - o) @ normal) / denom
         return o + s * d if s > 0 else None
+
+
+def ortho_half_height(length_scale: float, fov_deg: float) -> float:
+    """Half the world height that polyscope's orthographic view spans, ``2 * length_scale * tan(fov / 2)``: its
+    projection is ``glm::ortho`` of that half height (``view.cpp``, ``getCameraPerspectiveMatrix``), and zooming an
+    orthographic view changes its field of view, not the camera's position."""
+    return 2.0 * float(length_scale) * float(np.tan(np.radians(fov_deg) / 2.0))
 
 
 def pick(camera: Camera, points: np.ndarray, radius: float, x: float, y: float, slack_px: float,

@@ -36,7 +36,7 @@ from njf.files import typed_path
 
 from . import overlays, views
 from .shaders import colormap_colors
-from .camera import Camera, Drag, fit_view, label_anchors, pick, spread_labels
+from .camera import Camera, Drag, fit_view, label_anchors, ortho_half_height, pick, spread_labels
 from .options import GROUND_TRUTH_LAYOUTS
 from .scene import UV_CHOICES, triangulations
 from .screenshots import ScreenshotSettings, save_screenshot, straight_alpha
@@ -87,10 +87,10 @@ def frame_view(meshes: list[np.ndarray], direction=FRONT) -> None:
 
 
 def camera() -> Camera:
-    """Polyscope's current view as a :class:`app.camera.Camera`."""
-    w, h = ps.get_window_size()
-    return Camera(np.array(ps.get_camera_view_matrix(), dtype=np.float64), float(ps.get_vertical_fov_degrees()),
-                  int(w), int(h))
+    """Polyscope's current view, perspective or orthographic, as a :class:`app.camera.Camera`."""
+    (w, h), fov = ps.get_window_size(), float(ps.get_vertical_fov_degrees())
+    half = ortho_half_height(ps.get_length_scale(), fov) if ps.get_view_projection_mode() == "orthographic" else None
+    return Camera(np.array(ps.get_camera_view_matrix(), dtype=np.float64), fov, int(w), int(h), half)
 
 
 class Viewer:
@@ -356,11 +356,9 @@ class Viewer:
             self._selected = state.selected
 
     def _names(self) -> None:
-        """Each handle's name beside its sphere, behind the panels (the selected one in its colour); perspective
-        views only, like dragging (:class:`app.camera.Camera` is a perspective camera)."""
+        """Each handle's name beside its sphere, behind the panels (the selected one in its colour)."""
         state = self.state
-        if not (self.handle_names and state.mode == "handles" and state.scene.handles) \
-                or ps.get_view_projection_mode() != "perspective":
+        if not (self.handle_names and state.mode == "handles" and state.scene.handles):
             return
         anchors, shown = label_anchors(camera(), state.targets, state.options.handle_radius * self._scene.diagonal)
         shown = np.flatnonzero(shown)
@@ -455,9 +453,6 @@ class Viewer:
 
     def _grab(self, x: float, y: float, shift: bool) -> bool:
         """Start dragging the handle (sphere or region) under ``(x, y)``; ``False`` if there is none."""
-        if ps.get_view_projection_mode() != "perspective":
-            self.state.say("handles can be dragged in the perspective view only", WARNING)
-            return False
         view, slack = camera(), self.state.options.pick_pixels
         i = pick(view, self.state.targets, self.state.options.handle_radius * self._scene.diagonal, x, y, slack)
         if i is None and self._frame is not None:  # a sphere inside the surface: its coloured region works too

@@ -5,7 +5,7 @@ import numpy as np
 
 import pytest
 
-from app.camera import MIN_BAND_PX, Camera, Drag, fit_view, label_anchors, pick, spread_labels
+from app.camera import MIN_BAND_PX, Camera, Drag, fit_view, label_anchors, ortho_half_height, pick, spread_labels
 from njf.shapes import critter
 
 
@@ -23,6 +23,37 @@ def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
 
 
 CAM = Camera(look_at([0.3, 0.4, 3.0], [0.0, 0.0, 0.0]), 45.0, 1280, 800)
+#: The same view, orthographic: polyscope's projection for a scene of length scale 1.3 at a 30 degree field of view.
+ORTHO = Camera(CAM.view, 30.0, 1280, 800, ortho_half_height(1.3, 30.0))
+
+
+def glm_ortho_pixels(camera: Camera, P: np.ndarray, length_scale: float) -> np.ndarray:
+    """Pixels ``(k, 2)`` of ``P`` ``(k, 3)`` through polyscope's orthographic matrix (``glm::ortho(-horiz, horiz,
+    -vert, vert, near, far)``, ``vert = 2 L tan(fov / 2)``), the viewport's y flipped to ImGui's top-left origin."""
+    vert = 2.0 * length_scale * np.tan(np.radians(camera.fov_deg) / 2.0)
+    horiz, near, far = vert * camera.width / camera.height, 0.005 * length_scale, 20.0 * length_scale
+    M = np.diag([1.0 / horiz, 1.0 / vert, -2.0 / (far - near), 1.0])
+    M[2, 3] = -(far + near) / (far - near)
+    ndc = (M @ camera.view @ np.c_[P, np.ones(len(P))].T).T
+    ndc = ndc[:, :2] / ndc[:, 3:]
+    return np.stack([(ndc[:, 0] + 1.0) / 2.0 * camera.width, (1.0 - ndc[:, 1]) / 2.0 * camera.height], axis=1)
+
+
+def test_orthographic_projection_is_polyscopes_and_its_rays_are_parallel():
+    P = np.random.default_rng(1).uniform(-0.5, 0.5, (20, 3))
+    px, depth = ORTHO.project(P)
+    np.testing.assert_allclose(px, glm_ortho_pixels(ORTHO, P, 1.3), atol=1e-9)
+    np.testing.assert_allclose(depth, CAM.project(P)[1], atol=1e-12)  # depth is the same for both projections
+    for p, (x, y) in zip(P, px):
+        np.testing.assert_array_equal(ORTHO.ray(x, y), ORTHO.look)
+        o = ORTHO.origin(x, y)
+        np.testing.assert_allclose(o + ((p - o) @ ORTHO.look) * ORTHO.look, p, atol=1e-12)  # the ray meets p
+        np.testing.assert_allclose(ORTHO.project(o)[0][0], [x, y], atol=1e-9)
+        np.testing.assert_allclose(ORTHO.on_plane(x, y, p, np.array([0.0, 0.0, 1.0])), p, atol=1e-12)
+    # one pixel is the same world length at every depth: the window's height over its pixels
+    np.testing.assert_allclose(ORTHO.pixel_size(np.array([0.1, 3.0, 50.0])), 2 * ORTHO.ortho_half_height / 800)
+    assert ORTHO.pixel_size(7.0) == pytest.approx(2 * ORTHO.ortho_half_height / 800)
+    assert not CAM.orthographic and ORTHO.orthographic
 
 
 def test_project_and_ray_agree():
@@ -67,33 +98,35 @@ def test_on_plane_meets_only_planes_in_front_across_the_ray():
     assert cam.on_plane(50, 50, np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0])) is None  # along the ray
 
 
-def test_pick_takes_the_nearest_sphere_under_the_mouse():
-    near = CAM.position + 1.0 * CAM.look
-    far = CAM.position + 2.0 * CAM.look
+@pytest.mark.parametrize("cam", [CAM, ORTHO], ids=["perspective", "orthographic"])
+def test_pick_takes_the_nearest_sphere_under_the_mouse(cam):
+    near = cam.position + 1.0 * cam.look
+    far = cam.position + 2.0 * cam.look
     centers = np.array([far, near, [5.0, 5.0, 5.0]])
-    assert pick(CAM, centers, 0.02, 640, 400, 0.0) == 1
-    r_px = 0.02 / CAM.pixel_size(1.0)
-    assert pick(CAM, centers[[0, 2]], 0.02, 640 + 0.9 * r_px / 2, 400, 0.0) == 0  # inside the far sphere's outline
-    assert pick(CAM, centers[[0]], 0.02, 640 + 20, 400, 0.0) is None
-    assert pick(CAM, centers[[0]], 0.02, 640 + 20, 400, 20.0) == 0  # within the slack
-    behind = CAM.position - CAM.look
-    assert pick(CAM, behind[None], 0.02, 640, 400, 50.0) is None
+    assert pick(cam, centers, 0.02, 640, 400, 0.0) == 1
+    r_px = 0.02 / cam.pixel_size(2.0)  # the far sphere's radius in pixels
+    assert pick(cam, centers[[0, 2]], 0.02, 640 + 0.9 * r_px, 400, 0.0) == 0  # inside the far sphere's outline
+    assert pick(cam, centers[[0]], 0.02, 640 + 1.1 * r_px, 400, 0.0) is None
+    assert pick(cam, centers[[0]], 0.02, 640 + 1.1 * r_px, 400, 0.2 * r_px) == 0  # within the slack
+    behind = cam.position - cam.look
+    assert pick(cam, behind[None], 0.02, 640, 400, 50.0) is None
 
 
-def test_drag_follows_the_mouse_in_the_plane_and_in_depth():
+@pytest.mark.parametrize("cam", [CAM, ORTHO], ids=["perspective", "orthographic"])
+def test_drag_follows_the_mouse_in_the_plane_and_in_depth(cam):
     target = np.array([0.1, -0.1, 0.2])
-    (x, y), = CAM.project(target)[0]
-    drag = Drag(CAM, target, x + 3, y - 2)  # grabbed off-centre: the grabbed point stays under the mouse
+    (x, y), = cam.project(target)[0]
+    drag = Drag(cam, target, x + 3, y - 2)  # grabbed off-centre: the grabbed point stays under the mouse
     p = drag.move(x + 103, y + 48)
-    np.testing.assert_allclose(CAM.project(p)[0][0], [x + 100, y + 50], atol=1e-9)
-    assert abs((p - target) @ CAM.look) < 1e-12
+    np.testing.assert_allclose(cam.project(p)[0][0], [x + 100, y + 50], atol=1e-9)
+    assert abs((p - target) @ cam.look) < 1e-12
     np.testing.assert_allclose(drag.move(x + 103, y + 48, depth_mode=True), p)  # switching modes does not jump
     q = drag.move(x + 150, y + 28, depth_mode=True)  # 20 pixels up, sideways ignored
-    depth = (p - CAM.position) @ CAM.look
-    np.testing.assert_allclose(q - p, 20 * CAM.pixel_size(depth) * CAM.look, atol=1e-12)
+    depth = (p - cam.position) @ cam.look
+    np.testing.assert_allclose(q - p, 20 * cam.pixel_size(depth) * cam.look, atol=1e-12)
     r = drag.move(x + 160, y + 28)  # back to the plane (through q) without a jump
-    np.testing.assert_allclose((r - q) @ CAM.look, 0.0, atol=1e-12)
-    assert np.linalg.norm(r - q) < 12 * CAM.pixel_size(depth)
+    np.testing.assert_allclose((r - q) @ cam.look, 0.0, atol=1e-12)
+    assert np.linalg.norm(r - q) < 12 * cam.pixel_size(depth)
 
 
 @pytest.mark.parametrize("size, panels", [((1280, 720), (320, 390)), ((1920, 1080), (320, 390)), ((800, 800), (0, 0)),

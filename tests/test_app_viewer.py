@@ -19,7 +19,7 @@ ps = pytest.importorskip("polyscope")
 psim = pytest.importorskip("polyscope.imgui")
 
 from app import overlays, viewer  # noqa: E402
-from app.camera import label_anchors  # noqa: E402
+from app.camera import label_anchors, spread_labels  # noqa: E402
 from app.scene import inference_options, open_scene  # noqa: E402
 from app.state import ERROR, ViewerState  # noqa: E402
 from njf.shapes import critter  # noqa: E402
@@ -670,25 +670,81 @@ def test_ctrl_shift_z_and_ctrl_y_redo_and_z_alone_does_nothing(app):
         assert state.can_undo and not state.can_redo
 
 
-def test_a_handle_is_not_grabbed_in_an_orthographic_view(app):
-    """The drag maps the mouse through a perspective camera: an orthographic view says so instead of grabbing."""
+def test_a_handle_is_dragged_and_named_in_an_orthographic_view(app, monkeypatch):
+    """Dragging was refused in orthographic views ("handles can be dragged in the perspective view only"), and the
+    names were not drawn there: :class:`app.camera.Camera` was a perspective camera."""
     state, v = app
-    (x, y), = viewer.camera().project(state.targets[4])[0]
-    io = psim.GetIO()
+    texts = []
+    real_list = psim.GetBackgroundDrawList
+
+    class Recorder:
+        def __init__(self):
+            self.real = real_list()
+
+        def AddText(self, pos, col, text):
+            texts.append((pos, text))
+            self.real.AddText(pos, col, text)
+
+    monkeypatch.setattr(psim, "GetBackgroundDrawList", Recorder)
     ps.set_view_projection_mode("orthographic")
     try:
-        io.AddMousePosEvent(x, y)
         ticks(1)
-        io.AddMouseButtonEvent(0, True)
-        ticks(1)
-        grabbed = v.dragging
-        io.AddMouseButtonEvent(0, False)
-        ticks(1)
+        cam = viewer.camera()
+        anchors, shown = label_anchors(cam, state.targets, state.options.handle_radius * state.scene.diagonal)
+        (x, y), = cam.project(state.targets[4])[0]
+        rest = state.targets[4].copy()
+        drag(x, y, x + 60, y - 40)
     finally:
         ps.set_view_projection_mode("perspective")
-    assert not grabbed and not state.can_undo
-    assert (state.messages[-1].level, state.messages[-1].text) == (
-        viewer.WARNING, "handles can be dragged in the perspective view only")
+    assert cam.orthographic and cam.ortho_half_height == pytest.approx(
+        2 * ps.get_length_scale() * np.tan(np.radians(ps.get_vertical_fov_degrees()) / 2))
+    assert shown.all()
+    half = 0.5 * psim.GetTextLineHeight()
+    names = [h.name for h in state.scene.handles]
+    assert [t for _, t in texts[1:2 * len(names):2]] == names  # each name after its shadow, in the first frame
+    sizes = np.array([psim.CalcTextSize(name) for name in names])
+    corners = spread_labels(anchors - np.stack([np.zeros(len(names)), np.full(len(names), half)], axis=1), sizes)
+    for (pos, _), corner in zip(texts[1:2 * len(names):2], corners):
+        assert pos == pytest.approx(tuple(corner), abs=1e-3)
+    assert not v.dragging and state.selected == 4 and state.can_undo
+    moved = state.targets[4] - rest
+    assert abs(moved @ cam.look) < 1e-9 * state.scene.diagonal  # in the plane facing the camera
+    (x2, y2), = cam.project(state.targets[4])[0]
+    assert np.hypot(x2 - x - 60, y2 - y + 40) < 1.0  # the handle followed the mouse
+    # 100 pixels of the window's height are 100 / height of the view's world height, at any depth
+    assert np.linalg.norm(moved) == pytest.approx(np.hypot(60, 40) * 2 * cam.ortho_half_height / cam.height, rel=1e-6)
+    state.undo()
+
+
+PROJECTION = EGL_WINDOW + textwrap.dedent("""
+    ps.set_ground_plane_mode("none")
+    ps.set_SSAA_factor(1)
+    P = np.array([[0.6, 0.4, 0.2], [-0.5, -0.3, 0.7], [0.1, -0.6, -0.4]])
+    ps.register_point_cloud("frame", np.array([[1.0, 1.0, 1.0], [-1.0, -1.0, -1.0]]), radius=1e-5, color=(1, 1, 1))
+    cloud = ps.register_point_cloud("dot", P[:1], radius=0.01, color=(1, 0, 0))
+    ps.look_at((0.3, 0.8, 4.0), (0.1, 0.0, 0.0))
+    errors = []
+    for mode, fov in (("perspective", 45.0), ("orthographic", 20.0), ("orthographic", 50.0)):
+        ps.set_view_projection_mode(mode)
+        ps.set_vertical_fov_degrees(fov)
+        for p in P:
+            cloud.update_point_positions(p[None])
+            img = ps.screenshot_to_buffer(transparent_bg=False)
+            ys, xs = np.nonzero(img[..., :3].astype(int).sum(-1) < 600)
+            (x, y), = viewer.camera().project(p)[0]
+            errors.append(max(abs((xs.min() + xs.max() + 1) / 2 - x), abs((ys.min() + ys.max() + 1) / 2 - y)))
+    print(max(errors))
+""")
+
+
+def test_the_cameras_projection_is_where_polyscope_draws(tmp_path):
+    """A point drawn by polyscope (EGL) lies where :func:`app.viewer.camera` projects it, in perspective and in
+    orthographic views of two zooms (an orthographic zoom changes the field of view, not the camera's position)."""
+    run = subprocess.run([sys.executable, "-c", PROJECTION], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    if run.returncode == 77:
+        pytest.skip(f"EGL unavailable: {run.stdout.strip()[-200:]}")
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert float(run.stdout.split()[-1]) <= 1.0  # pixels: the drawn dot's centre against the projection
 
 
 def test_a_click_reads_the_mesh_only_if_the_mouse_moved_at_most_pick_pixels(app, monkeypatch):
