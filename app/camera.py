@@ -3,12 +3,14 @@
 :class:`Camera` is a snapshot of polyscope's view, perspective or orthographic: the 4x4
 world-to-view matrix (``ps.get_camera_view_matrix()``, the camera looking down its ``-z``),
 the vertical field of view (or, orthographic, the view's height in world units) and the
-window size in pixels, with ``(0, 0)`` the top-left corner as in ImGui's mouse position. :func:`pick` finds what is under the mouse on
-screen (a sphere within a few pixels of its outline, the one nearest to the camera
-first); :class:`Drag` moves a grabbed handle in the plane through it facing the
-camera, or, with the depth modifier, towards or away from the camera. :func:`label_anchors` says where the
-spheres' names go on screen (:func:`spread_labels` keeps them apart), and :func:`fit_view` places the camera so
-that a point set fills the part of the window that the panels leave free.
+window size in pixels, with ``(0, 0)`` the top-left corner as in ImGui's mouse position.
+:func:`pick` finds what is under the mouse on screen (a sphere within a few pixels of its
+outline, the one nearest to the camera first); :class:`Drag` moves a grabbed handle in the
+plane through it facing the camera, or, with the depth modifier, towards or away from the
+camera. :func:`label_anchors` says where the spheres' names go on screen
+(:func:`spread_labels` keeps them apart), and :func:`fit_view` (:func:`fit_ortho_view` for an
+orthographic view) places the camera so that a point set fills the part of the window that
+the panels leave free.
 """
 from __future__ import annotations
 
@@ -265,6 +267,63 @@ def camera_basis(direction, up=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]
     return right, np.cross(right, -np.asarray(direction, dtype=np.float64))
 
 
+def _in_view(points: np.ndarray, direction, up) -> tuple:
+    """``(d, right, up, center, Q, (x, y, w))``: the unit ``direction``, the camera's right and up vectors (3,),
+    the centre of the points' bounding box, the points from it ``(k, 3)``, and their coordinates ``(k,)`` along
+    right, up and ``d``."""
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    right, cam_up = camera_basis(d, up)
+    center = (P.min(axis=0) + P.max(axis=0)) / 2.0
+    Q = P - center
+    return d, right, cam_up, center, Q, (Q @ right, Q @ cam_up, Q @ d)
+
+
+def _band(width: float, height: float, left_px: float, right_px: float, margin: float) -> tuple[float, ...]:
+    """The free band's pixel bounds ``x_lo, x_hi, y_lo, y_hi`` relative to the window's centre (x to the right,
+    y up), and the window's height (at least one pixel: a minimized window reports 0 x 0)."""
+    width, height = max(float(width), 1.0), max(float(height), 1.0)
+    if width - left_px - right_px < MIN_BAND_PX:
+        left_px = right_px = 0.0
+    band_w = width - left_px - right_px
+    return (left_px - width / 2.0 + margin * band_w, width / 2.0 - right_px - margin * band_w,
+            -(0.5 - margin) * height, (0.5 - margin) * height, height)
+
+
+def fit_ortho_view(points: np.ndarray, direction, width: int, height: int, left_px: float = 0.0,
+                   right_px: float = 0.0, margin: float = 0.06, up=(0.0, 1.0, 0.0)
+                   ) -> tuple[np.ndarray, np.ndarray, float]:
+    """:func:`fit_view` for an orthographic camera: the same band, filled by the zoom (the view's world height)
+    instead of the camera's distance.
+
+    Returns
+    -------
+    eye, target : (3,) float64
+        For ``look_at(eye, target)``; the eye stands in front of every point (by the points' extent).
+    half_height : float
+        Half the world height the window must span (:attr:`Camera.ortho_half_height`).
+    """
+    d, right, cam_up, center, _, (x, y, w) = _in_view(points, direction, up)
+    x_lo, x_hi, y_lo, y_hi, height = _band(width, height, left_px, right_px, margin)
+    spans = np.array([np.ptp(x), np.ptp(y)])
+    extent = max(float(spans.max()), 1e-12)
+    # Pixels per world unit: the tighter axis decides (an axis along which the points are flat takes the other's).
+    scale = float(np.min(np.array([x_hi - x_lo, y_hi - y_lo]) / np.maximum(spans, 1e-12 * extent)))
+    # The box's centre goes to the band's centre: px = scale (coordinate - shift), so shift = mid - band mid / scale.
+    sx = (x.max() + x.min()) / 2.0 - (x_lo + x_hi) / 2.0 / scale
+    sy = (y.max() + y.min()) / 2.0 - (y_lo + y_hi) / 2.0 / scale
+    target = center + sx * right + sy * cam_up
+    reach = max(float(w.max()), 0.0) + max(extent, float(np.ptp(w)))
+    return target + reach * d, target, 0.5 * height / scale
+
+
+def ortho_fov(length_scale: float, half_height: float) -> float:
+    """The field of view (degrees) at which polyscope's orthographic view spans ``half_height``: the inverse of
+    :func:`ortho_half_height`."""
+    return float(np.degrees(2.0 * np.arctan(half_height / (2.0 * float(length_scale)))))
+
+
 def fit_view(points: np.ndarray, direction, fov_deg: float, width: int, height: int, left_px: float = 0.0,
              right_px: float = 0.0, margin: float = 0.06, up=(0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
     """A camera looking along ``-direction`` that shows every point inside the window's free band.
@@ -297,21 +356,9 @@ def fit_view(points: np.ndarray, direction, fov_deg: float, width: int, height: 
     eye, target : (3,) float64
         For ``look_at(eye, target)``; ``target`` projects to the window's centre.
     """
-    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    d = np.asarray(direction, dtype=np.float64)
-    d = d / np.linalg.norm(d)
-    right, cam_up = camera_basis(d, up)
-    center = (P.min(axis=0) + P.max(axis=0)) / 2.0
-    Q = P - center
-    x, y, w = Q @ right, Q @ cam_up, Q @ d
-    width, height = max(float(width), 1.0), max(float(height), 1.0)  # a minimized window reports 0 x 0
+    d, right, cam_up, center, Q, (x, y, w) = _in_view(points, direction, up)
+    x_lo, x_hi, y_lo, y_hi, height = _band(width, height, left_px, right_px, margin)
     focal = 0.5 * height / np.tan(np.radians(fov_deg) / 2.0)
-    if width - left_px - right_px < MIN_BAND_PX:
-        left_px = right_px = 0.0
-    band_w, band_h = width - left_px - right_px, float(height)
-    # Pixel bounds relative to the window's centre, x to the right and y up.
-    x_lo, x_hi = left_px - width / 2.0 + margin * band_w, width / 2.0 - right_px - margin * band_w
-    y_lo, y_hi = -(0.5 - margin) * band_h, (0.5 - margin) * band_h
 
     # At distance D a point's depth is D - w, and the shifts that keep it in the band are bounded by
     # x - x_hi (D - w) / focal = (x + x_hi w / focal) - x_hi D / focal (and alike): extremes over the points of

@@ -36,7 +36,8 @@ from njf.files import typed_path
 
 from . import overlays, views
 from .shaders import colormap_colors
-from .camera import Camera, Drag, fit_view, label_anchors, ortho_half_height, pick, spread_labels
+from .camera import (Camera, Drag, fit_ortho_view, fit_view, label_anchors, ortho_fov, ortho_half_height, pick,
+                     spread_labels)
 from .options import GROUND_TRUTH_LAYOUTS
 from .scene import UV_CHOICES, triangulations
 from .screenshots import ScreenshotSettings, save_screenshot, straight_alpha
@@ -73,17 +74,30 @@ YIELD_SECONDS = 0.002
 FRONT = (0.0, 0.25, 1.0)
 
 
-def fitted(meshes: list[np.ndarray], direction=FRONT) -> tuple[np.ndarray, np.ndarray]:
-    """The ``eye, target`` (3,) that show the vertex sets ``meshes`` from ``direction`` (towards the camera) with the
-    current field of view, fitted between the two panels (:func:`app.camera.fit_view`)."""
-    w, h = ps.get_window_size()
-    return fit_view(np.concatenate(meshes), direction, ps.get_vertical_fov_degrees(), w, h,
-                    left_px=_POLYSCOPE_PANEL_WIDTH, right_px=PANEL_WIDTH + _PANEL_MARGIN)
+def fitted(meshes: list[np.ndarray], direction=FRONT) -> tuple[np.ndarray, np.ndarray, float]:
+    """The ``eye, target`` (3,) and field of view that show the vertex sets ``meshes`` from ``direction`` (towards
+    the camera), fitted between the two panels: perspective, at the current field of view
+    (:func:`app.camera.fit_view`); orthographic, at the field of view that zooms them in
+    (:func:`app.camera.fit_ortho_view`)."""
+    (w, h), fov = ps.get_window_size(), float(ps.get_vertical_fov_degrees())
+    points, panels = np.concatenate(meshes), (_POLYSCOPE_PANEL_WIDTH, PANEL_WIDTH + _PANEL_MARGIN)
+    if ps.get_view_projection_mode() == "orthographic":
+        eye, target, half = fit_ortho_view(points, direction, w, h, *panels)
+        return eye, target, ortho_fov(ps.get_length_scale(), half)
+    return (*fit_view(points, direction, fov, w, h, *panels), fov)
+
+
+def _camera_now() -> np.ndarray:
+    """Polyscope's camera as numbers ``(17,)``: the view matrix, then the field of view (an orthographic view zooms
+    by its field of view, the camera standing still)."""
+    return np.append(np.ravel(ps.get_camera_view_matrix()), ps.get_vertical_fov_degrees())
 
 
 def frame_view(meshes: list[np.ndarray], direction=FRONT) -> None:
     """Look at the vertex sets ``meshes`` from ``direction`` (towards the camera), as :func:`fitted` says."""
-    ps.look_at(*fitted(meshes, direction))
+    eye, target, fov = fitted(meshes, direction)
+    ps.look_at(eye, target)
+    ps.set_vertical_fov_degrees(fov)
 
 
 def camera() -> Camera:
@@ -123,7 +137,7 @@ class Viewer:
         self._framed: list[np.ndarray] = []  # what the camera was last fitted to
         self._colormaps: dict[str, list[int]] = {}  # the overlay colorbar's colours, per colormap
         self._beside: list[np.ndarray] | None = None  # what it was fitted to before the ground truth came beside
-        self._pair_camera: np.ndarray | None = None  # the view matrix right after fitting the pair
+        self._pair_camera: np.ndarray | None = None  # the camera right after fitting the pair (_camera_now)
         self._window: tuple[int, int] | None = None  # the window size the camera was fitted for
         self._press: tuple[float, float] | None = None  # where a click (not a drag) started
         self._picked: tuple[int, np.ndarray] | None = None  # the prediction's face clicked, barycentric point
@@ -234,12 +248,12 @@ class Viewer:
                 untouched = self._camera_untouched()
                 self._refit()
                 if untouched:  # still the pair's fit: a new ground truth refits it (see _frame_beside)
-                    self._pair_camera = np.array(ps.get_camera_view_matrix())
+                    self._pair_camera = _camera_now()
             self._window = size
 
     def _refit(self) -> None:
-        """Fit the camera to what it framed last, keeping its direction (perspective views only)."""
-        if self._framed and ps.get_view_projection_mode() == "perspective":
+        """Fit the camera to what it framed last, keeping its direction."""
+        if self._framed:
             frame_view(self._framed, direction=-camera().look)
 
     def _frame_beside(self, X: np.ndarray) -> None:
@@ -253,7 +267,7 @@ class Viewer:
         # Not while a handle is dragged: the drag maps the mouse through the camera it started with.
         if first or (self._drag is None and self._camera_untouched()):
             self._frame_view([self._shown(), X])
-            self._pair_camera = np.array(ps.get_camera_view_matrix())
+            self._pair_camera = _camera_now()
 
     def _shown(self) -> np.ndarray:
         """The prediction as drawn ``(n, 3)`` (the rest shape before the first one)."""
@@ -261,8 +275,7 @@ class Viewer:
 
     def _camera_untouched(self) -> bool:
         """Whether the camera is still where fitting the pair put it (polyscope stores it in float32)."""
-        return self._pair_camera is not None and np.allclose(ps.get_camera_view_matrix(), self._pair_camera,
-                                                             rtol=0.0, atol=1e-5)
+        return self._pair_camera is not None and np.allclose(_camera_now(), self._pair_camera, rtol=0.0, atol=1e-5)
 
     def _unframe_beside(self) -> None:
         """Fit the camera to what it framed before the ground truth came beside, keeping its direction (switched to
@@ -278,8 +291,8 @@ class Viewer:
         """The camera a preset or a named view saves: with the ground truth beside, the camera moved sideways from
         the pair's centre to the prediction's, keeping its direction and zoom (``render`` draws each method in an
         image of its own, and the pair's framing put each off-centre); fitted to the prediction alone if the
-        user has not moved it since the pair was framed. Perspective only; otherwise the camera as it is."""
-        if not self._beside or ps.get_view_projection_mode() != "perspective":
+        user has not moved it since the pair was framed."""
+        if not self._beside:
             return views.capture()
         now = ps.get_view_as_json()
         try:
@@ -287,7 +300,7 @@ class Viewer:
             if self._camera_untouched():
                 frame_view(self._beside, direction=-cam.look)
             else:
-                (_, pair), (_, alone) = fitted(self._framed, -cam.look), fitted(self._beside, -cam.look)
+                (_, pair, _), (_, alone, _) = fitted(self._framed, -cam.look), fitted(self._beside, -cam.look)
                 eye = cam.position + alone - pair
                 ps.look_at(eye, eye + cam.look)
             return views.capture()

@@ -5,7 +5,8 @@ import numpy as np
 
 import pytest
 
-from app.camera import MIN_BAND_PX, Camera, Drag, fit_view, label_anchors, ortho_half_height, pick, spread_labels
+from app.camera import (MIN_BAND_PX, Camera, Drag, fit_ortho_view, fit_view, label_anchors, ortho_fov, ortho_half_height,
+                        pick, spread_labels)
 from njf.shapes import critter
 
 
@@ -132,14 +133,20 @@ def test_drag_follows_the_mouse_in_the_plane_and_in_depth(cam):
 @pytest.mark.parametrize("size, panels", [((1280, 720), (320, 390)), ((1920, 1080), (320, 390)), ((800, 800), (0, 0)),
                                           ((600, 700), (320, 390)), ((900, 600), (320, 390)),
                                           ((470, 600), (160, 160)), ((469, 600), (160, 160))])  # bands of 150, 149
-def test_fit_view_fills_the_band_between_the_panels(size, panels):
+@pytest.mark.parametrize("ortho", [False, True], ids=["perspective", "orthographic"])
+def test_fit_view_fills_the_band_between_the_panels(size, panels, ortho):
     """Every vertex projects inside the free band less its margin, some touch its bounds (as close as it
-    goes), and the points are centred in the band: the viewer's default framing of the critter."""
+    goes, or, orthographic, as large as it zooms), and the points are centred in the band: the viewer's default
+    framing of the critter."""
     V, _ = critter("coarse")
     w, h = size
     left, right = panels if w - sum(panels) >= MIN_BAND_PX else (0, 0)  # a window too narrow ignores the panels
-    eye, target = fit_view(V, (0.0, 0.25, 1.0), 30.0, w, h, *panels, margin=0.05)
-    cam = Camera(look_at(eye, target), 30.0, w, h)
+    if ortho:
+        eye, target, half = fit_ortho_view(V, (0.0, 0.25, 1.0), w, h, *panels, margin=0.05)
+        cam = Camera(look_at(eye, target), 30.0, w, h, half)
+    else:
+        eye, target = fit_view(V, (0.0, 0.25, 1.0), 30.0, w, h, *panels, margin=0.05)
+        cam = Camera(look_at(eye, target), 30.0, w, h)
     np.testing.assert_allclose(cam.look, -np.array([0.0, 0.25, 1.0]) / np.hypot(0.25, 1.0), atol=1e-12)
     px, depth = cam.project(V)
     assert (depth > 0).all()
@@ -150,7 +157,21 @@ def test_fit_view_fills_the_band_between_the_panels(size, panels):
     assert np.isclose(lo, bounds_lo, atol=0.5).any() or np.isclose(hi, bounds_hi, atol=0.5).any()  # tight
     # centred: the empty space before and after the points along each axis is the same, but for perspective
     before, after = lo - bounds_lo, bounds_hi - hi
-    assert (np.abs(before - after) < 0.01 * np.array([band, h]) + 1e-6).all(), (before, after)
+    slack = 1e-6 if ortho else 0.01 * np.array([band, h])
+    assert (np.abs(before - after) < slack + 1e-6).all(), (before, after)
+
+
+def test_an_orthographic_fit_zooms_by_the_field_of_view_alone():
+    """The zoom an orthographic fit asks for, as polyscope's field of view, spans the half height it computed;
+    and a flat point set (a patch seen edge-on) is zoomed by its other axis, not to infinity."""
+    V, _ = critter("coarse")
+    _, _, half = fit_ortho_view(V, (0.0, 0.25, 1.0), 1280, 720, 320, 390)
+    fov = ortho_fov(1.7, half)
+    assert 1.0 < fov < 170.0 and ortho_half_height(1.7, fov) == pytest.approx(half, rel=1e-12)
+    flat = np.c_[np.linspace(-1.0, 1.0, 9), np.zeros(9), np.zeros(9)]  # along x, seen from the front
+    eye, target, half = fit_ortho_view(flat, (0.0, 0.0, 1.0), 800, 600, margin=0.0)
+    assert half == pytest.approx(2.0 / 800 * 600 / 2)  # the 2-unit line fills the width
+    assert eye[2] > 0.0 and np.isfinite(eye).all()
 
 
 def test_fit_view_of_a_minimized_window_returns():
@@ -160,3 +181,6 @@ def test_fit_view_of_a_minimized_window_returns():
         eye, target = fit_view(V, (0.0, 0.25, 1.0), 30.0, *size, 320, 390)
         assert np.isfinite(eye).all() and np.isfinite(target).all()
         assert np.linalg.norm(eye - target) > np.ptp(V, axis=0).max()  # behind the whole mesh
+        eye, target, half = fit_ortho_view(V, (0.0, 0.25, 1.0), *size, 320, 390)
+        assert np.isfinite(eye).all() and np.isfinite(target).all() and 0.0 < half < np.inf
+        assert (Camera(look_at(eye, target), 30.0, *size, half).project(V)[1] > 0).all()  # in front of the mesh

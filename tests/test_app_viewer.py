@@ -65,9 +65,9 @@ def ticks(n: int) -> None:
         ps.frame_tick()
 
 
-def uploaded() -> np.ndarray:
-    """The vertex positions polyscope holds for the prediction."""
-    buffer = ps.get_surface_mesh(viewer.MESH).get_buffer("vertexPositions")
+def uploaded(name: str = viewer.MESH) -> np.ndarray:
+    """The vertex positions polyscope holds for the prediction (or the mesh ``name``)."""
+    buffer = ps.get_surface_mesh(name).get_buffer("vertexPositions")
     return np.array([buffer.get_value(i).as_tuple() for i in range(buffer.size())])
 
 
@@ -588,6 +588,43 @@ def test_a_new_ground_truth_beside_is_refitted_into_view_and_clear_of_the_predic
     np.testing.assert_array_equal(np.array(ps.get_camera_view_matrix()), mine)
     state.set_ground_truth(False)
     ticks(1)
+
+
+def test_an_orthographic_view_is_fitted_beside_and_its_zoom_stays_the_users(app):
+    """The pair beside, a resize and the way back were fitted for perspective views only: an orthographic view kept
+    whatever zoom it had. Orthographic, the fit zooms by the field of view, and a zoom of the user's (polyscope's
+    orthographic zoom changes the field of view, the camera stands still) counts as moving the camera."""
+    state, v = app
+    fov0, rest = ps.get_vertical_fov_degrees(), state.targets[4].copy()
+    v._layout = "beside"
+    ps.set_view_projection_mode("orthographic")
+    try:
+        state.move_handle(4, np.array([0.0, 0.1, 0.0]) * state.scene.diagonal)
+        state.set_ground_truth(True)
+        assert state.wait(60)
+        ticks(3)
+        w, h = ps.get_window_size()
+        cam = viewer.camera()
+        px = np.concatenate([cam.project(X)[0] for X in (uploaded(viewer.TRUTH), uploaded())])
+        depth = np.concatenate([cam.project(X)[1] for X in (uploaded(viewer.TRUTH), uploaded())])
+        left, right = viewer._POLYSCOPE_PANEL_WIDTH, w - viewer.PANEL_WIDTH - viewer._PANEL_MARGIN
+        assert cam.orthographic and (depth > 0).all()
+        assert px[:, 0].min() > left and px[:, 0].max() < right and px[:, 1].min() > 0 and px[:, 1].max() < h
+        # zoomed to fill the band (less the fit's margins) in width or in height
+        assert max(np.ptp(px[:, 0]) / (right - left), np.ptp(px[:, 1]) / h) > 0.85
+        ps.set_vertical_fov_degrees(0.7 * ps.get_vertical_fov_degrees())  # the user zooms in
+        mine = viewer._camera_now()
+        state.set_ground_truth(False)
+        ticks(2)
+        np.testing.assert_allclose(viewer._camera_now(), mine, atol=1e-5)  # the camera stays theirs
+    finally:
+        ps.set_view_projection_mode("perspective")
+        ps.set_vertical_fov_degrees(fov0)
+        state.set_ground_truth(False)
+        state.move_handle(4, rest - state.targets[4])
+        state.wait(60)
+        ticks(2)
+        viewer.frame_view([state.scene.mesh.V])  # the camera the other tests start from
 
 
 def test_the_ground_truth_beside_and_back_and_the_view_a_preset_saves(app):
