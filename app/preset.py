@@ -19,6 +19,7 @@ The schema (every key is checked; an unknown key is an error that lists the vali
       "configurations": {"rest": {}, "lift": {"head": [0.34, 0.45, 0.0]}},
       "views": {"front": {"eye": [x, y, z], "target": [x, y, z], "fov": 30},
                 "framed": {"direction": [x, y, z], "fov": 30},
+                "side": {"eye": [x, y, z], "target": [x, y, z], "ortho_height": 1.2},
                 "saved": {"polyscope": {...polyscope's view JSON...}, "fov": 45}},
       "overlay": {"name": "vertex error", "colormap": "njf-reds", "range": [0, 5]} | null,
       "material": "njf-figure", "color": [0.86, 0.82, 0.75], "smooth": true, "edge_width": 0,
@@ -38,7 +39,8 @@ The schema (every key is checked; an unknown key is an error that lists the vali
   handles stay at rest) or pose parameters to values (``predict --pose``); without any,
   one configuration ``default`` (rest pose) is rendered. UV presets take none.
 * A ``direction`` view is framed automatically around every rendered shape; without views,
-  the renderer uses one such view, ``default``.
+  the renderer uses one such view, ``default``. A view with ``ortho_height`` is orthographic:
+  its image spans that many world units from bottom to top (see :class:`app.views.View`).
 * Names of methods, configurations and views make file names: letters, digits, ``-``,
   ``_`` and ``.``; ``composite`` is reserved.
 * ``extents`` pins the scene box for clip and ground planes; by default the renderer

@@ -615,8 +615,8 @@ def _orbit(turntable, first: views.View, figure, aspect: float) -> list[views.Vi
         needed = max(needed, float(np.max(depth + np.abs(corners @ right) / tan_x)),
                      float(np.max(depth + np.abs(corners @ up) / tan_y)))
     scale = needed / distance
-    return [views.View(v.fov, eye=tuple((center + scale * (np.asarray(v.eye) - center)).tolist()), target=v.target)
-            for v in frames]
+    return [views.View(v.fov, eye=tuple((center + scale * (np.asarray(v.eye) - center)).tolist()), target=v.target,
+                       ortho_height=v.ortho_height) for v in frames]
 
 
 def _still_name(view: str, config: str, method: str) -> str:

@@ -4,6 +4,11 @@ A :class:`View` is either polyscope's own view JSON (what :func:`capture` record
 the view matrix, projection, clip planes, up and front directions) or a hand-written
 camera position and target. Either way it carries the vertical field of view, which
 polyscope 2.6.1's ``set_view_from_json`` ignores: :func:`restore` sets it explicitly.
+An orthographic view carries the world height its image spans (``ortho_height``):
+polyscope's orthographic zoom is its field of view relative to the scene's length scale,
+which differs between the viewer's scene and a figure's, so the field of view alone would
+render another zoom. :func:`restore` sets the projection of every view, so an
+orthographic one does not leave the next view orthographic.
 The window size stored in polyscope's JSON is left out, so restoring a view never
 resizes the window (the renderer sets its own resolution).
 
@@ -20,7 +25,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import polyscope as ps
@@ -28,13 +33,13 @@ import polyscope as ps
 from njf.errors import OptionsError
 from njf.options import FLOAT32_MAX, check_keys, finite_number, finite_numbers, shown
 
-from .camera import box_corners, fit_view
+from .camera import box_corners, fit_view, ortho_fov, ortho_half_height
 
 #: Polyscope view-JSON keys that are not part of a view (restoring them would resize the window).
 _WINDOW_KEYS = ("windowWidth", "windowHeight")
 #: polyscope's camera is float32: larger coordinates would become infinite there.
 _LIMIT = FLOAT32_MAX
-_VIEW_KEYS = ("polyscope", "eye", "target", "direction", "fov")
+_VIEW_KEYS = ("polyscope", "eye", "target", "direction", "fov", "ortho_height")
 #: The names in polyscope's view JSON (polyscope 2.x, ``ps.get_view_as_json``).
 _POLYSCOPE_NAMES = ("frontDir", "navigateStyle", "projectionMode", "upDir", "viewRelativeMode")
 _POLYSCOPE_KEYS = ("farClip", "fov", "nearClip", "viewCenter", "viewMat", *_POLYSCOPE_NAMES, *_WINDOW_KEYS)
@@ -57,6 +62,10 @@ class View:
         Camera position and the point it looks at.
     direction : (3,) tuple of float or None
         From the scene's centre towards the camera; :meth:`resolved` fits the scene box into the image.
+    ortho_height : float or None
+        An orthographic view: the world height the image spans from bottom to top (``fov`` is then
+        unused). ``None``: perspective, unless polyscope's JSON says orthographic (a view saved before
+        this field: restored at its field of view, relative to the scene's length scale).
     """
 
     fov: float = DEFAULT_FOV
@@ -64,6 +73,7 @@ class View:
     eye: tuple[float, float, float] | None = None
     target: tuple[float, float, float] | None = None
     direction: tuple[float, float, float] | None = None
+    ortho_height: float | None = None
 
     def __post_init__(self):
         kinds = [self.polyscope is not None, self.eye is not None and self.target is not None,
@@ -72,6 +82,8 @@ class View:
             raise OptionsError("a view is one of: polyscope's view JSON, an eye and a target, or a direction")
         if not 1.0 <= self.fov <= 170.0:
             raise OptionsError(f"a view's fov must be between 1 and 170 degrees, got {self.fov!r}")
+        if self.ortho_height is not None and not 0.0 < self.ortho_height <= _LIMIT:
+            raise OptionsError(f"a view's ortho_height must be positive, got {self.ortho_height!r}")
         if self.direction is not None:
             _check_horizontal(self.direction, f"a view's direction, {list(self.direction)}")
         if self.eye is not None:
@@ -80,7 +92,8 @@ class View:
     @classmethod
     def from_dict(cls, d, what: str = "view") -> "View":
         """Parse ``{"polyscope": {...}}``, ``{"eye": [x, y, z], "target": [x, y, z]}`` or
-        ``{"direction": [x, y, z]}``, each with an optional ``"fov"`` (degrees)."""
+        ``{"direction": [x, y, z]}``, each with an optional ``"fov"`` (degrees) and, orthographic, an
+        ``"ortho_height"`` (world units from the image's bottom to its top)."""
         if not isinstance(d, dict):
             raise OptionsError(f"{what} must be an object with {', '.join(_VIEW_KEYS)}, got {d!r}")
         check_keys(d, _VIEW_KEYS, what)
@@ -92,29 +105,41 @@ class View:
         if len(given) != 1:
             raise OptionsError(f"{what}: give one of polyscope (view JSON), eye and target, or direction; "
                                f"got {', '.join(given) or 'none'}")
+        ortho = d.get("ortho_height")
+        if ortho is not None and not finite_number(ortho, f"{what}.ortho_height", _LIMIT) > 0:
+            raise OptionsError(f"{what}.ortho_height must be positive, got {shown(ortho)}")
+        ortho = None if ortho is None else float(ortho)
         if "polyscope" in d:
-            return cls(float(fov), _polyscope_view(d["polyscope"], f"{what}.polyscope"))
+            return cls(float(fov), _polyscope_view(d["polyscope"], f"{what}.polyscope"), ortho_height=ortho)
         try:
             if "direction" in d:
-                return cls(float(fov), direction=finite_numbers(d["direction"], 3, f"{what}.direction", _LIMIT))
+                return cls(float(fov), direction=finite_numbers(d["direction"], 3, f"{what}.direction", _LIMIT),
+                           ortho_height=ortho)
             return cls(float(fov), eye=finite_numbers(d.get("eye"), 3, f"{what}.eye", _LIMIT),
-                       target=finite_numbers(d.get("target"), 3, f"{what}.target", _LIMIT))
+                       target=finite_numbers(d.get("target"), 3, f"{what}.target", _LIMIT), ortho_height=ortho)
         except OptionsError as e:
             raise OptionsError(str(e) if str(e).startswith(what) else f"{what}: {e}") from None
 
     def to_dict(self) -> dict:
         """The JSON form :meth:`from_dict` reads."""
         if self.polyscope is not None:
-            return {"polyscope": self.polyscope, "fov": self.fov}
-        if self.direction is not None:
-            return {"direction": list(self.direction), "fov": self.fov}
-        return {"eye": list(self.eye), "target": list(self.target), "fov": self.fov}
+            d = {"polyscope": self.polyscope, "fov": self.fov}
+        elif self.direction is not None:
+            d = {"direction": list(self.direction), "fov": self.fov}
+        else:
+            d = {"eye": list(self.eye), "target": list(self.target), "fov": self.fov}
+        return d if self.ortho_height is None else {**d, "ortho_height": self.ortho_height}
+
+    @property
+    def orthographic(self) -> bool:
+        """Whether :func:`restore` draws this view orthographically."""
+        return self.ortho_height is not None or (self.polyscope or {}).get("projectionMode") == "Orthographic"
 
     def resolved(self, low, high, aspect: float) -> "View":
         """A direction view as an eye and a target framing the box ``[low, high]``; other views unchanged."""
         if self.direction is None:
             return self
-        return framing(low, high, self.fov, aspect, self.direction)
+        return replace(framing(low, high, self.fov, aspect, self.direction), ortho_height=self.ortho_height)
 
     def orbit(self, degrees: float, center) -> "View":
         """This camera turned by ``degrees`` about the vertical (+y) axis through ``center``, looking at it
@@ -123,7 +148,8 @@ class View:
         a = np.radians(degrees)
         rot = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
         center = np.asarray(center, dtype=np.float64)
-        return View(self.fov, eye=tuple((rot @ (eye - center) + center).tolist()), target=tuple(center.tolist()))
+        return View(self.fov, eye=tuple((rot @ (eye - center) + center).tolist()), target=tuple(center.tolist()),
+                    ortho_height=self.ortho_height)
 
     def eye_and_target(self) -> tuple[np.ndarray, np.ndarray]:
         """Camera position and a point it looks at, ``(3,)`` each (from the view matrix for polyscope views)."""
@@ -176,11 +202,14 @@ def _check_horizontal(v, what: str) -> None:
 
 
 def capture() -> View:
-    """The current polyscope camera as a :class:`View` (polyscope's JSON plus the field of view)."""
+    """The current polyscope camera as a :class:`View` (polyscope's JSON plus the field of view, and, orthographic,
+    the world height the window spans)."""
     d = json.loads(ps.get_view_as_json())
+    fov = float(ps.get_vertical_fov_degrees())
+    ortho = 2.0 * ortho_half_height(ps.get_length_scale(), fov) \
+        if ps.get_view_projection_mode() == "orthographic" else None
     # The keys a preset takes back (another polyscope version may write more; they were saved, then refused).
-    return View(float(ps.get_vertical_fov_degrees()), {k: v for k, v in d.items()
-                                                       if k in _POLYSCOPE_KEYS and k not in _WINDOW_KEYS})
+    return View(fov, {k: v for k, v in d.items() if k in _POLYSCOPE_KEYS and k not in _WINDOW_KEYS}, ortho_height=ortho)
 
 
 def restore(view: View) -> None:
@@ -195,7 +224,9 @@ def restore(view: View) -> None:
         ps.set_view_from_json(json.dumps({**view.polyscope, "fov": view.fov}))
     else:
         ps.look_at(view.eye, view.target)
-    ps.set_vertical_fov_degrees(view.fov)
+    ps.set_view_projection_mode("orthographic" if view.orthographic else "perspective")
+    fov = view.fov if view.ortho_height is None else ortho_fov(ps.get_length_scale(), view.ortho_height / 2.0)
+    ps.set_vertical_fov_degrees(fov)
 
 
 def framing(low, high, fov: float = 30.0, aspect: float = 4.0 / 3.0, direction=DEFAULT_DIRECTION,

@@ -439,6 +439,49 @@ def test_views_save_and_restore_the_field_of_view(mock_polyscope):
     ps.set_window_size(640, 480)
 
 
+def test_an_orthographic_view_keeps_its_zoom_at_another_length_scale_and_does_not_leak(mock_polyscope):
+    """polyscope zooms an orthographic view by its field of view relative to the scene's length scale, which the
+    viewer computes from what it shows and a figure pins to its box: a view saved in the viewer rendered at another
+    zoom. And the projection was left as the view before set it: after an orthographic polyscope view, every
+    eye/target view of a figure came out orthographic."""
+    ps = mock_polyscope
+    from app import views
+    from app.camera import ortho_half_height
+
+    ps.set_automatically_compute_scene_extents(False)
+    try:
+        ps.set_length_scale(2.0)
+        ps.look_at((0.8, 0.7, 2.3), (0.0, 0.05, 0.0))
+        ps.set_view_projection_mode("orthographic")
+        ps.set_vertical_fov_degrees(27.0)
+        saved = views.capture()
+        height = 2 * ortho_half_height(2.0, 27.0)
+        assert saved.orthographic and saved.ortho_height == pytest.approx(height)
+        read = View.from_dict(json.loads(json.dumps(saved.to_dict())))
+        assert read == saved
+        ps.set_view_projection_mode("perspective")
+        ps.set_length_scale(3.5)  # a figure's scene box
+        views.restore(read)
+        assert ps.get_view_projection_mode() == "orthographic"
+        assert 2 * ortho_half_height(3.5, ps.get_vertical_fov_degrees()) == pytest.approx(height, rel=1e-6)
+        views.restore(View(30.0, eye=(0.0, 0.0, 3.0), target=(0.0, 0.0, 0.0)))  # the next view of the figure
+        assert ps.get_view_projection_mode() == "perspective" and ps.get_vertical_fov_degrees() == 30.0
+        # a hand-written orthographic view, and one turned by a turntable, keep their height
+        hand = View.from_dict({"eye": [0.0, 0.0, 3.0], "target": [0.0, 0.0, 0.0], "ortho_height": 1.5}, "views.v")
+        for view in (hand, hand.orbit(40.0, (0.0, 0.0, 0.0)),
+                     View(30.0, direction=(0.0, 0.2, 1.0), ortho_height=1.5).resolved(-np.ones(3), np.ones(3), 1.0)):
+            assert view.ortho_height == 1.5
+            views.restore(view)
+            assert ps.get_view_projection_mode() == "orthographic"
+            assert 2 * ortho_half_height(3.5, ps.get_vertical_fov_degrees()) == pytest.approx(1.5, rel=1e-6)
+        for bad in (0, -1.0, "1", True, float("nan")):
+            with pytest.raises(OptionsError, match=r"^views.v.ortho_height must be"):
+                View.from_dict({"direction": [0.0, 0.2, 1.0], "ortho_height": bad}, "views.v")
+    finally:
+        ps.set_view_projection_mode("perspective")
+        ps.set_automatically_compute_scene_extents(True)
+
+
 def test_a_hand_written_polyscope_view_is_restored_and_a_broken_one_refused(mock_polyscope):
     """polyscope ignores view JSON it cannot read without a word: a view holding only viewMat (no "fov"), or a NaN
     clip plane, left the camera where the previous view had put it (one panel of a composite at another scale);
