@@ -294,7 +294,7 @@ class Viewer:
         user has not moved it since the pair was framed."""
         if not self._beside:
             return views.capture()
-        now = ps.get_view_as_json()
+        now, fov = ps.get_view_as_json(), ps.get_vertical_fov_degrees()
         try:
             cam = camera()
             if self._camera_untouched():
@@ -306,6 +306,7 @@ class Viewer:
             return views.capture()
         finally:
             ps.set_view_from_json(now)
+            ps.set_vertical_fov_degrees(fov)  # which polyscope's view JSON does not restore (an orthographic fit zooms)
 
     def _frame_view(self, meshes: list[np.ndarray]) -> None:
         """:func:`frame_view` from the front, remembering ``meshes`` for a preset's view."""

@@ -612,6 +612,12 @@ def test_an_orthographic_view_is_fitted_beside_and_its_zoom_stays_the_users(app)
         assert px[:, 0].min() > left and px[:, 0].max() < right and px[:, 1].min() > 0 and px[:, 1].max() < h
         # zoomed to fill the band (less the fit's margins) in width or in height
         assert max(np.ptp(px[:, 0]) / (right - left), np.ptp(px[:, 1]) / h) > 0.85
+        # A preset saved now frames the prediction alone, zoomed in further, and the window keeps its camera (its
+        # field of view too, which polyscope's view JSON does not restore).
+        window = viewer._camera_now()
+        saved = v.preset_view()
+        np.testing.assert_array_equal(viewer._camera_now(), window)
+        assert saved.orthographic and saved.ortho_height < 0.9 * 2 * cam.ortho_half_height
         ps.set_vertical_fov_degrees(0.7 * ps.get_vertical_fov_degrees())  # the user zooms in
         mine = viewer._camera_now()
         state.set_ground_truth(False)
