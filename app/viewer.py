@@ -138,7 +138,7 @@ class Viewer:
         self._colormaps: dict[str, list[int]] = {}  # the overlay colorbar's colours, per colormap
         self._beside: list[np.ndarray] | None = None  # what it was fitted to before the ground truth came beside
         self._pair_camera: np.ndarray | None = None  # the camera right after fitting the pair (_camera_now)
-        self._window: tuple[int, int] | None = None  # the window size the camera was fitted for
+        self._window: tuple[int, int, str] | None = None  # the window size and projection the camera was fitted for
         self._press: tuple[float, float] | None = None  # where a click (not a drag) started
         self._picked: tuple[int, np.ndarray] | None = None  # the prediction's face clicked, barycentric point
         self._open_uv: str | None = None  # how meshes open (ViewerState.open_path's uv): like this scene
@@ -241,9 +241,11 @@ class Viewer:
 
     def _refit_on_resize(self) -> None:
         """A resized window (not a minimized one) fits the framed meshes into the new band between the panels,
-        keeping the view's direction: at 900x600 the critter's head was under the NJF panel."""
-        size = tuple(ps.get_window_size())
-        if size != self._window and min(size) > 0:
+        keeping the view's direction: at 900x600 the critter's head was under the NJF panel. So does a switch
+        between perspective and orthographic projection (polyscope's View menu): an orthographic view kept the
+        perspective field of view, which zooms it by the scene's length scale, not by what is framed."""
+        size = (*ps.get_window_size(), ps.get_view_projection_mode())
+        if size != self._window and min(size[:2]) > 0:
             if self._window is not None:
                 untouched = self._camera_untouched()
                 self._refit()

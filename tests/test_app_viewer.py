@@ -590,6 +590,29 @@ def test_a_new_ground_truth_beside_is_refitted_into_view_and_clear_of_the_predic
     ticks(1)
 
 
+def test_switching_the_projection_refits_the_view(app):
+    """Switched to orthographic (polyscope's View menu), the view kept the perspective field of view, which zooms an
+    orthographic view by the scene's length scale: the mesh came out at whatever size that gave."""
+    state, v = app
+    fov0 = ps.get_vertical_fov_degrees()
+    w, h = ps.get_window_size()
+    left, right = viewer._POLYSCOPE_PANEL_WIDTH, w - viewer.PANEL_WIDTH - viewer._PANEL_MARGIN
+    try:
+        for mode in ("orthographic", "perspective"):
+            ps.set_view_projection_mode(mode)
+            ticks(1)
+            cam = viewer.camera()
+            px, depth = cam.project(np.concatenate(v._framed))  # what the view was fitted to
+            assert cam.orthographic == (mode == "orthographic") and (depth > 0).all()
+            assert px[:, 0].min() > left and px[:, 0].max() < right and px[:, 1].min() > 0 and px[:, 1].max() < h
+            assert max(np.ptp(px[:, 0]) / (right - left), np.ptp(px[:, 1]) / h) > 0.85
+    finally:
+        ps.set_view_projection_mode("perspective")
+        ps.set_vertical_fov_degrees(fov0)
+        ticks(1)
+        viewer.frame_view([state.scene.mesh.V])  # the camera the other tests start from
+
+
 def test_an_orthographic_view_is_fitted_beside_and_its_zoom_stays_the_users(app):
     """The pair beside, a resize and the way back were fitted for perspective views only: an orthographic view kept
     whatever zoom it had. Orthographic, the fit zooms by the field of view, and a zoom of the user's (polyscope's
