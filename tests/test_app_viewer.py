@@ -247,9 +247,9 @@ def test_the_overlay_panel_draws_its_colorbar_with_the_range_and_unit(app, monke
     ticks(1)
 
 
-def test_each_handle_is_named_beside_its_sphere(app, monkeypatch):
-    """The spheres of six handles looked alike: only the panel said which was which."""
-    state, v = app
+@pytest.fixture
+def drawn_texts(monkeypatch) -> list:
+    """The texts the viewer draws into ImGui's background list, recorded as ``(position, colour (4,), text)``."""
     texts = []
     real_list = psim.GetBackgroundDrawList
 
@@ -262,6 +262,13 @@ def test_each_handle_is_named_beside_its_sphere(app, monkeypatch):
             self.real.AddText(pos, col, text)
 
     monkeypatch.setattr(psim, "GetBackgroundDrawList", Recorder)
+    return texts
+
+
+def test_each_handle_is_named_beside_its_sphere(app, drawn_texts):
+    """The spheres of six handles looked alike: only the panel said which was which."""
+    state, v = app
+    texts = drawn_texts
     state.select(2)
     ticks(1)
     names = [h.name for h in state.scene.handles]
@@ -736,22 +743,11 @@ def test_ctrl_shift_z_and_ctrl_y_redo_and_z_alone_does_nothing(app):
         assert state.can_undo and not state.can_redo
 
 
-def test_a_handle_is_dragged_and_named_in_an_orthographic_view(app, monkeypatch):
+def test_a_handle_is_dragged_and_named_in_an_orthographic_view(app, drawn_texts):
     """Dragging was refused in orthographic views ("handles can be dragged in the perspective view only"), and the
     names were not drawn there: :class:`app.camera.Camera` was a perspective camera."""
     state, v = app
-    texts = []
-    real_list = psim.GetBackgroundDrawList
-
-    class Recorder:
-        def __init__(self):
-            self.real = real_list()
-
-        def AddText(self, pos, col, text):
-            texts.append((pos, text))
-            self.real.AddText(pos, col, text)
-
-    monkeypatch.setattr(psim, "GetBackgroundDrawList", Recorder)
+    texts = drawn_texts
     ps.set_view_projection_mode("orthographic")
     try:
         ticks(1)
@@ -767,10 +763,10 @@ def test_a_handle_is_dragged_and_named_in_an_orthographic_view(app, monkeypatch)
     assert shown.all()
     half = 0.5 * psim.GetTextLineHeight()
     names = [h.name for h in state.scene.handles]
-    assert [t for _, t in texts[1:2 * len(names):2]] == names  # each name after its shadow, in the first frame
+    assert [t for _, _, t in texts[1:2 * len(names):2]] == names  # each name after its shadow, in the first frame
     sizes = np.array([psim.CalcTextSize(name) for name in names])
     corners = spread_labels(anchors - np.stack([np.zeros(len(names)), np.full(len(names), half)], axis=1), sizes)
-    for (pos, _), corner in zip(texts[1:2 * len(names):2], corners):
+    for (pos, _, _), corner in zip(texts[1:2 * len(names):2], corners):
         assert pos == pytest.approx(tuple(corner), abs=1e-3)
     assert not v.dragging and state.selected == 4 and state.can_undo
     moved = state.targets[4] - rest
