@@ -66,8 +66,8 @@ def load_entry(path: Path, key: str) -> dict[str, np.ndarray] | None:
         header = parse_json(bytes(arrays.pop("__header__")).decode())
     except (KeyError, ValueError, UnicodeDecodeError):
         return None
-    if header.get("key") != key or header.get("checksum") != _checksum(arrays):
-        return None
+    if not isinstance(header, dict) or header.get("key") != key or header.get("checksum") != _checksum(arrays):
+        return None  # a header of valid JSON that is no object ([1], null) raised AttributeError through prepare
     return arrays
 
 
