@@ -1,11 +1,10 @@
-"""Features against analytic truths: the WKS's bands, its unit mass integral, eigenpairs per component, the
-centroid features' columns and the surface samples' distribution."""
+"""Features against analytic truths: the WKS's bands, its unit mass integral, the centroid features' columns and
+the surface samples' distribution."""
 import numpy as np
 import pytest
-import scipy.linalg
 
-from njf.features import (FeatureOptions, centroid_features, laplacian_eigenpairs, point_code_problem, sample_surface,
-                          vertex_wks, wave_kernel_signature)
+from njf.features import (FeatureOptions, centroid_features, point_code_problem, sample_surface, vertex_wks,
+                          wave_kernel_signature)
 from njf.operators import MeshOperators, face_normals
 from njf.shapes import sphere, two_spheres
 
@@ -52,35 +51,6 @@ def test_every_wks_band_integrates_to_one_over_the_unit_area_surface(mesh):
     ops = MeshOperators.build(V, F)
     w = vertex_wks(ops, FeatureOptions(wks_dim=12, n_eigen=16))
     np.testing.assert_allclose((ops.masses / ops.masses.sum()) @ w, 1.0, rtol=1e-9)
-
-
-def big_and_small(permute: bool):
-    """A 642-vertex sphere beside a 12-vertex one of a tenth its radius (so of 100x its eigenvalues): the
-    per-component eigensolve (over 400 vertices, 2 components); optionally with the vertices shuffled."""
-    V1, F1 = sphere(3)
-    V2, F2 = sphere(0, radius=0.05)
-    V, F = np.vstack([V1, V2 + [2.0, 0, 0]]), np.vstack([F1, F2 + len(V1)])
-    if permute:
-        perm = np.random.default_rng(0).permutation(len(V))
-        inverse = np.argsort(perm)
-        V, F = V[perm], inverse[F]
-    return MeshOperators.build(V, F)
-
-
-@pytest.mark.parametrize("permute", [False, True])
-def test_per_component_eigenpairs_are_the_whole_meshs(permute):
-    """The 10 lowest non-constant pairs all belong to the big sphere; with interleaved components each
-    eigenvector still lands on its own component's vertices (residual and M-orthonormality)."""
-    ops = big_and_small(permute)
-    assert ops.n_components == 2 and ops.n_vertices == 654
-    lam, phi = laplacian_eigenpairs(ops, 10)
-    M = ops.masses / ops.masses.sum()
-    dense = scipy.linalg.eigh(ops.laplacian.toarray(), np.diag(M), eigvals_only=True)
-    np.testing.assert_allclose(lam, dense[2:12], rtol=1e-8)
-    np.testing.assert_allclose(phi.T @ (M[:, None] * phi), np.eye(10), atol=1e-8)
-    np.testing.assert_allclose(ops.laplacian @ phi, M[:, None] * phi * lam, atol=1e-8 * lam.max())
-    small = ops.components == ops.components[np.argmin(ops.masses)]
-    assert np.abs(phi[small]).max() == 0  # the small sphere's 12 vertices are in none of them
 
 
 def test_centroid_features_average_the_corners_and_carry_the_right_hand_normals():

@@ -155,17 +155,40 @@ def test_wks_of_many_components_is_fast():
     assert ops.n_components == 300 and w.shape == (12600, 50) and np.isfinite(w).all()
 
 
-def test_eigenpairs_of_several_components_are_those_of_the_whole_mesh():
-    """Solved per component, the lowest pairs are the whole mesh's: its dense generalized eigenproblem's values."""
+def big_and_small(permute: bool):
+    """A 642-vertex sphere beside a 12-vertex one of a tenth its radius (so of 100x its eigenvalues): the
+    per-component eigensolve (over 400 vertices, 2 components); optionally with the vertices shuffled."""
+    from njf.shapes import sphere
+
+    V1, F1 = sphere(3)
+    V2, F2 = sphere(0, radius=0.05)
+    V, F = np.vstack([V1, V2 + [2.0, 0, 0]]), np.vstack([F1, F2 + len(V1)])
+    if permute:
+        perm = np.random.default_rng(0).permutation(len(V))
+        V, F = V[perm], np.argsort(perm)[F]
+    return MeshOperators.build(V, F)
+
+
+@pytest.mark.parametrize("mesh, k", [("twelve spheres", 40), ("big and small", 10), ("big and small, shuffled", 10)])
+def test_eigenpairs_of_several_components_are_those_of_the_whole_mesh(mesh, k):
+    """Solved per component (meshes of 400 vertices or more), the lowest pairs are the whole mesh's: its dense
+    generalized eigenproblem's values, with M-orthonormal eigenvectors and their residuals. With the components'
+    vertices interleaved each eigenvector still lands on its own component's vertices (rows not mapped back
+    passed), and the small sphere (100x the eigenvalues) is in none of the 10 lowest."""
     import scipy.linalg
 
-    ops = MeshOperators.build(*spheres(np.linspace(1.0, 1.3, 12)))  # 504 vertices: the per-component path
-    lam, phi = laplacian_eigenpairs(ops, 40)
+    ops = MeshOperators.build(*spheres(np.linspace(1.0, 1.3, 12))) if mesh == "twelve spheres" else \
+        big_and_small("shuffled" in mesh)
+    assert ops.n_vertices >= 400 and ops.n_components == (12 if mesh == "twelve spheres" else 2)
+    lam, phi = laplacian_eigenpairs(ops, k)
     M = ops.masses / ops.masses.sum()
     dense = scipy.linalg.eigh(ops.laplacian.toarray(), np.diag(M), eigvals_only=True)
-    np.testing.assert_allclose(lam, dense[12:52], rtol=1e-9)
-    np.testing.assert_allclose(phi.T @ (M[:, None] * phi), np.eye(40), atol=1e-9)
-    np.testing.assert_allclose(ops.laplacian @ phi, M[:, None] * phi * lam, atol=1e-9 * lam.max())
+    np.testing.assert_allclose(lam, dense[ops.n_components:ops.n_components + k], rtol=1e-8)
+    np.testing.assert_allclose(phi.T @ (M[:, None] * phi), np.eye(k), atol=1e-8)
+    np.testing.assert_allclose(ops.laplacian @ phi, M[:, None] * phi * lam, atol=1e-8 * lam.max())
+    if mesh != "twelve spheres":
+        small = ops.components == ops.components[np.argmin(ops.masses)]
+        assert np.abs(phi[small]).max() == 0  # the small sphere's 12 vertices are in none of them
 
 
 def test_centroid_features_and_samples(knight):

@@ -16,11 +16,13 @@ import os
 import re
 import shutil
 import socket
+import types
 
 import numpy as np
 import pytest
 import torch
 
+from njf import train as train_module
 from njf.checkpoint import load_model, read_description
 from njf.dataset import Dataset, sample_path, write_json, write_sample
 from njf.errors import ModelFileError, NJFError, OptionsError
@@ -33,7 +35,7 @@ from njf.model import JacobianMLP
 from njf.metrics import inverted_3d
 from njf.preprocess import prepare
 from njf.shapes import save_mesh, sphere, two_spheres
-from njf.train import (Plateau, Standardization, TrainOptions, add_parser as add_train_parser,
+from njf.train import (Plateau, Standardization, TrainOptions, add_parser as add_train_parser, epoch_order,
                        untrained_model, read_state, resumed_options, shard, state_path, train)
 
 
@@ -985,3 +987,197 @@ def test_a_mesh_without_a_vertex_of_some_handle_is_refused(trained, other_sphere
                                        "training mesh\\): this mesh covers too little of the training surface"):
         predict(trained.path, half, work / "half-pred.obj", handles={"right": desc["z"]["handles"][1]["rest"]})
     assert not (work / "half-pred.obj").exists()
+
+# ---------------------------------------------------------------------------
+# The training loop's numbers: the recorded epoch losses, the validation loss driving the best model and the
+# plateau rule, the time limit's look-ahead, the code standardization's statistics, the epoch orders and the
+# --init mesh check (each pinned after a mutation of the loop that the tests above let pass).
+
+
+@pytest.fixture(scope="module")
+def still(work, handles_data):
+    """One epoch at a rate of 1e-12: the weights stay the untrained model's, whose prediction is the identity."""
+    return train(handles_data, work / "still.safetensors", {**FAST, "epochs": 1, "lr": 1e-12, "min_lr": 1e-12},
+                 progress=False)
+
+
+def _identity_terms(V, F, X_gt):
+    """Eq. (7) and (8) of the identity map against ``X_gt``, from their definitions (lumped masses, face areas)."""
+    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    masses = np.zeros(len(V))
+    np.add.at(masses, F.reshape(-1), np.repeat(area / 3, 3))
+    A, B = (Y - masses @ Y / masses.sum() for Y in (V, X_gt))
+    vertex = (masses * ((A - B) ** 2).sum(1)).sum()
+    jac = (area * ((_frame_jacobians(V, F, V) - _frame_jacobians(V, F, X_gt)) ** 2).sum((1, 2))).sum()
+    return vertex, jac
+
+
+def test_recorded_epoch_losses_are_per_sample_means_of_eq9(still, handles_data):
+    """At a negligible rate every step sees the identity map, so the epoch's train loss (batches of 4, 4, 4, 4
+    and 2 of the 18 training samples) and the validation loss (batches of 4 and 2 of 6) are the plain means over
+    the samples of ``10 l_vertex + l_jacobian`` of the identity, computed here by hand. Weighting each batch's
+    mean equally, or summing the losses over a batch, gives other numbers."""
+    ds = Dataset(handles_data)
+    V, F = load_mesh(handles_data / "source.obj")
+    train_idx, val_idx = ds.split(0.25, 0)
+    assert (len(train_idx), len(val_idx)) == (18, 6)
+    terms = {name: np.array([_identity_terms(V, F, ds.sample(k)["X"]) for k in idx])
+             for name, idx in (("train", train_idx), ("val", val_idx))}
+    for name in terms:  # the samples differ: a mean over unequal batches weighted per batch would differ
+        assert terms[name][:, 0].std() > 0.05 * terms[name][:, 0].mean()
+    h = still.history[0]
+    vertex, jac = terms["train"].mean(0)
+    assert h["train_vertex"] == pytest.approx(vertex, rel=1e-4)
+    assert h["train_jacobian"] == pytest.approx(jac, rel=1e-4)
+    assert h["train_loss"] == pytest.approx(10 * vertex + jac, rel=1e-4)
+    assert h["val_loss"] == pytest.approx((10 * terms["val"][:, 0] + terms["val"][:, 1]).mean(), rel=1e-4)
+
+
+def test_the_code_standardization_is_the_training_splits_per_entry_statistics(still, handles_data):
+    """The recorded mean and std are per code entry over the training split only (population std)."""
+    ds = Dataset(handles_data)
+    train_idx, _ = ds.split(0.25, 0)
+    Z = np.stack([ds.sample(k)["z"] for k in train_idx])
+    record = still.description["z_standardization"]
+    np.testing.assert_allclose(record["mean"], Z.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(record["std"], Z.std(0), rtol=1e-12)
+    all_z = np.stack([ds.sample(k)["z"] for k in ds.indices()])
+    assert np.abs(all_z.mean(0) - Z.mean(0)).max() > 1e-4  # the validation samples would move it
+    norm = Standardization.fit(np.array([[1.0, 10.0], [3.0, 10.0], [5.0, 10.0]]))
+    np.testing.assert_allclose(norm.mean, [3.0, 10.0])
+    np.testing.assert_allclose(norm.std, [np.sqrt(8 / 3), 1.0])
+
+
+def _fake_validation(monkeypatch, values):
+    """Make ``validate`` return the losses ``values``, one per epoch, from the start of each run."""
+    calls = []
+
+    def validate(model, data, procs, batch):
+        calls.append(1)
+        v = values[len(calls) - 1]
+        return {"loss": v, "L2-V": v, "L2-J": v}
+
+    monkeypatch.setattr(train_module, "validate", validate)
+    return calls
+
+
+def test_the_validation_loss_picks_the_best_model_and_drives_the_plateau(work, pose_data, monkeypatch):
+    """Validation losses 2, 1, 1.5, 3, 3 with patience 0 (relative threshold 1e-4): the best epoch is 2; the rate
+    drops after epochs 3 and 4 (1e-3 -> 1e-4 -> 1e-5), epoch 5 stalls at the minimum and ends the run on a
+    plateau. The history records the rate each epoch ran at, Adam runs at the plateau's rate, and the model file
+    holds epoch 2's weights (those of a 2-epoch run)."""
+    opts = {**FAST, "epochs": 5, "patience": 0, "lr": 1e-3, "min_lr": 1e-5}
+    calls = _fake_validation(monkeypatch, [2.0, 1.0, 1.5, 3.0, 3.0])
+    res = train(pose_data, work / "plateau.safetensors", opts, progress=False)
+    assert len(calls) == 5
+    assert [h["val_loss"] for h in res.history] == [2.0, 1.0, 1.5, 3.0, 3.0]
+    assert [h["lr"] for h in res.history] == pytest.approx([1e-3, 1e-3, 1e-3, 1e-4, 1e-5], rel=1e-9)
+    assert res.stopped == "plateau"
+    assert res.description["training"]["best_epoch"] == 2 and res.description["metrics"]["epoch"] == 2
+    info = read_state(state_path(res.path))[0]
+    assert info["plateau"]["done"] is True and info["best"] == {"epoch": 2, "value": 1.0}
+    assert [g["lr"] for g in info["param_groups"]] == pytest.approx([1e-5], rel=1e-9)
+    _fake_validation(monkeypatch, [2.0, 1.0])
+    two = train(pose_data, work / "plateau2.safetensors", {**opts, "epochs": 2}, progress=False)
+    a, b = load_model(res.path)[0].state_dict(), load_model(two.path)[0].state_dict()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_the_time_limit_counts_the_next_epoch(work, pose_data, monkeypatch):
+    """With a clock where each epoch takes 10 s and a limit of 0.5 min, epochs end at 10, 20 and 30 s; a fourth
+    would end at 40 s, past the limit, so the run stops before it."""
+    clock = [0.0]
+    monkeypatch.setattr(train_module, "time", types.SimpleNamespace(perf_counter=lambda: clock[0]))
+    epoch = train_module._Run._train_epoch
+
+    def ten_seconds(self, *args):
+        out = epoch(self, *args)
+        clock[0] += 10.0
+        return out
+
+    monkeypatch.setattr(train_module._Run, "_train_epoch", ten_seconds)
+    res = train(pose_data, work / "timed.safetensors", {**FAST, "epochs": 10, "time_limit": 0.5}, progress=False)
+    assert res.stopped == "time limit"
+    assert [h["seconds"] for h in res.history] == [10.0, 10.0, 10.0]
+
+
+def test_every_epoch_has_its_own_order():
+    """The order is a permutation that depends on the seed and the epoch, and on nothing else."""
+    orders = {(s, e): epoch_order(20, s, e) for s in (0, 1) for e in (0, 1, 2)}
+    for o in orders.values():
+        assert sorted(o) == list(range(20))
+    assert np.array_equal(epoch_order(20, 0, 1), orders[0, 1])
+    keys = list(orders)
+    for i, a in enumerate(keys):
+        for b in keys[i + 1:]:
+            assert not np.array_equal(orders[a], orders[b]), (a, b)
+
+
+def test_the_plateau_drop_stops_at_the_minimum_rate():
+    """A tenfold drop from 1e-3 would give 1e-4, below a minimum of 5e-4: the rate becomes 5e-4; the next plateau
+    there ends training."""
+    p = Plateau(1e-3, 5e-4, patience=0)
+    p.step(1.0)
+    p.step(1.0)
+    assert p.lr == 5e-4 and not p.done
+    p.step(1.0)
+    assert p.done and p.lr == 5e-4
+
+
+def test_init_refuses_a_model_of_another_mesh(work, pose_data):
+    """The same code (pose parameters), features and sizes, trained on a coarser sphere: --init names the mesh."""
+    coarse = write_dataset(work / "pose-coarse", "pose", 8, seed=2, subdivisions=1)
+    other = train(coarse, work / "coarse.safetensors", {**FAST, "epochs": 1}, progress=False)
+    with pytest.raises(NJFError, match=r"--init .*: the model does not fit this run: mesh_hash is \"[0-9a-f]+\.\.\. "
+                                       r"there, \"[0-9a-f]+\.\.\. here$"):
+        train(pose_data, work / "from-coarse.safetensors", {**FAST, "epochs": 1}, init=other.path, progress=False)
+
+
+def test_a_validation_loss_that_is_not_finite_ends_the_run(work, pose_data, monkeypatch):
+    """Not only a training step's loss: a NaN validation loss (epoch 2) ends the run at once, naming the epoch,
+    and the model file keeps epoch 1's model."""
+    _fake_validation(monkeypatch, [1.0, float("nan"), 0.5])
+    out = work / "val-nan.safetensors"
+    with pytest.raises(NJFError, match=r"^training diverged \(loss nan in epoch 2\); try a lower --lr$"):
+        train(pose_data, out, {**FAST, "epochs": 3}, progress=False)
+    assert [h["epoch"] for h in read_state(state_path(out))[0]["history"]] == [1]
+
+
+@pytest.mark.parametrize("option, value, want", [("epochs", 0, "at least 1"), ("batch", 0, "at least 1"),
+                                                 ("val", 1.0, r"in \[0, 1\)"), ("patience", -1, "at least 0"),
+                                                 ("hidden", 30, "a multiple of 4 from 4 to 4,096"),
+                                                 ("layers", 1, "from 2 to 64"), ("time_limit", -1.0, "at least 0")])
+def test_option_edges_are_refused(option, value, want):
+    """The first value past each option's documented range is refused by name (its edge is accepted)."""
+    with pytest.raises(OptionsError, match=rf"^train: option '{option}' must be {want}, got {value!r}$"):
+        TrainOptions(**{option: value})
+    edge = {"epochs": 1, "batch": 1, "val": 0.0, "patience": 0, "hidden": 32, "layers": 2, "time_limit": 0.0}
+    assert getattr(TrainOptions(**{option: edge[option]}), option) == edge[option]
+
+
+def test_only_the_resumable_options_may_change_on_resume():
+    """--resume may change epochs, time_limit, device, precision and compile; the plateau's patience is part of
+    the run (its state counts bad epochs against it)."""
+    import dataclasses
+
+    from njf.train import resumed_options
+
+    stored = dataclasses.asdict(TrainOptions())
+    with pytest.raises(OptionsError, match=r"^--resume: patience is 10 in the interrupted run, not 3$"):
+        resumed_options(stored, {"patience": 3})
+    changed = resumed_options(stored, {"epochs": 7, "time_limit": 2.0, "device": "auto", "compile": True})
+    assert (changed.epochs, changed.time_limit, changed.device, changed.compile) == (7, 2.0, "auto", True)
+
+
+def test_a_manual_rate_restarts_the_plateau_count(work, pose_data, monkeypatch):
+    """--set-lr on resume: the count of bad epochs starts again from 0 at the new rate (one more stall makes 1)."""
+    opts = {**FAST, "epochs": 2, "patience": 5}
+    out = work / "set-lr.safetensors"
+    _fake_validation(monkeypatch, [1.0, 2.0])
+    train(pose_data, out, opts, progress=False)
+    assert read_state(state_path(out))[0]["plateau"]["bad_epochs"] == 1
+    _fake_validation(monkeypatch, [3.0])
+    res = train(pose_data, out, {"epochs": 3}, resume=True, set_lr=1e-4, progress=False)
+    plateau = read_state(state_path(out))[0]["plateau"]
+    assert (plateau["bad_epochs"], plateau["lr"], res.history[-1]["lr"]) == (1, 1e-4, 1e-4)

@@ -301,3 +301,52 @@ def test_a_procedural_source_is_the_same_on_every_cpu_a_file_by_its_hash():
     assert not same_dataset(recorded, with_source(1, hash="c" * 64))  # a file that changed
     assert not same_dataset(recorded, with_source(0, vertices=985)) and not same_dataset(None, here)
     assert not same_dataset(recorded, SimpleNamespace(kind="uv", spec={**spec, "seed": 2}))
+
+
+def test_uv_loss_of_a_batch_is_the_mean_over_its_patches(uv_work):
+    """A batch of patches has the mean of eq. (9) over them (the terms too), not their sum: two patches of
+    different losses give the average of each alone."""
+    from njf.features import FeatureOptions
+    from njf.train import read_patches, untrained_model
+
+    work, data, result = uv_work
+    ds = Dataset(data)
+    patches = read_patches(ds, [int(k) for k in ds.indices()[:2]], FeatureOptions(wks_dim=8, n_eigen=16),
+                           torch.device("cpu"))
+    model = untrained_model("njf", patches.meshes[0].features.shape[1], 256, 0, 32, 4,
+                            {"in_dim": patches.points.shape[2], "code_dim": 256})
+    with torch.no_grad():
+        both, parts, _ = patches.loss(model, np.array([0, 1]))
+        alone = [patches.loss(model, np.array([k])) for k in (0, 1)]
+    a, b = (float(t[0]) for t in alone)
+    assert abs(a - b) > 1e-3 * max(a, b)
+    assert float(both) == pytest.approx((a + b) / 2, rel=1e-6)
+    for key in ("vertex", "jacobian"):
+        assert parts[key] == pytest.approx((alone[0][1][key] + alone[1][1][key]) / 2, rel=1e-6)
+
+
+def test_uv_l2_j_and_the_projection_baseline_follow_their_definitions(uv_work):
+    """Each patch's L2-J is ``10 Σ_t |t| ‖J_t − J*_t‖_F / Σ_t |t|`` (area weighted), and the ``no_deformation`` row
+    is the plane projection's numbers: a non-zero error, where SLIM's own row has none."""
+    from njf.uvmodel import _summary
+
+    work, data, result = uv_work
+    res = evaluate(result.path, data, split="val")
+    model, desc, _ = load_model(result.path)
+    ds = Dataset(data)
+    for row in res["per_sample"]:
+        s = ds.sample(row["index"])
+        V, F = s["V"], s["F"]
+        pred = UVPredictor(model, desc, V, F, align=False, points=s["points"])
+        UV = pred.predict()
+        area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+        E = _frame_jacobians_2d(V, F, UV) - _frame_jacobians_2d(V, F, s["UV"])
+        want = 10 * (area * np.linalg.norm(E.reshape(len(F), -1), axis=1)).sum() / area.sum()
+        assert row["L2-J"] == pytest.approx(want, rel=1e-4)
+    assert res["ground_truth"]["L2-V"] == 0 and res["no_deformation"]["L2-V"] > 0.1
+    assert res["no_deformation"]["L2-J"] > 0.1
+    rows = [{"L2-V": 0.0, "L2-J": 0.0, "flips": f, "flipped": float(f > 0), "distortion_gt10": d}
+            for f, d in ((0, 0), (2, 0), (0, 9))]
+    summary = _summary(rows)
+    assert (summary["distortion_gt10_avg"], summary["distortion_gt10_median"]) == (3.0, 0.0)
+    assert summary["flips_pct"] == pytest.approx(100 / 3) and summary["flips_avg"] == pytest.approx(2 / 3)
