@@ -80,6 +80,14 @@ class _ChunkNet(nn.Module):
     GroupNorm kernel is slow for this shape; this form is 1.9x faster compiled.
     The last layer is permuted to the right-hand side's layout with the identity
     in its bias.
+
+    In float32 the last layer's weight and bias are arguments of :meth:`forward` (:attr:`last`), not
+    constants: with weight freezing, Inductor turns a constant weight into MKL's packed linear, which
+    for this 128 -> 9 layer took 0.63 ms a 4,032-row chunk on 2 threads (1.15 ms on one) against
+    0.24 (0.43) for the plain product torch runs for a weight it is handed; whole frames were 9% longer
+    at 20K triangles (1 and 2 threads) and 10% at 100K (AVX2 EPYC, medians of 20 interleaved rounds).
+    The bf16 path keeps every weight a constant, which oneDNN prepacks (not measured on a CPU with
+    native bf16).
     """
 
     def __init__(self, net: JacobianMLP, dtype: torch.dtype):
@@ -101,17 +109,24 @@ class _ChunkNet(nn.Module):
         self.gammas = [n.weight.detach().to(dtype) for n in net.norms]
         self.betas = [n.bias.detach().to(dtype) for n in net.norms]
         self.requires_grad_(False)
+        last = self.linears[-1]
+        #: What :meth:`forward` takes after ``zb``: copies of the last layer's weight and bias in float32 (the
+        #: parameters themselves, handed in, are still frozen as the module's constants), else nothing.
+        self.last: tuple[torch.Tensor, ...] = \
+            tuple(t.detach().clone() for t in (last.weight, last.bias)) if dtype == torch.float32 else ()
 
-    def forward(self, h0: torch.Tensor, zb: torch.Tensor) -> torch.Tensor:
-        """Group-centered layer-1 halves ``(c, hidden)`` and ``(hidden,)`` -> ``(c, 9)``."""
+    def forward(self, h0: torch.Tensor, zb: torch.Tensor, *last: torch.Tensor) -> torch.Tensor:
+        """Group-centered layer-1 halves ``(c, hidden)`` and ``(hidden,)`` (and :attr:`last`) -> ``(c, 9)``."""
         h = h0 + zb
         c, width = h.shape
-        for gamma, beta, lin in zip(self.gammas, self.betas, self.linears):
+        params = [(lin.weight, lin.bias) for lin in self.linears[:-1]]
+        params.append(last or (self.linears[-1].weight, self.linears[-1].bias))
+        for gamma, beta, (weight, bias) in zip(self.gammas, self.betas, params):
             hf = h.float().view(c, self.groups, width // self.groups)
             hf = hf * torch.rsqrt((hf * hf).mean(-1, keepdim=True) + self.eps)
             # F.linear, not lin(...): the eager frames run beside a background compilation, and torch.fx's
             # tracer (Inductor uses it) patches nn.Module.__call__ process-wide while it traces.
-            h = F.linear(torch.relu(hf.view(c, width).to(h.dtype) * gamma + beta), lin.weight, lin.bias)
+            h = F.linear(torch.relu(hf.view(c, width).to(h.dtype) * gamma + beta), weight, bias)
         return h
 
 
@@ -246,7 +261,7 @@ class Predictor:
         chunk_net = _ChunkNet(net, dt)
         # The frames call forward itself, not the module: a call through nn.Module.__call__ fails with
         # "module is not installed as a submodule" while torch.fx traces in another thread (tested).
-        self._eager = chunk_net.forward
+        self._eager, self._last = chunk_net.forward, chunk_net.last
         if opts.compile:
             # Dynamo guards on the module instance: every Predictor (a new mesh, a new model) is a new
             # graph, and past the default limit of 8 it would silently fall back to eager.
@@ -283,7 +298,7 @@ class Predictor:
         """
         try:
             with _GATE.compiling(), torch.no_grad(), _freezing():
-                compiled(self._H0[: self._chunk], self._b.to(self._dt))
+                compiled(self._H0[: self._chunk], self._b.to(self._dt), *self._last)
         except Exception as e:  # noqa: BLE001 - any backend failure means "no compilation"
             self.compile_error = " ".join(str(e).split())[:300] or type(e).__name__
             return
@@ -328,7 +343,7 @@ class Predictor:
             # One function for the whole frame, even if a compilation lands now; eager while any compiles.
             c, run = self._chunk, self._run if free else self._eager
             for s in range(0, self._m_pad, c):
-                self._out[s:s + c] = run(self._H0[s:s + c], zb)
+                self._out[s:s + c] = run(self._H0[s:s + c], zb, *self._last)
         return self.last_matrices
 
     @property

@@ -119,6 +119,25 @@ def test_predictor_matches_the_model(spot, opts, tol):
             pred.predict(np.zeros(n))
 
 
+
+def test_the_float32_chunk_network_takes_its_last_layer_as_arguments():
+    """With weight freezing Inductor made the constant 128 -> 9 last layer MKL's packed linear, 2.6x slower than the
+    plain product of a weight handed in (10% of the 20K-triangle MLP): in float32 the last layer is an argument.
+    The same function: with its own weights handed in the output is the module's, bit for bit, and other weights
+    change it; bf16 keeps every weight a constant."""
+    net = random_net(6, 3)
+    fp32, bf16 = inference._ChunkNet(net, torch.float32), inference._ChunkNet(net, torch.bfloat16)
+    assert [t.shape for t in fp32.last] == [(9, net.hidden), (9,)] and bf16.last == ()
+    # copies: the parameters themselves, handed in, were traced as the module's own and frozen all the same
+    last = fp32.linears[-1]
+    assert {t.data_ptr() for t in fp32.last}.isdisjoint({last.weight.data_ptr(), last.bias.data_ptr()})
+    h0, zb = torch.randn(64, net.hidden), torch.randn(net.hidden)
+    with torch.no_grad():
+        own = fp32.forward(h0, zb, *fp32.last)
+        np.testing.assert_array_equal(own.numpy(), fp32.forward(h0, zb).numpy())
+        other = fp32.forward(h0, zb, 2.0 * fp32.last[0], fp32.last[1])
+    assert (other - own).abs().max() > 1e-3
+
 @pytest.mark.parametrize("m, chunk, rows, calls", [
     (100_152, 4096, 4032, 25),  # the docstring's example: padded to 100,800, not 102,400
     (4096, 4096, 4096, 1), (4097, 4096, 2112, 2), (1000, 777, 512, 2), (130, 64, 64, 3),
@@ -135,9 +154,9 @@ def test_rows_go_through_evenly_sized_chunks_of_one_shape(m, chunk, rows, calls)
                      InferenceOptions(chunk=chunk))
     shapes, forward, check = [], pred._run, m <= 4097  # the large mesh: the shapes only
 
-    def recorded(h0, zb):
+    def recorded(h0, zb, *last):
         shapes.append(tuple(h0.shape))
-        return forward(h0, zb) if check else torch.zeros(len(h0), 9)
+        return forward(h0, zb, *last) if check else torch.zeros(len(h0), 9)
 
     pred._run = recorded
     z = np.array([0.3, -0.2, 0.5], dtype=np.float32)
