@@ -119,24 +119,40 @@ def test_predictor_matches_the_model(spot, opts, tol):
             pred.predict(np.zeros(n))
 
 
-
-def test_the_float32_chunk_network_takes_its_last_layer_as_arguments():
-    """With weight freezing Inductor made the constant 128 -> 9 last layer MKL's packed linear, 2.6x slower than the
-    plain product of a weight handed in (10% of the 20K-triangle MLP): in float32 the last layer is an argument.
-    The same function: with its own weights handed in the output is the module's, bit for bit, and other weights
-    change it; bf16 keeps every weight a constant."""
+def test_the_float32_chunk_network_takes_its_weights_as_arguments():
+    """With weight freezing Inductor made each constant weight MKL's packed linear, 2.6x slower than the plain product
+    of a weight handed in for the 128 -> 9 last layer (whole frames 13-17% longer): in float32 the weights are
+    arguments. The same function: with its own weights handed in the output is the module's, bit for bit, and other
+    weights change it; bf16 keeps every weight a constant."""
     net = random_net(6, 3)
     fp32, bf16 = inference._ChunkNet(net, torch.float32), inference._ChunkNet(net, torch.bfloat16)
-    assert [t.shape for t in fp32.last] == [(9, net.hidden), (9,)] and bf16.last == ()
+    hidden = [(net.hidden, net.hidden), (net.hidden,)] * 3
+    assert [tuple(t.shape) for t in fp32.weights] == hidden + [(9, net.hidden), (9,)] and bf16.weights == ()
     # copies: the parameters themselves, handed in, were traced as the module's own and frozen all the same
-    last = fp32.linears[-1]
-    assert {t.data_ptr() for t in fp32.last}.isdisjoint({last.weight.data_ptr(), last.bias.data_ptr()})
+    own = {t.data_ptr() for lin in fp32.linears for t in (lin.weight, lin.bias)}
+    assert own.isdisjoint(t.data_ptr() for t in fp32.weights)
     h0, zb = torch.randn(64, net.hidden), torch.randn(net.hidden)
     with torch.no_grad():
-        own = fp32.forward(h0, zb, *fp32.last)
-        np.testing.assert_array_equal(own.numpy(), fp32.forward(h0, zb).numpy())
-        other = fp32.forward(h0, zb, 2.0 * fp32.last[0], fp32.last[1])
-    assert (other - own).abs().max() > 1e-3
+        mine = fp32.forward(h0, zb, *fp32.weights)
+        np.testing.assert_array_equal(mine.numpy(), fp32.forward(h0, zb).numpy())
+        for k in (0, 6):  # a hidden layer's weight, the last layer's
+            other = list(fp32.weights)
+            other[k] = 2.0 * other[k]
+            assert (fp32.forward(h0, zb, *other) - mine).abs().max() > 1e-3
+
+
+def test_only_bf16_compiles_with_weight_freezing():
+    """Freezing has nothing to pack in float32 (the weights are arguments) and kept Inductor from its graph cache:
+    a fresh process compiled for about 1 s longer. bf16 keeps it, for oneDNN's prepacked weights."""
+    import torch._inductor.config as inductor_config
+
+    assert not inductor_config.freezing
+    with inference._freezing(torch.float32):
+        assert not inductor_config.freezing
+    with inference._freezing(torch.bfloat16):
+        assert inductor_config.freezing
+    assert not inductor_config.freezing
+
 
 @pytest.mark.parametrize("m, chunk, rows, calls", [
     (100_152, 4096, 4032, 25),  # the docstring's example: padded to 100,800, not 102,400
@@ -154,9 +170,9 @@ def test_rows_go_through_evenly_sized_chunks_of_one_shape(m, chunk, rows, calls)
                      InferenceOptions(chunk=chunk))
     shapes, forward, check = [], pred._run, m <= 4097  # the large mesh: the shapes only
 
-    def recorded(h0, zb, *last):
+    def recorded(h0, zb, *weights):
         shapes.append(tuple(h0.shape))
-        return forward(h0, zb, *last) if check else torch.zeros(len(h0), 9)
+        return forward(h0, zb, *weights) if check else torch.zeros(len(h0), 9)
 
     pred._run = recorded
     z = np.array([0.3, -0.2, 0.5], dtype=np.float32)
