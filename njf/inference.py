@@ -85,7 +85,7 @@ class _ChunkNet(nn.Module):
     constants: with weight freezing, Inductor turns a constant weight into MKL's packed linear, which
     for the 128 -> 9 last layer took 0.63 ms a 4,032-row chunk on 2 threads (1.15 ms on one) against
     0.24 (0.43) for the plain product torch runs for a weight it is handed, and for the 128 x 128 ones
-    about 3% longer. Whole frames were 13-17% longer at 20K and 100K triangles (AVX2 EPYC, two
+    about 3% longer. Whole frames were 13-17% longer at 20K and 100K triangles (AVX2 EPYC,
     predictors on one mesh, medians of 20 interleaved rounds). The bf16 path keeps every weight a
     constant, which oneDNN prepacks (not measured on a CPU with native bf16).
     """
