@@ -52,9 +52,16 @@ def _env(tmp_path: Path) -> dict:
     return {**os.environ, "NJF_CACHE_DIR": str(tmp_path / "cache"), "OMP_NUM_THREADS": "1"}
 
 
+def _foreground_signals() -> None:
+    """In the child: SIGINT as a job in a terminal gets it. A suite started in the background of a script (``cmd &``)
+    inherits SIGINT ignored, and so did every job started here: a Ctrl+C test then saw the job run to its end (exit
+    status 0), and the interrupt tests that accept a job which had finished passed without interrupting anything."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(argv, env) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "main.py", *map(str, argv)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_foreground_signals)
 
 
 def _files(folder: Path) -> dict[str, bytes]:
