@@ -36,8 +36,7 @@ from njf.files import typed_path
 
 from . import overlays, views
 from .shaders import colormap_colors
-from .camera import (Camera, Drag, fit_ortho_view, fit_view, label_anchors, ortho_fov, ortho_half_height, pick,
-                     spread_labels)
+from .camera import Camera, Drag, fit_ortho_view, fit_view, label_anchors, pick, spread_labels
 from .options import GROUND_TRUTH_LAYOUTS
 from .scene import UV_CHOICES, triangulations
 from .screenshots import ScreenshotSettings, save_screenshot, straight_alpha
@@ -83,7 +82,7 @@ def fitted(meshes: list[np.ndarray], direction=FRONT) -> tuple[np.ndarray, np.nd
     points, panels = np.concatenate(meshes), (_POLYSCOPE_PANEL_WIDTH, PANEL_WIDTH + _PANEL_MARGIN)
     if ps.get_view_projection_mode() == "orthographic":
         eye, target, half = fit_ortho_view(points, direction, w, h, *panels)
-        return eye, target, ortho_fov(ps.get_length_scale(), half)
+        return eye, target, views.ortho_fov_for(half)
     return (*fit_view(points, direction, fov, w, h, *panels), fov)
 
 
@@ -102,9 +101,9 @@ def frame_view(meshes: list[np.ndarray], direction=FRONT) -> None:
 
 def camera() -> Camera:
     """Polyscope's current view, perspective or orthographic, as a :class:`app.camera.Camera`."""
-    (w, h), fov = ps.get_window_size(), float(ps.get_vertical_fov_degrees())
-    half = ortho_half_height(ps.get_length_scale(), fov) if ps.get_view_projection_mode() == "orthographic" else None
-    return Camera(np.array(ps.get_camera_view_matrix(), dtype=np.float64), fov, int(w), int(h), half)
+    w, h = ps.get_window_size()
+    return Camera(np.array(ps.get_camera_view_matrix(), dtype=np.float64), float(ps.get_vertical_fov_degrees()),
+                  int(w), int(h), views.shown_half_height())
 
 
 class Viewer:

@@ -201,15 +201,28 @@ def _check_horizontal(v, what: str) -> None:
         raise OptionsError(f"{what}: the line of sight cannot be vertical (the camera keeps +y up; tilt it a little)")
 
 
+def shown_half_height() -> float | None:
+    """Half the world height polyscope's orthographic view spans now (:attr:`app.camera.Camera.ortho_half_height`,
+    from the field of view and the scene's length scale); ``None`` in a perspective view."""
+    if ps.get_view_projection_mode() != "orthographic":
+        return None
+    return ortho_half_height(ps.get_length_scale(), ps.get_vertical_fov_degrees())
+
+
+def ortho_fov_for(half_height: float) -> float:
+    """The field of view at which polyscope's orthographic view spans ``half_height`` at the scene's length scale."""
+    return ortho_fov(ps.get_length_scale(), half_height)
+
+
 def capture() -> View:
     """The current polyscope camera as a :class:`View` (polyscope's JSON plus the field of view, and, orthographic,
     the world height the window spans)."""
     d = json.loads(ps.get_view_as_json())
-    fov = float(ps.get_vertical_fov_degrees())
-    ortho = 2.0 * ortho_half_height(ps.get_length_scale(), fov) \
-        if ps.get_view_projection_mode() == "orthographic" else None
+    half = shown_half_height()
     # The keys a preset takes back (another polyscope version may write more; they were saved, then refused).
-    return View(fov, {k: v for k, v in d.items() if k in _POLYSCOPE_KEYS and k not in _WINDOW_KEYS}, ortho_height=ortho)
+    return View(float(ps.get_vertical_fov_degrees()), {k: v for k, v in d.items()
+                                                       if k in _POLYSCOPE_KEYS and k not in _WINDOW_KEYS},
+                ortho_height=None if half is None else 2.0 * half)
 
 
 def restore(view: View) -> None:
@@ -225,8 +238,7 @@ def restore(view: View) -> None:
     else:
         ps.look_at(view.eye, view.target)
     ps.set_view_projection_mode("orthographic" if view.orthographic else "perspective")
-    fov = view.fov if view.ortho_height is None else ortho_fov(ps.get_length_scale(), view.ortho_height / 2.0)
-    ps.set_vertical_fov_degrees(fov)
+    ps.set_vertical_fov_degrees(view.fov if view.ortho_height is None else ortho_fov_for(view.ortho_height / 2.0))
 
 
 def framing(low, high, fov: float = 30.0, aspect: float = 4.0 / 3.0, direction=DEFAULT_DIRECTION,
