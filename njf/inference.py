@@ -80,14 +80,6 @@ class _ChunkNet(nn.Module):
     GroupNorm kernel is slow for this shape; this form is 1.9x faster compiled.
     The last layer is permuted to the right-hand side's layout with the identity
     in its bias.
-
-    In float32 the layers' weights and biases are arguments of :meth:`forward` (:attr:`weights`), not
-    constants: with weight freezing, Inductor turns a constant weight into MKL's packed linear, which
-    for the 128 -> 9 last layer took 0.63 ms a 4,032-row chunk on 2 threads (1.15 ms on one) against
-    0.24 (0.43) for the plain product torch runs for a weight it is handed, and for the 128 x 128 ones
-    about 3% longer. Whole frames were 13-17% longer at 20K and 100K triangles (AVX2 EPYC,
-    predictors on one mesh, medians of 20 interleaved rounds). The bf16 path keeps every weight a
-    constant, which oneDNN prepacks (not measured on a CPU with native bf16).
     """
 
     def __init__(self, net: JacobianMLP, dtype: torch.dtype):
@@ -109,23 +101,17 @@ class _ChunkNet(nn.Module):
         self.gammas = [n.weight.detach().to(dtype) for n in net.norms]
         self.betas = [n.bias.detach().to(dtype) for n in net.norms]
         self.requires_grad_(False)
-        #: What :meth:`forward` takes after ``zb``: in float32 copies of every layer's weight and bias, in order (the
-        #: parameters themselves, handed in, were traced as the module's own and frozen all the same), else nothing.
-        self.weights: tuple[torch.Tensor, ...] = () if dtype != torch.float32 else tuple(
-            t.detach().clone() for lin in self.linears for t in (lin.weight, lin.bias))
 
-    def forward(self, h0: torch.Tensor, zb: torch.Tensor, *weights: torch.Tensor) -> torch.Tensor:
-        """Group-centered layer-1 halves ``(c, hidden)`` and ``(hidden,)``, and :attr:`weights` (or nothing: the
-        module's own) -> ``(c, 9)``."""
+    def forward(self, h0: torch.Tensor, zb: torch.Tensor) -> torch.Tensor:
+        """Group-centered layer-1 halves ``(c, hidden)`` and ``(hidden,)`` -> ``(c, 9)``."""
         h = h0 + zb
         c, width = h.shape
-        pairs = zip(weights[0::2], weights[1::2]) if weights else ((lin.weight, lin.bias) for lin in self.linears)
-        for gamma, beta, (weight, bias) in zip(self.gammas, self.betas, pairs):
+        for gamma, beta, lin in zip(self.gammas, self.betas, self.linears):
             hf = h.float().view(c, self.groups, width // self.groups)
             hf = hf * torch.rsqrt((hf * hf).mean(-1, keepdim=True) + self.eps)
             # F.linear, not lin(...): the eager frames run beside a background compilation, and torch.fx's
             # tracer (Inductor uses it) patches nn.Module.__call__ process-wide while it traces.
-            h = F.linear(torch.relu(hf.view(c, width).to(h.dtype) * gamma + beta), weight, bias)
+            h = F.linear(torch.relu(hf.view(c, width).to(h.dtype) * gamma + beta), lin.weight, lin.bias)
         return h
 
 
@@ -208,10 +194,12 @@ def _freezing(dtype: torch.dtype):
     """Inductor's weight freezing for the compilation that the first call triggers, in bf16 (oneDNN prepacks the
     frozen weights); nothing in float32.
 
-    In float32 the weights are :class:`_ChunkNet`'s arguments, so freezing has nothing left to pack: with it the
-    frames took the same time (ratio 0.998, the same predictions, 20K triangles, AVX2 EPYC), and it kept Inductor
-    from its on-disk graph cache (``fxgraph_cache_bypass``), so opening a mesh in a fresh process compiled for
-    5.7-6.3 s against 4.7-5.0 s without.
+    In float32 freezing made each weight MKL's packed linear: for the 128 -> 9 last layer 0.63 ms a 4,032-row chunk
+    on 2 threads (1.15 ms on one) against 0.24 (0.43) for the plain product of an unfrozen weight, the 128 x 128
+    ones about 3% slower. Whole frames were 13-17% longer at 20K and 100K triangles (AVX2 EPYC, predictors on one
+    mesh, medians of 20 interleaved rounds), and freezing kept Inductor from its on-disk graph cache
+    (``fxgraph_cache_bypass``): a fresh process compiled for 5.7-6.3 s against 4.7-5.0 s without. bf16 is not
+    measured here (no CPU with native bf16).
 
     Only the compiling call needs it: the frozen graph is kept, and later calls do not
     recompile without it (checked in the tests). Entering the patch on every frame
@@ -268,7 +256,7 @@ class Predictor:
         chunk_net = _ChunkNet(net, dt)
         # The frames call forward itself, not the module: a call through nn.Module.__call__ fails with
         # "module is not installed as a submodule" while torch.fx traces in another thread (tested).
-        self._eager, self._weights = chunk_net.forward, chunk_net.weights
+        self._eager = chunk_net.forward
         if opts.compile:
             # Dynamo guards on the module instance: every Predictor (a new mesh, a new model) is a new
             # graph, and past the default limit of 8 it would silently fall back to eager.
@@ -305,7 +293,7 @@ class Predictor:
         """
         try:
             with _GATE.compiling(), torch.no_grad(), _freezing(self._dt):
-                compiled(self._H0[: self._chunk], self._b.to(self._dt), *self._weights)
+                compiled(self._H0[: self._chunk], self._b.to(self._dt))
         except Exception as e:  # noqa: BLE001 - any backend failure means "no compilation"
             self.compile_error = " ".join(str(e).split())[:300] or type(e).__name__
             return
@@ -350,7 +338,7 @@ class Predictor:
             # One function for the whole frame, even if a compilation lands now; eager while any compiles.
             c, run = self._chunk, self._run if free else self._eager
             for s in range(0, self._m_pad, c):
-                self._out[s:s + c] = run(self._H0[s:s + c], zb, *self._weights)
+                self._out[s:s + c] = run(self._H0[s:s + c], zb)
         return self.last_matrices
 
     @property

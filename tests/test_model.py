@@ -119,31 +119,24 @@ def test_predictor_matches_the_model(spot, opts, tol):
             pred.predict(np.zeros(n))
 
 
-def test_the_float32_chunk_network_takes_its_weights_as_arguments():
-    """With weight freezing Inductor made each constant weight MKL's packed linear, 2.6x slower than the plain product
-    of a weight handed in for the 128 -> 9 last layer (whole frames 13-17% longer): in float32 the weights are
-    arguments. The same function: with its own weights handed in the output is the module's, bit for bit, and other
-    weights change it; bf16 keeps every weight a constant."""
-    net = random_net(6, 3)
-    fp32, bf16 = inference._ChunkNet(net, torch.float32), inference._ChunkNet(net, torch.bfloat16)
-    hidden = [(net.hidden, net.hidden), (net.hidden,)] * 3
-    assert [tuple(t.shape) for t in fp32.weights] == hidden + [(9, net.hidden), (9,)] and bf16.weights == ()
-    # copies: the parameters themselves, handed in, were traced as the module's own and frozen all the same
-    own = {t.data_ptr() for lin in fp32.linears for t in (lin.weight, lin.bias)}
-    assert own.isdisjoint(t.data_ptr() for t in fp32.weights)
-    h0, zb = torch.randn(64, net.hidden), torch.randn(net.hidden)
-    with torch.no_grad():
-        mine = fp32.forward(h0, zb, *fp32.weights)
-        np.testing.assert_array_equal(mine.numpy(), fp32.forward(h0, zb).numpy())
-        for k in (0, 6):  # a hidden layer's weight, the last layer's
-            other = list(fp32.weights)
-            other[k] = 2.0 * other[k]
-            assert (fp32.forward(h0, zb, *other) - mine).abs().max() > 1e-3
+def test_compiled_predictors_of_other_models_predict_their_own_maps(critter_mesh):
+    """Unfrozen, the float32 graph takes the weights as inputs, and Dynamo reused one graph for every model (torch's
+    counters showed one unique graph for three): each compiled predictor must still give its own model's map."""
+    z = np.random.default_rng(0).standard_normal(3).astype(np.float32)
+    maps = []
+    for seed in (0, 1):
+        net = random_net(critter_mesh.features.shape[1], 3, seed=seed, scale=0.1)
+        compiled = Predictor(net, critter_mesh, InferenceOptions(compile=True))
+        assert compiled.compiled
+        eager = Predictor(net, critter_mesh, InferenceOptions()).predict(z)
+        np.testing.assert_allclose(compiled.predict(z), eager, atol=1e-7)
+        maps.append(eager)
+    assert np.abs(maps[0] - maps[1]).max() > 1e-3  # two models, two maps
 
 
 def test_only_bf16_compiles_with_weight_freezing():
-    """Freezing has nothing to pack in float32 (the weights are arguments) and kept Inductor from its graph cache:
-    a fresh process compiled for about 1 s longer. bf16 keeps it, for oneDNN's prepacked weights."""
+    """Freezing made each float32 weight MKL's packed linear (whole frames 13-17% longer) and kept Inductor from its
+    graph cache (a fresh process compiled for about 1 s longer). bf16 keeps it, for oneDNN's prepacked weights."""
     import torch._inductor.config as inductor_config
 
     assert not inductor_config.freezing
@@ -170,9 +163,9 @@ def test_rows_go_through_evenly_sized_chunks_of_one_shape(m, chunk, rows, calls)
                      InferenceOptions(chunk=chunk))
     shapes, forward, check = [], pred._run, m <= 4097  # the large mesh: the shapes only
 
-    def recorded(h0, zb, *weights):
+    def recorded(h0, zb):
         shapes.append(tuple(h0.shape))
-        return forward(h0, zb, *weights) if check else torch.zeros(len(h0), 9)
+        return forward(h0, zb) if check else torch.zeros(len(h0), 9)
 
     pred._run = recorded
     z = np.array([0.3, -0.2, 0.5], dtype=np.float32)
