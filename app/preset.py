@@ -64,7 +64,7 @@ import numpy as np
 
 from njf.atomic import write_bytes_atomic
 from njf.errors import NJFError, OptionsError
-from njf.files import read_json, typed_path, what_is_at
+from njf.files import existing_name, read_json, typed_path, what_is_at
 from njf.options import check_keys, finite_number, finite_numbers, one_of, options_from_dict
 
 from . import ROOT, overlays
@@ -284,7 +284,10 @@ def _object(value, what: str) -> dict:
 def _file(value, folder: Path, what: str) -> Path:
     if not isinstance(value, str) or not value:
         raise OptionsError(f"{what} must be a file name, got {value!r}")
-    path = (folder / value).resolve()
+    try:
+        path = (folder / existing_name(value)).resolve()
+    except FileNotFoundError as e:
+        raise OptionsError(f"{what}: no such file {value!r} ({e.strerror})") from None
     if (kind := what_is_at(path)) is not None:  # a folder or /dev/zero read as "no such file"
         raise OptionsError(f"{what}: {value} is {kind}, not a file (looked for {path})")
     if not path.is_file():

@@ -7,6 +7,7 @@ blocks forever.
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
 import re
@@ -130,11 +131,20 @@ def what_it_is(mode: int) -> str | None:
             "not a file")
 
 
+def existing_name(path: str | os.PathLike) -> str | os.PathLike:
+    """``path``, or :class:`FileNotFoundError` where its name holds a NUL byte: no file can have one, and the
+    operating system's calls raise ``ValueError: embedded null byte`` for it (a preset naming ``"\\u0000"`` as its
+    model, a data set's ``source``, ended in that traceback instead of "no such file")."""
+    if "\0" in os.fsdecode(path):
+        raise FileNotFoundError(errno.ENOENT, "a file name cannot hold a NUL byte", os.fsdecode(path))
+    return path
+
+
 def what_is_at(path: str | os.PathLike) -> str | None:
     """What stands at ``path`` (symbolic links followed) if it is not a regular file (``"a directory"``, ``"a named
     pipe"``, see :func:`what_it_is`); ``None`` for a regular file, or where nothing can be found."""
     try:
-        return what_it_is(os.stat(path).st_mode)
+        return what_it_is(os.stat(existing_name(path)).st_mode)
     except OSError:
         return None
 
@@ -155,7 +165,7 @@ def regular_size(path: str | os.PathLike) -> int:
     NotARegularFile
         ``path`` names a directory, a device, a pipe or a socket.
     """
-    st = os.stat(path)
+    st = os.stat(existing_name(path))
     kind = _kind(st.st_mode)
     if kind:
         raise NotARegularFile(kind)
@@ -175,7 +185,7 @@ def open_regular(path: str | os.PathLike):
     NotARegularFile
         ``path`` names a directory, a device, a pipe or a socket.
     """
-    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    fd = os.open(existing_name(path), os.O_RDONLY | os.O_NONBLOCK)
     try:
         kind = _kind(os.fstat(fd).st_mode)
         if kind:

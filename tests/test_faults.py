@@ -865,3 +865,30 @@ def test_the_benchmark_json_says_what_machine_it_measured(tmp_path):
     record = json.loads((tmp_path / "b.json").read_text())
     assert set(record) == {"machine", "sizes"} and record["sizes"][0]["faces"] > 1500
     assert {"cpu", "native_bf16", "threads", "torch", "numpy", "date", "malloc_tuned"} <= set(record["machine"])
+
+
+def test_a_file_name_with_a_nul_byte_is_no_such_file(tmp_path):
+    """No file can have a NUL byte in its name, and the operating system's calls raise ``ValueError: embedded null
+    byte``: a preset naming "\\u0000" as a method's model, or a data set whose ``source`` held one, ended in that
+    traceback (hypothesis found the preset in a fresh environment)."""
+    from app.preset import from_dict
+    from njf.errors import MeshError, OptionsError
+    from njf.files import read_regular, regular_size, what_is_at
+
+    for call in (read_regular, regular_size):
+        with pytest.raises(FileNotFoundError, match="a file name cannot hold a NUL byte"):
+            call(tmp_path / "a\0b.obj")
+    assert what_is_at(tmp_path / "a\0b") is None
+    preset = json.loads((ROOT / "presets" / "compare-arap" / "preset.json").read_text())
+    preset["methods"][1]["model"] = "model\0.safetensors"
+    with pytest.raises(OptionsError, match=r"^methods\[1\]\.model: no such file 'model\\x00\.safetensors' "
+                                           r"\(a file name cannot hold a NUL byte\)$"):
+        from_dict(preset, ROOT / "presets" / "compare-arap")
+    data = tmp_path / "set"
+    save_mesh(tmp_path / "ball.obj", *sphere(1))
+    datagen.generate("arap", data, 1, seed=0, mesh=str(tmp_path / "ball.obj"), handles='{"a": [0], "b": [5]}',
+                     options={"tolerance": 1e-3, "max_displacement": 0.01}, progress=False)
+    spec = json.loads((data / "dataset.json").read_text())
+    (data / "dataset.json").write_text(json.dumps({**spec, "source": "sou\0rce.obj"}))
+    with pytest.raises(MeshError, match=r"rce\.obj: no such file$"):
+        Dataset(data).source()
