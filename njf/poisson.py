@@ -120,10 +120,14 @@ class PoissonSolver:
             Centered per component. A torch input is differentiable: the
             backward pass reuses the factorization (``L`` is symmetric).
         """
+        if not _is_torch(J):
+            J = np.asarray(J)
         batched = J.ndim == 4
         if J.ndim not in (3, 4) or J.shape[-1] not in (2, 3) or J.shape[-3] != self.n_faces:
             raise NJFError(f"solve: jacobians must have shape (m, d, 2|3) or (B, m, d, 2|3) with m={self.n_faces}, "
                            f"got {tuple(J.shape)}")
+        if J.is_complex() if _is_torch(J) else np.iscomplexobj(J):  # numpy would drop the imaginary part
+            raise NJFError(f"solve: jacobians must be real numbers, got {str(J.dtype).removeprefix('torch.')}")
         if _is_torch(J):
             out = _poisson_function().apply(J if batched else J[None], self._on(J.device))
         else:
@@ -135,9 +139,10 @@ class PoissonSolver:
 
         Parameters
         ----------
-        M : (m*k, d) float64 array or CPU tensor
-            Row ``i*k + j`` is column ``j`` of ``J_i`` (``k = 3``: extrinsic, ``k = 2``: in the frame).
-            The live predictor produces this layout directly, without copies. For a tensor the
+        M : (m*k, d) float array or CPU tensor
+            Row ``i*k + j`` is column ``j`` of ``J_i`` (``k = 3``: extrinsic, ``k = 2``: in the frame), computed in
+            float64 (float64 input, as the live predictor's, is not copied). The live predictor produces this
+            layout directly, without copies. For a tensor the
             right-hand side product runs in torch's (multithreaded) sparse kernel: 1.1 ms instead of
             scipy's 2.6 ms at 100K triangles.
         k : {2, 3}
@@ -146,7 +151,7 @@ class PoissonSolver:
         -------
         X : (n, d) float64, centered per component
         """
-        b = (self._torch_rhs(k) @ M).numpy() if _is_torch(M) else self._rhs[k] @ M
+        b = (self._torch_rhs(k) @ M.double()).numpy() if _is_torch(M) else self._rhs[k] @ M
         return self._solve_rhs(b)
 
     def _torch_rhs(self, k: int):
@@ -183,6 +188,10 @@ class PoissonSolver:
         device = torch.device(device)
         if device not in self._devices:
             try:
+                if device.type not in ("cpu", "cuda"):
+                    raise ValueError(f"cholespy factorizes on the CPU and on CUDA devices only, not on {device.type}")
+                if device.type == "cuda" and not torch.cuda.is_available():  # torch asserts on a CPU-only build
+                    raise RuntimeError("this torch sees no CUDA device (torch.cuda.is_available() is false)")
                 self._devices[device] = DeviceSolve(self, device)
             except (RuntimeError, ValueError, ImportError) as e:
                 self._devices[device] = f"no Poisson solve on {device}: {(str(e).splitlines() or [type(e).__name__])[0]}"
@@ -302,11 +311,22 @@ def _csr_tensor(K: sp.csr_matrix, device):
                                        size=K.shape)
 
 
+def _real_dtype(x):
+    """The dtype a solve returns for a tensor ``x``: its own if floating, else float64 (as numpy input gets)."""
+    import torch
+
+    return x.dtype if x.is_floating_point() else torch.float64
+
+
 @functools.cache
 def _poisson_function():
-    """The torch autograd function, built on first use so that importing njf stays light."""
+    """The torch autograd function, built on first use so that importing njf stays light.
+
+    The solve ``S`` is linear and does not depend on its input, so its backward is ``S^T`` and the backward of
+    ``S^T`` is ``S`` again: two functions, each the other's derivative, which makes every order of derivative
+    exact (a Hessian-vector product through a solve, ``torch.autograd.gradgradcheck``).
+    """
     import torch
-    from torch.autograd.function import once_differentiable
 
     class PoissonFunction(torch.autograd.Function):
         """Differentiable ``J (B, m, d, k) -> X (B, n, d)``; backward = one more solve.
@@ -319,16 +339,27 @@ def _poisson_function():
         def forward(ctx, J, solver):
             ctx.solver, ctx.k = solver, J.shape[-1]
             if isinstance(solver, DeviceSolve):
-                return solver.forward(J.detach().to(torch.float64)).to(J.dtype)
+                return solver.forward(J.detach().to(torch.float64)).to(_real_dtype(J))
             out = solver._forward(J.detach().to("cpu", torch.float64).numpy())
-            return torch.from_numpy(out).to(device=J.device, dtype=J.dtype)
+            return torch.from_numpy(out).to(device=J.device, dtype=_real_dtype(J))
 
         @staticmethod
-        @once_differentiable
         def backward(ctx, g):
-            if isinstance(ctx.solver, DeviceSolve):
-                return ctx.solver.adjoint(g.detach().to(torch.float64), ctx.k).to(g.dtype), None
-            gJ = ctx.solver._adjoint(g.detach().to("cpu", torch.float64).numpy(), ctx.k)
-            return torch.from_numpy(np.ascontiguousarray(gJ)).to(device=g.device, dtype=g.dtype), None
+            return AdjointFunction.apply(g, ctx.solver, ctx.k), None
+
+    class AdjointFunction(torch.autograd.Function):
+        """``S^T``: ``g (B, n, d) -> (B, m, d, k)``, whose backward is :class:`PoissonFunction`."""
+
+        @staticmethod
+        def forward(ctx, g, solver, k):
+            ctx.solver = solver
+            if isinstance(solver, DeviceSolve):
+                return solver.adjoint(g.detach().to(torch.float64), k).to(g.dtype)
+            gJ = solver._adjoint(g.detach().to("cpu", torch.float64).numpy(), k)
+            return torch.from_numpy(np.ascontiguousarray(gJ)).to(device=g.device, dtype=g.dtype)
+
+        @staticmethod
+        def backward(ctx, gg):
+            return PoissonFunction.apply(gg, ctx.solver), None, None
 
     return PoissonFunction

@@ -109,6 +109,54 @@ def test_gradcheck_poisson_layer(knight):
     assert torch.autograd.gradcheck(solver.solve, (J3,), eps=1e-6, atol=1e-6, fast_mode=True)
 
 
+@pytest.mark.parametrize("path", ["numpy", "device"])
+def test_second_derivatives_through_the_solve_are_exact(knight, path):
+    """A Hessian-vector product through a solve silently dropped the solve's term (``once_differentiable``'s error
+    node attached to nothing): ``gradgradcheck`` on both paths, and ``f(J) = |S J|^2`` has the Hessian ``2 S^T S``."""
+    V, F = knight
+    solver = PoissonSolver(V, F)
+    solve = solver.solve if path == "numpy" else solver.device_solve("cpu").solve
+    torch.manual_seed(0)
+    J = torch.randn(2, len(F), 3, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradgradcheck(solve, (J,), eps=1e-6, atol=1e-6, fast_mode=True)
+    v = torch.randn_like(J)
+    g, = torch.autograd.grad(solve(J).square().sum(), J, create_graph=True)
+    hvp, = torch.autograd.grad((g * v).sum(), J)
+    X = solve(v).detach()
+    Jd = J.detach().requires_grad_()
+    expected, = torch.autograd.grad(solve(Jd), Jd, grad_outputs=2 * X)  # 2 S^T (S v)
+    assert torch.allclose(hvp, expected, rtol=1e-10, atol=1e-12) and hvp.abs().max() > 1e-3
+
+
+def test_solve_takes_what_numpy_takes_and_refuses_complex_numbers(knight):
+    """An integer tensor came back as an int64 tensor of zeros (the float64 result cast to the input's type), where
+    the same integers as a numpy array solve in float64; a nested list ended in AttributeError ('list' has no
+    'ndim'); complex jacobians lost their imaginary part with only numpy's ComplexWarning."""
+    V, F = knight
+    solver = PoissonSolver(V, F)
+    P = np.tile(np.eye(3, dtype=np.int64), (len(F), 1, 1))
+    X = solver.solve(torch.from_numpy(P))
+    assert X.dtype == torch.float64
+    np.testing.assert_allclose(X.numpy(), solver.solve(P), atol=1e-12)
+    np.testing.assert_allclose(X.numpy(), centered_per_component(V, solver.ops), atol=1e-8)
+    np.testing.assert_allclose(solver.solve(P.tolist()), solver.solve(P), atol=0)
+    for J in (P.astype(np.complex128), torch.from_numpy(P.astype(np.complex64))):
+        with pytest.raises(NJFError, match=r"^solve: jacobians must be real numbers, got complex"):
+            solver.solve(J)
+
+
+def test_solve_stacked_takes_float32(knight):
+    """The documented "float64 array or CPU tensor" refused a float32 tensor with torch's "expected scalar type
+    Double but found Float"; now any float input is computed in float64."""
+    V, F = knight
+    solver = PoissonSolver(V, F)
+    M = torch.randn(3 * len(F), 3, dtype=torch.float64)
+    X = solver.solve_stacked(M, 3)
+    np.testing.assert_allclose(solver.solve_stacked(M.float(), 3), X, atol=1e-5 * np.abs(X).max())
+    np.testing.assert_allclose(solver.solve_stacked(M.float().numpy(), 3), X, atol=1e-5 * np.abs(X).max())
+    np.testing.assert_allclose(solver.solve_stacked(M.numpy(), 3), X, atol=1e-12)
+
+
 def test_gradcheck_multi_component():
     V, F = shared_mesh("bad/trimesh/soup.stl")
     solver = PoissonSolver(V, F)
@@ -152,9 +200,23 @@ def test_a_device_cholespy_cannot_use_is_one_line_and_solves_go_through_the_cpu(
         raise RuntimeError("CUDA driver not found\nmore detail")
 
     monkeypatch.setattr(cholespy, "CholeskySolverD", no_device)
-    with pytest.raises(NJFError, match=r"^no Poisson solve on meta: CUDA driver not found$"):
+    with pytest.raises(NJFError, match=r"^no Poisson solve on cpu: CUDA driver not found$"):
+        solver.device_solve("cpu")
+    assert list(solver.device_errors) == [torch.device("cpu")]
+
+
+def test_a_device_cholespy_does_not_have_is_refused_before_cholespy_is_asked(knight):
+    """torch's own errors were the user's: AssertionError "Torch not compiled with CUDA enabled" for cuda on a
+    CPU-only build, cholespy's TypeError "incompatible function arguments" for meta."""
+    solver = PoissonSolver(*knight)
+    with pytest.raises(NJFError, match=r"^no Poisson solve on meta: cholespy factorizes on the CPU and on CUDA "
+                                       r"devices only, not on meta$"):
         solver.device_solve("meta")
-    assert solver._on(torch.device("meta")) is solver and list(solver.device_errors) == [torch.device("meta")]
+    assert solver._on(torch.device("meta")) is solver  # solves there go through the CPU
+    if not torch.cuda.is_available():
+        with pytest.raises(NJFError, match=r"^no Poisson solve on cuda: this torch sees no CUDA device"):
+            solver.device_solve("cuda")
+    assert set(solver.device_errors) >= {torch.device("meta")}
 
 
 def test_backward_reuses_the_factorization(knight, monkeypatch):
