@@ -111,14 +111,20 @@ def save_model(path, model: NJF, description: dict, extras: dict[str, np.ndarray
     Raises
     ------
     ModelFileError
-        The description, or a weight's type, is one :func:`load_model` would refuse (nothing is written).
+        The file would be one :func:`load_model` refuses (nothing is written): the description, the weights'
+        types, shapes (another code size than the description's, say) or values (not finite), or the extras.
     """
-    _check_description(Path(path), description)
-    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    _check_dtypes(Path(path), {n: str(t.dtype).removeprefix("torch.") for n, t in tensors.items()
-                               if t.dtype != torch.float32})
-    for k, v in (extras or {}).items():
-        tensors[f"extra.{k}"] = torch.as_tensor(np.ascontiguousarray(v))
+    path = Path(path)
+    _check_whole_description(path, description)
+    weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    _check_dtypes(path, {f"model.{n}": str(t.dtype).removeprefix("torch.") for n, t in weights.items()
+                         if t.dtype != torch.float32})
+    _check_shapes(path, description, {f"model.{n}": tuple(t.shape) for n, t in weights.items()})
+    _check_finite(path, weights)
+    arrays = {k: np.ascontiguousarray(v) for k, v in (extras or {}).items()}
+    _check_extras(path, description, arrays)
+    tensors = {**{f"model.{n}": t for n, t in weights.items()},
+               **{f"extra.{k}": torch.as_tensor(v) for k, v in arrays.items()}}
     meta = {"format": FORMAT, "format_version": str(FORMAT_VERSION), "description": json.dumps(description)}
     write_safetensors(path, tensors, meta)
 
@@ -173,19 +179,26 @@ def _describe(path: Path, f) -> tuple[dict, list[str]]:
                              f"(this version reads {FORMAT_VERSION})")
     try:
         desc = parse_json(meta["description"])
-        if not isinstance(desc, dict):
-            raise ValueError(f"a JSON {type(desc).__name__}, not an object")
-        if desc.get("arch") not in ARCHS:
-            raise ValueError(f"unknown architecture {desc.get('arch')!r}")
     except (KeyError, ValueError, TypeError) as e:
         raise ModelFileError(f"{path}: broken model description ({e})") from None
-    _check_description(path, desc)
+    _check_whole_description(path, desc)
     return desc, names
 
 
+def _check_whole_description(path: Path, desc) -> None:
+    """Raise :class:`ModelFileError` unless ``desc`` is an object naming a known architecture that
+    :func:`_check_description` accepts."""
+    if not isinstance(desc, dict):
+        raise ModelFileError(f"{path}: broken model description (a JSON {type(desc).__name__}, not an object)")
+    if desc.get("arch") not in ARCHS:
+        raise ModelFileError(f"{path}: broken model description (unknown architecture {desc.get('arch')!r})")
+    _check_description(path, desc)
+
+
 def _check_description(path: Path, desc: dict) -> None:
-    """Raise :class:`ModelFileError` unless the description holds only known keys and its sizes, feature settings,
-    code description, encoder and training record agree (see the module docstring)."""
+    """Raise :class:`ModelFileError` unless the description (an object with a known ``arch``) holds only known keys
+    and its sizes, feature settings, code description, encoder and training record agree (see the module
+    docstring)."""
     try:
         check_keys(desc, (*SIZES[desc["arch"]], *DESCRIPTION_KEYS), "model description", "key")
     except OptionsError as e:
@@ -309,11 +322,9 @@ def _training_problem(training) -> str | None:
     return None
 
 
-def _check_shapes(path: Path, desc: dict, f) -> None:
-    """Compare the file's ``model.*`` tensors with those the description implies, allocating nothing."""
-    slices = {n: f.get_slice(n) for n in f.keys() if n.startswith("model.")}
-    stored = {n: tuple(s.get_shape()) for n, s in slices.items()}
-    _check_dtypes(path, {n: dtype for n, s in slices.items() if (dtype := s.get_dtype()) != WEIGHT_DTYPE})
+def _check_shapes(path: Path, desc: dict, stored: dict[str, tuple[int, ...]]) -> None:
+    """Compare the shapes of the ``model.*`` tensors (name to shape) with those the description implies, allocating
+    nothing."""
     if desc["n_layers"] > len(stored):  # every layer stores a weight: a larger count is an edit (and slow to build)
         raise ModelFileError(f"{path}: weights do not match the description (n_layers {desc['n_layers']}, but the "
                              f"file holds {len(stored)} weight tensors)")
@@ -338,6 +349,14 @@ def _check_dtypes(path: Path, wrong: dict[str, str]) -> None:
     if wrong:
         name, more = next(iter(wrong)), f" and {len(wrong) - 1} more" if len(wrong) > 1 else ""
         raise ModelFileError(f"{path}: weights must be float32: {name} is {wrong[name]}{more}")
+
+
+def _check_finite(path: Path, state: dict[str, torch.Tensor]) -> None:
+    """Raise :class:`ModelFileError` naming the first weight of ``state`` (a ``state_dict``) that is not finite."""
+    bad = [n for n, t in state.items() if t.is_floating_point() and not torch.isfinite(t).all()]
+    if bad:
+        raise ModelFileError(f"{path}: non-finite weights in model.{bad[0]}" + (f" and {len(bad) - 1} more"
+                                                                               if len(bad) > 1 else ""))
 
 
 def _check_extras(path: Path, desc: dict, extras: dict[str, np.ndarray]) -> None:
@@ -429,7 +448,9 @@ def load_model(path, z_dim: int | None = None, device: str = "cpu") -> tuple[NJF
             raise ModelFileError(f"{path}: the model expects a code of length {desc.get('z_dim')}, this needs "
                                  f"{z_dim}")
         try:
-            _check_shapes(path, desc, f)
+            slices = {n: f.get_slice(n) for n in names if n.startswith("model.")}
+            _check_dtypes(path, {n: dtype for n, s in slices.items() if (dtype := s.get_dtype()) != WEIGHT_DTYPE})
+            _check_shapes(path, desc, {n: tuple(s.get_shape()) for n, s in slices.items()})
             state = {n[len("model."):]: torch.from_numpy(f.get_tensor(n)) for n in names if n.startswith("model.")}
             extras = {n[len("extra."):]: f.get_tensor(n) for n in names if n.startswith("extra.")}
         except (KeyError, TypeError, ValueError, RuntimeError, SafetensorError) as e:
@@ -439,9 +460,6 @@ def load_model(path, z_dim: int | None = None, device: str = "cpu") -> tuple[NJF
         model.load_state_dict(state, strict=True)
     except (KeyError, SafetensorError, *_BUILD_ERRORS) as e:
         raise ModelFileError(f"{path}: weights do not match the description ({_first_line(e)})") from None
-    bad = [n for n, t in state.items() if t.is_floating_point() and not torch.isfinite(t).all()]
-    if bad:
-        raise ModelFileError(f"{path}: non-finite weights in model.{bad[0]}" + (f" and {len(bad) - 1} more"
-                                                                               if len(bad) > 1 else ""))
+    _check_finite(path, state)
     _check_extras(path, desc, extras)
     return model.to(device).eval(), desc, extras

@@ -29,8 +29,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from .errors import NJFError
+from .errors import NJFError, OptionsError
 from .model import JacobianMLP
+from .options import is_integer
 from .runtime import native_bf16
 
 
@@ -57,6 +58,19 @@ class InferenceOptions:
     compile: bool = False
     chunk: int = 4096
     background: bool = False
+
+    def __post_init__(self):
+        if self.dtype not in ("float32", "bfloat16"):
+            raise OptionsError(f"inference dtype must be float32 or bfloat16, got {self.dtype!r}")
+        for name in ("compile", "background"):
+            if not isinstance(getattr(self, name), bool):
+                raise OptionsError(f"inference option {name!r} must be true or false, got {getattr(self, name)!r}")
+        if not is_integer(self.chunk) or not 1 <= self.chunk <= MAX_CHUNK:
+            raise OptionsError(f"inference chunk must be an integer from 1 to {MAX_CHUNK:,}, got {self.chunk!r}")
+
+
+#: Most triangles per chunk: 2^24 rows of 128 float32 activations are 8 GB, a buffer per layer.
+MAX_CHUNK = 1 << 24
 
 
 # Output index 3*j + d of the permuted last layer holds P[d, j] (row-major index 3*d + j).
@@ -234,14 +248,15 @@ class Predictor:
         if not isinstance(net, JacobianMLP):
             raise NJFError("the live predictor needs a per-triangle JacobianMLP model")
         opts = options or InferenceOptions()
-        if opts.dtype not in ("float32", "bfloat16"):
-            raise NJFError(f"inference dtype must be float32 or bfloat16, got {opts.dtype!r}")
+        if mesh.features.shape[1] != net.feature_dim:  # (the products would fail with "mat1 and mat2 shapes")
+            raise NJFError(f"the model expects {net.feature_dim} features per triangle, the mesh was prepared with "
+                           f"{mesh.features.shape[1]}")
         self.options, self.mesh, self.net = opts, mesh, net
         dt = getattr(torch, opts.dtype)
         m = mesh.ops.n_faces
         # As many chunks as `opts.chunk` asks for, evened out (to a multiple of 64 rows) so that
         # padding the last one wastes little: 100,152 triangles pad to 100,800, not 102,400.
-        n_chunks = -(-m // max(1, opts.chunk))
+        n_chunks = -(-m // opts.chunk)
         per_chunk = -(-m // n_chunks)
         chunk = min(-(-per_chunk // 64) * 64, m)
         self._m, self._chunk = m, chunk

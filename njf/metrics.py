@@ -11,7 +11,9 @@ Definitions (the paper leaves some choices open; these are ours, stated once):
 * **L2-J** = 10 · area-weighted mean over triangles of ``‖J_i(Φ) − J_i(Ψ)‖_F``, the
   jacobians of the solved map against the ground truth's (not the network's ``R_i``:
   see :func:`njf.evaluate.map_metrics`).
-* **L2-N** = area-weighted mean angle in degrees between predicted and ground-truth face normals.
+* **L2-N** = area-weighted mean angle in degrees between predicted and ground-truth face normals; a
+  triangle that either map collapses to a segment or a point has no normal and counts as 90°, the mean
+  angle to a random direction (it made the whole number NaN).
 * **distortion** = ``max(σ1, 1/σ2)`` of each triangle's jacobian (σ1 ≥ σ2).
 * **inverted**: 2D maps, ``det J_i < 0`` in the oriented frame. 3D maps: a
   triangle whose normal agrees with its edge neighbours' on the source but
@@ -24,7 +26,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .operators import face_normals
 
 
 def centered(X: np.ndarray, masses: np.ndarray, components: np.ndarray | None) -> np.ndarray:
@@ -52,14 +53,27 @@ def l2_v(X: np.ndarray, X_gt: np.ndarray, masses: np.ndarray, components: np.nda
 
 
 def l2_j(R: np.ndarray, J_gt: np.ndarray, areas: np.ndarray) -> float:
-    """L2-J (×10) of jacobians ``(m, d, k)`` in the same frames."""
+    """L2-J (×10) of one map's jacobians ``(m, d, k)`` in the same frames (``areas (m,)``).
+
+    Raises
+    ------
+    ValueError
+        ``R`` and ``J_gt`` are not both ``(m, d, k)`` with ``m = len(areas)`` (a batch would mix its samples'
+        rows: average per-sample values instead).
+    """
+    if np.ndim(R) != 3 or np.shape(R) != np.shape(J_gt) or len(R) != len(areas):
+        raise ValueError(f"l2_j takes one map's jacobians, (m, d, k) with m = {len(areas)} and the ground truth's "
+                         f"shape, got {np.shape(R)} and {np.shape(J_gt)}")
     err = np.linalg.norm((R - J_gt).reshape(len(areas), -1), axis=1)
     return float(10.0 * (areas * err).sum() / areas.sum())
 
 
 def l2_n(F: np.ndarray, X: np.ndarray, X_gt: np.ndarray, areas: np.ndarray) -> float:
-    """L2-N: area-weighted mean angle (degrees) between face normals of ``X`` and ``X_gt`` ``(n, 3)``."""
-    cos = np.einsum("ij,ij->i", face_normals(X, F), face_normals(X_gt, F))
+    """L2-N: area-weighted mean angle (degrees) between face normals of ``X`` and ``X_gt`` ``(n, 3)``; a
+    triangle without a normal in either map (collapsed) counts as 90°."""
+    a, b = _scaled_normals(X, F), _scaled_normals(X_gt, F)
+    size = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+    cos = np.divide(np.einsum("ij,ij->i", a, b), size, out=np.zeros(len(F)), where=size > 0)
     return float(np.degrees((areas * np.arccos(np.clip(cos, -1.0, 1.0))).sum() / areas.sum()))
 
 
@@ -82,10 +96,15 @@ def inverted_2d(J: np.ndarray) -> np.ndarray:
 
 def _agrees_with_neighbours(F: np.ndarray, X: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     """Sign test ``n_i · Σ_neighbours N_j > 0`` per face (``N_j``: area-weighted normals)."""
-    N = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
+    N = _scaled_normals(X, F)
     around = np.zeros_like(N)
     np.add.at(around, pairs[:, 0], N[pairs[:, 1]])
     return np.einsum("ij,ij->i", N, around) > 0
+
+
+def _scaled_normals(X: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Face normals ``(m, 3)`` of length twice the area (zero for a collapsed triangle)."""
+    return np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
 
 
 def edge_neighbour_pairs(F: np.ndarray) -> np.ndarray:

@@ -42,6 +42,18 @@ def group_norm_rows(h: torch.Tensor, norm: nn.GroupNorm) -> torch.Tensor:
     return torch.addcmul(norm.bias, y, norm.weight)
 
 
+def _check_layers(name: str, n_layers: int) -> None:
+    """Raise :class:`NJFError` unless a network has at least a hidden and an output layer."""
+    if n_layers < 2:
+        raise NJFError(f"{name} needs at least 2 layers")
+
+
+def _check_codes(z: torch.Tensor, z_dim: int) -> None:
+    """Raise :class:`NJFError` unless ``z`` is a batch of codes ``(B, z_dim)``."""
+    if z.ndim != 2 or z.shape[1] != z_dim:
+        raise NJFError(f"the model expects codes of shape (B, {z_dim}), got {tuple(z.shape)}")
+
+
 class JacobianMLP(nn.Module):
     """``f(z, c_i) -> P_i``: five linear layers, GroupNorm + ReLU after each but the last.
 
@@ -61,8 +73,7 @@ class JacobianMLP(nn.Module):
 
     def __init__(self, feature_dim: int, z_dim: int, hidden: int = 128, n_layers: int = 5, groups: int = GROUPS):
         super().__init__()
-        if n_layers < 2:
-            raise NJFError("JacobianMLP needs at least 2 layers")
+        _check_layers(type(self).__name__, n_layers)
         self.feature_dim, self.z_dim, self.hidden, self.n_layers, self.groups = feature_dim, z_dim, hidden, n_layers, groups
         self.first = nn.Linear(z_dim + feature_dim, hidden)
         self.hidden_layers = nn.ModuleList(nn.Linear(hidden, hidden) for _ in range(n_layers - 2))
@@ -93,8 +104,7 @@ class JacobianMLP(nn.Module):
         P : (B, m, 3, 3) tensor
             ``f(z, c_i) + I``.
         """
-        if z.ndim != 2 or z.shape[1] != self.z_dim:
-            raise NJFError(f"the model expects codes of shape (B, {self.z_dim}), got {tuple(z.shape)}")
+        _check_codes(z, self.z_dim)
         if features.shape[-1] != self.feature_dim:
             raise NJFError(f"the model expects {self.feature_dim} features per triangle, got {features.shape[-1]}")
         dtype = features.dtype
@@ -127,6 +137,7 @@ class GlobalMLP(nn.Module):
 
     def __init__(self, z_dim: int, n_faces: int, hidden: int = 128, n_layers: int = 5, groups: int = GROUPS):
         super().__init__()
+        _check_layers(type(self).__name__, n_layers)
         self.z_dim, self.n_faces, self.hidden, self.n_layers, self.groups = z_dim, n_faces, hidden, n_layers, groups
         dims = [z_dim] + [hidden] * (n_layers - 1)
         mods: list[nn.Module] = []
@@ -139,6 +150,7 @@ class GlobalMLP(nn.Module):
 
     def forward(self, z: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """``(B, z_dim) -> (B, m, 3, 3)``; ``features`` only fixes ``m`` and must match."""
+        _check_codes(z, self.z_dim)
         if features.shape[0] != self.n_faces:
             raise NJFError(f"the global-MLP baseline was trained on a mesh with {self.n_faces} triangles and cannot "
                            f"be applied to one with {features.shape[0]}")

@@ -3,15 +3,18 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .cache import cache_key, cached
+from .errors import OptionsError
 from .features import FeatureOptions, centroid_features, vertex_wks
 from .factorization import require_backend
 from .mesh import mesh_hash
 from .operators import MeshOperators
+from .options import options_from_dict
 from .poisson import PoissonSolver
 
 
@@ -73,7 +76,9 @@ def prepare(V: np.ndarray, F: np.ndarray, options: FeatureOptions | None = None,
     V : (n, 3) float array
     F : (m, 3) int array
         Validated (see :func:`njf.mesh.load_checked`).
-    options : FeatureOptions, optional
+    options : FeatureOptions or dict, optional
+        Feature settings (a dict is checked as :func:`njf.options.options_from_dict` checks it: unknown keys are
+        refused with the valid ones listed).
     backend : str
         Poisson factorization backend (see :class:`njf.PoissonSolver`).
     cache_dir : path, None or False
@@ -85,7 +90,12 @@ def prepare(V: np.ndarray, F: np.ndarray, options: FeatureOptions | None = None,
     -------
     PreparedMesh
     """
-    options = options or FeatureOptions()
+    if isinstance(options, Mapping):
+        options = options_from_dict(FeatureOptions, options, "feature options")
+    elif options is None:
+        options = FeatureOptions()
+    elif not isinstance(options, FeatureOptions):
+        raise OptionsError(f"prepare: options must be FeatureOptions or a dict, got {type(options).__name__}")
     require_backend(backend)  # before the preparation, not after it
     say = progress or (lambda stage: None)
     h = mesh_hash(V, F)

@@ -49,6 +49,25 @@ def test_losses_average_over_the_batch_not_sum():
     assert parts == pytest.approx({"vertex": one / 2, "jacobian": 0.125}, rel=1e-12)
 
 
+def test_component_labels_alone_center_per_component():
+    """``vertex_loss(X, X_gt, masses, components)``, labels without their count, ignored the labels (the count
+    defaulted to 1): a component moved rigidly cost as much as on one mesh, ``M |s|^2 / 4`` for two halves of mass
+    ``M / 2`` each, instead of 0. Labels given alone now count themselves."""
+    V, F, areas, masses = _two_triangles()
+    X_gt = torch.as_tensor(np.vstack([V, V + 5.0]))[None]
+    m = torch.as_tensor(np.concatenate([masses, masses]))
+    labels = torch.tensor([0, 0, 0, 0, 1, 1, 1, 1])
+    X = X_gt.clone()
+    X[0, 4:] += torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    assert float(vertex_loss(X, X_gt, m, labels)) == pytest.approx(0.0, abs=1e-24)
+    assert float(vertex_loss(X, X_gt, m, labels, 2)) == pytest.approx(0.0, abs=1e-24)
+    # one component: the shift splits into the common centroid's half and each square's opposite half
+    one = float(vertex_loss(X, X_gt, m))
+    assert one == pytest.approx(float(m.sum()) * 14 / 4, rel=1e-12)
+    assert float(total_loss(X, X_gt, torch.zeros(1, 4, 3, 2), torch.zeros(1, 4, 3, 2), m,
+                            torch.ones(4), labels)[0]) == pytest.approx(0.0, abs=1e-24)
+
+
 def test_pointnet_pools_with_the_maximum():
     """PointNet's code is the per-channel maximum over the points (not the mean): with identity layers around
     the pooling, the code of three points is their coordinate-wise maximum."""

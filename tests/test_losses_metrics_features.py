@@ -92,6 +92,24 @@ def test_l2_metrics_analytic(knight):
     assert 0 < expected < 30
 
 
+def test_l2_n_counts_a_collapsed_triangle_as_90_degrees_and_l2_j_refuses_a_batch(knight):
+    """One triangle collapsed to a point made L2-N NaN (0/0 normal), and with it an evaluation's mean; a batch
+    ``(B, m, d, k)`` given to l2_j mixed its samples' rows into a number that was neither sample's."""
+    V, F = knight
+    ops = MeshOperators.build(V, F)
+    X = V.copy()
+    X[F[0]] = X[F[0, 0]]  # triangle 0 collapses; its neighbours turn, so compare with them measured alone
+    others = metrics.l2_n(F[1:], X, V, ops.areas[1:]) * ops.areas[1:].sum()
+    expected = (others + 90.0 * ops.areas[0]) / ops.areas.sum()
+    assert metrics.l2_n(F, X, V, ops.areas) == pytest.approx(expected, rel=1e-12)
+    assert metrics.l2_n(F, V, X, ops.areas) == pytest.approx(expected, rel=1e-12)  # either side
+    J = np.zeros((2, len(F), 3, 2))
+    with pytest.raises(ValueError, match=r"^l2_j takes one map's jacobians"):
+        metrics.l2_j(J, J, ops.areas)
+    with pytest.raises(ValueError, match=r"^l2_j takes one map's jacobians"):
+        metrics.l2_j(J[0], J[0, :-1], ops.areas)
+
+
 def test_distortion_and_inversions():
     J = np.array([np.diag([2.0, 0.5]), np.diag([1.0, 0.05]), np.diag([1.0, -1.0]), np.eye(2)])
     np.testing.assert_allclose(metrics.distortion(J), [2.0, 20.0, 1.0, 1.0])

@@ -192,6 +192,55 @@ def test_predictor_refuses_other_models_and_dtypes(critter_mesh):
         Predictor(GlobalMLP(3, critter_mesh.ops.n_faces), critter_mesh)
     with pytest.raises(NJFError, match="^inference dtype must be float32 or bfloat16, got 'float16'$"):
         Predictor(random_net(critter_mesh.features.shape[1], 3), critter_mesh, InferenceOptions(dtype="float16"))
+    # A model for other features ended in torch's "mat1 and mat2 shapes cannot be multiplied (...)"
+    with pytest.raises(NJFError, match=f"^the model expects 10 features per triangle, the mesh was prepared with "
+                                       f"{critter_mesh.features.shape[1]}$"):
+        Predictor(random_net(10, 3), critter_mesh)
+
+
+@pytest.mark.parametrize("values, message", [
+    ({"chunk": 0}, r"^inference chunk must be an integer from 1 to 16,777,216, got 0$"),
+    ({"chunk": -3}, r"^inference chunk must be an integer from 1 to 16,777,216, got -3$"),
+    ({"chunk": "a"}, r"^inference chunk must be an integer from 1 to 16,777,216, got 'a'$"),
+    ({"chunk": 2.5}, r"^inference chunk must be an integer"),
+    ({"compile": 1}, r"^inference option 'compile' must be true or false, got 1$"),
+    ({"background": "yes"}, r"^inference option 'background' must be true or false, got 'yes'$"),
+])
+def test_inference_options_are_checked_when_made(values, message):
+    """``chunk=0`` and ``-3`` were clamped to 1 without a word and ``chunk='a'`` ended in a TypeError inside the
+    predictor; the dtype was the only setting checked, and only by the predictor."""
+    with pytest.raises(NJFError, match=message):
+        InferenceOptions(**values)
+    assert InferenceOptions(chunk=1).chunk == 1
+
+
+def test_global_mlp_checks_its_layers_and_codes_as_the_jacobian_mlp_does():
+    """GlobalMLP(n_layers=1) was built and then failed in every call with "mat1 and mat2 shapes cannot be
+    multiplied"; a code of the wrong length was torch's RuntimeError where JacobianMLP says what it expects."""
+    with pytest.raises(NJFError, match=r"^GlobalMLP needs at least 2 layers$"):
+        GlobalMLP(6, 10, n_layers=1)
+    with pytest.raises(NJFError, match=r"^JacobianMLP needs at least 2 layers$"):
+        JacobianMLP(6, 10, n_layers=1)
+    net = GlobalMLP(6, 10)
+    with pytest.raises(NJFError, match=r"^the model expects codes of shape \(B, 6\), got \(1, 5\)$"):
+        net(torch.zeros(1, 5), torch.zeros(10, 3))
+    with pytest.raises(NJFError, match=r"^the model expects codes of shape \(B, 6\), got \(6,\)$"):
+        net(torch.zeros(6), torch.zeros(10, 3))
+    assert net(torch.zeros(2, 6), torch.zeros(10, 3)).shape == (2, 10, 3, 3)
+
+
+def test_prepare_takes_feature_settings_as_a_dict_and_checks_them():
+    """``prepare(V, F, options={...})`` ended in asdict()'s TypeError; a dict is now read as FeatureOptions, its
+    unknown keys refused with the valid ones listed."""
+    from njf.shapes import sphere
+
+    V, F = sphere(2)
+    assert prepare(V, F, {"wks_dim": 4, "n_eigen": 8}, cache_dir=False).features.shape[1] == 10
+    with pytest.raises(NJFError, match=r"^feature options: unknown option\(s\) 'wks'; valid options are n_eigen, "
+                                       r"wks_dim, wks_variance$"):
+        prepare(V, F, {"wks": 4}, cache_dir=False)
+    with pytest.raises(NJFError, match=r"^prepare: options must be FeatureOptions or a dict, got int$"):
+        prepare(V, F, 4, cache_dir=False)
 
 
 def test_predictor_refuses_codes_that_are_not_finite(critter_mesh):
