@@ -359,7 +359,7 @@ def _uv_scene(model_path, source: _Mesh | None, uv: str | None, say, uv_fallback
     (``uv_fallback``: see :func:`open_scene`)."""
     from njf import prepare
     from njf.errors import MeshError
-    from njf.uvmap import read_uv
+    from njf.uvmap import REFERENCE_METHODS, read_uv, require_disk
 
     if source is None:
         what = f"{model_path}: a UV model needs" if model_path is not None else "UV inspection needs"
@@ -378,6 +378,8 @@ def _uv_scene(model_path, source: _Mesh | None, uv: str | None, say, uv_fallback
             raise MeshError(f"{source.name}: no texture coordinates (only OBJ files carry them)")
         uv, notes = uv_fallback, (f"{source.label}: no texture coordinates to show; showing "
                                   f"{SOURCE_LABELS[uv_fallback]}'s map",)
+    if uv in REFERENCE_METHODS:  # refused as a UV model or a file without vt is, not a scene with nothing to show
+        require_disk(source.F, len(source.V), uv, source.name)
     predictor = _uv_model(model_path, source, say) if model_path is not None else None
     say("preparing the mesh")
     mesh = prepare(source.V, source.F, progress=say)

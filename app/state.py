@@ -601,7 +601,12 @@ class ViewerState:
         self.predictions.submit(lambda cancelled: live(z, overlay, threshold, truth, look))
 
     def _request_ground_truth(self) -> None:
-        if not self.show_ground_truth or self.in_gesture or self.ground_truth_current or self._truth is None:
+        if not self.show_ground_truth or self.in_gesture or self._truth is None:
+            return
+        if self.ground_truth_current:
+            # Back at a code whose ground truth is on hand (an undo during a solve): the solve still running is
+            # for another code, and finishing, it would replace this one and leave "solving..." shown for good.
+            self.ground_truth_worker.cancel()
             return
         z, solver = self.z(), self._truth
         self.ground_truth_worker.submit(lambda cancelled: (solver, solver.solve(z, cancelled)), supersede=True)
@@ -697,7 +702,11 @@ class ViewerState:
         solver, truth = done.value
         if solver is not self._truth or truth is None:  # another scene's, or the solver was closed
             return False
+        if self.ground_truth_current and not np.array_equal(truth.z, self.z()):
+            return False  # an older code's, finished after the current code's came back (see _request_ground_truth)
         self.ground_truth = truth
+        if not self.ground_truth_current and not self.ground_truth_worker.busy:
+            self._request_ground_truth()  # the code moved on while this one solved, and nothing asks for it yet
         if not truth.converged:
             self.say(f"ground truth: ARAP stopped after {truth.iterations} iterations without converging", WARNING)
         if self.overlay in overlays.NEEDS_GROUND_TRUTH and self.ground_truth_current:

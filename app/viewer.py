@@ -133,9 +133,10 @@ class Viewer:
         self._region_vertices: np.ndarray | None = None
         self._region_owners: np.ndarray | None = None
         self._uv = UVView()
-        self._framed: list[np.ndarray] = []  # what the camera was last fitted to
+        # What the camera was last fitted to; None stands for the prediction as drawn at the time of fitting.
+        self._framed: list[np.ndarray | None] = []
         self._colormaps: dict[str, list[int]] = {}  # the overlay colorbar's colours, per colormap
-        self._beside: list[np.ndarray] | None = None  # what it was fitted to before the ground truth came beside
+        self._beside: list[np.ndarray | None] | None = None  # what it was fitted to before the ground truth came beside
         self._pair_camera: np.ndarray | None = None  # the camera right after fitting the pair (_camera_now)
         self._window: tuple[int, int, str] | None = None  # the window size and projection the camera was fitted for
         self._press: tuple[float, float] | None = None  # where a click (not a drag) started
@@ -255,7 +256,7 @@ class Viewer:
     def _refit(self) -> None:
         """Fit the camera to what it framed last, keeping its direction."""
         if self._framed:
-            frame_view(self._framed, direction=-camera().look)
+            frame_view(self._resolved(self._framed), direction=-camera().look)
 
     def _frame_beside(self, X: np.ndarray) -> None:
         """Fit the camera to the prediction and the ground truth ``X`` beside it, remembering what it framed before.
@@ -267,12 +268,18 @@ class Viewer:
             self._beside = self._framed
         # Not while a handle is dragged: the drag maps the mouse through the camera it started with.
         if first or (self._drag is None and self._camera_untouched()):
-            self._frame_view([self._shown(), X])
+            self._frame_view([None, X])
             self._pair_camera = _camera_now()
 
     def _shown(self) -> np.ndarray:
         """The prediction as drawn ``(n, 3)`` (the rest shape before the first one)."""
         return self._frame.X if self._frame is not None else self._scene.mesh.V
+
+    def _resolved(self, meshes: list[np.ndarray | None]) -> list[np.ndarray]:
+        """``meshes`` with the prediction as drawn now in place of ``None``: a refit (hiding the ground truth, a
+        resize, a projection switch) fits the handles' latest move, not the rest shape of the scene's first fit
+        (a head moved far up ended under the window's top edge)."""
+        return [self._shown() if m is None else m for m in meshes]
 
     def _camera_untouched(self) -> bool:
         """Whether the camera is still where fitting the pair put it (polyscope stores it in float32)."""
@@ -299,9 +306,10 @@ class Viewer:
         try:
             cam = camera()
             if self._camera_untouched():
-                frame_view(self._beside, direction=-cam.look)
+                frame_view(self._resolved(self._beside), direction=-cam.look)
             else:
-                (_, pair, _), (_, alone, _) = fitted(self._framed, -cam.look), fitted(self._beside, -cam.look)
+                (_, pair, _), (_, alone, _) = (fitted(self._resolved(m), -cam.look)
+                                               for m in (self._framed, self._beside))
                 eye = cam.position + alone - pair
                 ps.look_at(eye, eye + cam.look)
             return views.capture()
@@ -309,10 +317,11 @@ class Viewer:
             ps.set_view_from_json(now)
             ps.set_vertical_fov_degrees(fov)  # which polyscope's view JSON does not restore (an orthographic fit zooms)
 
-    def _frame_view(self, meshes: list[np.ndarray]) -> None:
-        """:func:`frame_view` from the front, remembering ``meshes`` for a preset's view."""
+    def _frame_view(self, meshes: list[np.ndarray | None]) -> None:
+        """:func:`frame_view` from the front, remembering ``meshes`` (``None``: the prediction, see :meth:`_resolved`)
+        for refits and a preset's view."""
         self._framed = meshes
-        frame_view(meshes)
+        frame_view(self._resolved(meshes))
 
     def _register(self, scene) -> None:
         """A new scene: replace every structure and frame the camera on it."""
@@ -343,7 +352,7 @@ class Viewer:
             cloud.set_radius(self.state.options.handle_radius * scene.diagonal, relative=False)
         self._scene, self._frame, self._truth, self._targets, self._selected = scene, None, None, None, -1
         self._overlay_shown = None
-        self._frame_view([V])
+        self._frame_view([None])
 
     def _show_overlay(self, mesh, overlay: overlays.Overlay | None) -> None:
         """Draw the frame's overlay with its fixed range, or go back to the handle-region colours."""
@@ -580,7 +589,9 @@ class Viewer:
                     state.open_path(path, self._repair, self._open_uv)
                 if psim.IsItemHovered():
                     psim.SetTooltip(path)
+            psim.PushTextWrapPos(0.0)  # TextDisabled does not wrap: "...onto the wi" ran off the panel
             psim.TextDisabled("or drop mesh and model files, or a preset, onto the window")
+            psim.PopTextWrapPos()
 
     def _triangulation_section(self) -> None:
         """Swap the mesh for another triangulation of its surface, keeping the model and the handles or pose."""
@@ -643,7 +654,9 @@ class Viewer:
         state = self.state
         if not psim.CollapsingHeader("Pose", psim.ImGuiTreeNodeFlags_DefaultOpen):
             return
+        widest = max((p.name for p in state.scene.parameters), key=lambda name: psim.CalcTextSize(name)[0], default="")
         for i, p in enumerate(state.scene.parameters):
+            _fit_next_item(widest)  # one width for every slider, the longest name's
             changed, value = psim.SliderFloat(f"{p.name}##pose{i}", float(state.values[i]), p.min, p.max)
             if psim.IsItemActivated():
                 state.begin_gesture()
@@ -740,6 +753,7 @@ class Viewer:
                                  if p is not None])
             if session.confirming is not None:
                 state.say(f"{session.confirming} exists: press Save scene as preset again to replace it", WARNING)
+        _fit_next_item("view name", beside="Save view")
         _, session.view_name = psim.InputText("view name", session.view_name)
         psim.SameLine()
         if psim.Button("Save view"):
@@ -754,11 +768,13 @@ class Viewer:
             if psim.SmallButton(f"forget##view{k}"):
                 del session.views[name]
         shots = self.screenshots
+        _fit_next_item("screenshot folder")
         _, shots.folder = psim.InputText("screenshot folder", shots.folder)
         if psim.Button("Screenshot"):
             self.screenshot()
         psim.SameLine()
         _, shots.transparent = psim.Checkbox("transparent background", shots.transparent)
+        _fit_next_item("mesh folder")
         _, self.mesh_folder = psim.InputText("mesh folder", self.mesh_folder)
         if psim.Button("Save mesh"):
             self.save_mesh()
@@ -856,6 +872,17 @@ def init(backend: str = "auto") -> None:
     from . import shaders
 
     shaders.load()  # the figure materials and colormaps (shaders/)
+
+
+def _fit_next_item(label: str, beside: str = "") -> None:
+    """Size the next widget so that its ``label``, and a button labelled ``beside`` on the same line, fit in the
+    panel: at ImGui's default of 65% of the panel's width, "screenshot folder" and "view name" with its Save view
+    button ran off the panel's edge (the button showed as "Sa"), and so did long pose parameter names."""
+    style = psim.GetStyle()
+    room = psim.GetContentRegionAvail()[0] - psim.CalcTextSize(label)[0] - style.ItemInnerSpacing[0]
+    if beside:
+        room -= psim.CalcTextSize(beside)[0] + 2 * style.FramePadding[0] + style.ItemSpacing[0]
+    psim.SetNextItemWidth(max(room, 4 * psim.GetFrameHeight()))
 
 
 def _open_as_label(choice: str | None) -> str:

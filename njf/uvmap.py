@@ -168,6 +168,16 @@ def _pins(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return loop[[a, b]].astype(np.int64)
 
 
+def require_disk(F: np.ndarray, n_vertices: int, method: str, name: str = "mesh") -> None:
+    """Raise :class:`NJFError` ``"<name>: SLIM needs a disk-like mesh, this one has ..."`` unless the faces ``F (m, 3)``
+    of ``n_vertices`` vertices are a topological disk (:func:`njf.uvdata.disk_problems`), which ``method`` needs."""
+    from .uvdata import disk_problems
+
+    problems = disk_problems(F, n_vertices)
+    if problems:
+        raise NJFError(f"{name}: {method.upper()} needs a disk-like mesh, this one has {', '.join(problems)}")
+
+
 def reference_uv(V: np.ndarray, F: np.ndarray, method: str = "slim", name: str = "mesh") -> np.ndarray:
     """A parameterization of the disk ``(V, F)`` by SLIM or LSCM.
 
@@ -194,13 +204,11 @@ def reference_uv(V: np.ndarray, F: np.ndarray, method: str = "slim", name: str =
     NJFError
         The mesh is not a disk.
     """
-    from .uvdata import disk_problems, slim_uv
+    from .uvdata import slim_uv
 
     if method not in REFERENCE_METHODS:
         raise OptionsError(f"unknown UV method {method!r}; valid methods are {', '.join(REFERENCE_METHODS)}")
-    problems = disk_problems(F, len(V))
-    if problems:
-        raise NJFError(f"{name}: {method.upper()} needs a disk-like mesh, this one has {', '.join(problems)}")
+    require_disk(F, len(V), method, name)
     if method == "slim":
         return slim_uv(V, F)[0]
     UV, _ = igl.lscm(np.ascontiguousarray(V, dtype=np.float64), np.ascontiguousarray(F, dtype=np.int64),

@@ -394,6 +394,34 @@ def test_ground_truth_is_cancelled_when_handles_move(files):
     state.close()
 
 
+def test_an_undo_back_to_a_solved_code_keeps_its_ground_truth(files):
+    """Ground truth shown, a handle moved again and Ctrl+Z before that solve ended: the ground truth on hand was the
+    undone-to code's, so nothing was asked and the solve under way went on; finished, it replaced the current code's
+    ground truth with the undone move's, and the panel said "solving... (showing an older one)" for good (seen
+    under Xvfb). The running solve is now cancelled, and a late result for another code is dropped."""
+    state = ViewerState(files["handles"][2], options_from_dict(ViewerOptions, {"arap_chunk": 1}), threaded=True)
+    state.set_ground_truth(True)
+    state.move_handle(4, [0.0, 0.05, 0.0])
+    assert state.wait(60)
+    state.poll()
+    first, cancelled = state.z().copy(), state.ground_truth_worker.cancelled
+    assert state.ground_truth_current
+    state.move_handle(4, [0.0, 0.3, 0.1])
+    deadline = time.monotonic() + 10
+    while not state.ground_truth_worker.running and time.monotonic() < deadline:
+        time.sleep(0.001)
+    assert state.ground_truth_worker.running
+    assert state.undo()
+    assert state.wait(60)
+    state.poll()
+    assert state.ground_truth_current and np.array_equal(state.ground_truth.z, first)
+    assert state.ground_truth_worker.cancelled == cancelled + 1
+    assert state.redo() and state.wait(60)  # and the redone code is solved again
+    state.poll()
+    assert state.ground_truth_current and not np.array_equal(state.ground_truth.z, first)
+    state.close()
+
+
 def test_the_ground_truth_is_solved_once_per_code_and_not_during_a_gesture(files):
     state = ViewerState(files["handles"][2], threaded=False)
     state.set_ground_truth(True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import dataclasses
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -277,8 +278,19 @@ def test_uv_scene_problems_are_one_line(tmp_path, small_patch, files_models):
         open_scene(tmp_path / "plain.obj", files_models["handles"], uv="slim")
     with pytest.raises(NJFError, match="unknown UV map 'abf'"):
         open_scene(tmp_path / "plain.obj", uv="abf")
-    save_mesh(tmp_path / "ball.obj", *sphere(1))
-    state = ViewerState(open_scene(tmp_path / "ball.obj", uv="slim"), threaded=False)
+    V, F = sphere(1)
+    save_mesh(tmp_path / "ball.obj", V, F)
+    # A closed mesh asked for SLIM or LSCM first is refused, as a UV model and a file without vt are (it opened a
+    # scene with nothing to show but its panel's error line)
+    for method in ("slim", "lscm"):
+        with pytest.raises(NJFError, match=rf"^{re.escape(str(tmp_path))}/ball.obj: {method.upper()} needs a disk-like mesh, "
+                                            r"this one has 0 boundary loops, Euler characteristic 2$"):
+            open_scene(tmp_path / "ball.obj", uv=method)
+    # a closed mesh with texture coordinates (an atlas) opens; SLIM and LSCM say in the panel why they cannot run
+    (tmp_path / "ball.obj").write_text("".join(f"v {x} {y} {z}\nvt {x} {y}\n" for x, y, z in V)
+                                       + "".join(f"f {a}/{a} {b}/{b} {c}/{c}\n" for a, b, c in F + 1))
+    state = ViewerState(open_scene(tmp_path / "ball.obj", uv="file"), threaded=False)
+    state.uv.set_source("slim")
     state.wait()
     assert "ball.obj: SLIM needs a disk-like mesh" in state.uv.errors["slim"]
     assert state.messages[-1].level == ERROR and "\n" not in state.messages[-1].text

@@ -265,6 +265,29 @@ def drawn_texts(monkeypatch) -> list:
     return texts
 
 
+def test_every_widget_of_the_panel_fits_in_it(app, monkeypatch):
+    """Every section open: at ImGui's default widths "screenshot folder" ran off the panel's edge and the "Save
+    view" button beside "view name" showed as "Sa" (seen under Xvfb)."""
+    state, v = app
+    drawn = []
+
+    def recording(real):
+        def widget(label, *args, **kwargs):
+            out = real(label, *args, **kwargs)
+            edge = psim.GetWindowPos()[0] + psim.GetWindowWidth() - psim.GetStyle().ScrollbarSize
+            drawn.append((label, psim.GetItemRectMax()[0], edge))
+            return out
+        return widget
+
+    for name in ("Button", "SmallButton", "InputText", "SliderFloat", "Checkbox", "RadioButton"):
+        monkeypatch.setattr(psim, name, recording(getattr(psim, name)))
+    monkeypatch.setattr(psim, "CollapsingHeader", lambda label, *args: True)
+    ticks(2)
+    mine = [d for d in drawn if "Save view" in d[0] or "folder" in d[0]]
+    assert len(mine) >= 6  # two frames of the Presets section's three
+    assert not [d for d in drawn if d[1] > d[2] + 0.5], [d for d in drawn if d[1] > d[2] + 0.5]
+
+
 def test_each_handle_is_named_beside_its_sphere(app, drawn_texts):
     """The spheres of six handles looked alike: only the panel said which was which."""
     state, v = app
@@ -597,6 +620,30 @@ def test_a_new_ground_truth_beside_is_refitted_into_view_and_clear_of_the_predic
     ticks(1)
 
 
+def test_leaving_the_pair_fits_the_prediction_as_moved_not_the_rest_shape(app):
+    """Hiding the ground truth beside (or a resize, or a projection switch) refitted the camera to what it framed
+    before the pair, the rest shape of the scene's first fit: with the head moved far up, the prediction's head
+    ended above the window (seen under Xvfb)."""
+    state, v = app
+    v._layout = "beside"
+    state.set_ground_truth(True)
+    state.move_handle(4, np.array([0.0, 0.5, 0.2]) * state.scene.diagonal)  # the head far up
+    assert state.wait(60)
+    ticks(3)
+    for leave in ("hide", "resize"):
+        if leave == "hide":
+            state.set_ground_truth(False)
+        else:
+            ps.set_window_size(1000, 700)
+        ticks(3)
+        w, h = ps.get_window_size()
+        px, depth = viewer.camera().project(uploaded())
+        assert (depth > 0).all() and px[:, 1].min() > 0 and px[:, 1].max() < h
+        assert px[:, 0].min() > viewer._POLYSCOPE_PANEL_WIDTH and px[:, 0].max() < w - viewer.PANEL_WIDTH
+    ps.set_window_size(1280, 800)
+    ticks(1)
+
+
 def test_switching_the_projection_refits_the_view(app):
     """Switched to orthographic (polyscope's View menu), the view kept the perspective field of view, which zooms an
     orthographic view by the scene's length scale: the mesh came out at whatever size that gave."""
@@ -609,7 +656,7 @@ def test_switching_the_projection_refits_the_view(app):
             ps.set_view_projection_mode(mode)
             ticks(1)
             cam = viewer.camera()
-            px, depth = cam.project(np.concatenate(v._framed))  # what the view was fitted to
+            px, depth = cam.project(np.concatenate(v._resolved(v._framed)))  # what the view was fitted to
             assert cam.orthographic == (mode == "orthographic") and (depth > 0).all()
             assert px[:, 0].min() > left and px[:, 0].max() < right and px[:, 1].min() > 0 and px[:, 1].max() < h
             assert max(np.ptp(px[:, 0]) / (right - left), np.ptp(px[:, 1]) / h) > 0.85
@@ -675,6 +722,9 @@ def test_the_ground_truth_beside_and_back_and_the_view_a_preset_saves(app):
     def view_matrix(view=None):
         return np.array(view.polyscope["viewMat"] if view else json.loads(ps.get_view_as_json())["viewMat"]).reshape(4, 4)
 
+    state.wait()
+    ticks(2)
+    v._refit()  # fitted to the moved prediction, as leaving the pair fits it (not the rest shape of the first fit)
     alone = view_matrix()
     for leave in ("overlay", "hide"):
         state.set_ground_truth(True)

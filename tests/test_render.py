@@ -434,6 +434,11 @@ def test_error_overlays_of_a_figure_measure_the_map_against_the_ground_truth(nam
         J, J_gt = mesh.solver.jacobians(X), mesh.solver.jacobians(X_gt)
         np.testing.assert_allclose(shown.values, np.linalg.norm((J - J_gt).reshape(len(F), -1), axis=1))
         assert shown.summary.startswith(f"L2-J {metrics.l2_j(J, J_gt, mesh.ops.areas):.4g} ")
+        # The max is per triangle, the colorbar's unit; L2-J is 10x the mean: "L2-J 2.274 (max 2.67)" read as if the
+        # largest error were barely above the mean. A uniform 10% stretch errs by 0.1 sqrt(2) on every triangle.
+        stretched = render._deformation_overlay(SimpleNamespace(overlay=Overlay(name)), mesh, 1.1 * V,
+                                                SimpleNamespace(X=V))
+        assert stretched.summary == "L2-J 1.414 (10 x the mean |J - J_gt|; max 0.141)"
     else:
         assert shown.summary.startswith(f"L2-V {metrics.l2_v(X, X_gt, mesh.ops.masses):.4g} ")
     assert shown.values.min() >= 0 and shown.values.max() > 0
