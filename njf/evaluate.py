@@ -408,7 +408,7 @@ def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: boo
 
     from .uvmodel import evaluate_uv, is_uv_model
 
-    model, desc, _ = load_model(model_path)
+    model, desc, extras = load_model(model_path)
     dataset = Dataset(data)
     unfinished = dataset.unfinished_note() if note is not None else None
     if unfinished:
@@ -440,6 +440,11 @@ def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: boo
     if mine[0] in ("handles", "pose") and mine != theirs:  # e.g. 18 handle coordinates against 18 joint angles
         raise ModelFileError(f"{model_path}: the model's code is {mine[0]} ({', '.join(mine[1])}), the samples of "
                              f"{data} have {theirs[0]} codes ({', '.join(theirs[1])})")
+    V_src, _ = dataset.source()
+    # The samples' surface must be the model's: a knight model's handles "a" and "b" scored spot's samples of two
+    # handles so named, where predict and eval --mesh refuse spot for it.
+    regions_on(desc, extras, V_src, dataset.spec["mesh_hash"], f"{Path(data) / dataset.spec['source']} (the data "
+               "set's source)", str(model_path))  # its hash checked by Dataset.source
     V, F, transfer = other_mesh(dataset, mesh_path)
     mesh = prepare_for(desc, V, F, note=note)
     predictor = live_predictor(model, desc, mesh, str(mesh_path or Path(data) / "source"))
@@ -721,8 +726,9 @@ def _json_arg(text: str | None, flag: str):
     """Parse a JSON command-line value given inline or as a file name."""
     if text is None:
         return None
+    from_file = False
     try:
-        source = read_regular(text)
+        source, from_file = read_regular(text), True
     except (FileNotFoundError, NotADirectoryError):
         if text.strip().lower().endswith(".json"):  # a file name, not inline JSON
             raise NJFError(f"{flag} {text}: no such file") from None
@@ -735,9 +741,12 @@ def _json_arg(text: str | None, flag: str):
     try:
         value = parse_json(source)
     except json.JSONDecodeError as e:
-        # Some of json's messages end in "at" already ("Invalid control character at").
-        raise NJFError(f"{flag}: neither a JSON file nor valid JSON ({e.msg.removesuffix(' at')} at character "
-                       f"{e.pos})") from None
+        what = e.msg.removesuffix(" at")  # some of json's messages end in "at" already ("Invalid control character at")
+        if from_file:  # said "neither a JSON file nor valid JSON" of a file it had read, and named no file
+            raise NJFError(f"{flag} {text}: not readable JSON ({e})") from None  # as generate --handles says it
+        if text.strip()[:1] not in tuple('{["-0123456789tfnNI'):  # no JSON starts so: a mistyped file name
+            raise NJFError(f"{flag} {text}: no such file (nor inline JSON)") from None
+        raise NJFError(f"{flag}: neither a JSON file nor valid JSON ({what} at character {e.pos})") from None
     except UnicodeDecodeError:
         raise NJFError(f"{flag} {text}: not a JSON file (not UTF-8 text)") from None
     if value is None:  # would read as the flag not given: the rest pose, silently
@@ -795,8 +804,9 @@ def add_parser(subparsers) -> None:
 
     p = subparsers.add_parser("predict", help="apply a model to a mesh for one code and write the mesh")
     p.add_argument("--model", required=True, help="model file from train")
-    p.add_argument("--mesh", help="mesh to deform: another triangulation of the training surface, or any mesh "
-                                  "(default: the training mesh the model file holds)")
+    p.add_argument("--mesh", help="mesh to deform: a triangulation of the training surface (another surface is "
+                                  "refused), or for a UV model any disk-like patch (default: the training mesh the "
+                                  "model file holds)")
     p.add_argument("--z", help="raw code: JSON list (inline or a file)")
     p.add_argument("--handles", help='JSON object (inline or a file) {"name": [x, y, z]}; unnamed handles stay at rest')
     p.add_argument("--pose", help='JSON object (inline or a file) {"name": value}; unnamed parameters keep default')

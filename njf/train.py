@@ -970,6 +970,9 @@ class _Run:
             raise NJFError(f"--resume: the interrupted run trained on another mesh than {mesh or 'the source'}")
         self.train_idx, self.val_idx = self.dataset.split(opts.val, opts.seed)
         if len(self.train_idx) == 0:
+            if len(self.val_idx):  # blamed the generator's drops, which left samples enough
+                raise NJFError(f"{data}: no training samples: --val {opts.val:g} puts all {len(self.val_idx):,} "
+                               "finished samples in the validation split; give a smaller --val")
             dropped = self.dataset.dropped()
             why = f"; the generator dropped {dropped:,} of its draws: see its samples/*.dropped.json" if dropped else ""
             raise NJFError(f"{data}: no training samples (the dataset holds {len(self.dataset.indices())}{why})")

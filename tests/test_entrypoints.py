@@ -477,16 +477,13 @@ def test_regions_past_the_mesh_of_a_model_without_its_mesh_are_refused(model, da
                 f"{len(load_mesh(mesh)[0]):,} vertices")
     for what, argv, name in (
             ("predict", ["predict", "--model", path, "--mesh", mesh, "--out", tmp_path / "p.obj"], path.name),
-            ("eval", ["eval", "--model", path, "--data", data, "--json"], path.name),  # its regions are the set's
+            ("eval", ["eval", "--model", path, "--data", data, "--json"], path.name),  # it scored on the set's regions
             ("render", ["render", preset(tmp_path / "preset", mesh, path), "--out", tmp_path / "figure"], path.name),
             ("view", ["view", "--model", path, "--mesh", mesh, "--no-compile"], path.name)):
         rc, err = run_main(argv, capsys)
         line = assert_clean(rc, err, name, what)
-        if what == "eval":  # scored on the data set's own regions
-            assert rc == 0, line
-        else:
-            assert rc == 2 and line.startswith(f"error: {path}: ") and all(part in line for part in expected), \
-                f"{what}: {line}"
+        assert rc == 2 and line.startswith(f"error: {path}: ") and all(part in line for part in expected), \
+            f"{what}: {line}"
     assert not (tmp_path / "p.obj").exists()
 
 
@@ -837,7 +834,7 @@ def test_json_nested_too_deeply_is_one_line(model, data, tmp_path, capsys):
             (["predict", "--model", model, "--mesh", data / "source.obj", "--z", deep, *out],
              "error: --z: neither a JSON file nor valid JSON (nested too deeply at character 0)"),
             (["predict", "--model", model, "--mesh", data / "source.obj", "--handles", tmp_path / "deep.json", *out],
-             "error: --handles: neither a JSON file nor valid JSON (nested too deeply at character 0)"),
+             f"error: --handles {tmp_path / 'deep.json'}: not readable JSON (nested too deeply: line 1 column 1 (char 0))"),
             (["generate", "arap", "--mesh", data / "source.obj", "--handles", tmp_path / "deep.json",
               "--out", tmp_path / "g"],
              f"error: --handles {tmp_path / 'deep.json'}: not readable JSON (nested too deeply: line 1 column 1 (char 0))"),
@@ -873,6 +870,7 @@ def test_network_sizes_beyond_the_machine_are_one_line(data, tmp_path, capsys):
 def test_codes_of_the_wrong_size(model, data, tmp_path, capsys):
     os.mkfifo(tmp_path / "pipe.json")  # with no writer, reading it would block forever
     (tmp_path / "z.bin").write_bytes(b"[1, 2, \xff]")
+    (tmp_path / "broken.json").write_text('{"left": [0, 0, 0]\n"right": [1, 1, 1]}')
     for flag, value, expected in (("--z", "[1, 2]", "--z must be a list of 6 numbers"),
                                   ("--z", "[1, 2, 3, 4, 5, 1e999]", "--z must be a list of 6 numbers"),
                                   ("--z", f"[1, 2, 3, 4, 5, 1{'0' * 400}]", "--z must be a list of 6 numbers"),
@@ -889,6 +887,12 @@ def test_codes_of_the_wrong_size(model, data, tmp_path, capsys):
                                   ("--z", "null", "--z: got null; give a JSON list of numbers"),
                                   ("--handles", " null", "--handles: got null; give a JSON object"),
                                   ("--handles", tmp_path / "nofile.json", "nofile.json: no such file"),
+                                  # a file read but broken was "neither a JSON file nor valid JSON" and named no file;
+                                  # a mistyped name not ending in .json was parsed as inline JSON
+                                  ("--handles", tmp_path / "broken.json",
+                                   f"--handles {tmp_path / 'broken.json'}: not readable JSON (Expecting ',' delimiter: "
+                                   "line 2 column 1 (char 19))"),
+                                  ("--handles", "handels.txt", "--handles handels.txt: no such file (nor inline JSON)"),
                                   # the last of two equal keys won silently
                                   ("--handles", '{"left": [0, 0, 0], "left": [1, 1, 1]}',
                                    "--handles: neither a JSON file nor valid JSON (duplicate key 'left' at character 20)")):
@@ -1003,6 +1007,31 @@ def test_eval_refuses_a_model_for_another_code(model, data, tmp_path, capsys):
         line = assert_clean(rc, err, model.name, f"eval on {name}")
         expected = "pose codes (angle0, angle1" if name == "angles" else "handles codes (left, elbow)"
         assert "the model's code is handles (left, right)" in line and expected in line, line
+
+
+def test_eval_refuses_samples_of_another_surface(model, data, tmp_path, capsys):
+    """The samples' source must be a triangulation of the model's training surface: a knight model scored spot's
+    samples (two handles named as its own) with a full table and status 0, where ``predict`` and ``eval --mesh``
+    refuse spot for it. Another triangulation of the same surface (the finer sphere) is still evaluated."""
+    for name, (V, F) in (("moved", (sphere(2)[0] + np.array([2.0, 0.0, 0.0]), sphere(2)[1])), ("finer", sphere(3))):
+        other = tmp_path / name
+        (other / "samples").mkdir(parents=True)
+        save_mesh(other / "source.obj", V, F)
+        V, F = load_mesh(other / "source.obj")
+        spec = json.loads((data / "dataset.json").read_text())
+        regions = [np.flatnonzero(V[:, 0] < V[:, 0].mean() - 0.3), np.flatnonzero(V[:, 0] > V[:, 0].mean() + 0.3)]
+        spec["z"]["handles"] = [{**h, "rest": V[r].mean(0).tolist(), "region": r.tolist()}
+                                for h, r in zip(spec["z"]["handles"], regions)]
+        write_json(other / "dataset.json", {**spec, "mesh_hash": mesh_hash(V, F), "count": 2})
+        for k in range(2):
+            write_sample(sample_path(other, k), np.array([h["rest"] for h in spec["z"]["handles"]]).ravel(), V, 1,
+                         0.0, 0.0)
+        rc, err = run_main(["eval", "--model", model, "--data", other, "--json"], capsys)
+        if name == "moved":
+            line = assert_clean(rc, err, "source.obj (the data set's source)", "eval on another surface")
+            assert "not a triangulation of the training surface" in line, line
+        else:
+            assert rc == 0, err
 
 
 # ---------------------------------------------------------------------------

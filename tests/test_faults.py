@@ -233,6 +233,22 @@ def test_ctrl_c_while_the_command_loads_is_one_word(tmp_path):
     assert not (tmp_path / "set").exists()
 
 
+@pytest.mark.parametrize("sig, word, status", [(signal.SIGINT, "interrupted", 130),
+                                                (signal.SIGTERM, "terminated", 143)])
+def test_a_signal_during_the_imports_is_not_lost(tmp_path, sig, word, status):
+    """trimesh imports networkx inside ``try: ... except BaseException``: a Ctrl+C arriving then was eaten, and the
+    command ran to its end with status 0 (SIGTERM there ended the process, status -15, without a word). A networkx
+    that signals its own process while it is imported puts the signal exactly there."""
+    fake = tmp_path / "fake" / "networkx"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text(f"import os\nos.kill(os.getpid(), {int(sig)})\n"
+                                      "raise ImportError('no networkx here')\n")
+    env = {**_env(tmp_path), "PYTHONPATH": str(tmp_path / "fake")}
+    proc = _start(["check", Path(__file__).parent / "data" / "missing.obj"], env)
+    _, err = proc.communicate(timeout=120)
+    assert (proc.returncode, err) == (status, f"{word}\n")
+
+
 # ---------------------------------------------------------------------------
 # Two processes writing the same thing
 

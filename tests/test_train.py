@@ -437,6 +437,16 @@ def test_a_hand_edited_training_state_is_refused_naming_it(one_epoch, handles_da
     assert model.read_bytes() == one_epoch.read_bytes()
 
 
+def test_a_validation_split_of_every_sample_is_named_as_the_cause(work, pose_data):
+    """``--val 0.99`` on a small set said "no training samples (the dataset holds 6; the generator dropped 2 of
+    its draws ...)", blaming the drops."""
+    finished = len(Dataset(pose_data).indices())
+    with pytest.raises(NJFError, match=rf"^{re.escape(str(pose_data))}: no training samples: --val 0.99 puts all "
+                                       rf"{finished} finished samples in the validation split; give a smaller --val$"):
+        train(pose_data, work / "none.safetensors", {**FAST, "val": 0.99}, progress=False)
+    assert not (work / "none.safetensors").exists()
+
+
 def test_cosine_schedule_sets_each_epochs_rate_in_the_optimizer(work, pose_data):
     opts = TrainOptions(epochs=4, lr=1e-3, min_lr=1e-5, schedule="cosine")
     assert [opts.cosine_rate(e) for e in (0, 2, 4)] == pytest.approx([1e-3, 0.5 * (1e-3 + 1e-5), 1e-5])
