@@ -374,9 +374,12 @@ def _setup(preset: Preset, figure: Figure) -> None:
     # out premultiplied, which _screenshot turns into straight alpha (see app.screenshots.straight_alpha).
     ps.set_background_color((0.0, 0.0, 0.0, 0.0) if preset.transparent else (*preset.background, 1.0))
     ps.set_transparency_mode("none")  # "simple" also hides the ground plane and its shadows (polyscope 2.6.1)
-    ps.set_SSAA_factor(preset.supersample)
+    # Supersampled here, not by polyscope: its SSAA factor leaves headless (EGL) screenshots as they are (1x and 4x
+    # gave byte-identical images; polyscope issue #340), so the frame is rendered `supersample` times larger and
+    # each block of pixels averaged (_screenshot).
+    ps.set_SSAA_factor(1)
     try:
-        ps.set_window_size(*preset.resolution)
+        ps.set_window_size(*(side * preset.supersample for side in preset.resolution))
     except Exception as e:  # noqa: BLE001 - an OpenGL error: a framebuffer this driver cannot allocate
         raise NJFError(f"cannot render {preset.resolution[0]} x {preset.resolution[1]} pixels here "
                        f"({' '.join(str(e).split())[:120]})") from None
@@ -389,7 +392,8 @@ def _draw(shape: Shape, preset: Preset) -> None:
 
     ps.remove_all_structures()
     color = shape.method.color or preset.color
-    style = dict(color=color, material=preset.material, edge_width=preset.edge_width, edge_color=(0.15, 0.15, 0.15),
+    style = dict(color=color, material=preset.material, edge_width=preset.edge_width * preset.supersample,
+                 edge_color=(0.15, 0.15, 0.15),
                  back_face_policy="identical")
     meshes = [(ps.register_surface_mesh(SHAPE, shape.X, shape.F, smooth_shade=preset.smooth, **style), None)]
     if shape.layout is not None:
@@ -431,7 +435,22 @@ def _screenshot(preset: Preset) -> np.ndarray:
         w, h = preset.resolution
         raise NJFError(f"rendering {w} x {h} at {preset.supersample}x supersampling failed "
                        f"({' '.join(str(e).split())[:120]})") from None
+    pixels = _downsampled(pixels, preset.supersample)
     return straight_alpha(pixels) if preset.transparent else np.ascontiguousarray(pixels[..., :3])
+
+
+def _downsampled(pixels: np.ndarray, factor: int) -> np.ndarray:
+    """``(h * factor, w * factor, c)`` uint8 pixels averaged over ``factor x factor`` blocks -> ``(h, w, c)``.
+
+    Transparent frames are averaged premultiplied (as rendered, over transparent black), so an edge pixel half
+    covered by the mesh is half its colour at half alpha; the average is taken in display values, not in linear
+    light as a renderer's own supersampling would (edges come out a little darker).
+    """
+    if factor == 1:
+        return pixels
+    h, w, c = pixels.shape
+    blocks = pixels.reshape(h // factor, factor, w // factor, factor, c).astype(np.float64)
+    return np.rint(blocks.mean(axis=(1, 3))).astype(np.uint8)
 
 
 def shoot(shape: Shape, preset: Preset, view: views.View) -> np.ndarray:

@@ -259,7 +259,9 @@ def framing(low, high, fov: float = 30.0, aspect: float = 4.0 / 3.0, direction=D
         The corners stay within this fraction of the image's width and height, centred.
     """
     corners = box_corners(low, high)
-    eye, target = fit_view(corners, direction, fov, aspect, 1.0, margin=(1.0 - fill) / 2.0)
+    # fit_view takes pixels and counts a side below one pixel as one (a minimized window): given (aspect, 1) a
+    # portrait image was framed as a square, and the critter's head and tail ran off a 200 x 800 image.
+    eye, target = fit_view(corners, direction, fov, 1000.0 * aspect, 1000.0, margin=(1.0 - fill) / 2.0)
     return View(float(fov), eye=tuple(eye.tolist()), target=tuple(target.tolist()))
 
 

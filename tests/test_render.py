@@ -371,6 +371,28 @@ def test_figure_views_frame_the_scene_box_at_the_image_aspect():
         render.DEFAULT_VIEW: framing(box.low, box.high, 30.0, 2.0, DEFAULT_DIRECTION)}
 
 
+@pytest.mark.parametrize("aspect", [0.25, 0.5, 0.75, 1.0, 4.0 / 3.0, 4.0])
+def test_a_direction_view_fits_the_scene_box_in_portrait_images_too(aspect):
+    """The box's corners lie in the middle 85% of the image at any aspect: given the aspect as a width of pixels,
+    a side under one pixel counted as one, so every portrait image was framed as a square (a 200 x 800 render cut
+    off the critter's head and tail)."""
+    from app.camera import box_corners
+    from app.views import DEFAULT_DIRECTION, framing
+
+    low, high = np.array([-0.46, -0.37, -0.14]), np.array([0.49, 0.37, 0.14])
+    view = framing(low, high, 30.0, aspect, DEFAULT_DIRECTION)
+    eye, target = np.array(view.eye), np.array(view.target)
+    f = (target - eye) / np.linalg.norm(target - eye)
+    r = np.cross(f, [0.0, 1.0, 0.0])
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    v = box_corners(low, high) - eye
+    t = np.tan(np.radians(30.0) / 2)
+    x, y = (v @ r) / (v @ f) / (t * aspect), (v @ u) / (v @ f) / t  # normalized device coordinates
+    assert max(np.abs(x).max(), np.abs(y).max()) == pytest.approx(0.85, abs=1e-3)  # the tighter side fills 85%
+    assert np.abs(x).max() <= 0.851 and np.abs(y).max() <= 0.851
+
+
 def test_a_turntable_that_would_look_straight_down_is_refused_before_any_still():
     """A first view whose eye is above the scene's centre (looking elsewhere) is valid, its orbit is not: the
     error came after every still had been rendered; render() computes the orbit first."""
@@ -489,6 +511,28 @@ def test_composite_images_are_apart_by_a_gap_of_background(width, gap):
     for k in (1, 2):  # the gap before image k is white, the images themselves black
         x = k * (width + gap)
         assert (pixels[:30, x - gap:x] == 255).all() and (pixels[:30, x:x + width] == 0).all()
+
+
+def test_supersampling_renders_larger_and_averages_blocks(tiny, tmp_path):
+    """``--supersample`` and a preset's ``supersample`` changed nothing: polyscope's SSAA factor leaves headless
+    screenshots as they are (1x and 4x wrote byte-identical PNGs). The frame is now rendered larger and averaged:
+    the 2x image differs, and its silhouette has pixels between the background and the surface."""
+    pixels = np.zeros((4, 6, 4), np.uint8)
+    pixels[:2, :2] = [200, 100, 0, 255]  # one block fully covered, premultiplied over transparent black
+    pixels[2, 2] = [100, 50, 0, 255]  # a quarter of another block
+    np.testing.assert_array_equal(render._downsampled(pixels, 2)[..., 3], [[255, 0, 0], [0, 64, 0]])
+    np.testing.assert_array_equal(render._downsampled(pixels, 2)[0, 0], [200, 100, 0, 255])
+    np.testing.assert_array_equal(render._downsampled(pixels, 1), pixels)
+    folder, _ = filled_in("critter-arap", tiny, tmp_path / "presets")
+    run_jobs([(folder, tmp_path / f"x{s}", {"width": W, "height": H, "supersample": s}) for s in (1, 2)], tmp_path)
+    name = sorted(p.name for p in (tmp_path / "x1").glob("*.png") if "composite" not in p.name)[0]
+    from PIL import Image
+
+    one, two = (np.asarray(Image.open(tmp_path / f"x{s}" / name)).astype(int) for s in (1, 2))
+    assert one.shape == two.shape and not np.array_equal(one, two)
+
+    # the same picture (framing, colours), only its edges blended: most pixels agree closely
+    assert one.shape[:2] == (H, W) and np.median(np.abs(one - two)) <= 2 and np.abs(one - two).mean() < 8
 
 
 def test_rendered_pixels_become_straight_alpha_and_video_frames_lie_over_white():
