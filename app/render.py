@@ -30,6 +30,7 @@ machine with the 20K-triangle critter, per 4096 x 3072 image: 3 s at 1x, 23 s at
 """
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import time
@@ -44,7 +45,7 @@ from njf.errors import NJFError, OptionsError
 from njf.operators import bbox_diagonal
 
 from . import overlays, require_checkout, views
-from .camera import box_corners, camera_basis
+from .camera import box_corners, camera_basis, ortho_half_height
 from .preset import COMPOSITE, GROUND_TRUTH, TRANSPARENT, Method, Preset, label_font, load_preset, model_kind
 from .screenshots import straight_alpha
 from .shaders import colormap_colors, write_png
@@ -56,7 +57,9 @@ MAX_RENDER = 16384
 MAX_SPAN = 100.0
 SHAPE, LAYOUT, LAYOUT_FLIPPED = "shape", "layout", "layout (flipped)"
 DEFAULT_VIEW = "default"
-_LABEL_COLOR = (38, 38, 38)
+_LABEL_COLOR, _LABEL_COLOR_ON_DARK = (38, 38, 38), (225, 225, 225)
+#: The smallest a composite's label is drawn to fit under its image (22-pixel bands draw labels of 12).
+MIN_LABEL_PX = 12
 _CHECKERS = 16  # checkerboard squares across the patch
 _CHECKER_COLORS = ((0.96, 0.96, 0.96), (0.45, 0.52, 0.66))
 #: A colorbar image is 5:1, at 200 dpi when 1200 px wide (its text scales with it), and at least
@@ -173,6 +176,17 @@ def _settings_shown(options, other) -> str:
     return ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in vars(options).items() if getattr(other, k, None) != v)
 
 
+@contextlib.contextmanager
+def _naming_method(preset: Preset, method):
+    """Put the preset's file and the method in front of an :class:`NJFError` about one method's model: "the critter
+    (medium): the global-MLP baseline applies only to ..." named neither the preset nor the method."""
+    try:
+        yield
+    except NJFError as e:
+        where = f"{preset.path}: " if preset.path is not None else ""
+        raise type(e)(f"{where}method {method.name!r}: {e}") from None
+
+
 def _deformation_shapes(preset: Preset, models: dict, V: np.ndarray, F: np.ndarray, kind: str, say) -> dict:
     from njf.evaluate import (code_from, ground_truth_options, live_predictor, outside_training, place, prepare_for,
                               regions_on)
@@ -183,8 +197,11 @@ def _deformation_shapes(preset: Preset, models: dict, V: np.ndarray, F: np.ndarr
     # Every model's regions first: they refuse a mesh that is not a triangulation of the training surface,
     # which should not wait for the mesh's preparation (20 s for a 270K-triangle scan).
     hash_ = mesh_hash(V, F)
-    regions = {m.name: regions_on(models[m.name][1], models[m.name][2], V, hash_, preset.mesh.label, str(m.model))
-               for m in preset.models}
+    regions = {}
+    for m in preset.models:
+        with _naming_method(preset, m):
+            regions[m.name] = regions_on(models[m.name][1], models[m.name][2], V, hash_, preset.mesh.label,
+                                         str(m.model))
     prepared, runs = {}, {}
     for m in preset.models:
         model, desc, _ = models[m.name]
@@ -193,7 +210,8 @@ def _deformation_shapes(preset: Preset, models: dict, V: np.ndarray, F: np.ndarr
             say(f"preparing the mesh ({len(F):,} triangles)")
             prepared[key] = prepare_for(desc, V, F)
         mesh = prepared[key]
-        runs[m.name] = (live_predictor(model, desc, mesh, preset.mesh.label), desc, mesh, regions[m.name])
+        with _naming_method(preset, m):
+            runs[m.name] = (live_predictor(model, desc, mesh, preset.mesh.label), desc, mesh, regions[m.name])
     _, ref_desc, ref_mesh, ref_regions = runs[preset.models[0].name]
     ref_spec = ref_desc["z"]
     need_truth = (any(m.model == GROUND_TRUTH for m in preset.methods)
@@ -495,14 +513,31 @@ def composite(images: list[np.ndarray], labels: list[str], background) -> np.nda
     h, w, c = images[0].shape
     gap, band = max(2, w // 40), label_band(h)
     fill = (0, 0, 0, 0) if background == TRANSPARENT else tuple(int(round(255 * v)) for v in background)
+    # Dark grey on a light band, light grey on a dark one (the labels vanished on a dark background).
+    dark = background != TRANSPARENT and 0.2126 * background[0] + 0.7152 * background[1] + 0.0722 * background[2] < 0.5
+    ink = (_LABEL_COLOR_ON_DARK if dark else _LABEL_COLOR) + ((255,) if c == 4 else ())
     canvas = Image.new("RGBA" if c == 4 else "RGB", (len(images) * w + (len(images) - 1) * gap, h + band), fill)
-    draw, font = ImageDraw.Draw(canvas), _font(int(band * 0.55))
+    draw = ImageDraw.Draw(canvas)
     for k, (img, label) in enumerate(zip(images, labels)):
         x = k * (w + gap)
         canvas.paste(Image.fromarray(img), (x, 0))
-        draw.text((x + w / 2, h + band / 2), label, fill=_LABEL_COLOR + ((255,) if c == 4 else ()), font=font,
-                  anchor="mm")
+        text, font = _fitted_label(draw, label, int(band * 0.55), w - 2 * gap)
+        draw.text((x + w / 2, h + band / 2), text, fill=ink, font=font, anchor="mm")
     return np.asarray(canvas)
+
+
+def _fitted_label(draw, label: str, size: int, width: float):
+    """``(text, font)`` of ``label`` at ``size`` pixels, or smaller down to :data:`MIN_LABEL_PX`, to fit ``width``
+    pixels; still too wide there, cut with an ellipsis (a long label ran off the composite and under the next
+    image's)."""
+    for px in range(size, min(size, MIN_LABEL_PX) - 1, -1):
+        font = _font(px)
+        if draw.textlength(label, font=font) <= width:
+            return label, font
+    cut = label
+    while cut and draw.textlength(cut + "…", font=font) > width:
+        cut = cut[:-1]
+    return cut.rstrip() + "…", font
 
 
 def colorbar(path, colormap: str, vminmax: tuple[float, float], label: str, transparent: bool = False,
@@ -634,8 +669,13 @@ def _orbit(turntable, first: views.View, figure, aspect: float) -> list[views.Vi
         needed = max(needed, float(np.max(depth + np.abs(corners @ right) / tan_x)),
                      float(np.max(depth + np.abs(corners @ up) / tan_y)))
     scale = needed / distance
+    # An orthographic polyscope view (projectionMode, no ortho_height) spans the height its field of view gives at
+    # the scene's length scale, the box's diagonal here (views.fix_extents); its frames turned perspective.
+    ortho = first.ortho_height
+    if ortho is None and first.orthographic:
+        ortho = 2.0 * ortho_half_height(float(np.linalg.norm(figure.high - figure.low)), first.fov)
     return [views.View(v.fov, eye=tuple((center + scale * (np.asarray(v.eye) - center)).tolist()), target=v.target,
-                       ortho_height=v.ortho_height) for v in frames]
+                       ortho_height=ortho) for v in frames]
 
 
 def _still_name(view: str, config: str, method: str) -> str:
@@ -665,8 +705,9 @@ def check_file_names(preset: Preset) -> None:
     for name, what in names:
         key = name.casefold()  # one file on macOS's and Windows' file systems
         if key in seen:
-            raise NJFError(f"{name}: {seen[key]} and {what} would both be written there (names are joined with "
-                           f"'_', and case is not told apart everywhere); rename one of them in the preset")
+            where = f"{preset.path}: " if preset.path is not None else ""
+            raise NJFError(f"{where}{name}: {seen[key]} and {what} would both be written there (names are joined "
+                           f"with '_', and case is not told apart everywhere); rename one of them in the preset")
         seen[key] = what
 
 

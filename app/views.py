@@ -42,6 +42,8 @@ _LIMIT = FLOAT32_MAX
 _VIEW_KEYS = ("polyscope", "eye", "target", "direction", "fov", "ortho_height")
 #: The names in polyscope's view JSON (polyscope 2.x, ``ps.get_view_as_json``).
 _POLYSCOPE_NAMES = ("frontDir", "navigateStyle", "projectionMode", "upDir", "viewRelativeMode")
+#: What polyscope's view JSON names its projections (anything else it reads as perspective, without a word).
+_PROJECTION_MODES = ("Perspective", "Orthographic")
 _POLYSCOPE_KEYS = ("farClip", "fov", "nearClip", "viewCenter", "viewMat", *_POLYSCOPE_NAMES, *_WINDOW_KEYS)
 DEFAULT_FOV = 45.0
 #: From the scene's centre towards the camera, for views framed automatically.
@@ -188,6 +190,9 @@ def _polyscope_view(d, what: str) -> dict:
     for key in _POLYSCOPE_NAMES:
         if key in d and not isinstance(d[key], str):
             raise OptionsError(f"{what}.{key} must be a string, got {shown(d[key])}")
+    if d.get("projectionMode", "Perspective") not in _PROJECTION_MODES:  # "Ortho" was drawn in perspective
+        raise OptionsError(f"{what}.projectionMode must be {' or '.join(map(repr, _PROJECTION_MODES))}, got "
+                           f"{shown(d['projectionMode'])}")
     return {k: v for k, v in d.items() if k not in _WINDOW_KEYS}
 
 

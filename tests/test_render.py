@@ -20,7 +20,7 @@ import pytest
 
 from app import overlays, render, shaders
 from app.preset import COMPOSITE, MeshSource, Overlay, Preset, Turntable, load_preset
-from njf.errors import NJFError
+from njf.errors import NJFError, OptionsError
 from njf.shapes import critter, sphere
 from test_presets import SHIPPED, filled_in, tiny, write_json  # noqa: F401 - the fixture is used here
 
@@ -410,6 +410,27 @@ def test_a_turntable_that_would_look_straight_down_is_refused_before_any_still()
                       4 / 3)
 
 
+def test_a_turntable_of_an_orthographic_polyscope_view_stays_orthographic_at_its_zoom():
+    """A first view of polyscope's JSON with ``projectionMode`` Orthographic (no ``ortho_height``) orbited into
+    perspective frames (a still 111 pixels wide, its turntable frames 93). The frames span the height the view's
+    field of view gives at the scene's length scale, the box's diagonal."""
+    from types import SimpleNamespace
+
+    from app.camera import ortho_half_height
+    from app.preset import Turntable
+    from app.views import View
+
+    vm = [1, 0, 0, -0.02, 0, 1, 0, 0, 0, 0, 1, -3, 0, 0, 0, 1]
+    first = View.from_dict({"polyscope": {"viewMat": vm, "projectionMode": "Orthographic"}, "fov": 45})
+    box = SimpleNamespace(low=np.array([-0.5, -0.4, -0.2]), high=np.array([0.5, 0.4, 0.2]))
+    frames = render._orbit(Turntable(frames=3, degrees=90), first, box, 4 / 3)
+    height = 2.0 * ortho_half_height(float(np.linalg.norm(box.high - box.low)), 45.0)
+    assert [v.orthographic for v in frames] == [True] * 3 and {v.ortho_height for v in frames} == {height}
+    with pytest.raises(OptionsError, match=r"polyscope.projectionMode must be 'Perspective' or 'Orthographic', "
+                                           r"got 'Ortho'"):  # polyscope drew it in perspective without a word
+        View.from_dict({"polyscope": {"viewMat": vm, "projectionMode": "Ortho"}, "fov": 30})
+
+
 def test_every_turntable_frame_shows_the_whole_scene_box():
     """The orbit kept the first view's distance, fitted to a wide pair (a UV patch beside its layout) from the front:
     turned a quarter, the nearer end ran off the bottom of the frame. Every frame now holds the box's corners."""
@@ -513,6 +534,27 @@ def test_composite_images_are_apart_by_a_gap_of_background(width, gap):
         assert (pixels[:30, x - gap:x] == 255).all() and (pixels[:30, x:x + width] == 0).all()
 
 
+def test_composite_labels_are_legible_on_dark_backgrounds_and_fit_under_their_image():
+    """Labels were always dark grey, invisible on a dark background; a label wider than its image ran off the
+    composite's edge and under the next image's label. Long labels shrink to 12 pixels, then end in an ellipsis."""
+    dark = render.composite([np.full((120, 160, 3), 26, np.uint8)] * 2, ["NJF", "ARAP"], (0.1, 0.1, 0.12))
+    band = dark[120:].astype(int).sum(axis=2)
+    assert np.abs(band - band[0, 0]).max() > 450  # light ink on the dark band
+    light = render.composite([np.full((120, 160, 3), 230, np.uint8)] * 2, ["NJF", "ARAP"], (1.0, 1.0, 1.0))
+    assert light[120:].astype(int).sum(axis=2).min() < 200  # dark ink on white, as before
+    label = "NJF trained on the full bumpy height-field set, 200 epochs"
+    out = render.composite([np.full((160, 320, 3), 200, np.uint8)] * 2, [label, "ARAP"], (1, 1, 1))
+    gap = max(2, 320 // 40)
+    ink = out[160:].astype(int).sum(axis=2) < 600
+    cols = np.flatnonzero(ink.any(axis=0))
+    assert cols.min() >= gap and cols[cols < 320 + gap].max() < 320 - gap + 2  # inside its own image's width
+    from PIL import Image, ImageDraw
+    text, font = render._fitted_label(ImageDraw.Draw(Image.new("RGB", (1, 1))), label, 30, 320 - 2 * gap)
+    assert font.size == render.MIN_LABEL_PX and text.endswith("…") and label.startswith(text[:-1].rstrip())
+    text, font = render._fitted_label(ImageDraw.Draw(Image.new("RGB", (1, 1))), "NJF", 30, 300)
+    assert (text, font.size) == ("NJF", 30)
+
+
 def test_supersampling_renders_larger_and_averages_blocks(tiny, tmp_path):
     """``--supersample`` and a preset's ``supersample`` changed nothing: polyscope's SSAA factor leaves headless
     screenshots as they are (1x and 4x wrote byte-identical PNGs). The frame is now rendered larger and averaged:
@@ -549,6 +591,17 @@ def test_rendered_pixels_become_straight_alpha_and_video_frames_lie_over_white()
     assert render._opaque(rgb) is rgb
 
 
+def test_a_methods_refusal_names_the_preset_and_the_method(tiny, tmp_path):
+    """The global MLP on the medium critter said "the critter (medium): the global-MLP baseline applies only to
+    ...", naming neither the preset's file nor the method, where every other preset error starts with the file."""
+    folder, _ = filled_in("compare-arap", tiny, tmp_path)
+    d = json.loads((folder / "preset.json").read_text())
+    path = write_json(folder / "preset.json", {**d, "mesh": {"critter": "medium"}})
+    with pytest.raises(NJFError, match=r"^" + re.escape(f"{path}: method 'global-mlp': ") + r".*global-MLP baseline "
+                                       r"applies only to the one triangulation it was trained on"):
+        render.compute(load_preset(path), say=lambda line: None)
+
+
 def test_two_images_of_one_file_name_are_refused_before_anything_is_computed(tiny, tmp_path, monkeypatch):
     """Views `a` and `a_b` with configurations `b_c` and `c` both wrote a_b_c_njf.png: "17 files", 13 on disk."""
     folder, _ = filled_in("critter-arap", tiny, tmp_path)
@@ -557,18 +610,22 @@ def test_two_images_of_one_file_name_are_refused_before_anything_is_computed(tin
     d["views"], d["configurations"] = {"a": view, "a_b": view}, {"b_c": {}, "c": {}}
     preset = load_preset(write_json(folder / "preset.json", d))
     monkeypatch.setattr(render, "compute", lambda *a, **k: pytest.fail("computed before the names were checked"))
-    with pytest.raises(NJFError, match=r"^a_b_c_njf\.png: view 'a', configuration 'b_c', method 'njf' and view 'a_b', "
+    named = re.escape(f"{folder / 'preset.json'}: ")  # the preset's file first, as every other preset error
+    with pytest.raises(NJFError, match=r"^" + named + r"a_b_c_njf\.png: view 'a', configuration 'b_c', method "
+                                       r"'njf' and view 'a_b', "
                                        r"configuration 'c', method 'njf' would both be written there \(names are "
                                        r"joined with '_', and case is not told apart everywhere\); rename one of "
                                        r"them in the preset$"):
         render.render(preset, tmp_path / "out")
     d["views"], d["configurations"] = {"a": view}, {"x_y": {}, "x": {}}
     d["methods"] = [{**d["methods"][0], "name": "y_njf"}, {**d["methods"][0], "name": "njf"}]
-    with pytest.raises(NJFError, match=r"^a_x_y_njf\.png: view 'a', configuration 'x_y', method 'njf' and view 'a', "
+    with pytest.raises(NJFError, match=r"^" + named + r"a_x_y_njf\.png: view 'a', configuration 'x_y', method "
+                                       r"'njf' and view 'a', "
                                        r"configuration 'x', method 'y_njf' would"):
         render.check_file_names(load_preset(write_json(folder / "preset.json", d)))
     d["configurations"] = {"x_y": {}, "z": {}}
     render.check_file_names(load_preset(write_json(folder / "preset.json", d)))  # no two alike
     d["configurations"] = {"Up": {}, "up": {}}  # one file where case is not told apart (macOS, Windows)
-    with pytest.raises(NJFError, match=r"^a_up_y_njf\.png: view 'a', configuration 'Up', method 'y_njf' and"):
+    with pytest.raises(NJFError, match=r"^" + named + r"a_up_y_njf\.png: view 'a', configuration 'Up', method "
+                                       r"'y_njf' and"):
         render.check_file_names(load_preset(write_json(folder / "preset.json", d)))
