@@ -388,9 +388,12 @@ def _setup(preset: Preset, figure: Figure) -> None:
 
     ps.set_ground_plane_mode(preset.ground)
     ps.set_ground_plane_height_mode("automatic")
-    # Alpha 0 for transparent images: screenshots keep the background's alpha. Black, so what blends with it comes
-    # out premultiplied, which _screenshot turns into straight alpha (see app.screenshots.straight_alpha).
-    ps.set_background_color((0.0, 0.0, 0.0, 0.0) if preset.transparent else (*preset.background, 1.0))
+    # Every frame is rendered over transparent black, so what blends with it comes out premultiplied: _screenshot
+    # turns it into straight alpha, or lays it over the background colour. polyscope's own background is tone-mapped
+    # (0.1 grey came out as 93 of 255, where the composite's band drew 26), and its shadow darkened it more lightly
+    # than the same shadow rendered transparent darkened a white page (by up to 42 levels): an opaque image is now
+    # exactly the transparent one laid over its colour.
+    ps.set_background_color((0.0, 0.0, 0.0, 0.0))
     ps.set_transparency_mode("none")  # "simple" also hides the ground plane and its shadows (polyscope 2.6.1)
     # Supersampled here, not by polyscope: its SSAA factor leaves headless (EGL) screenshots as they are (1x and 4x
     # gave byte-identical images; polyscope issue #340), so the frame is rendered `supersample` times larger and
@@ -444,17 +447,22 @@ def _draw(shape: Shape, preset: Preset) -> None:
 
 
 def _screenshot(preset: Preset) -> np.ndarray:
-    """The current frame ``(h, w, 4)`` (transparent) or ``(h, w, 3)`` uint8."""
+    """The current frame ``(h, w, 4)`` (transparent, straight alpha) or ``(h, w, 3)`` uint8 (over the preset's
+    background colour, exactly)."""
     import polyscope as ps
 
     try:
-        pixels = ps.screenshot_to_buffer(transparent_bg=preset.transparent, vertical_flip=True)
+        pixels = ps.screenshot_to_buffer(transparent_bg=True, vertical_flip=True)
     except Exception as e:  # noqa: BLE001 - an OpenGL error: most likely a framebuffer too large
         w, h = preset.resolution
         raise NJFError(f"rendering {w} x {h} at {preset.supersample}x supersampling failed "
                        f"({' '.join(str(e).split())[:120]})") from None
     pixels = _downsampled(pixels, preset.supersample)
-    return straight_alpha(pixels) if preset.transparent else np.ascontiguousarray(pixels[..., :3])
+    if preset.transparent:
+        return straight_alpha(pixels)
+    alpha = pixels[..., 3:].astype(np.float64) / 255.0  # premultiplied over the background: P + (1 - a) B
+    rgb = pixels[..., :3] + (1.0 - alpha) * (255.0 * np.asarray(preset.background, dtype=np.float64))
+    return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
 
 
 def _downsampled(pixels: np.ndarray, factor: int) -> np.ndarray:

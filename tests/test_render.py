@@ -555,6 +555,28 @@ def test_composite_labels_are_legible_on_dark_backgrounds_and_fit_under_their_im
     assert (text, font.size) == ("NJF", 30)
 
 
+def test_an_opaque_image_is_the_transparent_one_over_its_background(tiny, tmp_path):
+    """polyscope tone-maps its background: 0.1 grey came out as 93 of 255 where the composite's band drew 26, and
+    a transparent render's shadow laid over white was up to 42 levels darker than the opaque render's. Every frame is
+    now rendered transparent, and an opaque one laid over the background colour exactly."""
+    folder, _ = filled_in("critter-arap", tiny, tmp_path / "presets")
+    d = json.loads((folder / "preset.json").read_text())
+    dark = write_json(tmp_path / "presets" / "dark" / "preset.json", {**d, "background": [0.1, 0.1, 0.12]}).parent
+    small = {"width": W, "height": H, "supersample": 1}
+    run_jobs([(folder, tmp_path / "o", small), (folder, tmp_path / "t", {**small, "transparent": True}),
+              (dark, tmp_path / "d", small)], tmp_path)
+    name = sorted(p.name for p in (tmp_path / "o").glob("*.png") if "composite" not in p.name
+                  and p.name != "colorbar.png")[0]
+    from PIL import Image
+
+    opaque, clear, on_dark = (np.asarray(Image.open(tmp_path / k / name)).astype(float) for k in "otd")
+    a = clear[..., 3:] / 255.0
+    assert (a < 1).any() and (a > 0).any()  # a background, and a mesh and its shadow over it
+    np.testing.assert_allclose(clear[..., :3] * a + 255.0 * (1 - a), opaque, atol=1.01)
+    np.testing.assert_allclose(on_dark[0, 0], np.rint([25.5, 25.5, 30.6]), atol=0)
+    np.testing.assert_allclose(clear[..., :3] * a + np.array([25.5, 25.5, 30.6]) * (1 - a), on_dark, atol=1.01)
+
+
 def test_supersampling_renders_larger_and_averages_blocks(tiny, tmp_path):
     """``--supersample`` and a preset's ``supersample`` changed nothing: polyscope's SSAA factor leaves headless
     screenshots as they are (1x and 4x wrote byte-identical PNGs). The frame is now rendered larger and averaged:
