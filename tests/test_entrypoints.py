@@ -482,7 +482,9 @@ def test_regions_past_the_mesh_of_a_model_without_its_mesh_are_refused(model, da
             ("view", ["view", "--model", path, "--mesh", mesh, "--no-compile"], path.name)):
         rc, err = run_main(argv, capsys)
         line = assert_clean(rc, err, name, what)
-        assert rc == 2 and line.startswith(f"error: {path}: ") and all(part in line for part in expected), \
+        # render names its preset's file and the method first
+        start = f"{tmp_path / 'preset' / 'preset.json'}: method 'njf': {path}: " if what == "render" else f"{path}: "
+        assert rc == 2 and line.startswith(f"error: {start}") and all(part in line for part in expected), \
             f"{what}: {line}"
     assert not (tmp_path / "p.obj").exists()
 
