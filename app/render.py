@@ -481,8 +481,11 @@ def _downsampled(pixels: np.ndarray, factor: int) -> np.ndarray:
 
 def shoot(shape: Shape, preset: Preset, view: views.View) -> np.ndarray:
     """Draw ``shape`` from ``view`` and return the pixels (see :func:`_screenshot`)."""
+    import polyscope as ps
+
     _draw(shape, preset)
     views.restore(view)
+    views.fit_near_clip(*ps.get_bounding_box())  # the figure's box (views.fix_extents)
     return _screenshot(preset)
 
 

@@ -577,6 +577,30 @@ def test_an_opaque_image_is_the_transparent_one_over_its_background(tiny, tmp_pa
     np.testing.assert_allclose(clear[..., :3] * a + np.array([25.5, 25.5, 30.6]) * (1 - a), on_dark, atol=1.01)
 
 
+def test_a_distant_eye_leaves_no_depth_noise(tiny, tmp_path):
+    """polyscope's clip planes follow the eye's distance at fixed ratios: an eye 80 units from the critter at a field
+    of view of 1.2 degrees (a telephoto figure) speckled every silhouette with depth noise (162 noisy pixels, 6 from
+    8 units away); the near plane now moves out to the scene box."""
+    from PIL import Image
+    from scipy import ndimage
+
+    folder, _ = filled_in("critter-arap", tiny, tmp_path / "presets")
+    d = json.loads((folder / "preset.json").read_text())
+    d.update({"methods": d["methods"][:1], "configurations": {"rest": {}}, "ground": "none", "overlay": None,
+              "views": {"tele": {"eye": [25, 22, 70], "target": [0.02, 0.035, 0.0], "fov": 1.2},
+                        "mid": {"eye": [2.5, 2.2, 7.0], "target": [0.02, 0.035, 0.0], "fov": 12}}})
+    d["methods"][0]["color"] = [0.2, 0.4, 0.8]
+    tele = write_json(tmp_path / "presets" / "tele" / "preset.json", d).parent
+    run_jobs([(tele, tmp_path / "out", {"width": 400, "height": 300, "supersample": 1})], tmp_path)
+    noise = {}
+    for view in ("tele", "mid"):
+        a = np.asarray(Image.open(next((tmp_path / "out").glob(f"{view}_rest_*.png"))))[..., :3].astype(float).mean(2)
+        inner = ndimage.binary_erosion(a < 240)
+        assert inner.sum() > 2000  # the critter fills a good part of the image
+        noise[view] = int(((np.abs(a - ndimage.median_filter(a, 3)) > 25) & inner).sum())
+    assert noise["tele"] <= 2 * noise["mid"] + 10, noise
+
+
 def test_supersampling_renders_larger_and_averages_blocks(tiny, tmp_path):
     """``--supersample`` and a preset's ``supersample`` changed nothing: polyscope's SSAA factor leaves headless
     screenshots as they are (1x and 4x wrote byte-identical PNGs). The frame is now rendered larger and averaged:
