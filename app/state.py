@@ -224,6 +224,9 @@ class ViewerState:
 
     def _set_scene(self, scene: Scene) -> None:
         self.scene = scene
+        #: The scene is another triangulation of the previous one's surface, swapped in with its code kept (the
+        #: viewer keeps its camera then).
+        self.swapped = False
         self._live = _LivePath(scene)
         if self._truth is not None:
             self._truth.close()
@@ -650,6 +653,7 @@ class ViewerState:
         self._remember(scene)
         self._set_scene(scene)
         if kept is not None:
+            self.swapped = True
             self.targets, self.values, self.selected, self._undo, self._redo, self._gesture = kept
             self._request_prediction()
             if self.in_gesture:  # end_gesture asks for the kept code's; _set_scene asked for the rest code's

@@ -352,7 +352,10 @@ class Viewer:
             cloud.set_radius(self.state.options.handle_radius * scene.diagonal, relative=False)
         self._scene, self._frame, self._truth, self._targets, self._selected = scene, None, None, None, -1
         self._overlay_shown = None
-        self._frame_view([None])
+        if self.state.swapped:  # the same surface: the camera stays (it went back to the front view)
+            self._framed = [None]
+        else:
+            self._frame_view([None])
 
     def _show_overlay(self, mesh, overlay: overlays.Overlay | None) -> None:
         """Draw the frame's overlay with its fixed range, or go back to the handle-region colours."""

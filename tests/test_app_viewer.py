@@ -644,6 +644,27 @@ def test_leaving_the_pair_fits_the_prediction_as_moved_not_the_rest_shape(app):
     ticks(1)
 
 
+def test_a_triangulation_swap_keeps_the_camera(app):
+    """Swapping the mesh for another triangulation of its surface put the camera back at the front view, losing the
+    one the user (or a preset) had chosen; a new scene still frames itself from the front."""
+    from app.scene import DECIMATED
+
+    state, v = app
+    cam = viewer.camera()
+    ps.look_at(cam.position + np.array([0.5, 0.3, 0.0]), cam.position + cam.look)  # the user's own view
+    ticks(1)
+    mine, faces = np.array(ps.get_camera_view_matrix()), state.scene.mesh.ops.n_faces
+    state.retriangulate(DECIMATED)
+    assert state.loading_worker.wait(120)
+    ticks(2)
+    assert state.swapped and v._scene is state.scene and state.scene.mesh.ops.n_faces <= faces // 4 + 1
+    np.testing.assert_allclose(np.array(ps.get_camera_view_matrix()), mine, atol=1e-6)
+    state.open(resolution="coarse")
+    assert state.loading_worker.wait(120)
+    ticks(2)
+    assert not state.swapped and np.abs(np.array(ps.get_camera_view_matrix()) - mine).max() > 1e-3
+
+
 def test_switching_the_projection_refits_the_view(app):
     """Switched to orthographic (polyscope's View menu), the view kept the perspective field of view, which zooms an
     orthographic view by the scene's length scale: the mesh came out at whatever size that gave."""
