@@ -552,7 +552,7 @@ def _fitted_label(draw, label: str, size: int, width: float):
 
 
 def colorbar(path, colormap: str, vminmax: tuple[float, float], label: str, transparent: bool = False,
-             width: int = 1200):
+             width: int = 1200, ticks: tuple[float, ...] | None = None):
     """A horizontal colorbar PNG, written atomically, with exactly the colours of ``colormap``'s file.
 
     Parameters
@@ -565,6 +565,8 @@ def colorbar(path, colormap: str, vminmax: tuple[float, float], label: str, tran
     transparent : bool
     width : int
         Pixels across (at least 800: smaller is raised to it); the height is a fifth of it.
+    ticks : tuple of float, optional
+        The values marked (default: matplotlib's).
 
     Returns
     -------
@@ -587,6 +589,8 @@ def colorbar(path, colormap: str, vminmax: tuple[float, float], label: str, tran
     ax = fig.add_axes((left, bottom, width, height))
     mappable = ScalarMappable(Normalize(*vminmax), ListedColormap(colormap_colors(colormap)))
     bar = fig.colorbar(mappable, cax=ax, orientation="horizontal")
+    if ticks is not None:
+        bar.set_ticks(list(ticks))
     bar.set_label(label, fontsize=7)
     bar.ax.tick_params(labelsize=6, length=2)
     bar.outline.set_linewidth(0.5)
@@ -760,8 +764,9 @@ def render(preset: Preset, out, say=print) -> list[Path]:
                 wrote(write_png(out / _still_name(view_name, config, COMPOSITE), pixels))
     if preset.overlay is not None:
         spec = preset.overlay
+        # A 0/1 overlay is marked at its two values (it had ticks at 0.2 to 0.8, values it never takes)
         wrote(colorbar(out / "colorbar.png", spec.colormap, spec.vminmax(), COLORBAR_LABELS[spec.name],
-                       preset.transparent, preset.resolution[0])[0])
+                       preset.transparent, preset.resolution[0], spec.vminmax() if spec.name == "inverted" else None)[0])
     turntable = preset.turntable
     if turntable.frames:
         for config in preset.configurations:

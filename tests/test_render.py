@@ -163,6 +163,20 @@ def test_two_renders_write_identical_files(rendered, tmp_path):
         assert (first / name).read_bytes() == (again / name).read_bytes(), name
 
 
+def test_a_zero_one_colorbar_marks_only_its_two_values(tmp_path):
+    """The fold-over overlay's values are 0 and 1; its colorbar was marked 0.0, 0.2, ..., 1.0."""
+    spec_cmap = shaders.colormap_names()[0]
+    marked = {}
+    for name, ticks in (("default", None), ("two", (0.0, 1.0))):
+        _, (left, top, right, bottom) = render.colorbar(tmp_path / f"{name}.png", spec_cmap, (0.0, 1.0), "folded",
+                                                        ticks=ticks)
+        pixels = png(tmp_path / f"{name}.png")[..., :3].astype(int).sum(axis=2)
+        below = pixels[bottom + 2: bottom + (bottom - top)]  # the tick labels' rows
+        at = [left + round(f * (right - left)) for f in (0.0, 0.2, 1.0)]
+        marked[name] = [bool((below[:, x - 6: x + 6] < 300).any()) for x in at]
+    assert marked == {"default": [True, True, True], "two": [True, False, True]}
+
+
 def test_the_colorbar_shows_the_overlay_colormap_and_range(rendered, tmp_path):
     out, _, _ = rendered
     preset, folder = out["compare-arap"]
