@@ -685,7 +685,10 @@ class Viewer:
             self._colorbar(frame.overlay)
             psim.Text(f"clicked: {self.picked or 'click the mesh to read the value there'}")
         elif state.overlay in overlays.NEEDS_GROUND_TRUTH:
-            psim.Text("waiting for the ground truth...")
+            # The ground truth on hand, the overlay still to be measured against it: "waiting for the ground
+            # truth..." stood above the section that said "converged" (seen under Xvfb, for seconds)
+            psim.Text("measuring against the ground truth..." if state.ground_truth_current
+                      else "waiting for the ground truth...")
         psim.Text(f"inverted triangles: {'counting...' if state.flips is None else state.flips}")
 
     def _colorbar(self, overlay: overlays.Overlay) -> None:

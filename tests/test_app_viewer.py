@@ -644,6 +644,29 @@ def test_leaving_the_pair_fits_the_prediction_as_moved_not_the_rest_shape(app):
     ticks(1)
 
 
+def test_the_overlay_section_says_what_it_waits_for(app, monkeypatch):
+    """With the ground truth on hand and the overlay not yet measured against it, the section said "waiting for the
+    ground truth..." above the ground-truth section's "converged"."""
+    import dataclasses
+
+    state, v = app
+    state.set_overlay("vertex error")
+    assert state.wait(60)
+    ticks(2)
+    said = []
+    real = psim.Text
+    monkeypatch.setattr(psim, "Text", lambda text, *a: said.append(text) or real(text, *a))
+    state.frame = dataclasses.replace(state.frame, overlay=None)  # the measured frame not back yet
+    ticks(1)
+    assert state.ground_truth_current and "measuring against the ground truth..." in said
+    state.ground_truth, said[:] = None, []
+    ticks(1)
+    assert "waiting for the ground truth..." in said
+    state.set_overlay(None)
+    state.set_ground_truth(False)
+    ticks(1)
+
+
 def test_a_triangulation_swap_keeps_the_camera(app):
     """Swapping the mesh for another triangulation of its surface put the camera back at the front view, losing the
     one the user (or a preset) had chosen; a new scene still frames itself from the front."""
