@@ -20,14 +20,14 @@ def _load():
         from app import render, shaders
         from app.cli import add_parser, run_default
         from njf.cli import main
-    finally:
+    finally:  # a signal held wins over an import that failed meanwhile
         for sig, default in defaults.items():
             signal.signal(sig, default)
-    if signal.SIGTERM in held:
-        print("terminated", file=sys.stderr)
-        sys.exit(128 + signal.SIGTERM)
-    if held:
-        raise KeyboardInterrupt
+        if signal.SIGTERM in held:
+            print("terminated", file=sys.stderr)
+            sys.exit(128 + signal.SIGTERM)
+        if held:
+            raise KeyboardInterrupt
     return lambda: main(extra=(add_parser, render.add_parser, shaders.add_parser), default=run_default)
 
 

@@ -86,7 +86,7 @@ def jacobian_error(mesh: PreparedMesh, X: np.ndarray, X_gt: np.ndarray) -> Overl
     J, J_gt = mesh.solver.jacobians(X), mesh.solver.jacobians(X_gt)
     err = np.linalg.norm((J - J_gt).reshape(len(J), -1), axis=1)
     return Overlay("jacobian error", err, "faces", JACOBIAN_ERROR_RANGE, CMAP,
-                   f"L2-J {metrics.l2_j(J, J_gt, mesh.ops.areas):.4g} (10 x the mean |J - J_gt|; "
+                   f"L2-J {metrics.l2_j(J, J_gt, mesh.ops.areas):.4g} (10 x the area-weighted mean |J - J_gt|; "
                    f"max {err.max():.3g})")
 
 

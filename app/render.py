@@ -183,8 +183,12 @@ def _naming_method(preset: Preset, method):
     try:
         yield
     except NJFError as e:
-        where = f"{preset.path}: " if preset.path is not None else ""
-        raise type(e)(f"{where}method {method.name!r}: {e}") from None
+        raise type(e)(f"{_in_file(preset)}method {method.name!r}: {e}") from None
+
+
+def _in_file(preset: Preset) -> str:
+    """``"<preset.json>: "``, what a message about the preset starts with (nothing for a preset made in code)."""
+    return f"{preset.path}: " if preset.path is not None else ""
 
 
 def _deformation_shapes(preset: Preset, models: dict, V: np.ndarray, F: np.ndarray, kind: str, say) -> dict:
@@ -720,9 +724,8 @@ def check_file_names(preset: Preset) -> None:
     for name, what in names:
         key = name.casefold()  # one file on macOS's and Windows' file systems
         if key in seen:
-            where = f"{preset.path}: " if preset.path is not None else ""
-            raise NJFError(f"{where}{name}: {seen[key]} and {what} would both be written there (names are joined "
-                           f"with '_', and case is not told apart everywhere); rename one of them in the preset")
+            raise NJFError(f"{_in_file(preset)}{name}: {seen[key]} and {what} would both be written there (names are "
+                           f"joined with '_', and case is not told apart everywhere); rename one of them in the preset")
         seen[key] = what
 
 

@@ -324,9 +324,11 @@ class Viewer:
         frame_view(self._resolved(meshes))
 
     def _register(self, scene) -> None:
-        """A new scene: replace every structure and frame the camera on it."""
+        """A new scene: replace every structure and frame the camera on it (another triangulation of the same
+        surface keeps the camera, and with the ground truth beside the pair's framing too)."""
         self._end_drag()
-        self._beside = None
+        if not self.state.swapped:
+            self._beside = None
         ps.remove_all_structures()
         shadow = scene.mesh.ops.n_faces <= self.state.options.shadow_faces
         ps.set_ground_plane_mode("shadow_only" if shadow else "none")
@@ -410,7 +412,8 @@ class Viewer:
             if ps.has_surface_mesh(TRUTH):
                 ps.remove_surface_mesh(TRUTH)
             self._truth = None
-            self._unframe_beside()
+            if not (state.show_ground_truth and state.swapped):  # a swapped scene's is on its way: the pair stays
+                self._unframe_beside()
             return
         key = (state.ground_truth, self.layout)
         if key == self._truth:

@@ -246,28 +246,30 @@ def restore(view: View) -> None:
     ps.set_vertical_fov_degrees(view.fov if view.ortho_height is None else ortho_fov_for(view.ortho_height / 2.0))
 
 
-def fit_near_clip(low, high) -> None:
-    """Move polyscope's near clip plane out to half the depth of the box ``[low, high]``'s nearest corner, if that is
-    farther than it lies (never nearer).
+#: polyscope's near clip plane, as a ratio of the scene's length scale (its default).
+NEAR_CLIP = 0.005
 
-    polyscope places its clip planes at fixed ratios of the camera's distance to the view centre (0.005 and 20),
-    so a distant eye (a telephoto figure: 80 units from a 1-unit scene at a field of view of 1.2 degrees) leaves
-    the depth buffer no precision over the scene, and silhouettes speckle with depth noise (149 noisy pixels where a
-    view 8 units away had 3; 1 with the plane moved).
+
+def fit_near_clip(low, high) -> None:
+    """Put polyscope's near clip plane at half the depth of the box ``[low, high]``'s nearest corner, never nearer
+    than its default (:data:`NEAR_CLIP`, where orthographic views keep it: their depth is linear).
+
+    polyscope places its near plane at a fixed ratio (0.005) of the scene's length scale, and its far plane at a
+    ratio (20) of the eye's distance to the view centre (measured: a quad 10 units away behind a near ratio of 0.5
+    shows at length scale 19 and is clipped at 21). A distant eye (a telephoto figure: 80 units from a 1-unit scene
+    at a field of view of 1.2 degrees) then leaves the depth buffer no precision over the scene, and silhouettes
+    speckle with depth noise (162 noisy pixels where a view 8 units away had 6; 3 with the plane moved).
     """
-    if ps.get_view_projection_mode() == "orthographic":
-        return  # its depth is linear
     d = json.loads(ps.get_view_as_json())
     M = np.array(ps.get_camera_view_matrix(), dtype=np.float64)
     position, look = -M[:3, :3].T @ M[:3, 3], -M[2, :3]  # the camera looks along its -z
-    depth = (box_corners(low, high) - position) @ look
-    to_centre = float(np.linalg.norm(np.asarray(d["viewCenter"], dtype=np.float64) - position))
-    if depth.min() <= 0.0 or to_centre <= 0.0:
-        return  # the eye within the box's depth
-    ratio = 0.5 * float(depth.min()) / to_centre
-    if ratio > d["nearClip"]:
+    nearest = float(((box_corners(low, high) - position) @ look).min())
+    # Set for every view, from polyscope's own ratio up: a ratio left from a distant view clipped the next one away.
+    ratio = NEAR_CLIP if ps.get_view_projection_mode() == "orthographic" else \
+        max(NEAR_CLIP, 0.5 * nearest / ps.get_length_scale())
+    if ratio != d["nearClip"]:
         fov = ps.get_vertical_fov_degrees()
-        ps.set_view_from_json(json.dumps({**d, "nearClip": ratio, "farClip": max(d["farClip"], 4.0 * ratio)}))
+        ps.set_view_from_json(json.dumps({**d, "nearClip": ratio}))
         ps.set_vertical_fov_degrees(fov)
 
 

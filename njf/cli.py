@@ -288,6 +288,21 @@ def _terminate_as_interrupt():
 
 def main(argv=None, extra=(), default=None) -> int:
     """Run one command; with none, run ``default()`` (the viewer, from ``main.py``) or print the help."""
+    try:
+        # From the parsers' imports (torch, a second or two) to the command's end: a SIGTERM while the parsers
+        # were built ended the process without a word (status -15).
+        with _terminate_as_interrupt():
+            return _main(argv, extra, default)
+    except Terminated:
+        print("terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv, extra, default) -> int:
+    """:func:`main` less its signals: parse, run, and say a failure in one line."""
     parser = build_parser(extra)
     args, unknown = parser.parse_known_args(argv)
     if unknown:  # said by the command's own parser: argparse's top-level one pointed at `python main.py --help`
@@ -297,20 +312,13 @@ def main(argv=None, extra=(), default=None) -> int:
         return 0
     try:
         _refuse_empty_strings(parser, args)
-        with _terminate_as_interrupt():
-            return args.func(args) if getattr(args, "func", None) else default()
+        return args.func(args) if getattr(args, "func", None) else default()
     except OptionsError as e:
         say(f"error: {_in_flags(str(e), parser, args)}", file=sys.stderr)
         return 2
     except NJFError as e:
         say(f"error: {e}", file=sys.stderr)
         return 2
-    except Terminated:
-        print("terminated", file=sys.stderr)
-        return 128 + signal.SIGTERM
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
     except MemoryError:
         print("error: out of memory", file=sys.stderr)
         return 2

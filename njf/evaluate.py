@@ -273,9 +273,21 @@ def regions_on(description: dict, extras: dict, V: np.ndarray, hash_: str, name:
             raise ModelFileError(f"{name}: the model file holds no training mesh to carry its handle regions over "
                                  "to this mesh")
         return regions
-    carried = transfer_to(extras["source_vertices"], extras["source_faces"], V, name).regions(regions)
+    return carried_regions(transfer_to(extras["source_vertices"], extras["source_faces"], V, name), regions, name)
+
+
+def carried_regions(transfer: SurfaceTransfer, regions: dict[str, np.ndarray], name: str) -> dict[str, np.ndarray]:
+    """Handle regions (vertex indices of the source) carried to the mesh ``name`` by ``transfer``.
+
+    Raises
+    ------
+    NJFError
+        A handle gets no vertex there: its moves would be dropped without a word (a mesh of one of two training
+        components, or one too coarse for a small region).
+    """
+    carried = transfer.regions(regions)
     for handle, idx in carried.items():
-        if len(idx) == 0:  # its moves would be dropped without a word (a mesh of one of two training components)
+        if len(idx) == 0:
             raise NJFError(f"{name}: handle {handle!r} gets no vertex of this mesh (it has {len(regions[handle])} "
                            "on the training mesh): this mesh covers too little of the training surface, or is too "
                            "coarse, to hold a vertex of that handle's region")
@@ -440,12 +452,12 @@ def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: boo
     if mine[0] in ("handles", "pose") and mine != theirs:  # e.g. 18 handle coordinates against 18 joint angles
         raise ModelFileError(f"{model_path}: the model's code is {mine[0]} ({', '.join(mine[1])}), the samples of "
                              f"{data} have {theirs[0]} codes ({', '.join(theirs[1])})")
-    V_src, _ = dataset.source()
+    source = dataset.source()
     # The samples' surface must be the model's: a knight model's handles "a" and "b" scored spot's samples of two
     # handles so named, where predict and eval --mesh refuse spot for it.
-    regions_on(desc, extras, V_src, dataset.spec["mesh_hash"], f"{Path(data) / dataset.spec['source']} (the data "
-               "set's source)", str(model_path))  # its hash checked by Dataset.source
-    V, F, transfer = other_mesh(dataset, mesh_path)
+    regions_on(desc, extras, source[0], dataset.spec["mesh_hash"], f"{Path(data) / dataset.spec['source']} (the "
+               "data set's source)", str(model_path))  # its hash checked by Dataset.source
+    V, F, transfer = other_mesh(dataset, mesh_path, source)
     mesh = prepare_for(desc, V, F, note=note)
     predictor = live_predictor(model, desc, mesh, str(mesh_path or Path(data) / "source"))
     result = evaluate_model(mesh, predictor, dataset, indices, transfer, progress)
@@ -453,11 +465,12 @@ def evaluate(model_path, data, mesh_path=None, split: str = "all", progress: boo
             "split": split, **result}
 
 
-def other_mesh(dataset, mesh_path=None) -> tuple[np.ndarray, np.ndarray, SurfaceTransfer | None]:
-    """``(V, F, transfer)`` of the mesh to evaluate on: the dataset's source, or ``mesh_path`` with its transfer."""
+def other_mesh(dataset, mesh_path=None, source=None) -> tuple[np.ndarray, np.ndarray, SurfaceTransfer | None]:
+    """``(V, F, transfer)`` of the mesh to evaluate on: the dataset's source (``source``, its ``(V, F)`` if read
+    already), or ``mesh_path`` with its transfer."""
     from .mesh import load_checked
 
-    V_src, F_src = dataset.source()
+    V_src, F_src = dataset.source() if source is None else source
     if mesh_path is None:
         return V_src, F_src, None
     V, F, _, _ = load_checked(mesh_path)

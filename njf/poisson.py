@@ -128,6 +128,8 @@ class PoissonSolver:
                            f"got {tuple(J.shape)}")
         if J.is_complex() if _is_torch(J) else np.iscomplexobj(J):  # numpy would drop the imaginary part
             raise NJFError(f"solve: jacobians must be real numbers, got {str(J.dtype).removeprefix('torch.')}")
+        if _is_torch(J) and J.device.type == "meta":  # torch's own "Cannot copy out of meta tensor" otherwise
+            raise NJFError("solve: a tensor on the meta device holds no values to solve")
         if _is_torch(J):
             out = _poisson_function().apply(J if batched else J[None], self._on(J.device))
         else:

@@ -94,8 +94,8 @@ from .atomic import check_destination
 from .checkpoint import build_model, describe, load_model, read_description, save_model, write_safetensors
 from .cli import say
 from .errors import ModelFileError, NJFError, OptionsError
-from .evaluate import (dataset_identity, evaluate_model, live_predictor, map_metrics, other_mesh, prepare_for,
-                       same_dataset)
+from .evaluate import (carried_regions, dataset_identity, evaluate_model, live_predictor, map_metrics, other_mesh,
+                       prepare_for, same_dataset)
 from .features import FeatureOptions
 from .files import parse_json
 from .locks import held
@@ -908,14 +908,17 @@ def initial_weights(path, description: dict, norm: Standardization | None) -> tu
 # train()
 
 
+def _regions(z_spec: dict) -> dict[str, np.ndarray]:
+    """A handle code's regions, ``name -> (k,) int64`` vertex indices of the data set's source."""
+    return {h["name"]: np.asarray(h["region"], dtype=np.int64) for h in z_spec["handles"]}
+
+
 def _model_files(mesh: PreparedMesh, z_spec: dict, transfer=None) -> tuple[dict, dict[str, np.ndarray]]:
     """The z spec as written to model files (handle regions moved out, and to ``mesh`` through ``transfer`` when
     it is not the source) and the extra arrays."""
     extras = {"source_vertices": mesh.V, "source_faces": mesh.F}
     if z_spec["kind"] == "handles":
-        regions = {h["name"]: np.asarray(h["region"], dtype=np.int64) for h in z_spec["handles"]}
-        if transfer is not None:
-            regions = transfer.regions(regions)
+        regions = _regions(z_spec) if transfer is None else carried_regions(transfer, _regions(z_spec), "--mesh")
         extras |= {f"region.{name}": region for name, region in regions.items()}
         z_spec = {**z_spec, "handles": [{k: v for k, v in h.items() if k != "region"} for h in z_spec["handles"]]}
     return z_spec, extras
@@ -963,6 +966,9 @@ class _Run:
                      "features": dataclasses.asdict(opts.features)}
             check_fits(init, read_description(init), known, tuple(known))
         V, F, self.transfer = (None, None, None) if self.patches else other_mesh(self.dataset, mesh)
+        if self.transfer is not None and self.dataset.z_spec.get("kind") == "handles":
+            # before any sample is read: a handle with no vertex there was found when the first model was saved
+            carried_regions(self.transfer, _regions(self.dataset.z_spec), f"--mesh {mesh}")
         self.mesh = None if self.patches else prepare(V, F, opts.features)
         self._note(None if self.mesh is None else self.mesh.cache_note)
         self.other_mesh_hash = None if self.transfer is None else self.mesh.hash  # None: the source (older states)
@@ -970,11 +976,11 @@ class _Run:
             raise NJFError(f"--resume: the interrupted run trained on another mesh than {mesh or 'the source'}")
         self.train_idx, self.val_idx = self.dataset.split(opts.val, opts.seed)
         if len(self.train_idx) == 0:
-            if len(self.val_idx):  # blamed the generator's drops, which left samples enough
-                raise NJFError(f"{data}: no training samples: --val {opts.val:g} puts all {len(self.val_idx):,} "
-                               "finished samples in the validation split; give a smaller --val")
             dropped = self.dataset.dropped()
             why = f"; the generator dropped {dropped:,} of its draws: see its samples/*.dropped.json" if dropped else ""
+            if len(self.val_idx):  # blamed the generator's drops alone, which may have left samples enough
+                raise NJFError(f"{data}: no training samples: --val {opts.val:g} puts all {len(self.val_idx):,} "
+                               f"finished samples in the validation split; give a smaller --val{why}")
             raise NJFError(f"{data}: no training samples (the dataset holds {len(self.dataset.indices())}{why})")
         counts = {"train": len(self.train_idx), "val": len(self.val_idx)}
         if info and info["samples"] != counts:

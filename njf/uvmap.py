@@ -169,8 +169,9 @@ def _pins(V: np.ndarray, F: np.ndarray) -> np.ndarray:
 
 
 def require_disk(F: np.ndarray, n_vertices: int, method: str, name: str = "mesh") -> None:
-    """Raise :class:`NJFError` ``"<name>: SLIM needs a disk-like mesh, this one has ..."`` unless the faces ``F (m, 3)``
-    of ``n_vertices`` vertices are a topological disk (:func:`njf.uvdata.disk_problems`), which ``method`` needs."""
+    """Raise :class:`NJFError` ``"<name>: <METHOD> needs a disk-like mesh, this one has ..."`` unless the faces
+    ``F (m, 3)`` of ``n_vertices`` vertices are a topological disk (:func:`njf.uvdata.disk_problems`), which the UV
+    ``method`` (``"slim"``, ``"lscm"``) needs."""
     from .uvdata import disk_problems
 
     problems = disk_problems(F, n_vertices)

@@ -398,7 +398,7 @@ def test_an_undo_back_to_a_solved_code_keeps_its_ground_truth(files):
     """Ground truth shown, a handle moved again and Ctrl+Z before that solve ended: the ground truth on hand was the
     undone-to code's, so nothing was asked and the solve under way went on; finished, it replaced the current code's
     ground truth with the undone move's, and the panel said "solving... (showing an older one)" for good (seen
-    under Xvfb). The running solve is now cancelled, and a late result for another code is dropped."""
+    under Xvfb). The running solve is now cancelled (a result arriving for another code anyway is dropped: below)."""
     state = ViewerState(files["handles"][2], options_from_dict(ViewerOptions, {"arap_chunk": 1}), threaded=True)
     state.set_ground_truth(True)
     state.move_handle(4, [0.0, 0.05, 0.0])
@@ -419,6 +419,24 @@ def test_an_undo_back_to_a_solved_code_keeps_its_ground_truth(files):
     assert state.redo() and state.wait(60)  # and the redone code is solved again
     state.poll()
     assert state.ground_truth_current and not np.array_equal(state.ground_truth.z, first)
+    state.close()
+
+
+def test_a_late_ground_truth_of_another_code_does_not_replace_the_current_one(files):
+    """A solve finishing for a code left behind (an undo back to a solved code while it ran, its cancellation
+    arriving too late) is dropped while the ground truth on hand is the current code's."""
+    import dataclasses
+
+    state = ViewerState(files["handles"][2], threaded=False)
+    state.set_ground_truth(True)
+    state.poll()
+    current = state.ground_truth
+    assert state.ground_truth_current
+    stale = dataclasses.replace(current, z=current.z + 0.1, X=current.X + 0.1)
+    solver = state._truth
+    state.ground_truth_worker.submit(lambda cancelled: (solver, stale))
+    state.poll()
+    assert state.ground_truth is current and state.ground_truth_current
     state.close()
 
 

@@ -644,6 +644,31 @@ def test_leaving_the_pair_fits_the_prediction_as_moved_not_the_rest_shape(app):
     ticks(1)
 
 
+def test_a_triangulation_swap_keeps_the_camera_with_the_ground_truth_beside(app):
+    """With the ground truth beside, the new scene's ground truth came as the first of a pair (the pair's memory was
+    reset with the scene) and was fitted from the front."""
+    from app.scene import DECIMATED
+
+    state, v = app
+    v._layout = "beside"
+    state.set_ground_truth(True)
+    assert state.wait(60)
+    ticks(3)
+    cam = viewer.camera()
+    ps.look_at(cam.position + np.array([0.5, 0.3, 0.0]), cam.position + cam.look)  # the user's own view
+    ticks(1)
+    mine = np.array(ps.get_camera_view_matrix())
+    state.retriangulate(DECIMATED)
+    assert state.loading_worker.wait(120)
+    ticks(2)
+    assert state.wait(120)
+    ticks(3)
+    assert state.swapped and state.ground_truth_current
+    np.testing.assert_allclose(np.array(ps.get_camera_view_matrix()), mine, atol=1e-6)
+    state.set_ground_truth(False)
+    ticks(1)
+
+
 def test_the_overlay_section_says_what_it_waits_for(app, monkeypatch):
     """With the ground truth on hand and the overlay not yet measured against it, the section said "waiting for the
     ground truth..." above the ground-truth section's "converged"."""

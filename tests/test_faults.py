@@ -249,6 +249,17 @@ def test_a_signal_during_the_imports_is_not_lost(tmp_path, sig, word, status):
     assert (proc.returncode, err) == (status, f"{word}\n")
 
 
+def test_sigterm_while_the_parsers_are_built_is_one_word(tmp_path):
+    """The parsers import torch (a second or two) before any command runs: SIGTERM then ended the process without a
+    word, status -15 (seen 1.2-1.8 s into `generate arap`). A parser that signals its own process stands for it."""
+    script = ("import os, signal, sys\nfrom njf.cli import main\n"
+              "sys.exit(main(['--help'], extra=(lambda sub: os.kill(os.getpid(), signal.SIGTERM),)))\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=_env(tmp_path), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_foreground_signals)
+    _, err = proc.communicate(timeout=120)
+    assert (proc.returncode, err) == (143, "terminated\n")
+
+
 # ---------------------------------------------------------------------------
 # Two processes writing the same thing
 

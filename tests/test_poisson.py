@@ -212,7 +212,9 @@ def test_a_device_cholespy_does_not_have_is_refused_before_cholespy_is_asked(kni
     with pytest.raises(NJFError, match=r"^no Poisson solve on meta: cholespy factorizes on the CPU and on CUDA "
                                        r"devices only, not on meta$"):
         solver.device_solve("meta")
-    assert solver._on(torch.device("meta")) is solver  # solves there go through the CPU
+    assert solver._on(torch.device("meta")) is solver  # what cholespy cannot solve on goes through the CPU...
+    with pytest.raises(NJFError, match=r"^solve: a tensor on the meta device holds no values to solve$"):
+        solver.solve(torch.zeros(len(knight[1]), 3, 2, device="meta"))  # ...but a meta tensor holds no values
     if not torch.cuda.is_available():
         with pytest.raises(NJFError, match=r"^no Poisson solve on cuda: this torch sees no CUDA device"):
             solver.device_solve("cuda")

@@ -495,7 +495,7 @@ def test_error_overlays_of_a_figure_measure_the_map_against_the_ground_truth(nam
         # largest error were barely above the mean. A uniform 10% stretch errs by 0.1 sqrt(2) on every triangle.
         stretched = render._deformation_overlay(SimpleNamespace(overlay=Overlay(name)), mesh, 1.1 * V,
                                                 SimpleNamespace(X=V))
-        assert stretched.summary == "L2-J 1.414 (10 x the mean |J - J_gt|; max 0.141)"
+        assert stretched.summary == "L2-J 1.414 (10 x the area-weighted mean |J - J_gt|; max 0.141)"
     else:
         assert shown.summary.startswith(f"L2-V {metrics.l2_v(X, X_gt, mesh.ops.masses):.4g} ")
     assert shown.values.min() >= 0 and shown.values.max() > 0
@@ -591,10 +591,39 @@ def test_an_opaque_image_is_the_transparent_one_over_its_background(tiny, tmp_pa
     np.testing.assert_allclose(clear[..., :3] * a + np.array([25.5, 25.5, 30.6]) * (1 - a), on_dark, atol=1.01)
 
 
+def test_the_near_plane_never_clips_the_scene_box():
+    """polyscope's near plane is a ratio of the length scale (its far plane of the distance to the view centre): a
+    ratio computed against the distance put the near plane past a flat layout seen wide-angle from 1 unit away,
+    and the image came out blank."""
+    script = textwrap.dedent("""
+        import numpy as np, polyscope as ps
+        from app import views
+        ps.set_allow_headless_backends(True)
+        ps.init('openGL3_egl'); ps.set_window_size(200, 150); ps.set_ground_plane_mode('none')
+        ps.register_surface_mesh('m', np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float),
+                                 np.array([[0, 1, 2], [0, 2, 3]]))
+        views.fix_extents(np.array([-1, -1, -0.01]), np.array([1, 1, 0.01]))
+        ps.set_background_color((0, 0, 0, 0))
+        for eye, fov in (((0.0, 0.0, 1.0), 110.0), ((0.0, 0.0, 40.0), 3.0)):
+            views.restore(views.View(fov, eye=eye, target=(0.0, 0.0, 0.0)))
+            before = (ps.screenshot_to_buffer(transparent_bg=True)[..., 3] > 0).mean()
+            views.fit_near_clip(*ps.get_bounding_box())
+            after = (ps.screenshot_to_buffer(transparent_bg=True)[..., 3] > 0).mean()
+            print(before, after)
+    """)
+    run = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    if run.returncode:
+        pytest.skip(f"EGL unavailable: {run.stderr[-200:]}")
+    for line in run.stdout.split("\n")[-3:-1]:
+        before, after = map(float, line.split())
+        assert before > 0.2 and after == pytest.approx(before, abs=0.01), run.stdout
+
+
 def test_a_distant_eye_leaves_no_depth_noise(tiny, tmp_path):
-    """polyscope's clip planes follow the eye's distance at fixed ratios: an eye 80 units from the critter at a field
-    of view of 1.2 degrees (a telephoto figure) speckled every silhouette with depth noise (162 noisy pixels, 6 from
-    8 units away); the near plane now moves out to the scene box."""
+    """polyscope's near plane is a fixed ratio of the length scale: an eye 80 units from the critter at a field of
+    view of 1.2 degrees (a telephoto figure) speckled every silhouette with depth noise (162 noisy pixels, 6 from 8
+    units away); the near plane now moves out to the scene box."""
     from PIL import Image
     from scipy import ndimage
 

@@ -442,7 +442,8 @@ def test_a_validation_split_of_every_sample_is_named_as_the_cause(work, pose_dat
     its draws ...)", blaming the drops."""
     finished = len(Dataset(pose_data).indices())
     with pytest.raises(NJFError, match=rf"^{re.escape(str(pose_data))}: no training samples: --val 0.99 puts all "
-                                       rf"{finished} finished samples in the validation split; give a smaller --val$"):
+                                       rf"{finished} finished samples in the validation split; give a smaller --val(; the "
+                                       r"generator dropped \d+ of its draws: see its samples/\*\.dropped\.json)?$"):
         train(pose_data, work / "none.safetensors", {**FAST, "val": 0.99}, progress=False)
     assert not (work / "none.safetensors").exists()
 
@@ -984,7 +985,7 @@ def test_regions_on_returns_the_regions_in_code_order(trained, other_sphere):
     np.testing.assert_array_equal(same["right"], extras["region.right"])
 
 
-def test_a_mesh_without_a_vertex_of_some_handle_is_refused(trained, other_sphere, work):
+def test_a_mesh_without_a_vertex_of_some_handle_is_refused(trained, other_sphere, work, handles_data):
     """Half of the training surface lies on it, so it passed the closest-point check, but the right handle's
     region carried over empty: predict wrote a mesh that ignored that handle's move, without a word."""
     V, F = load_mesh(other_sphere)
@@ -997,6 +998,10 @@ def test_a_mesh_without_a_vertex_of_some_handle_is_refused(trained, other_sphere
                                        "training mesh\\): this mesh covers too little of the training surface"):
         predict(trained.path, half, work / "half-pred.obj", handles={"right": desc["z"]["handles"][1]["rest"]})
     assert not (work / "half-pred.obj").exists()
+    # train --mesh on it says so before reading a sample (it ended at the first model's save, blaming the model file)
+    with pytest.raises(NJFError, match=r"^--mesh .*half\.obj: handle 'right' gets no vertex of this mesh"):
+        train(handles_data, work / "half.safetensors", {**FAST, "epochs": 1}, progress=False, mesh=half)
+    assert not (work / "half.safetensors").exists()
 
 # ---------------------------------------------------------------------------
 # The training loop's numbers: the recorded epoch losses, the validation loss driving the best model and the
