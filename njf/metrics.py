@@ -90,8 +90,17 @@ def distortion(J: np.ndarray) -> np.ndarray:
 
 
 def inverted_2d(J: np.ndarray) -> np.ndarray:
-    """Boolean ``(m,)``: UV jacobians ``(m, 2, 2)`` (in oriented frames) with negative determinant."""
-    return np.linalg.det(J) < 0
+    """Boolean ``(m,)``: UV jacobians ``(m, 2, 2)`` (in oriented frames) with negative determinant.
+
+    A triangle the map collapses is not flipped: its determinant is rounding noise about 0 (``|det J|`` within
+    :data:`COLLAPSED` of ``‖J‖_F²``), which counted half of a texture atlas's zero-area triangles as flips.
+    """
+    return np.linalg.det(J) < -COLLAPSED * np.einsum("mij,mij->m", J, J)
+
+
+#: ``|det J| / ‖J‖_F²`` below which a 2D map's triangle counts as collapsed, not flipped (1 for a rotation; a
+#: triangle flattened to a segment in double precision leaves about 1e-16).
+COLLAPSED = 1e-12
 
 
 def _agrees_with_neighbours(F: np.ndarray, X: np.ndarray, pairs: np.ndarray) -> np.ndarray:

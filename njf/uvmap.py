@@ -112,7 +112,7 @@ def read_uv(path, missing_ok: bool = False) -> UVMap | None:
     ------
     MeshError
         One line naming the file: not an OBJ file, unreadable, no ``vt`` lines, a face corner
-        without a texture coordinate, or an index outside the ``vt`` list.
+        without a texture coordinate, an index outside the ``vt`` list, or a used coordinate that is NaN or infinite.
     """
     path = Path(path)
     if path.suffix.lower() != ".obj":
@@ -151,6 +151,10 @@ def read_uv(path, missing_ok: bool = False) -> UVMap | None:
     if bad.size:
         raise MeshError(f"{path}: face {face_of[bad[0]] + 1} uses texture coordinate {vt[bad[0]]}, "
                         f"but the file has {len(TC)}")
+    infinite = np.flatnonzero(~np.isfinite(TC[vt - 1]).all(axis=1))
+    if infinite.size:  # a scene opened showing only "not finite", and numpy warned on stderr
+        raise MeshError(f"{path}: texture coordinate {vt[infinite[0]]} (used by face {face_of[infinite[0]] + 1}) is "
+                        "not a finite number")
     triangles = _fan(corners_per_face, vt - 1, _row_starts(corners_per_face))
     return UVMap.from_corners(F, TC[triangles], len(V))
 
@@ -280,10 +284,13 @@ def equal_area(ops: MeshOperators, uv: UVMap, name: str = "the UV map") -> UVMap
     NJFError
         ``"{name} collapses every triangle (zero area)"``.
     """
-    size = float(np.abs(uv.corners).max()) if uv.corners.size else 0.0
+    centred = uv.corners - uv.corners.mean(axis=0) if uv.corners.size else uv.corners
+    size = float(np.abs(centred).max()) if centred.size else 0.0
     unit = uv.scaled(1.0 / size) if size > 0.0 else uv
     J = corner_jacobians(ops.grad2, ops.F, unit.corners)
     uv_area = float(ops.areas @ np.abs(np.linalg.det(J)))
-    if not uv_area > 0.0:
+    # On a map of unit extent, rounding leaves a collapsed map (every triangle on one line) about 1e-17 of area:
+    # it was shown, 6e8 times the mesh's size, with "max distortion inf"
+    if not uv_area > metrics.COLLAPSED:  # the same relative tolerance as a collapsed triangle's
         raise NJFError(f"{name} collapses every triangle (zero area)")
     return unit.scaled(np.sqrt(ops.areas.sum() / uv_area))

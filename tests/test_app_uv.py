@@ -786,3 +786,68 @@ def test_egl_click_in_the_layout_selects_the_triangle_in_the_mesh(tmp_path, flip
     assert r > 180 and 100 < g < 180 and b < 75, (r, g, b)
     r, g, b = pixels[yf, xf]
     assert b > r + 80 and b > g + 30, (r, g, b)
+
+
+# ---------------------------------------------------------------------------
+# Degenerate texture coordinates (found by a UV-workflow probe)
+
+
+def _uv_obj(path: Path, V, F, UV) -> Path:
+    """An OBJ of ``(V, F)`` whose corners take the texture coordinates ``UV`` (rows of strings) of their vertex."""
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in np.asarray(V, float).tolist()]
+    lines += [f"vt {u} {v}" for u, v in UV] + [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in F]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _signed_areas(UV, F) -> np.ndarray:
+    c = np.asarray(UV, float)[F]
+    return (c[:, 1, 0] - c[:, 0, 0]) * (c[:, 2, 1] - c[:, 0, 1]) - (c[:, 1, 1] - c[:, 0, 1]) * (c[:, 2, 0] - c[:, 0, 0])
+
+
+def _file_map(path: Path):
+    state = ViewerState(open_scene(path, uv="file"), threaded=False)
+    state.wait()
+    try:
+        return state.uv.maps.get("file"), state.uv.errors.get("file")
+    finally:
+        state.close()
+
+
+def test_zero_area_uv_triangles_are_collapsed_not_flipped(tmp_path):
+    """SLIM's map with ten vertices moved onto a neighbour: 20 UV triangles of exactly zero area and none negative;
+    the viewer counted 11 of them flipped (their det J was +-1e-16 of rounding)."""
+    V, F = patch("bumpy", 600, seed=1)
+    UV = slim_uv(V, F)[0]
+    for k in (40, 120, 200, 30, 60, 90, 150, 250, 280, 10):
+        ring = F[(F == k).any(1)].ravel()
+        UV[k] = UV[ring[ring != k][0]]
+    A = _signed_areas(UV, F)
+    assert (A < 0).sum() == 0 and (A == 0).sum() == 20
+    shown, _ = _file_map(_uv_obj(tmp_path / "deg.obj", V, F, [(repr(u), repr(v)) for u, v in UV.tolist()]))
+    assert shown.stats.flips == 0
+    J = np.array([[[1.0, 0.0], [0.0, -1e-17]], [[1.0, 0.0], [0.0, -1e-3]], np.eye(2)])  # noise, a real flip, none
+    np.testing.assert_array_equal(metrics.inverted_2d(J), [False, True, False])
+
+
+def test_a_file_map_on_one_line_collapses_every_triangle(tmp_path):
+    """vt (x, x): every UV triangle has zero area, but rounding left 5e-18 of the surface's area, so the map was
+    shown, 6e8 times the mesh's size, with "14 flipped, 216 above 10, max distortion inf"."""
+    V, F = patch("bumpy", 200, seed=1)
+    UV = np.c_[V[:, 0], V[:, 0]]
+    assert (_signed_areas(UV, F) == 0).all()
+    shown, error = _file_map(_uv_obj(tmp_path / "line.obj", V, F, [(repr(u), repr(v)) for u, v in UV.tolist()]))
+    assert shown is None and "the file (vt) UV map collapses every triangle (zero area)" in error
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf"])
+def test_non_finite_texture_coordinates_are_refused_on_opening(tmp_path, bad):
+    """A NaN or infinite vt opened a scene whose map was only the panel's "not finite" (and numpy's warning on
+    stderr), where every other broken vt refuses `--uv file` with one line."""
+    V, F = patch("bumpy", 200, seed=1)
+    UV = [(repr(u), repr(v)) for u, v in V[:, :2].tolist()]
+    UV[5] = (bad, UV[5][1])
+    path = _uv_obj(tmp_path / "bad.obj", V, F, UV)
+    with pytest.raises(MeshError, match=r"bad\.obj: texture coordinate 6 \(used by face \d+\) is not a finite "
+                                        r"number$"):
+        open_scene(path, uv="file")
