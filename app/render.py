@@ -464,8 +464,14 @@ def _screenshot(preset: Preset) -> np.ndarray:
     pixels = _downsampled(pixels, preset.supersample)
     if preset.transparent:
         return straight_alpha(pixels)
-    alpha = pixels[..., 3:].astype(np.float64) / 255.0  # premultiplied over the background: P + (1 - a) B
-    rgb = pixels[..., :3] + (1.0 - alpha) * (255.0 * np.asarray(preset.background, dtype=np.float64))
+    alpha = pixels[..., 3:].astype(np.float64) / 255.0
+    return _over(pixels[..., :3], alpha, preset.background)
+
+
+def _over(premultiplied: np.ndarray, alpha: np.ndarray, background) -> np.ndarray:
+    """Premultiplied colours ``(h, w, 3)`` (0-255) of coverage ``alpha`` ``(h, w, 1)`` (0-1) laid over the
+    ``background`` colour (3 floats, 0-1): ``P + (1 - a) B`` as ``(h, w, 3)`` uint8."""
+    rgb = premultiplied + (1.0 - alpha) * (255.0 * np.asarray(background, dtype=np.float64))
     return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
 
 
@@ -638,7 +644,7 @@ def _opaque(pixels: np.ndarray) -> np.ndarray:
     if pixels.shape[2] == 3:
         return pixels
     a = pixels[..., 3:].astype(np.float64) / 255.0
-    return np.round(pixels[..., :3] * a + 255.0 * (1.0 - a)).astype(np.uint8)
+    return _over(pixels[..., :3] * a, a, (1.0, 1.0, 1.0))
 
 
 # ---------------------------------------------------------------------------

@@ -709,8 +709,6 @@ class ViewerState:
         if self.ground_truth_current and not np.array_equal(truth.z, self.z()):
             return False  # an older code's, finished after the current code's came back (see _request_ground_truth)
         self.ground_truth = truth
-        if not self.ground_truth_current and not self.ground_truth_worker.busy:
-            self._request_ground_truth()  # the code moved on while this one solved, and nothing asks for it yet
         if not truth.converged:
             self.say(f"ground truth: ARAP stopped after {truth.iterations} iterations without converging", WARNING)
         if self.overlay in overlays.NEEDS_GROUND_TRUTH and self.ground_truth_current:

@@ -35,8 +35,9 @@ from njf.errors import NJFError
 from njf.files import typed_path
 
 from . import overlays, views
+from .views import camera
 from .shaders import colormap_colors
-from .camera import Camera, Drag, fit_ortho_view, fit_view, label_anchors, pick, spread_labels
+from .camera import Drag, fit_ortho_view, fit_view, label_anchors, pick, spread_labels
 from .options import GROUND_TRUTH_LAYOUTS
 from .scene import UV_CHOICES, triangulations
 from .screenshots import ScreenshotSettings, save_screenshot, straight_alpha
@@ -97,13 +98,6 @@ def frame_view(meshes: list[np.ndarray], direction=FRONT) -> None:
     eye, target, fov = fitted(meshes, direction)
     ps.look_at(eye, target)
     ps.set_vertical_fov_degrees(fov)
-
-
-def camera() -> Camera:
-    """Polyscope's current view, perspective or orthographic, as a :class:`app.camera.Camera`."""
-    w, h = ps.get_window_size()
-    return Camera(np.array(ps.get_camera_view_matrix(), dtype=np.float64), float(ps.get_vertical_fov_degrees()),
-                  int(w), int(h), views.shown_half_height())
 
 
 class Viewer:
@@ -327,7 +321,8 @@ class Viewer:
         """A new scene: replace every structure and frame the camera on it (another triangulation of the same
         surface keeps the camera, and with the ground truth beside the pair's framing too)."""
         self._end_drag()
-        if not self.state.swapped:
+        swapped = self.state.swapped  # what the camera was fitted to stays, as the camera does
+        if not swapped:
             self._beside = None
         ps.remove_all_structures()
         shadow = scene.mesh.ops.n_faces <= self.state.options.shadow_faces
@@ -354,9 +349,7 @@ class Viewer:
             cloud.set_radius(self.state.options.handle_radius * scene.diagonal, relative=False)
         self._scene, self._frame, self._truth, self._targets, self._selected = scene, None, None, None, -1
         self._overlay_shown = None
-        if self.state.swapped:  # the same surface: the camera stays (it went back to the front view)
-            self._framed = [None]
-        else:
+        if not swapped:  # the same surface keeps its camera (it went back to the front view)
             self._frame_view([None])
 
     def _show_overlay(self, mesh, overlay: overlays.Overlay | None) -> None:

@@ -33,7 +33,7 @@ import polyscope as ps
 from njf.errors import OptionsError
 from njf.options import FLOAT32_MAX, check_keys, finite_number, finite_numbers, shown
 
-from .camera import box_corners, fit_view, ortho_fov, ortho_half_height
+from .camera import Camera, box_corners, fit_view, ortho_fov, ortho_half_height
 
 #: Polyscope view-JSON keys that are not part of a view (restoring them would resize the window).
 _WINDOW_KEYS = ("windowWidth", "windowHeight")
@@ -214,6 +214,13 @@ def shown_half_height() -> float | None:
     return ortho_half_height(ps.get_length_scale(), ps.get_vertical_fov_degrees())
 
 
+def camera() -> Camera:
+    """Polyscope's current view, perspective or orthographic, as a :class:`app.camera.Camera`."""
+    w, h = ps.get_window_size()
+    return Camera(np.array(ps.get_camera_view_matrix(), dtype=np.float64), float(ps.get_vertical_fov_degrees()),
+                  int(w), int(h), shown_half_height())
+
+
 def ortho_fov_for(half_height: float) -> float:
     """The field of view at which polyscope's orthographic view spans ``half_height`` at the scene's length scale."""
     return ortho_fov(ps.get_length_scale(), half_height)
@@ -260,13 +267,10 @@ def fit_near_clip(low, high) -> None:
     at a field of view of 1.2 degrees) then leaves the depth buffer no precision over the scene, and silhouettes
     speckle with depth noise (162 noisy pixels where a view 8 units away had 6; 3 with the plane moved).
     """
-    d = json.loads(ps.get_view_as_json())
-    M = np.array(ps.get_camera_view_matrix(), dtype=np.float64)
-    position, look = -M[:3, :3].T @ M[:3, 3], -M[2, :3]  # the camera looks along its -z
-    nearest = float(((box_corners(low, high) - position) @ look).min())
+    d, cam = json.loads(ps.get_view_as_json()), camera()
+    nearest = float(((box_corners(low, high) - cam.position) @ cam.look).min())
     # Set for every view, from polyscope's own ratio up: a ratio left from a distant view clipped the next one away.
-    ratio = NEAR_CLIP if ps.get_view_projection_mode() == "orthographic" else \
-        max(NEAR_CLIP, 0.5 * nearest / ps.get_length_scale())
+    ratio = NEAR_CLIP if cam.orthographic else max(NEAR_CLIP, 0.5 * nearest / ps.get_length_scale())
     if ratio != d["nearClip"]:
         fov = ps.get_vertical_fov_degrees()
         ps.set_view_from_json(json.dumps({**d, "nearClip": ratio}))

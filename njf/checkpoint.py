@@ -115,7 +115,7 @@ def save_model(path, model: NJF, description: dict, extras: dict[str, np.ndarray
         types, shapes (another code size than the description's, say) or values (not finite), or the extras.
     """
     path = Path(path)
-    _check_whole_description(path, description)
+    _check_description(path, description)
     weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     _check_dtypes(path, {f"model.{n}": str(t.dtype).removeprefix("torch.") for n, t in weights.items()
                          if t.dtype != torch.float32})
@@ -181,24 +181,18 @@ def _describe(path: Path, f) -> tuple[dict, list[str]]:
         desc = parse_json(meta["description"])
     except (KeyError, ValueError, TypeError) as e:
         raise ModelFileError(f"{path}: broken model description ({e})") from None
-    _check_whole_description(path, desc)
+    _check_description(path, desc)
     return desc, names
 
 
-def _check_whole_description(path: Path, desc) -> None:
-    """Raise :class:`ModelFileError` unless ``desc`` is an object naming a known architecture that
-    :func:`_check_description` accepts."""
+def _check_description(path: Path, desc) -> None:
+    """Raise :class:`ModelFileError` unless the description is an object naming a known architecture, holds only
+    known keys, and its sizes, feature settings, code description, encoder and training record agree (see the
+    module docstring)."""
     if not isinstance(desc, dict):
         raise ModelFileError(f"{path}: broken model description (a JSON {type(desc).__name__}, not an object)")
     if desc.get("arch") not in ARCHS:
         raise ModelFileError(f"{path}: broken model description (unknown architecture {desc.get('arch')!r})")
-    _check_description(path, desc)
-
-
-def _check_description(path: Path, desc: dict) -> None:
-    """Raise :class:`ModelFileError` unless the description (an object with a known ``arch``) holds only known keys
-    and its sizes, feature settings, code description, encoder and training record agree (see the module
-    docstring)."""
     try:
         check_keys(desc, (*SIZES[desc["arch"]], *DESCRIPTION_KEYS), "model description", "key")
     except OptionsError as e:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .operators import scaled_face_normals
 
 
 def centered(X: np.ndarray, masses: np.ndarray, components: np.ndarray | None) -> np.ndarray:
@@ -71,7 +72,7 @@ def l2_j(R: np.ndarray, J_gt: np.ndarray, areas: np.ndarray) -> float:
 def l2_n(F: np.ndarray, X: np.ndarray, X_gt: np.ndarray, areas: np.ndarray) -> float:
     """L2-N: area-weighted mean angle (degrees) between face normals of ``X`` and ``X_gt`` ``(n, 3)``; a
     triangle without a normal in either map (collapsed) counts as 90°."""
-    a, b = _scaled_normals(X, F), _scaled_normals(X_gt, F)
+    a, b = scaled_face_normals(X, F), scaled_face_normals(X_gt, F)
     size = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
     cos = np.divide(np.einsum("ij,ij->i", a, b), size, out=np.zeros(len(F)), where=size > 0)
     return float(np.degrees((areas * np.arccos(np.clip(cos, -1.0, 1.0))).sum() / areas.sum()))
@@ -89,6 +90,11 @@ def distortion(J: np.ndarray) -> np.ndarray:
         return np.maximum(s[:, 0], 1.0 / s[:, 1])
 
 
+#: ``|det J| / ‖J‖_F²`` below which a 2D map's triangle counts as collapsed, not flipped (1 for a rotation; a
+#: triangle flattened to a segment in double precision leaves about 1e-16).
+COLLAPSED = 1e-12
+
+
 def inverted_2d(J: np.ndarray) -> np.ndarray:
     """Boolean ``(m,)``: UV jacobians ``(m, 2, 2)`` (in oriented frames) with negative determinant.
 
@@ -98,22 +104,12 @@ def inverted_2d(J: np.ndarray) -> np.ndarray:
     return np.linalg.det(J) < -COLLAPSED * np.einsum("mij,mij->m", J, J)
 
 
-#: ``|det J| / ‖J‖_F²`` below which a 2D map's triangle counts as collapsed, not flipped (1 for a rotation; a
-#: triangle flattened to a segment in double precision leaves about 1e-16).
-COLLAPSED = 1e-12
-
-
 def _agrees_with_neighbours(F: np.ndarray, X: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     """Sign test ``n_i · Σ_neighbours N_j > 0`` per face (``N_j``: area-weighted normals)."""
-    N = _scaled_normals(X, F)
+    N = scaled_face_normals(X, F)
     around = np.zeros_like(N)
     np.add.at(around, pairs[:, 0], N[pairs[:, 1]])
     return np.einsum("ij,ij->i", N, around) > 0
-
-
-def _scaled_normals(X: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Face normals ``(m, 3)`` of length twice the area (zero for a collapsed triangle)."""
-    return np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
 
 
 def edge_neighbour_pairs(F: np.ndarray) -> np.ndarray:

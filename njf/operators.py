@@ -53,9 +53,15 @@ def bbox_diagonal(V: np.ndarray) -> float:
     return float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
 
 
+def scaled_face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Face normals ``(m, 3)`` of length twice the area (right-hand rule on ``F``'s vertex order; zero for a
+    collapsed triangle)."""
+    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+
+
 def face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Unit face normals ``(m, 3)`` (right-hand rule on ``F``'s vertex order)."""
-    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    n = scaled_face_normals(V, F)
     return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 

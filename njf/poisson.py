@@ -120,20 +120,21 @@ class PoissonSolver:
             Centered per component. A torch input is differentiable: the
             backward pass reuses the factorization (``L`` is symmetric).
         """
-        if not _is_torch(J):
-            J = np.asarray(J)
+        tensor = _is_torch(J)
+        J = J if tensor else np.asarray(J)
         batched = J.ndim == 4
         if J.ndim not in (3, 4) or J.shape[-1] not in (2, 3) or J.shape[-3] != self.n_faces:
             raise NJFError(f"solve: jacobians must have shape (m, d, 2|3) or (B, m, d, 2|3) with m={self.n_faces}, "
                            f"got {tuple(J.shape)}")
-        if J.is_complex() if _is_torch(J) else np.iscomplexobj(J):  # numpy would drop the imaginary part
+        if J.is_complex() if tensor else np.iscomplexobj(J):  # numpy would drop the imaginary part
             raise NJFError(f"solve: jacobians must be real numbers, got {str(J.dtype).removeprefix('torch.')}")
-        if _is_torch(J) and J.device.type == "meta":  # torch's own "Cannot copy out of meta tensor" otherwise
+        if tensor and J.device.type == "meta":  # torch's own "Cannot copy out of meta tensor" otherwise
             raise NJFError("solve: a tensor on the meta device holds no values to solve")
-        if _is_torch(J):
-            out = _poisson_function().apply(J if batched else J[None], self._on(J.device))
+        J = J if batched else J[None]
+        if tensor:
+            out = _poisson_function().apply(J, self._on(J.device))
         else:
-            out = self._forward(np.asarray(J, dtype=np.float64) if batched else np.asarray(J, dtype=np.float64)[None])
+            out = self._forward(np.asarray(J, dtype=np.float64))
         return out if batched else out[0]
 
     def solve_stacked(self, M: np.ndarray, k: int) -> np.ndarray:
@@ -330,6 +331,14 @@ def _poisson_function():
     """
     import torch
 
+    def run(solver, step: str, x, dtype, *args):
+        """``solver``'s ``step`` ("forward" or "adjoint") of the tensor ``x``, computed in float64 (on the device
+        of a :class:`DeviceSolve`, else in numpy) and returned as ``dtype`` where ``x`` lies."""
+        if isinstance(solver, DeviceSolve):
+            return getattr(solver, step)(x.detach().to(torch.float64), *args).to(dtype)
+        out = getattr(solver, f"_{step}")(x.detach().to("cpu", torch.float64).numpy(), *args)
+        return torch.from_numpy(np.ascontiguousarray(out)).to(device=x.device, dtype=dtype)
+
     class PoissonFunction(torch.autograd.Function):
         """Differentiable ``J (B, m, d, k) -> X (B, n, d)``; backward = one more solve.
 
@@ -340,10 +349,7 @@ def _poisson_function():
         @staticmethod
         def forward(ctx, J, solver):
             ctx.solver, ctx.k = solver, J.shape[-1]
-            if isinstance(solver, DeviceSolve):
-                return solver.forward(J.detach().to(torch.float64)).to(_real_dtype(J))
-            out = solver._forward(J.detach().to("cpu", torch.float64).numpy())
-            return torch.from_numpy(out).to(device=J.device, dtype=_real_dtype(J))
+            return run(solver, "forward", J, _real_dtype(J))
 
         @staticmethod
         def backward(ctx, g):
@@ -355,10 +361,7 @@ def _poisson_function():
         @staticmethod
         def forward(ctx, g, solver, k):
             ctx.solver = solver
-            if isinstance(solver, DeviceSolve):
-                return solver.adjoint(g.detach().to(torch.float64), k).to(g.dtype)
-            gJ = solver._adjoint(g.detach().to("cpu", torch.float64).numpy(), k)
-            return torch.from_numpy(np.ascontiguousarray(gJ)).to(device=g.device, dtype=g.dtype)
+            return run(solver, "adjoint", g, g.dtype, k)
 
         @staticmethod
         def backward(ctx, gg):

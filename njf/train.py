@@ -908,17 +908,27 @@ def initial_weights(path, description: dict, norm: Standardization | None) -> tu
 # train()
 
 
-def _regions(z_spec: dict) -> dict[str, np.ndarray]:
-    """A handle code's regions, ``name -> (k,) int64`` vertex indices of the data set's source."""
-    return {h["name"]: np.asarray(h["region"], dtype=np.int64) for h in z_spec["handles"]}
+def _handle_regions(z_spec: dict, transfer, mesh_name: str) -> dict[str, np.ndarray] | None:
+    """A handle code's regions on the mesh trained on, ``name -> (k,) int64`` vertex indices (carried from the data
+    set's source by ``transfer`` where it is another mesh); ``None`` for other codes.
+
+    Raises
+    ------
+    NJFError
+        A handle gets no vertex of that mesh (:func:`njf.evaluate.carried_regions`).
+    """
+    if z_spec.get("kind") != "handles":
+        return None
+    regions = {h["name"]: np.asarray(h["region"], dtype=np.int64) for h in z_spec["handles"]}
+    return regions if transfer is None else carried_regions(transfer, regions, mesh_name)
 
 
-def _model_files(mesh: PreparedMesh, z_spec: dict, transfer=None) -> tuple[dict, dict[str, np.ndarray]]:
-    """The z spec as written to model files (handle regions moved out, and to ``mesh`` through ``transfer`` when
-    it is not the source) and the extra arrays."""
+def _model_files(mesh: PreparedMesh, z_spec: dict, regions: dict[str, np.ndarray] | None
+                 ) -> tuple[dict, dict[str, np.ndarray]]:
+    """The z spec as written to model files (handle ``regions``, those of :func:`_handle_regions`, moved out of it)
+    and the extra arrays."""
     extras = {"source_vertices": mesh.V, "source_faces": mesh.F}
-    if z_spec["kind"] == "handles":
-        regions = _regions(z_spec) if transfer is None else carried_regions(transfer, _regions(z_spec), "--mesh")
+    if regions is not None:
         extras |= {f"region.{name}": region for name, region in regions.items()}
         z_spec = {**z_spec, "handles": [{k: v for k, v in h.items() if k != "region"} for h in z_spec["handles"]]}
     return z_spec, extras
@@ -966,9 +976,8 @@ class _Run:
                      "features": dataclasses.asdict(opts.features)}
             check_fits(init, read_description(init), known, tuple(known))
         V, F, self.transfer = (None, None, None) if self.patches else other_mesh(self.dataset, mesh)
-        if self.transfer is not None and self.dataset.z_spec.get("kind") == "handles":
-            # before any sample is read: a handle with no vertex there was found when the first model was saved
-            carried_regions(self.transfer, _regions(self.dataset.z_spec), f"--mesh {mesh}")
+        # Before any sample is read: a handle with no vertex of --mesh was found when the first model was saved.
+        regions = None if self.patches else _handle_regions(self.dataset.z_spec, self.transfer, f"--mesh {mesh}")
         self.mesh = None if self.patches else prepare(V, F, opts.features)
         self._note(None if self.mesh is None else self.mesh.cache_note)
         self.other_mesh_hash = None if self.transfer is None else self.mesh.hash  # None: the source (older states)
@@ -1010,7 +1019,7 @@ class _Run:
                          for name, (Z, X, J) in raw.items()}
             self.model = untrained_model(opts.arch, self.mesh.features.shape[1], self.sets["train"].z.shape[1],
                                          self.mesh.ops.n_faces, opts.hidden, opts.layers)
-            self.z_spec, self.extras = _model_files(self.mesh, self.dataset.z_spec, self.transfer)
+            self.z_spec, self.extras = _model_files(self.mesh, self.dataset.z_spec, regions)
         started = info.get("init")  # a resumed run keeps the record of the file it started from
         if init is not None:
             self.model, started = initial_weights(init, self._describe(self.model, {}), self.norm)

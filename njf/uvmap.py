@@ -276,16 +276,17 @@ def uv_stats(ops: MeshOperators, uv: UVMap) -> UVStats:
 def equal_area(ops: MeshOperators, uv: UVMap, name: str = "the UV map") -> UVMap:
     """``uv`` scaled so its triangles' total (unsigned) area equals the surface's.
 
-    The area is measured on the map divided by its largest coordinate first: a file's map scaled by 1e200
-    overflowed (distortion ``inf``) and one scaled by 1e-200 underflowed to a false "collapses every triangle".
+    The area is measured on the map divided by its largest coordinate about its centroid first: a file's map scaled
+    by 1e200 overflowed (distortion ``inf``) and one scaled by 1e-200 underflowed to a false "collapses every
+    triangle".
 
     Raises
     ------
     NJFError
         ``"{name} collapses every triangle (zero area)"``.
     """
-    centred = uv.corners - uv.corners.mean(axis=0) if uv.corners.size else uv.corners
-    size = float(np.abs(centred).max()) if centred.size else 0.0
+    points = uv.corners.reshape(-1, 2)
+    size = float(np.abs(points - points.mean(axis=0)).max()) if points.size else 0.0
     unit = uv.scaled(1.0 / size) if size > 0.0 else uv
     J = corner_jacobians(ops.grad2, ops.F, unit.corners)
     uv_area = float(ops.areas @ np.abs(np.linalg.det(J)))

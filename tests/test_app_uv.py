@@ -840,6 +840,18 @@ def test_a_file_map_on_one_line_collapses_every_triangle(tmp_path):
     assert shown is None and "the file (vt) UV map collapses every triangle (zero area)" in error
 
 
+def test_a_far_translated_file_map_is_measured_not_collapsed():
+    """The collapse test reads the area of the map scaled to a unit extent about its centroid: scaled by its largest
+    coordinate instead, a map translated a million units away would shrink to 1e-12 of its area and read as
+    collapsed."""
+    V, F = patch("bumpy", 200, seed=1)
+    ops = MeshOperators.build(V, F)
+    uv = UVMap.from_vertices(F, slim_uv(V, F)[0])
+    far = UVMap.from_vertices(F, uv.vertices + 1e6)
+    np.testing.assert_allclose(np.ptp(equal_area(ops, far).corners.reshape(-1, 2), axis=0),
+                               np.ptp(equal_area(ops, uv).corners.reshape(-1, 2), axis=0), rtol=1e-6)
+
+
 @pytest.mark.parametrize("bad", ["nan", "inf"])
 def test_non_finite_texture_coordinates_are_refused_on_opening(tmp_path, bad):
     """A NaN or infinite vt opened a scene whose map was only the panel's "not finite" (and numpy's warning on
