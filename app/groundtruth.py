@@ -1,8 +1,8 @@
 """Ground truth on demand: libigl ARAP run to convergence for the current handles or pose.
 
 The solve is :class:`njf.datagen.ArapSolver`, the one the training data comes from
-(spokes energy, cotangent weights, stop when one iteration changes the energy by
-less than ``tolerance`` relatively), with the same constraints as the generators:
+(the data's energy, spokes where none is recorded, cotangent weights; stop when one iteration changes the
+energy by less than ``tolerance`` relatively), with the same constraints as the generators:
 
 * handles: every region vertex moves rigidly by its handle's offset ``target - rest``
   (:class:`njf.datagen.HandleProblem`), the rest shape is the initial guess;
@@ -10,9 +10,9 @@ less than ``tolerance`` relatively), with the same constraints as the generators
   with its nearest bone (:class:`njf.datagen.PoseProblem`).
 
 To be cancellable it runs ``chunk`` iterations per call of ``ArapSolver.solve`` and
-checks for cancellation in between. Each chunk restarts from the previous iterate,
-whose energy is the previous chunk's last, so the iterates and the stopping test are
-those of one uninterrupted solve.
+checks for cancellation in between. Each chunk restarts from the previous iterate
+(every node of it: the volumetric energy's interior nodes too), whose energy is the previous chunk's last, so the
+iterates and the stopping test are those of one uninterrupted solve.
 
 libigl holds the GIL throughout its calls (measured at 100K triangles: 0.7 s for
 ``arap_precomputation``, 56 ms per ``arap_solve`` iteration), which would stall the
@@ -153,11 +153,11 @@ class GroundTruthSolver:
         iterations = 0
         while not cancelled():  # chunks of at most ``chunk`` iterations, the last one cut at the cap
             solution = self._solver.solve(bc, U, min(self.chunk, self.max_iterations - iterations))
-            U, iterations = solution.X, iterations + solution.iterations
+            U, iterations = solution.state, iterations + solution.iterations
             if not np.isfinite(solution.energy):
                 raise NJFError(f"ground truth: ARAP diverged after {iterations} iterations")
             if solution.converged or iterations >= self.max_iterations:
-                return GroundTruth(z, U, iterations, solution.converged, time.perf_counter() - t)
+                return GroundTruth(z, solution.X, iterations, solution.converged, time.perf_counter() - t)
         return None
 
 

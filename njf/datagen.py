@@ -51,6 +51,11 @@ shape to that accuracy). Constrained vertices equal their targets exactly. A sam
 ``max_iterations``, with non-finite positions, or with inverted triangles
 (:func:`njf.metrics.inverted_3d`) is dropped and its reason recorded.
 
+``--energy`` picks libigl's other energies (:data:`ARAP_ENERGIES`): ``spokes-and-rims``, and ``volumetric``,
+the paper's §4.3 ground truth, where ``E`` sums over the tetrahedra of the surface's interior
+(:mod:`njf.tetmesh`) with one rotation each, the sample being the surface's vertices of the solution; the
+stopping test is the same.
+
 Shards and resume
 -----------------
 ``--shard i/n`` is 1-based: shard ``i`` computes the samples ``k`` with
@@ -80,6 +85,7 @@ from typing import Mapping, Protocol, Sequence
 import igl
 import numpy as np
 import scipy.sparse as sp
+from scipy.spatial import cKDTree
 
 from . import dataset as ds
 from . import uvdata
@@ -173,8 +179,15 @@ MAX_DISPLACEMENT = 1.0
 #: libigl's ARAP energies (``--energy``): ``spokes`` fits each vertex's rotation to its own edges (the default, which
 #: every shipped data set used), ``spokes-and-rims`` to the edges of its triangles too (libigl's own default for
 #: surfaces), which keeps the rest shape on meshes with obtuse triangles where the spokes do not
-#: (:func:`check_rest_kept`).
-ARAP_ENERGIES = {"spokes": igl.ARAP_ENERGY_TYPE_SPOKES, "spokes-and-rims": igl.ARAP_ENERGY_TYPE_SPOKES_AND_RIMS}
+#: (:func:`check_rest_kept`). ``volumetric`` is the paper's §4.3 ground truth: the surface filled with tetrahedra
+#: (:func:`njf.tetmesh.tetrahedralize`), one rotation per tetrahedron fitted to its six cotangent-weighted edges
+#: (libigl's elements energy, its default for tetrahedra), the surface's vertices read off the solution. Per-vertex
+#: spokes on tetrahedra do not keep the rest shape (18% of a tetrahedral mesh's cotangent weights are negative: the
+#: coarse critter's bent by 0.13 of the diagonal at rest), the elements energy does (1e-8).
+ARAP_ENERGIES = {"spokes": igl.ARAP_ENERGY_TYPE_SPOKES, "spokes-and-rims": igl.ARAP_ENERGY_TYPE_SPOKES_AND_RIMS,
+                 "volumetric": igl.ARAP_ENERGY_TYPE_ELEMENTS}
+#: The six edges of a tetrahedron in the order of ``igl.cotmatrix_entries``' columns.
+_TET_EDGES = np.array([[1, 2], [2, 0], [0, 1], [3, 0], [3, 1], [3, 2]])
 
 
 @dataclass(frozen=True)
@@ -333,6 +346,9 @@ class Solution:
     energy : float
         ARAP energy of ``X``.
     converged : bool
+    state : (N, 3) float64
+        Every node the solve moved, to continue from (``U0`` of :meth:`ArapSolver.solve`): ``X`` itself for a
+        surface energy, ``X`` and then the interior nodes for the volumetric one.
     """
 
     X: np.ndarray
@@ -340,6 +356,7 @@ class Solution:
     rel_change: float
     energy: float
     converged: bool
+    state: np.ndarray
 
 
 def _check_constrained(F: np.ndarray, n: int, b: np.ndarray) -> None:
@@ -399,7 +416,7 @@ def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options, name: str) -
     """
     first = "spokes" if options.energy == "auto" else options.energy
     try:
-        solver = ArapSolver(V, F, problem.b, options, first)
+        solver = ArapSolver(V, F, problem.b, options, first, name)
     except MeshError as err:
         raise MeshError(f"{name}: {err}") from None
     drift = rest_drift(solver, V, F, problem)
@@ -474,75 +491,108 @@ class ArapSolver:
     b : (k,) int64
         Constrained vertices, distinct; every mesh component needs one.
     options : SolverOptions
-    energy : {"spokes", "spokes-and-rims"}
-        libigl's energy (:data:`ARAP_ENERGIES`).
+    energy : {"spokes", "spokes-and-rims", "volumetric"}
+        libigl's energy (:data:`ARAP_ENERGIES`); ``"volumetric"`` fills the closed surface with tetrahedra first
+        (:func:`njf.tetmesh.tetrahedralize`).
+    name : str
+        The mesh, for the volumetric energy's messages.
+
+    Attributes
+    ----------
+    nodes : (N, 3) float64
+        The rest positions of what is solved: ``V``, then the interior nodes of the volumetric energy.
+    elements : (m, 3) or (t, 4) int64
+        ``F``, or the volumetric energy's tetrahedra.
     """
 
-    def __init__(self, V: np.ndarray, F: np.ndarray, b: np.ndarray, options: SolverOptions, energy: str = "spokes"):
-        n = len(V)
-        _check_constrained(F, n, b)
+    def __init__(self, V: np.ndarray, F: np.ndarray, b: np.ndarray, options: SolverOptions, energy: str = "spokes",
+                 name: str = "mesh"):
+        _check_constrained(F, len(V), b)
         self.b, self.options, self.energy_type = b, options, energy
+        self._n = len(V)
+        if energy == "volumetric":
+            from .tetmesh import tetrahedralize
+
+            self.nodes, self.elements = tetrahedralize(V, F, name)
+            # each interior node starts displaced as its nearest surface vertex is (a pose's skinned guess carries
+            # into the volume; a handle problem's rest guess leaves it at rest)
+            self._nearest = cKDTree(V).query(self.nodes[self._n:])[1]
+        else:
+            self.nodes, self.elements = np.asarray(V, dtype=np.float64), F
+        E = self.elements
         self._data = igl.ARAPData()
         self._data.energy = ARAP_ENERGIES[energy]
         self._data.max_iter = 1
-        igl.arap_precomputation(V, F, 3, b.astype(np.int32), self._data)
+        igl.arap_precomputation(self.nodes, E, 3, b.astype(np.int32), self._data)
         # The energy's terms w ||(U[a] - U[c]) - R_owner (V[a] - V[c])||^2: each directed edge of a vertex (its
-        # spokes), and with the rims each edge of each triangle for each of its three corners, weighted by half
-        # the cotangent of the angle it faces, as libigl's covariance_scatter_matrix sums them.
+        # spokes); with the rims each edge of each triangle for each of its three corners, weighted by half the
+        # cotangent of the angle it faces; for tetrahedra the six edges of each, owned by the tetrahedron and
+        # weighted by its cotangent entries: as libigl's covariance_scatter_matrix sums them.
         if energy == "spokes":
             L = igl.cotmatrix(V, F).tocoo()
             off = L.row != L.col
             owner, a, c, self._w = L.row[off], L.row[off], L.col[off], L.data[off]
+        elif energy == "volumetric":
+            owner = np.repeat(np.arange(len(E)), len(_TET_EDGES))
+            a, c = E[:, _TET_EDGES[:, 0]].ravel(), E[:, _TET_EDGES[:, 1]].ravel()
+            self._w = igl.cotmatrix_entries(self.nodes, E).ravel()
         else:
             C = igl.cotmatrix_entries(V, F)  # (m, 3): the edge opposite each corner
             ea, ec = F[:, [1, 2, 0]], F[:, [2, 0, 1]]
             owner = np.repeat(F, 3, axis=1).ravel()  # per triangle: each corner three times, once per edge
             a, c, self._w = np.tile(ea, 3).ravel(), np.tile(ec, 3).ravel(), np.tile(C, 3).ravel()
         self._owner, self._a, self._c = owner, a, c
-        self._rest = V[a] - V[c]  # (e, 3)
-        e = len(a)
-        # Row d * n + i of (scatter @ spokes) is row d of vertex i's covariance sum w rest spoke^T over its terms,
-        # the stacking igl.fit_rotations reads.
+        self._rest = self.nodes[a] - self.nodes[c]  # (e, 3)
+        e, self._owners = len(a), len(E) if energy == "volumetric" else self._n
+        # Row d * o + i of (scatter @ spokes) is row d of owner i's covariance sum w rest spoke^T over its terms
+        # (o owners), the stacking igl.fit_rotations reads.
         self._scatter = sp.csr_matrix(((self._w * self._rest.T).ravel(),
-                                       ((np.arange(3)[:, None] * n + owner).ravel(), np.tile(np.arange(e), 3))),
-                                      shape=(3 * n, e))
+                                       ((np.arange(3)[:, None] * self._owners + owner).ravel(),
+                                        np.tile(np.arange(e), 3))),
+                                      shape=(3 * self._owners, e))
         self._floor = ENERGY_FLOOR * float(np.abs(self._w) @ np.sum(self._rest**2, axis=1))
 
     def energy(self, U: np.ndarray) -> float:
-        """The ARAP energy of ``U`` (n, 3) with per-vertex best-fit rotations."""
+        """The ARAP energy of ``U`` (N, 3) (every node of :attr:`nodes`) with best-fit rotations."""
         spokes = U[self._a] - U[self._c]
-        n = U.shape[0]
-        R = igl.fit_rotations(self._scatter @ spokes).reshape(3, n, 3).transpose(1, 0, 2)  # (n, 3, 3)
+        R = igl.fit_rotations(self._scatter @ spokes).reshape(3, self._owners, 3).transpose(1, 0, 2)  # (o, 3, 3)
         residual = spokes - np.einsum("eab,eb->ea", R[self._owner], self._rest)
         return float(self._w @ np.sum(residual * residual, axis=1))
 
-    def iterate(self, bc: np.ndarray, U0: np.ndarray, iterations: int) -> np.ndarray:
-        """``iterations`` ARAP iterations from ``U0`` (n, 3) with ``U[b] = bc`` (k, 3), whether or not the energy
-        settles before; returns (n, 3)."""
+    def _start(self, bc: np.ndarray, U0: np.ndarray) -> np.ndarray:
+        """Every node's start, (N, 3): ``U0`` (n, 3), each interior node moved as its nearest surface vertex is, or
+        a whole ``U0`` (N, 3) (a :attr:`Solution.state`); then ``U[b] = bc``."""
         U = np.array(U0, dtype=np.float64)
+        if len(U) == self._n < len(self.nodes):
+            U = np.concatenate([U, self.nodes[self._n:] + (U - self.nodes[:self._n])[self._nearest]])
         U[self.b] = bc
+        return U
+
+    def iterate(self, bc: np.ndarray, U0: np.ndarray, iterations: int) -> np.ndarray:
+        """``iterations`` ARAP iterations from ``U0`` (n, 3) or (N, 3) with ``U[b] = bc`` (k, 3), whether or not
+        the energy settles before; returns the surface's (n, 3)."""
+        U = self._start(bc, U0)
         self._data.max_iter = iterations
         try:
-            return igl.arap_solve(bc, self._data, U)
+            return igl.arap_solve(bc, self._data, U)[:self._n]
         finally:
             self._data.max_iter = 1
 
     def solve(self, bc: np.ndarray, U0: np.ndarray, max_iterations: int | None = None) -> Solution:
-        """Iterate ARAP from ``U0`` (n, 3) with ``U[b] = bc`` (k, 3) until converged or capped (at
-        ``max_iterations``, default the options')."""
-        U = np.array(U0, dtype=np.float64)
-        U[self.b] = bc
+        """Iterate ARAP from ``U0`` (n, 3), or a previous :attr:`Solution.state` (N, 3), with ``U[b] = bc``
+        (k, 3) until converged or capped (at ``max_iterations``, default the options')."""
+        U = self._start(bc, U0)
         energy, rel = self.energy(U), np.nan
         cap = self.options.max_iterations if max_iterations is None else max_iterations
         for k in range(1, cap + 1):
             U = igl.arap_solve(bc, self._data, U)
             previous, energy = energy, self.energy(U)
             if not np.isfinite(energy):
-                return Solution(U, k, np.nan, energy, False)
+                return Solution(U[:self._n], k, np.nan, energy, False, U)
             rel = abs(previous - energy) / max(previous, self._floor)
             if rel < self.options.tolerance:
-                return Solution(U, k, rel, energy, True)
-        return Solution(U, cap, rel, energy, False)
+                return Solution(U[:self._n], k, rel, energy, True, U)
+        return Solution(U[:self._n], cap, rel, energy, False, U)
 
 
 # --------------------------------------------------------------------------
@@ -1020,7 +1070,7 @@ def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, han
         # Resuming a set of this mesh: its energy was chosen (and checked) when the set was made; the check took
         # 11 s at 100K triangles on every resume and every shard. Another explicit energy is refused below.
         energy = recorded if options.energy == "auto" else options.energy
-        solver, note = ArapSolver(V0, F0, problem.b, options, energy), None
+        solver, note = ArapSolver(V0, F0, problem.b, options, energy, mesh or label), None
     options = dataclasses.replace(options, energy=solver.energy_type)
     _make_folder(out)
     # source.obj and dataset.json are claimed together, one run at a time (the others wait a moment): a run with
@@ -1031,7 +1081,7 @@ def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, han
         same = np.array_equal(V, V0) and np.array_equal(F, F0)
         if not same:  # the samples use the read-back mesh exactly
             problem = _problem(kind, V, handles, mesh, options)
-            solver = ArapSolver(V, F, problem.b, options, solver.energy_type)
+            solver = ArapSolver(V, F, problem.b, options, solver.energy_type, mesh or label)
         spec = {"format": ds.FORMAT, "version": ds.VERSION, "kind": kind, "source": ds.SOURCE_FILE,
                 "mesh_hash": hash0 if same else mesh_hash(V, F), "z": problem.z_spec,
                 "params": {"mesh": label, **options.recorded()}, "seed": int(seed), "count": int(count)}
@@ -1286,7 +1336,8 @@ _OPTION_HELP = {
     "tolerance": "stop when one iteration changes the ARAP energy by less than this, relatively",
     "max_displacement": "handle displacement radius, as a fraction of the bounding-box diagonal",
     "energy": "libigl's ARAP energy: spokes, spokes-and-rims (keeps the rest shape of meshes with obtuse "
-              "triangles where the spokes do not), or auto: the spokes where they keep it, else the rims",
+              "triangles where the spokes do not), volumetric (the paper's §4.3: the closed surface filled with "
+              "tetrahedra by TetGen, pip install tetgen), or auto: the spokes where they keep it, else the rims",
     "core_radius": "largest distance of a bone's rigid core from the bone (mesh units)",
     "core_gap": "a core vertex is this much closer to its bone than to any other (mesh units)",
     "min_radius": "smallest patch radius, as a fraction of the source's bounding-box diagonal",

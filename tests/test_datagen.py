@@ -270,10 +270,11 @@ def test_the_rims_keep_the_knights_rest_shape_and_their_energy_is_what_libigl_lo
 
     U0 = U + 0.02 * np.random.default_rng(1).normal(size=U.shape)
     U0[problem.b] = bc
-    for energy in datagen.ARAP_ENERGIES:
+    for energy in datagen.ARAP_ENERGIES:  # the volumetric one over every node, its rotations per tetrahedron
         solver = datagen.ArapSolver(V, F, problem.b, datagen.SolverOptions(), energy)
-        n, terms = len(V), len(solver._a)
-        R = igl.fit_rotations(solver._scatter @ (U0[solver._a] - U0[solver._c])).reshape(3, n, 3).transpose(1, 0, 2)
+        Un = solver._start(bc, U0)
+        n, terms, owners = len(solver.nodes), len(solver._a), solver._owners
+        R = igl.fit_rotations(solver._scatter @ (Un[solver._a] - Un[solver._c])).reshape(3, owners, 3).transpose(1, 0, 2)
         goal = np.einsum("eab,eb->ea", R[solver._owner], solver._rest)
         G = sparse.csr_matrix((np.r_[np.ones(terms), -np.ones(terms)], (np.r_[np.arange(terms), np.arange(terms)],
                                                                        np.r_[solver._a, solver._c])), shape=(terms, n))
@@ -283,7 +284,7 @@ def test_the_rims_keep_the_knights_rest_shape_and_their_energy_is_what_libigl_lo
         X[problem.b] = bc
         X[free] = sparse_linalg.spsolve(A[free][:, free].tocsc(), B[free] - A[free][:, problem.b] @ bc)
         diag = np.linalg.norm(np.ptp(V, axis=0))
-        assert np.abs(solver.iterate(bc, U0, 1) - X).max() < 1e-3 * diag, energy
+        assert np.abs(solver.iterate(bc, Un, 1) - X[:len(V)]).max() < 1e-3 * diag, energy
     save_mesh(tmp_path / "knight.obj", V, F)
     handles = json.dumps({k: v.tolist() for k, v in regions.items()})
     out = tmp_path / "set"
@@ -308,7 +309,7 @@ def test_the_rims_keep_the_knights_rest_shape_and_their_energy_is_what_libigl_lo
         "at rest it bends it by up to 0.13 of the bounding-box diagonal (137 edges have negative cotangent weights, "
         "from obtuse triangles); generating with --energy spokes-and-rims, which keeps it (it bends by "
         f"{drift['spokes-and-rims']:.2g})",)
-    with pytest.raises(OptionsError, match="energy must be one of auto, spokes, spokes-and-rims, got 'rims'"):
+    with pytest.raises(OptionsError, match="energy must be one of auto, spokes, spokes-and-rims, volumetric, got 'rims'"):
         datagen.ArapOptions(energy="rims")
 
 

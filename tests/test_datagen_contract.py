@@ -123,11 +123,11 @@ def test_a_non_finite_solution_is_dropped_for_that_reason():
     V = np.eye(3)
     X = V.copy()
     X[1, 2] = np.nan
-    reason = datagen._drop_reason(datagen.Solution(X, 7, np.nan, np.nan, False), F, V, 1e-6)
+    reason = datagen._drop_reason(datagen.Solution(X, 7, np.nan, np.nan, False, X), F, V, 1e-6)
     assert reason == "non-finite positions after 7 iterations"
-    inf = datagen._drop_reason(datagen.Solution(V, 3, np.nan, np.inf, False), F, V, 1e-6)
+    inf = datagen._drop_reason(datagen.Solution(V, 3, np.nan, np.inf, False, V), F, V, 1e-6)
     assert inf == "non-finite positions after 3 iterations"
-    capped = datagen._drop_reason(datagen.Solution(V, 5, 2e-3, 1.0, False), F, V, 1e-6)
+    capped = datagen._drop_reason(datagen.Solution(V, 5, 2e-3, 1.0, False, V), F, V, 1e-6)
     assert capped == "not converged: relative energy change 0.002 after 5 iterations (tolerance 1e-06)"
 
 
