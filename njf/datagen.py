@@ -416,7 +416,7 @@ def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options, name: str) -
     """
     first = "spokes" if options.energy == "auto" else options.energy
     try:
-        solver = ArapSolver(V, F, problem.b, options, first, name)
+        solver = ArapSolver(V, F, problem.b, options, first)
     except MeshError as err:
         raise MeshError(f"{name}: {err}") from None
     drift = rest_drift(solver, V, F, problem)
@@ -494,8 +494,6 @@ class ArapSolver:
     energy : {"spokes", "spokes-and-rims", "volumetric"}
         libigl's energy (:data:`ARAP_ENERGIES`); ``"volumetric"`` fills the closed surface with tetrahedra first
         (:func:`njf.tetmesh.tetrahedralize`).
-    name : str
-        The mesh, for the volumetric energy's messages.
 
     Attributes
     ----------
@@ -505,15 +503,14 @@ class ArapSolver:
         ``F``, or the volumetric energy's tetrahedra.
     """
 
-    def __init__(self, V: np.ndarray, F: np.ndarray, b: np.ndarray, options: SolverOptions, energy: str = "spokes",
-                 name: str = "mesh"):
+    def __init__(self, V: np.ndarray, F: np.ndarray, b: np.ndarray, options: SolverOptions, energy: str = "spokes"):
         _check_constrained(F, len(V), b)
         self.b, self.options, self.energy_type = b, options, energy
         self._n = len(V)
         if energy == "volumetric":
             from .tetmesh import tetrahedralize
 
-            self.nodes, self.elements = tetrahedralize(V, F, name)
+            self.nodes, self.elements = tetrahedralize(V, F)
             # each interior node starts displaced as its nearest surface vertex is (a pose's skinned guess carries
             # into the volume; a handle problem's rest guess leaves it at rest)
             self._nearest = cKDTree(V).query(self.nodes[self._n:])[1]
@@ -1070,7 +1067,7 @@ def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, han
         # Resuming a set of this mesh: its energy was chosen (and checked) when the set was made; the check took
         # 11 s at 100K triangles on every resume and every shard. Another explicit energy is refused below.
         energy = recorded if options.energy == "auto" else options.energy
-        solver, note = ArapSolver(V0, F0, problem.b, options, energy, mesh or label), None
+        solver, note = ArapSolver(V0, F0, problem.b, options, energy), None
     options = dataclasses.replace(options, energy=solver.energy_type)
     _make_folder(out)
     # source.obj and dataset.json are claimed together, one run at a time (the others wait a moment): a run with
@@ -1081,7 +1078,7 @@ def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, han
         same = np.array_equal(V, V0) and np.array_equal(F, F0)
         if not same:  # the samples use the read-back mesh exactly
             problem = _problem(kind, V, handles, mesh, options)
-            solver = ArapSolver(V, F, problem.b, options, solver.energy_type, mesh or label)
+            solver = ArapSolver(V, F, problem.b, options, solver.energy_type)
         spec = {"format": ds.FORMAT, "version": ds.VERSION, "kind": kind, "source": ds.SOURCE_FILE,
                 "mesh_hash": hash0 if same else mesh_hash(V, F), "z": problem.z_spec,
                 "params": {"mesh": label, **options.recorded()}, "seed": int(seed), "count": int(count)}

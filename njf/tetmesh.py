@@ -38,7 +38,7 @@ def require_tetgen() -> None:
         raise NJFError(f"volumetric ARAP needs {INSTALL}")
 
 
-def tetrahedralize(V: np.ndarray, F: np.ndarray, name: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
+def tetrahedralize(V: np.ndarray, F: np.ndarray, name: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The surface ``V, F`` filled with tetrahedra, the surface unchanged.
 
     Parameters
@@ -46,8 +46,8 @@ def tetrahedralize(V: np.ndarray, F: np.ndarray, name: str = "mesh") -> tuple[np
     V : (n, 3) float64
     F : (m, 3) int64
         Closed, manifold and consistently oriented (every edge in two triangles, once each way).
-    name : str
-        The mesh, for messages.
+    name : str, optional
+        The mesh, to begin messages with (``"name: ..."``).
 
     Returns
     -------
@@ -64,13 +64,14 @@ def tetrahedralize(V: np.ndarray, F: np.ndarray, name: str = "mesh") -> tuple[np
         A surface that does not enclose a volume, or one TetGen fails on (a self-intersecting one, usually).
     """
     V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
-    report = validate_mesh(V, F, name)
+    at = f"{name}: " if name else ""
+    report = validate_mesh(V, F, name or "mesh")
     problems = [counted(k, what) for k, what in ((report.boundary_loops, "boundary loop"),
                                                  (report.nonmanifold_edges, "non-manifold edge"),
                                                  (report.inconsistent_orientation, "inconsistently oriented edge"))
                 if k]
     if problems:
-        raise MeshError(f"{name}: volumetric ARAP needs a closed surface to fill with tetrahedra; it has "
+        raise MeshError(f"{at}volumetric ARAP needs a closed surface to fill with tetrahedra; it has "
                         f"{', '.join(problems)}")
     require_tetgen()
     with tempfile.TemporaryDirectory(prefix="njf-tetgen-") as tmp:
@@ -84,18 +85,18 @@ def tetrahedralize(V: np.ndarray, F: np.ndarray, name: str = "mesh") -> tuple[np
             run = subprocess.run([sys.executable, "-m", __name__, str(given), str(made)], capture_output=True,
                                  text=True, timeout=TIMEOUT, cwd=tmp, env=env)
         except subprocess.TimeoutExpired:
-            raise MeshError(f"{name}: TetGen did not fill this surface with tetrahedra in {TIMEOUT:g} s") from None
+            raise MeshError(f"{at}TetGen did not fill this surface with tetrahedra in {TIMEOUT:g} s") from None
         if run.returncode != 0 or not made.is_file():
             lines = [line for line in (run.stderr + run.stdout).splitlines() if line.strip()]
             said = f": {lines[-1].strip()}" if lines else ""
             how = f"crashed (signal {-run.returncode})" if run.returncode < 0 else "failed"
-            raise MeshError(f"{name}: TetGen {how} filling this surface with tetrahedra{said}; a self-intersecting "
+            raise MeshError(f"{at}TetGen {how} filling this surface with tetrahedra{said}; a self-intersecting "
                             "surface is the usual cause")
         with np.load(made) as out:
             nodes, T = out["nodes"].astype(np.float64), out["T"].astype(np.int64)
     if not np.array_equal(nodes[:len(V)], V) or T.ndim != 2 or T.shape[1] != 4 or len(T) == 0 \
             or T.min() < 0 or T.max() >= len(nodes):
-        raise MeshError(f"{name}: TetGen changed the surface or returned no tetrahedra")
+        raise MeshError(f"{at}TetGen changed the surface or returned no tetrahedra")
     edges = nodes[T[:, :3]] - nodes[T[:, 3:]]  # (t, 3, 3)
     flipped = np.linalg.det(edges) < 0
     T[flipped] = T[flipped][:, [1, 0, 2, 3]]

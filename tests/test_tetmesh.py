@@ -10,7 +10,7 @@ from njf import datagen, tetmesh
 from njf.errors import MeshError, NJFError
 from njf.mesh import load_checked
 from njf.metrics import inverted_3d
-from njf.shapes import critter, critter_handle_regions, sphere
+from njf.shapes import critter, critter_handle_regions, save_mesh, sphere
 
 from app.groundtruth import GroundTruthSolver, Problem
 
@@ -179,3 +179,14 @@ def test_a_pose_that_turns_the_whole_critter_stays_rigid_and_the_interior_starts
     assert solution.converged and solution.iterations < 0.75 * from_rest.iterations
     np.testing.assert_allclose(solution.X, V @ R[0].T + t[0], atol=2e-5 * size)
     np.testing.assert_allclose(solution.state[len(V):], solver.nodes[len(V):] @ R[0].T + t[0], atol=2e-5 * size)
+
+
+def test_generate_volumetric_refuses_an_open_mesh_once_named_before_writing(tmp_path):
+    V, F = sphere(2)
+    save_mesh(tmp_path / "cap.obj", V, F[1:])
+    with pytest.raises(MeshError) as err:
+        datagen.generate("arap", tmp_path / "set", 1, mesh=str(tmp_path / "cap.obj"),
+                         handles='{"a": [0, 1], "b": [5, 6]}', options={"energy": "volumetric"}, progress=False)
+    assert str(err.value) == (f"{tmp_path / 'cap.obj'}: volumetric ARAP needs a closed surface to fill with "
+                              "tetrahedra; it has 1 boundary loop")
+    assert not (tmp_path / "set").exists()
