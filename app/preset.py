@@ -183,6 +183,11 @@ class Overlay:
         return {"distortion": (1.0, 10.0), "inverted": (0.0, 1.0), "jacobian error": overlays.JACOBIAN_ERROR_RANGE,
                 "vertex error": overlays.VERTEX_ERROR_RANGE}[self.name]
 
+    def ticks(self) -> tuple[float, ...] | None:
+        """The colorbar's ticks: a 0/1 overlay's two values (it had ticks at 0.2 to 0.8, values it never takes);
+        ``None``, matplotlib's."""
+        return self.vminmax() if self.name == "inverted" else None
+
 
 @dataclass(frozen=True)
 class Turntable:

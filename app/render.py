@@ -773,9 +773,8 @@ def render(preset: Preset, out, say=print) -> list[Path]:
                 wrote(write_png(out / _still_name(view_name, config, COMPOSITE), pixels))
     if preset.overlay is not None:
         spec = preset.overlay
-        # A 0/1 overlay is marked at its two values (it had ticks at 0.2 to 0.8, values it never takes)
         wrote(colorbar(out / "colorbar.png", spec.colormap, spec.vminmax(), COLORBAR_LABELS[spec.name],
-                       preset.transparent, preset.resolution[0], spec.vminmax() if spec.name == "inverted" else None)[0])
+                       preset.transparent, preset.resolution[0], spec.ticks())[0])
     turntable = preset.turntable
     if turntable.frames:
         for config in preset.configurations:

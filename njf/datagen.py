@@ -424,9 +424,9 @@ def check_rest_kept(V: np.ndarray, F: np.ndarray, problem, options, name: str) -
         return solver, None
     if not np.isfinite(drift):
         raise MeshError(f"{name}: libigl's ARAP gives no finite solution on this mesh even with every handle at rest")
-    L = igl.cotmatrix(V, F).tocoo()
-    negative = int((L.data[L.row != L.col] < 0).sum()) // 2
-    why = (f"{negative} edges have negative cotangent weights, from obtuse triangles" if negative else
+    negative = solver.negative_edges()
+    obtuse = "tetrahedra" if solver.elements.shape[1] == 4 else "triangles"
+    why = (f"{negative} edges have negative cotangent weights, from obtuse {obtuse}" if negative else
            "no cotangent weight is negative")
     bend = (f"libigl's ARAP ({first}) does not keep this mesh's rest shape: with every handle at rest it bends it by "
             f"up to {drift:.2g} of the bounding-box diagonal ({why})")
@@ -548,6 +548,11 @@ class ArapSolver:
                                         np.tile(np.arange(e), 3))),
                                       shape=(3 * self._owners, e))
         self._floor = ENERGY_FLOOR * float(np.abs(self._w) @ np.sum(self._rest**2, axis=1))
+
+    def negative_edges(self) -> int:
+        """How many edges (undirected) have a negative weight in a term of the energy: where the spokes sum two
+        cotangents, the rims and the tetrahedra take each element's own."""
+        return len(np.unique(np.sort(np.stack([self._a, self._c], axis=1)[self._w < 0], axis=1), axis=0))
 
     def energy(self, U: np.ndarray) -> float:
         """The ARAP energy of ``U`` (N, 3) (every node of :attr:`nodes`) with best-fit rotations."""
