@@ -547,6 +547,7 @@ class ArapSolver:
                                        ((np.arange(3)[:, None] * self._owners + owner).ravel(),
                                         np.tile(np.arange(e), 3))),
                                       shape=(3 * self._owners, e))
+        self._rest_energy = float(self._w @ np.sum(self._rest**2, axis=1))
         self._floor = ENERGY_FLOOR * float(np.abs(self._w) @ np.sum(self._rest**2, axis=1))
 
     def negative_edges(self) -> int:
@@ -556,10 +557,14 @@ class ArapSolver:
 
     def energy(self, U: np.ndarray) -> float:
         """The ARAP energy of ``U`` (N, 3) (every node of :attr:`nodes`) with best-fit rotations."""
+        # sum w ||s - R r||^2 = sum w ||s||^2 + sum w ||r||^2 - 2 sum_i tr(R_i S_i), S_i = sum w r s^T the owner's
+        # covariance: no per-term rotation (half the time of the energy, a third of an iteration of the volumetric
+        # energy). The cancellation's rounding, 1e-16 of the rest energy, is far below the convergence test's floor.
         spokes = U[self._a] - U[self._c]
-        R = igl.fit_rotations(self._scatter @ spokes).reshape(3, self._owners, 3).transpose(1, 0, 2)  # (o, 3, 3)
-        residual = spokes - np.einsum("eab,eb->ea", R[self._owner], self._rest)
-        return float(self._w @ np.sum(residual * residual, axis=1))
+        S = (self._scatter @ spokes).reshape(3, self._owners, 3)  # S[d, i, j] = (S_i)[d, j]
+        R = igl.fit_rotations(S.reshape(-1, 3)).reshape(3, self._owners, 3)  # R[a, i, b] = (R_i)[a, b]
+        cross = np.einsum("aib,bia->", R, S)
+        return max(float(self._w @ np.sum(spokes * spokes, axis=1)) + self._rest_energy - 2.0 * cross, 0.0)
 
     def _start(self, bc: np.ndarray, U0: np.ndarray) -> np.ndarray:
         """Every node's start, (N, 3): ``U0`` (n, 3), each interior node moved as its nearest surface vertex is, or

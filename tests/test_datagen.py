@@ -276,6 +276,8 @@ def test_the_rims_keep_the_knights_rest_shape_and_their_energy_is_what_libigl_lo
         n, terms, owners = len(solver.nodes), len(solver._a), solver._owners
         R = igl.fit_rotations(solver._scatter @ (Un[solver._a] - Un[solver._c])).reshape(3, owners, 3).transpose(1, 0, 2)
         goal = np.einsum("eab,eb->ea", R[solver._owner], solver._rest)
+        residual = Un[solver._a] - Un[solver._c] - goal  # the energy is its terms' sum (computed by a trace identity)
+        assert solver.energy(Un) == pytest.approx(solver._w @ np.sum(residual**2, axis=1), rel=1e-10), energy
         G = sparse.csr_matrix((np.r_[np.ones(terms), -np.ones(terms)], (np.r_[np.arange(terms), np.arange(terms)],
                                                                        np.r_[solver._a, solver._c])), shape=(terms, n))
         A, B = (G.T @ sparse.diags(solver._w) @ G).tocsr(), G.T @ (solver._w[:, None] * goal)
