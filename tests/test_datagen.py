@@ -274,7 +274,10 @@ def test_the_rims_keep_the_knights_rest_shape_and_their_energy_is_what_libigl_lo
         solver = datagen.ArapSolver(V, F, problem.b, datagen.SolverOptions(), energy)
         Un = solver._start(bc, U0)
         n, terms, owners = len(solver.nodes), len(solver._a), solver._owners
-        R = igl.fit_rotations(solver._scatter @ (Un[solver._a] - Un[solver._c])).reshape(3, owners, 3).transpose(1, 0, 2)
+        S = np.zeros((owners, 3, 3))  # each owner's covariance sum w r s^T, from its terms
+        np.add.at(S, solver._owner, solver._w[:, None, None] * solver._rest[:, :, None]
+                  * (Un[solver._a] - Un[solver._c])[:, None, :])
+        R = igl.fit_rotations(S.transpose(1, 0, 2).reshape(-1, 3)).reshape(3, owners, 3).transpose(1, 0, 2)
         goal = np.einsum("eab,eb->ea", R[solver._owner], solver._rest)
         residual = Un[solver._a] - Un[solver._c] - goal  # the energy is its terms' sum (computed by a trace identity)
         assert solver.energy(Un) == pytest.approx(solver._w @ np.sum(residual**2, axis=1), rel=1e-10), energy
