@@ -133,6 +133,8 @@ POSE_PARAMETERS: tuple[dict, ...] = (
        "min_deg": 0.0, "max_deg": 60.0} for leg in _LEGS),
 )
 
+#: Most worker processes of one ``generate`` run (``--jobs``).
+MAX_JOBS = 256
 #: Relative floor of the convergence test's denominator (see the module docstring).
 ENERGY_FLOOR = 1e-6
 _SOURCE_RTOL = 1e-7  # an existing source.obj may differ from the requested mesh by its 8 written decimals
@@ -1206,43 +1208,69 @@ def _compute_sample(out: Path, k: int, seed: int, job: _Job) -> dict:
             "seconds": time.perf_counter() - start, "dropped": outcome.dropped}
 
 
-def _run(out: Path, part: tuple[int, int], job: _Job, progress: bool) -> list[dict]:
-    """The loop every generator shares: claim the folder, compute this shard's missing samples, write the manifest.
+def _run(out: Path, part: tuple[int, int], job: _Job, progress: bool, jobs: int = 1,
+         recipe: tuple | None = None) -> list[dict]:
+    """The loop every generator shares: claim the shard, compute its missing samples, write the manifest.
 
-    The data set's kind, ``count`` and ``seed`` are those of ``job.spec``.
+    The data set's kind, ``count`` and ``seed`` are those of ``job.spec``. With ``jobs`` > 1 the samples are
+    computed by that many processes (:func:`njf.parallel.map_in_processes`), each making its own job from
+    ``recipe``, the arguments of :func:`_claim`; this process holds the shard's locks for all of them.
 
     Returns
     -------
     list of dict
-        The records of the samples computed (see :func:`generate`); their
+        The records of the samples computed, by index (see :func:`generate`); their
         number and the shard's size give the skipped ones.
     """
+    from tqdm import tqdm
+
     samples = out / ds.SAMPLES_DIR
     with held(samples / f".shard-{part[0] + 1}-of-{part[1]}.lock", f"{out}: shard {part[0] + 1}/{part[1]}"), \
             shared(samples / ".running.lock") as alone:
         if alone:  # with another run on this set (any shard layout), a temporary file may be its live write
             _remove_stale_temporaries(samples, part)
-        return _run_shard(out, part, job, progress)
+        mine = range(part[0], job.spec["count"], part[1])
+        todo = [k for k in mine if not _finished(out, k, job)]
+        computed = []
+        with tqdm(total=len(mine), initial=len(mine) - len(todo), unit="sample", disable=not progress,
+                  desc=f"generate {job.spec['kind']} {part[0] + 1}/{part[1]}") as bar:
+            def record(r: dict) -> None:
+                computed.append(r)
+                if r["dropped"] and progress:
+                    bar.write(f"sample {r['index']} dropped: {r['dropped']}")
+                bar.set_postfix(iterations=r["iterations"], dropped=sum(c["dropped"] is not None for c in computed))
+                bar.update()
+
+            if jobs > 1 and len(todo) > 1:
+                from .parallel import WorkerError, map_in_processes
+
+                try:
+                    map_in_processes(_claim, (out, *recipe), functools.partial(_compute_in_worker, out), todo,
+                                     jobs, record)
+                except WorkerError as err:
+                    raise WorkerError(f"{out}: {err}; rerun to resume") from None
+            else:
+                for k in todo:
+                    record(_compute_sample(out, k, job.spec["seed"], job))
+        ds.write_json(out / ds.MANIFEST_FILE, ds.Dataset(out).manifest())
+    return sorted(computed, key=lambda r: r["index"])
 
 
-def _run_shard(out: Path, part: tuple[int, int], job: _Job, progress: bool) -> list[dict]:
-    """:func:`_run` once the shard is locked."""
-    from tqdm import tqdm
+def _compute_in_worker(out: Path, job: _Job, k: int) -> dict:
+    """:func:`_compute_sample` in a worker process of :func:`_run`."""
+    return _compute_sample(out, k, job.spec["seed"], job)
 
-    mine = range(part[0], job.spec["count"], part[1])
-    todo = [k for k in mine if not _finished(out, k, job)]
-    computed = []
-    with tqdm(total=len(mine), initial=len(mine) - len(todo), unit="sample", disable=not progress,
-              desc=f"generate {job.spec['kind']} {part[0] + 1}/{part[1]}") as bar:
-        for k in todo:
-            computed.append(_compute_sample(out, k, job.spec["seed"], job))
-            if computed[-1]["dropped"] and progress:
-                bar.write(f"sample {k} dropped: {computed[-1]['dropped']}")
-            bar.set_postfix(iterations=computed[-1]["iterations"],
-                            dropped=sum(r["dropped"] is not None for r in computed))
-            bar.update()
-    ds.write_json(out / ds.MANIFEST_FILE, ds.Dataset(out).manifest())
-    return computed
+
+def _claim(out: Path, kind: str, seed: int, count: int, meshes: list[str], handles: str | None,
+           resolution: str | None, options: SolverOptions) -> _Job:
+    """Claim ``out`` for a data set (its ``source.obj`` and ``dataset.json``, or check what is there) and set up
+    its generator; a worker process of :func:`_run` calls it too, and then finds the set made."""
+    if kind == "uv":
+        job = _UvJob(seed, count, meshes, options)
+        _make_folder(out)
+        _write_spec(out, job.spec)
+        return job
+    return _arap_job(kind, out, seed, count, next(iter(meshes), None), handles, resolution, options)
 
 
 def _options(kind: str, options) -> SolverOptions:
@@ -1267,7 +1295,7 @@ def _mesh_list(mesh) -> list[str]:
 
 def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard: str = "1/1",
              mesh: str | Sequence[str] | None = None, handles: str | None = None, resolution: str | None = None,
-             options=None, progress: bool = True) -> dict:
+             options=None, progress: bool = True, jobs: int = 1) -> dict:
     """Generate (or resume) one shard of a data set; see the module docstring.
 
     Parameters
@@ -1294,6 +1322,9 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
         Generator options; a mapping is checked by :func:`njf.options.options_from_dict`.
     progress : bool
         Show a tqdm progress bar.
+    jobs : int
+        Processes that compute the shard's samples on this machine, 1 to :data:`MAX_JOBS`; the samples do not
+        depend on it (sample ``k`` draws from its own generator).
 
     Returns
     -------
@@ -1322,16 +1353,14 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
         raise OptionsError(f"generate {kind}: give one --mesh, got {len(meshes)}")
     if kind == "pose" and handles is not None:
         raise OptionsError("generate pose: --handles applies to arap only")
+    _require(isinstance(jobs, (int, np.integer)) and 1 <= jobs <= MAX_JOBS, f"generate {kind}",
+             f"jobs must be an integer from 1 to {MAX_JOBS}, got {jobs!r}")
     start = time.perf_counter()
     out = Path(out)
     _check_folder(out)
-    if kind == "uv":
-        job = _UvJob(seed, count, meshes, options)
-        _make_folder(out)
-        _write_spec(out, job.spec)
-    else:
-        job = _arap_job(kind, out, seed, count, next(iter(meshes), None), handles, resolution, options)
-    computed = _run(out, part, job, progress)
+    recipe = (kind, int(seed), int(count), meshes, handles, resolution, options)
+    job = _claim(out, *recipe)
+    computed = _run(out, part, job, progress, int(jobs), recipe)
     n_mine = len(range(part[0], count, part[1]))
     return {"shard": f"{part[0] + 1}/{part[1]}", "skipped": n_mine - len(computed), "computed": computed,
             "seconds": time.perf_counter() - start, "notes": job.notes}
@@ -1384,7 +1413,7 @@ def _cmd_generate(args) -> int:
     options = {name: getattr(args, name) for name in fields if getattr(args, name) is not None}
     summary = generate(args.generator, args.out, args.count, seed=args.seed, shard=args.shard, mesh=args.mesh,
                        handles=getattr(args, "handles", None), resolution=getattr(args, "resolution", None),
-                       options=options, progress=not args.quiet)
+                       options=options, progress=not args.quiet, jobs=args.jobs)
     for line in summary["notes"]:
         say(f"note: {line}", file=sys.stderr)
     say(_summary_line(args.out, summary))
@@ -1417,6 +1446,8 @@ def add_parser(subparsers) -> None:
         p.add_argument("--count", type=int, default=100, help="samples in the whole data set (default 100)")
         p.add_argument("--seed", type=int, default=0, help="sample k draws from default_rng([seed, k]) (default 0)")
         p.add_argument("--shard", default="1/1", help="i/n, 1-based: compute samples k with k %% n == i-1")
+        p.add_argument("--jobs", type=int, default=1,
+                       help="processes computing this shard's samples on this machine (default 1)")
         if kind == "uv":
             p.add_argument("--mesh", action="append", help="mesh file to grow patches on; repeat for several "
                                                            "(default: procedural critters and patches)")

@@ -43,7 +43,7 @@ from njf.shapes import critter, save_mesh, sphere
 from conftest import time_limit
 
 ROOT = Path(__file__).resolve().parents[1]
-GENERATE = ["--count", "10", "--seed", "5", "--tolerance", "1e-4", "--quiet"]
+GENERATE = ["--seed", "5", "--tolerance", "1e-4", "--quiet"]
 TRAIN = ["--epochs", "40", "--batch", "4", "--val", "0.25", "--wks-dim", "8", "--n-eigen", "16", "--hidden", "32",
          "--layers", "4", "--lr", "2e-3", "--patience", "3", "--threads", "1"]
 
@@ -83,12 +83,12 @@ def _wait_for(predicate, proc: subprocess.Popen, timeout: float = 120.0) -> bool
     raise AssertionError("the job neither progressed nor ended")
 
 
-def _interrupt(proc: subprocess.Popen, sig: int) -> tuple[int, str]:
-    """Send ``sig`` (unless the job already ended); exit status and stderr."""
+def _interrupt(proc: subprocess.Popen, sig: int) -> tuple[int, str, str]:
+    """Send ``sig`` (unless the job already ended); exit status, stderr and stdout."""
     if proc.poll() is None:
         proc.send_signal(sig)
-    _, err = proc.communicate(timeout=120)
-    return proc.returncode, err
+    out, err = proc.communicate(timeout=120)
+    return proc.returncode, err, out
 
 
 def _clear_temporaries_before(sig: int, folder: Path) -> None:
@@ -98,13 +98,17 @@ def _clear_temporaries_before(sig: int, folder: Path) -> None:
             stale.unlink()
 
 
-def _assert_interrupted_cleanly(rc: int, err: str, sig: int, folder: Path) -> None:
+def _assert_interrupted_cleanly(rc: int, err: str, sig: int, folder: Path, finished: bool = False) -> None:
     """SIGKILL: nothing to say. SIGINT: ``interrupted``, status 130, no traceback (or the job had finished).
     SIGTERM: ``terminated``, status 143 (Python's default ended at once, leaving the temporary file of a write).
-    Either: no temporary file left in ``folder``."""
-    if sig in (signal.SIGINT, signal.SIGTERM) and rc != 0:
+    Either: no temporary file left in ``folder``. A job that had ``finished`` (printed its last line) may die of
+    the signal itself: the interpreter's last half second (torch's teardown, with Python's handlers gone) is
+    beyond any command's reach, and it then has nothing left to do."""
+    if finished and rc == -sig:
+        assert "Traceback" not in err, err[-2000:]
+    elif sig in (signal.SIGINT, signal.SIGTERM) and rc != 0:
         word, status = ("interrupted", 130) if sig == signal.SIGINT else ("terminated", 143)
-        assert rc == status and err.strip().splitlines()[-1:] == [word] and "Traceback" not in err, err[-2000:]
+        assert rc == status and err.strip().splitlines()[-1:] == [word] and "Traceback" not in err, (rc, err[-2000:])
     if sig != signal.SIGKILL:
         assert not [p.name for p in folder.rglob(".*")], sorted(folder.rglob(".*"))
     if sig == signal.SIGKILL:
@@ -126,13 +130,29 @@ def _check_finished_samples(out: Path) -> int:
     return len(files)
 
 
-def test_generate_killed_and_interrupted_then_resumed_equals_one_run(tmp_path):
+def _processes_with(marker: str) -> list[int]:
+    """Processes whose environment holds ``marker`` (Linux' /proc)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and marker.encode() in (entry / "environ").read_bytes():
+                found.append(int(entry.name))
+        except OSError:  # ended meanwhile, or not ours
+            pass
+    return found
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_generate_killed_and_interrupted_then_resumed_equals_one_run(tmp_path, jobs):
+    """With ``--jobs 2`` too: the workers end with the run however it ends (SIGKILL included: Linux signals
+    them when their parent dies), and none is left writing."""
     mesh = tmp_path / "critter.obj"
     save_mesh(mesh, *critter(target_faces=2000))
-    reference = tmp_path / "reference"
-    datagen.generate("arap", reference, 10, seed=5, mesh=str(mesh), options={"tolerance": 1e-4}, progress=False)
-    out, env = tmp_path / "killed", _env(tmp_path)
-    argv = ["generate", "arap", "--mesh", mesh, "--out", out, *GENERATE]
+    reference, count = tmp_path / "reference", 10 * jobs ** 2  # two workers are through 10 samples in 0.3 s
+    datagen.generate("arap", reference, count, seed=5, mesh=str(mesh), options={"tolerance": 1e-4}, progress=False)
+    marker = f"NJF_TEST_RUN={os.getpid()}-{tmp_path.name}"
+    out, env = tmp_path / "killed", {**_env(tmp_path), "NJF_TEST_RUN": marker.split("=", 1)[1]}
+    argv = ["generate", "arap", "--mesh", mesh, "--out", out, *GENERATE, "--count", count, "--jobs", jobs]
     rng = random.Random(6)
     kills = []
     for sig in (signal.SIGKILL, signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
@@ -141,10 +161,14 @@ def test_generate_killed_and_interrupted_then_resumed_equals_one_run(tmp_path):
         proc = _start(argv, env)
         if _wait_for(lambda: _check_finished_samples(out) > before, proc):
             time.sleep(rng.uniform(0.0, 0.4))  # somewhere inside a later sample's solve or write
-        rc, err = _interrupt(proc, sig)
-        _assert_interrupted_cleanly(rc, err, sig, out)
+        rc, err, said = _interrupt(proc, sig)
+        end = time.monotonic() + 30
+        while _processes_with(marker) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert not _processes_with(marker), f"workers left running after {sig.name}"
+        _assert_interrupted_cleanly(rc, err, sig, out, finished="already done" in said)
         kills.append((sig.name, rc, _check_finished_samples(out)))
-    print(f"generate: (signal, exit status, finished samples) after each run: {kills}")
+    print(f"generate --jobs {jobs}: (signal, exit status, finished samples) after each run: {kills}")
     assert any(rc != 0 for _, rc, _ in kills), f"no job was interrupted before it finished: {kills}"
     final = subprocess.run([sys.executable, "main.py", *map(str, argv)], cwd=ROOT, env=env, capture_output=True,
                            text=True, timeout=300)
@@ -207,8 +231,8 @@ def test_train_killed_and_interrupted_then_resumed_equals_one_run(tmp_path):
         proc = _start(["train", "--data", data, "--out", model, *TRAIN, *(["--resume"] if epoch else [])], env)
         if _wait_for(lambda: _state_file(model).exists() and _check_train_files(model) > epoch, proc):
             time.sleep(rng.uniform(0.0, 0.5))  # inside a later epoch, or while it writes its files
-        rc, err = _interrupt(proc, sig)
-        _assert_interrupted_cleanly(rc, err, sig, tmp_path)
+        rc, err, said = _interrupt(proc, sig)
+        _assert_interrupted_cleanly(rc, err, sig, tmp_path, finished=said.startswith("wrote ") or "\nwrote " in said)
         kills.append((sig.name, rc, _check_train_files(model)))
     print(f"train: (signal, exit status, epochs in the state) after each run: {kills}")
     assert any(rc != 0 for _, rc, _ in kills), f"no job was interrupted before it finished: {kills}"
@@ -228,7 +252,7 @@ def test_ctrl_c_while_the_command_loads_is_one_word(tmp_path):
     """SIGINT in the first second (torch imports): a 30-line traceback ending in KeyboardInterrupt, status -2."""
     proc = _start(["generate", "arap", "--out", tmp_path / "set", "--count", "2"], _env(tmp_path))
     time.sleep(0.3)
-    rc, err = _interrupt(proc, signal.SIGINT)
+    rc, err, _ = _interrupt(proc, signal.SIGINT)
     assert (rc, err) == (130, "interrupted\n")
     assert not (tmp_path / "set").exists()
 
