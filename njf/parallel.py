@@ -63,13 +63,14 @@ def map_in_processes(build: Callable[..., Any], args: tuple, compute: Callable[[
         return
     pending.reverse()  # taken from the end: in the given order
     ctx = multiprocessing.get_context("spawn")
-    workers = {}
+    workers, started, finished = {}, [], False
     try:
         with _started():
             for _ in range(max(1, min(jobs, len(pending)))):
                 mine, theirs = ctx.Pipe()  # a pipe per worker: no semaphores left behind by a killed one
                 w = ctx.Process(target=_work, args=(build, args, compute, theirs), daemon=True)
                 w.start()
+                started.append(w)
                 theirs.close()
                 workers[mine] = w
         while workers:
@@ -89,10 +90,11 @@ def map_in_processes(build: Callable[..., Any], args: tuple, compute: Callable[[
                     conn.send(pending.pop())
                 else:
                     conn.send(_END)
-                    workers.pop(conn).join()
+                    del workers[conn]
                     conn.close()
+        finished = True
     finally:
-        _stop(list(workers.values()))
+        _stop(started, finished)
 
 
 @contextlib.contextmanager
@@ -120,14 +122,14 @@ def _status(code: int) -> str:
     return "exited with an error"
 
 
-def _stop(workers: list) -> None:
-    """End the workers still running: SIGTERM, then SIGKILL after :data:`_GRACE` seconds."""
+def _stop(workers: list, finished: bool) -> None:
+    """End the workers: SIGTERM to those still running (unless they all were told the work is ``finished`` and
+    are ending by themselves), then SIGKILL to any still there after :data:`_GRACE` seconds."""
+    if not finished:
+        for w in workers:
+            if w.is_alive():
+                w.terminate()
     for w in workers:
-        if w.is_alive():
-            w.terminate()
-    for w in workers:
-        if w.pid is None:  # never started
-            continue
         w.join(_GRACE)
         if w.is_alive():
             w.kill()

@@ -179,6 +179,33 @@ def test_generate_killed_and_interrupted_then_resumed_equals_one_run(tmp_path, j
     assert not [p for p in (out / "samples").iterdir() if p.name.startswith(".")]  # no stale temporaries
 
 
+def test_a_worker_killed_under_generate_is_one_line_and_the_set_resumes(tmp_path):
+    """The out-of-memory killer takes one worker of ``generate --jobs 2``: the run stops its other worker and says
+    so in one line naming the folder; a rerun finishes the set as one process would have."""
+    mesh = tmp_path / "critter.obj"
+    save_mesh(mesh, *critter(target_faces=2000))
+    out, env = tmp_path / "set", _env(tmp_path)
+    argv = ["generate", "arap", "--mesh", mesh, "--out", out, *GENERATE, "--count", 40, "--jobs", 2]
+    proc = _start(argv, env)
+    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+    assert _wait_for(lambda: _check_finished_samples(out) > 2, proc)
+    workers = [pid for pid in children.read_text().split()  # not multiprocessing's resource tracker
+               if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+    assert len(workers) == 2
+    os.kill(int(workers[0]), signal.SIGKILL)
+    rc, err, _ = _interrupt(proc, 0)
+    assert rc == 2 and err.strip().splitlines()[-1] == (
+        f"error: {out}: a worker process ended with status -9 (killed by SIGKILL, perhaps out of memory) before "
+        "finishing its work; rerun to resume"), err[-2000:]
+    assert "Traceback" not in err and not [p.name for p in out.rglob(".*")]
+    final = subprocess.run([sys.executable, "main.py", *map(str, argv)], cwd=ROOT, env=env, capture_output=True,
+                           text=True, timeout=300)
+    assert final.returncode == 0, final.stderr[-2000:]
+    reference = tmp_path / "reference"
+    datagen.generate("arap", reference, 40, seed=5, mesh=str(mesh), options={"tolerance": 1e-4}, progress=False)
+    assert _files(out) == _files(reference)
+
+
 # ---------------------------------------------------------------------------
 # train
 
