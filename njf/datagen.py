@@ -563,9 +563,10 @@ class ArapSolver:
     def energy(self, U: np.ndarray) -> float:
         """The ARAP energy of ``U`` (N, 3) (every node of :attr:`nodes`) with best-fit rotations."""
         # sum w ||s - R r||^2 = sum w ||s||^2 + sum w ||r||^2 - 2 sum_i tr(R_i S_i), S_i = sum w r s^T the owner's
-        # covariance, both from U by one sparse product: no term's spoke or rotation is formed (2.5x less time than
-        # forming the residuals, the same samples bit for bit). The cancellation's rounding, about 1e-16 of the rest
-        # energy, is far below the convergence test's floor (ENERGY_FLOOR of it).
+        # covariance, both from U by a sparse product: no term's spoke or rotation is formed (an iteration on the
+        # coarse critter's tetrahedra took 15.5 ms with the residuals formed, 11.2 ms so; the same samples bit for
+        # bit). The cancellation's rounding, about 1e-16 of the rest energy, is far below the convergence test's
+        # floor (ENERGY_FLOOR of it).
         S = (self._covariance @ U).reshape(3, self._owners, 3)  # S[d, i, j] = (S_i)[d, j]
         R = igl.fit_rotations(S.reshape(-1, 3)).reshape(3, self._owners, 3)  # R[a, i, b] = (R_i)[a, b]
         quadratic = float(np.sum(U * (self._spokes_form @ U)))
