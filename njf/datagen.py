@@ -68,6 +68,9 @@ writes ``dataset.json`` (and, for ``arap`` and ``pose``, ``source.obj``) with
 the same content and refuses a folder holding a different data set. All
 generators share this loop (:func:`_run`); each supplies a job
 (:class:`_ArapJob`, :class:`_UvJob`) that draws and solves one sample.
+``--jobs N`` computes one shard's samples in N worker processes
+(:mod:`njf.parallel`), each with a job of its own, the shard's locks held by
+the run; the files are again the same.
 """
 from __future__ import annotations
 
