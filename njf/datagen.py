@@ -1327,8 +1327,9 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
     progress : bool
         Show a tqdm progress bar.
     jobs : int
-        Processes that compute the shard's samples on this machine, 1 to :data:`MAX_JOBS`; the samples do not
-        depend on it (sample ``k`` draws from its own generator).
+        Processes that compute the shard's samples on this machine, 1 to :data:`MAX_JOBS`, at most as many as
+        the cores this process may use (a note says so); the samples do not depend on it (sample ``k`` draws
+        from its own generator).
 
     Returns
     -------
@@ -1364,10 +1365,22 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
     _check_folder(out)
     recipe = (kind, int(seed), int(count), meshes, handles, resolution, options)
     job = _claim(out, *recipe)
-    computed = _run(out, part, job, progress, int(jobs), recipe)
+    cores, notes = _usable_cores(), job.notes
+    if jobs > cores:  # more processes than cores only add their memory
+        notes += (f"--jobs {jobs} is more than the {cores} core{'s' * (cores > 1)} this run may use; "
+                  f"{cores} worker{'s' * (cores > 1)} ran",)
+    computed = _run(out, part, job, progress, min(int(jobs), cores), recipe)
     n_mine = len(range(part[0], count, part[1]))
     return {"shard": f"{part[0] + 1}/{part[1]}", "skipped": n_mine - len(computed), "computed": computed,
-            "seconds": time.perf_counter() - start, "notes": job.notes}
+            "seconds": time.perf_counter() - start, "notes": notes}
+
+
+def _usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
 
 
 # --------------------------------------------------------------------------

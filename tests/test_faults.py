@@ -142,7 +142,10 @@ def _processes_with(marker: str) -> list[int]:
     return found
 
 
-@pytest.mark.parametrize("jobs", [1, 2])
+TWO_CORES = pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="--jobs 2 runs one worker on one core")
+
+
+@pytest.mark.parametrize("jobs", [1, pytest.param(2, marks=TWO_CORES)])
 def test_generate_killed_and_interrupted_then_resumed_equals_one_run(tmp_path, jobs):
     """With ``--jobs 2`` too: the workers end with the run however it ends (SIGKILL included: Linux signals
     them when their parent dies), and none is left writing."""
@@ -179,6 +182,7 @@ def test_generate_killed_and_interrupted_then_resumed_equals_one_run(tmp_path, j
     assert not [p for p in (out / "samples").iterdir() if p.name.startswith(".")]  # no stale temporaries
 
 
+@TWO_CORES
 def test_a_worker_killed_under_generate_is_one_line_and_the_set_resumes(tmp_path):
     """The out-of-memory killer takes one worker of ``generate --jobs 2``: the run stops its other worker and says
     so in one line naming the folder; a rerun finishes the set as one process would have."""
