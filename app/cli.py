@@ -9,7 +9,6 @@ the caller to print; once the window is open, they become lines in its messages 
 """
 from __future__ import annotations
 
-import os
 import sys
 
 from njf.errors import NJFError
@@ -30,7 +29,7 @@ def start(options: ViewerOptions, mesh=None, model=None, resolution: str | None 
     ``preset`` (an :class:`app.preset.Preset` of this scene) sets the handles or pose, overlay and view;
     ``uv`` (``file``, ``slim``, ``lscm``) opens the mesh for UV inspection showing that map.
     """
-    from njf.runtime import set_threads, tune_malloc
+    from njf.runtime import set_threads, tune_malloc, usable_cores
 
     from . import recent, viewer
     from .scene import inference_options, open_scene
@@ -39,7 +38,7 @@ def start(options: ViewerOptions, mesh=None, model=None, resolution: str | None 
     # The interface thread needs a core of its own: torch's threads spin-wait for each other, and one that
     # shares a core with the render loop slows every MLP call several times over.
     viewer.check_display(backend)  # in a moment, not after preparing the scene
-    set_threads(options.threads or max(1, (os.cpu_count() or 2) - 1))
+    set_threads(options.threads or max(1, usable_cores() - 1))
     tune_malloc()
     if mesh is None and model is None and resolution is None and uv is None:
         resolution = options.resolution

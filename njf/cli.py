@@ -267,8 +267,9 @@ class Terminated(KeyboardInterrupt):
 
 
 @contextlib.contextmanager
-def _terminate_as_interrupt():
-    """Raise :class:`Terminated` on SIGTERM while the command runs (main thread, default handler only)."""
+def terminate_as_interrupt():
+    """Raise :class:`Terminated` on SIGTERM while the block runs (main thread, default handler only): a command,
+    or a worker process of :mod:`njf.parallel`; SIGTERM's default is back at the end."""
     def terminate(signum, frame):
         raise Terminated
 
@@ -291,7 +292,7 @@ def main(argv=None, extra=(), default=None) -> int:
     try:
         # From the parsers' imports (torch, a second or two) to the command's end: a SIGTERM while the parsers
         # were built ended the process without a word (status -15).
-        with _terminate_as_interrupt():
+        with terminate_as_interrupt():
             return _main(argv, extra, default)
     except Terminated:
         print("terminated", file=sys.stderr)

@@ -102,6 +102,7 @@ from .mesh import load_checked, mesh_hash
 from .metrics import inverted_3d
 from .operators import bbox_diagonal, vertex_components
 from .options import MAX_NAME, is_name, options_from_dict
+from .runtime import usable_cores
 
 # --------------------------------------------------------------------------
 # Pose parameters: plain data
@@ -555,8 +556,8 @@ class ArapSolver:
                                  ((np.arange(3)[:, None] * self._owners + owner).ravel(), np.tile(np.arange(e), 3))),
                                 shape=(3 * self._owners, e))
         self._covariance, self._spokes_form = (scatter @ G).tocsr(), (G.T @ sp.diags(self._w) @ G).tocsr()
-        self._rest_energy = float(self._w @ np.sum(self._rest**2, axis=1))
-        self._floor = ENERGY_FLOOR * float(np.abs(self._w) @ np.sum(self._rest**2, axis=1))
+        rest2 = np.sum(self._rest**2, axis=1)
+        self._rest_energy, self._floor = float(self._w @ rest2), ENERGY_FLOOR * float(np.abs(self._w) @ rest2)
 
     def negative_edges(self) -> int:
         """How many edges (undirected) have a negative weight in a term of the energy: where the spokes sum two
@@ -1032,17 +1033,28 @@ def _drop_reason(solution: Solution, F: np.ndarray, V: np.ndarray, tolerance: fl
 
 
 class _ArapJob:
-    """``arap`` and ``pose``: an ARAP solve of a drawn ``z`` on the source mesh."""
+    """``arap`` and ``pose``: an ARAP solve of a drawn ``z`` on the source mesh.
 
-    def __init__(self, spec: dict, problem, solver: ArapSolver, V: np.ndarray, F: np.ndarray, note: str | None = None):
-        self.spec, self._problem, self._solver, self._V, self._F = spec, problem, solver, V, F
+    The solver (for the volumetric energy TetGen's tetrahedra too) is built at the first draw, unless one is given:
+    a run whose samples are all done, or whose samples its ``--jobs`` workers compute, needs none.
+    """
+
+    def __init__(self, spec: dict, problem, options: ArapEnergyOptions, V: np.ndarray, F: np.ndarray,
+                 solver: ArapSolver | None = None, note: str | None = None):
+        self.spec, self._problem, self._options, self._V, self._F = spec, problem, options, V, F
+        self._built = solver
         self.notes = () if note is None else (note,)
         self._z_dim = ds.z_dim(spec["z"])
 
+    def _solver(self) -> ArapSolver:
+        if self._built is None:
+            self._built = ArapSolver(self._V, self._F, self._problem.b, self._options, self._options.energy)
+        return self._built
+
     def draw(self, rng: np.random.Generator) -> _Outcome:
         z = self._problem.sample_z(rng)
-        solution = self._solver.solve(*self._problem.constraints(z))
-        reason = _drop_reason(solution, self._F, self._V, self._solver.options.tolerance)
+        solution = self._solver().solve(*self._problem.constraints(z))
+        reason = _drop_reason(solution, self._F, self._V, self._options.tolerance)
         arrays = None if reason else {"z": z, "X": solution.X, "iterations": solution.iterations,
                                       "rel_change": solution.rel_change, "energy": solution.energy}
         return _Outcome(arrays, reason, solution.iterations, solution.rel_change)
@@ -1082,12 +1094,13 @@ def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, han
     if recorded is None:
         # A new set: refuse a mesh whose ground truth would be wrong, before writing anything.
         solver, note = check_rest_kept(V0, F0, problem, options, mesh or label)
+        energy = solver.energy_type
     else:
         # Resuming a set of this mesh: its energy was chosen (and checked) when the set was made; the check took
         # 11 s at 100K triangles on every resume and every shard. Another explicit energy is refused below.
         energy = recorded if options.energy == "auto" else options.energy
-        solver, note = ArapSolver(V0, F0, problem.b, options, energy), None
-    options = dataclasses.replace(options, energy=solver.energy_type)
+        solver, note = None, None
+    options = dataclasses.replace(options, energy=energy)
     _make_folder(out)
     # source.obj and dataset.json are claimed together, one run at a time (the others wait a moment): a run with
     # another mesh rewrote source.obj after the first had written it and before its dataset.json, so the first's
@@ -1096,13 +1109,12 @@ def _arap_job(kind: str, out: Path, seed: int, count: int, mesh: str | None, han
         V, F = _write_source(out, V0, F0)
         same = np.array_equal(V, V0) and np.array_equal(F, F0)
         if not same:  # the samples use the read-back mesh exactly
-            problem = _problem(kind, V, handles, mesh, options)
-            solver = ArapSolver(V, F, problem.b, options, solver.energy_type)
+            problem, solver = _problem(kind, V, handles, mesh, options), None
         spec = {"format": ds.FORMAT, "version": ds.VERSION, "kind": kind, "source": ds.SOURCE_FILE,
                 "mesh_hash": hash0 if same else mesh_hash(V, F), "z": problem.z_spec,
                 "params": {"mesh": label, **options.recorded()}, "seed": int(seed), "count": int(count)}
         _write_spec(out, spec)
-    return _ArapJob(spec, problem, solver, V, F, note)
+    return _ArapJob(spec, problem, options, V, F, solver, note)
 
 
 def _recorded_energy(out: Path, kind: str, hash_: str) -> str | None:
@@ -1235,14 +1247,17 @@ def _run(out: Path, part: tuple[int, int], job: _Job, progress: bool, jobs: int 
             _remove_stale_temporaries(samples, part)
         mine = range(part[0], job.spec["count"], part[1])
         todo = [k for k in mine if not _finished(out, k, job)]
-        computed = []
+        computed, dropped = [], 0
         with tqdm(total=len(mine), initial=len(mine) - len(todo), unit="sample", disable=not progress,
                   desc=f"generate {job.spec['kind']} {part[0] + 1}/{part[1]}") as bar:
             def record(r: dict) -> None:
+                nonlocal dropped
                 computed.append(r)
-                if r["dropped"] and progress:
-                    bar.write(f"sample {r['index']} dropped: {r['dropped']}")
-                bar.set_postfix(iterations=r["iterations"], dropped=sum(c["dropped"] is not None for c in computed))
+                if r["dropped"]:
+                    dropped += 1
+                    if progress:
+                        bar.write(f"sample {r['index']} dropped: {r['dropped']}")
+                bar.set_postfix(iterations=r["iterations"], dropped=dropped)
                 bar.update()
 
             if jobs > 1 and len(todo) > 1:
@@ -1365,7 +1380,7 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
     _check_folder(out)
     recipe = (kind, int(seed), int(count), meshes, handles, resolution, options)
     job = _claim(out, *recipe)
-    cores, notes = _usable_cores(), job.notes
+    cores, notes = usable_cores(), job.notes
     if jobs > cores:  # more processes than cores only add their memory
         notes += (f"--jobs {jobs} is more than the {cores} core{'s' * (cores > 1)} this run may use; "
                   f"{cores} worker{'s' * (cores > 1)} ran",)
@@ -1374,13 +1389,6 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
     return {"shard": f"{part[0] + 1}/{part[1]}", "skipped": n_mine - len(computed), "computed": computed,
             "seconds": time.perf_counter() - start, "notes": notes}
 
-
-def _usable_cores() -> int:
-    """The cores this process may run on (its CPU affinity, where the OS has one)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:
-        return os.cpu_count() or 1
 
 
 # --------------------------------------------------------------------------

@@ -24,6 +24,7 @@ import signal
 import traceback
 from typing import Any, Callable, Iterable
 
+from .cli import terminate_as_interrupt
 from .errors import NJFError
 
 #: Seconds a worker is given to end after SIGTERM before it is killed.
@@ -137,19 +138,15 @@ def _stop(workers: list, finished: bool) -> None:
 
 
 class _End:
-    """The marker that tells a worker the queue holds nothing more."""
+    """The marker that tells a worker there are no more items."""
 
 
 _END = _End()
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
 def _die_with_parent() -> None:
-    """Ask Linux to send this process SIGTERM when its parent ends, however it ends (elsewhere: nothing; the
-    parent check between items remains)."""
+    """Ask Linux to send this process SIGTERM when its parent ends, however it ends (elsewhere nothing: the
+    worker then stops when its next message finds the pipe closed)."""
     try:
         ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
     except (OSError, AttributeError):
@@ -160,16 +157,15 @@ def _work(build, args, compute, conn) -> None:
     """A worker's life: build the state, then answer each item with its result until the end marker.
 
     It starts with SIGINT ignored (:func:`_started`), so that a Ctrl+C reaches only the parent, which then ends
-    it with SIGTERM, here a :class:`KeyboardInterrupt` until the work is over; a parent that is gone closes the
-    pipe, which ends it too."""
+    it with SIGTERM, here a :class:`KeyboardInterrupt` (the commands' own :func:`njf.cli.terminate_as_interrupt`)
+    until the work is over, and SIGTERM's default after: nothing is being written then. A parent that is gone
+    closes the pipe, which ends it too."""
     try:
-        signal.signal(signal.SIGTERM, _interrupt)
-        _die_with_parent()
-        _serve(build, args, compute, conn)
+        with terminate_as_interrupt():
+            _die_with_parent()
+            _serve(build, args, compute, conn)
     except (KeyboardInterrupt, EOFError, BrokenPipeError):
         pass
-    finally:  # nothing is being written any more: a SIGTERM now (the parent ending) ends the process at once
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _serve(build, args, compute, conn) -> None:

@@ -1,8 +1,9 @@
-"""Process-level settings and hardware facts (threads, allocator, native bf16)."""
+"""Process-level settings and hardware facts (threads, usable cores, allocator, native bf16)."""
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 
 from .errors import OptionsError
 
@@ -38,6 +39,15 @@ def tune_malloc() -> bool:
 
 #: The most torch threads a command accepts (more than any machine's cores; torch itself overflows past 2**63).
 MAX_THREADS = 1024
+
+
+def usable_cores() -> int:
+    """The cores this process may run on: its CPU affinity where the OS has one (a container or ``taskset``
+    limited to 2 of a machine's 64 cores gives 2, where ``os.cpu_count()`` gives 64)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
 
 
 def set_threads(n: int | None) -> int:

@@ -131,21 +131,23 @@ def test_worker_processes_give_exactly_the_files_of_one_process(tiny, tmp_path, 
 
     calls, spawn = [], njf.parallel.map_in_processes
     monkeypatch.setattr(njf.parallel, "map_in_processes", lambda *a: calls.append(a[3:5]) or spawn(*a))
-    monkeypatch.setattr(datagen, "_usable_cores", lambda: 8)  # more processes than this machine's cores
+    monkeypatch.setattr(datagen, "usable_cores", lambda: 8)  # more processes than this machine's cores
     run = dict(count=7, seed=1, mesh=tiny, options=FAST, progress=False)
     whole = datagen.generate("arap", tmp_path / "whole", **run)
     datagen.generate("arap", tmp_path / "jobs", shard="1/2", **run)  # the other shard, in one process
+    built, Solver = [], datagen.ArapSolver
+    monkeypatch.setattr(datagen, "ArapSolver", lambda *a, **k: built.append(1) or Solver(*a, **k))
     jobs = datagen.generate("arap", tmp_path / "jobs", shard="2/2", jobs=3, **run)
-    assert calls == [([1, 3, 5], 3)]
+    assert calls == [([1, 3, 5], 3)] and built == []  # the workers solve; this process builds no solver
     assert [r["index"] for r in jobs["computed"]] == [1, 3, 5] and jobs["skipped"] == 0 and jobs["notes"] == ()
     assert [r["iterations"] for r in jobs["computed"]] == [r["iterations"] for r in whole["computed"][1::2]]
     assert files(tmp_path / "jobs") == files(tmp_path / "whole")
     assert json.loads((tmp_path / "jobs" / "manifest.json").read_text())["n_missing"] == 0
     again = datagen.generate("arap", tmp_path / "jobs", jobs=2, **run)
-    assert again["computed"] == [] and again["skipped"] == 7
+    assert again["computed"] == [] and again["skipped"] == 7 and built == []  # nothing to solve: no solver
     with pytest.raises(OptionsError, match=r"^generate arap: jobs must be an integer from 1 to 256, got 0$"):
         datagen.generate("arap", tmp_path / "jobs", jobs=0, **run)
-    monkeypatch.setattr(datagen, "_usable_cores", lambda: 1)  # one core: one process, and a note
+    monkeypatch.setattr(datagen, "usable_cores", lambda: 1)  # one core: one process, and a note
     capped = datagen.generate("arap", tmp_path / "capped", jobs=4, **run)
     assert capped["notes"] == ("--jobs 4 is more than the 1 core this run may use; 1 worker ran",)
     assert len(calls) == 1 and files(tmp_path / "capped") == files(tmp_path / "whole")

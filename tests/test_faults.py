@@ -39,6 +39,7 @@ from njf.dataset import Dataset, read_dropped, read_sample, sample_path, write_j
 from njf.features import FeatureOptions
 from njf.mesh import load_mesh, mesh_hash
 from njf.model import NJF, JacobianMLP
+from njf.runtime import usable_cores
 from njf.shapes import critter, save_mesh, sphere
 from conftest import time_limit
 
@@ -142,7 +143,7 @@ def _processes_with(marker: str) -> list[int]:
     return found
 
 
-TWO_CORES = pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="--jobs 2 runs one worker on one core")
+TWO_CORES = pytest.mark.skipif(usable_cores() < 2, reason="--jobs 2 runs one worker on one core")
 
 
 @pytest.mark.parametrize("jobs", [1, pytest.param(2, marks=TWO_CORES)])
@@ -153,8 +154,8 @@ def test_generate_killed_and_interrupted_then_resumed_equals_one_run(tmp_path, j
     save_mesh(mesh, *critter(target_faces=2000))
     reference, count = tmp_path / "reference", 10 * jobs ** 2  # two workers are through 10 samples in 0.3 s
     datagen.generate("arap", reference, count, seed=5, mesh=str(mesh), options={"tolerance": 1e-4}, progress=False)
-    marker = f"NJF_TEST_RUN={os.getpid()}-{tmp_path.name}"
-    out, env = tmp_path / "killed", {**_env(tmp_path), "NJF_TEST_RUN": marker.split("=", 1)[1]}
+    run = f"{os.getpid()}-{tmp_path.name}"  # every process of these runs has it in its environment
+    out, env, marker = tmp_path / "killed", {**_env(tmp_path), "NJF_TEST_RUN": run}, f"NJF_TEST_RUN={run}"
     argv = ["generate", "arap", "--mesh", mesh, "--out", out, *GENERATE, "--count", count, "--jobs", jobs]
     rng = random.Random(6)
     kills = []

@@ -14,7 +14,7 @@ from njf import inference
 from njf.inference import InferenceOptions, Predictor, outside_compilation
 from njf.model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder, group_norm_rows, restrict
 from njf.preprocess import prepare
-from njf.runtime import cpu_flags, native_bf16
+from njf.runtime import cpu_flags, native_bf16, usable_cores
 from tests.conftest import shared_mesh, time_limit
 
 FEATS = FeatureOptions(wks_dim=16, n_eigen=24)
@@ -363,6 +363,22 @@ def test_fastest_options_pick_bf16_only_on_cpus_with_bf16_instructions():
     native = bool(cpu_flags() & {"avx512_bf16", "amx_bf16"})
     assert native_bf16("cpu") is native
     assert Predictor.fastest_options() == InferenceOptions(dtype="bfloat16" if native else "float32", compile=True)
+
+
+def test_usable_cores_are_the_affinity_not_the_machines_count(monkeypatch):
+    """The viewer's threads and ``generate --jobs`` follow the cores this process may use: in a container limited
+    to 2 of 64 cores, ``os.cpu_count()`` said 64 (the viewer then ran 63 torch threads on 2 cores)."""
+    import os
+
+    if hasattr(os, "sched_getaffinity"):
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 5})
+        monkeypatch.setattr(os, "cpu_count", lambda: 64)
+        assert usable_cores() == 2
+        monkeypatch.delattr(os, "sched_getaffinity")
+    monkeypatch.setattr(os, "cpu_count", lambda: 6)
+    assert usable_cores() == 6  # where the OS has no affinity
+    monkeypatch.setattr(os, "cpu_count", lambda: None)
+    assert usable_cores() == 1
 
 
 def test_background_compilation_predicts_at_once_and_swaps_in_the_compiled_module(spot, monkeypatch):
