@@ -30,7 +30,8 @@ from njf.model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder
 from njf.shapes import critter
 from test_app_state import _one_torch_thread, write_model  # noqa: F401 - the fixture applies here too
 
-SHIPPED = ("critter-arap", "compare-arap", "critter-pose", "uv-patches")
+SHIPPED = ("critter-arap", "compare-arap", "critter-pose", "uv-patches", "critter-arap-volumetric",
+           "compare-arap-volumetric")
 CRITTER_ARAP = PRESETS / "critter-arap" / "model.safetensors"
 
 
@@ -82,7 +83,8 @@ def tiny(tmp_path_factory):
 #: The kind of tiny model that stands in for each shipped model file, by preset and method.
 STAND_INS = {("critter-arap", "njf"): "handles", ("compare-arap", "njf"): "handles",
              ("compare-arap", "global-mlp"): "global-mlp", ("critter-pose", "njf"): "pose",
-             ("uv-patches", "njf"): "uv"}
+             ("uv-patches", "njf"): "uv", ("critter-arap-volumetric", "volumetric"): "handles",
+             ("critter-arap-volumetric", "surface"): "handles", ("compare-arap-volumetric", "njf"): "handles"}
 
 
 def filled_in(name: str, tiny: dict, folder: Path) -> tuple[Path, list[str]]:

@@ -7,14 +7,15 @@ import pytest
 from njf import datagen
 from njf.checkpoint import read_description
 from njf.dataset import Dataset
-from njf.evaluate import evaluate, predict, same_dataset, transfer_to
+from njf.evaluate import evaluate, ground_truth_options, predict, same_dataset, transfer_to
 from njf.mesh import load_checked
 from njf.shapes import critter, save_mesh
 
 PRESETS = Path(__file__).resolve().parents[1] / "presets"
 MODEL = PRESETS / "critter-arap" / "model.safetensors"
+VOLUMETRIC = PRESETS / "critter-arap-volumetric" / "model.safetensors"
 SHIPPED = ["critter-arap/model.safetensors", "critter-arap/global-mlp.safetensors", "critter-pose/model.safetensors",
-           "uv-patches/model.safetensors"]
+           "uv-patches/model.safetensors", "critter-arap-volumetric/model.safetensors"]
 
 
 def regenerate(desc: dict, k: int, out: Path) -> Path:
@@ -49,27 +50,32 @@ def test_shipped_models_reproduce_their_recorded_numbers(name, tmp_path):
             assert got[key] == pytest.approx(row[key], rel=1e-5, abs=1e-6), (name, key)
 
 
-def test_description_records_what_the_viewer_needs():
-    d = read_description(MODEL)
+@pytest.mark.parametrize("model, energy", [(MODEL, "spokes"), (VOLUMETRIC, "volumetric")])
+def test_description_records_what_the_viewer_needs(model, energy):
+    d = read_description(model)
     assert d["z"]["kind"] == "handles" and d["z_dim"] == 18
     assert [h["name"] for h in d["z"]["handles"]] == ["foot_fl", "foot_fr", "foot_bl", "foot_br", "head", "tail"]
     assert d["metrics"]["L2-V"] < 0.25 * d["metrics"]["no_deformation"]["L2-V"]
+    # the viewer's and render's ground truth solve the ARAP the model learned
+    assert ground_truth_options(d, model.name).energy == energy
 
 
-def test_same_model_on_two_resolutions_gives_the_same_map(tmp_path):
+@pytest.mark.parametrize("model", [MODEL, VOLUMETRIC], ids=["surface", "volumetric"])
+def test_same_model_on_two_resolutions_gives_the_same_map(tmp_path, model):
     """Trained on the coarse critter (3K triangles), applied to the medium one (20K): the maps agree
-    to a small fraction of the deformation (measured: mean 0.19%, max 1.4% of the diagonal, for a
-    mean displacement of 7%)."""
+    to a small fraction of the deformation (measured, surface model: mean 0.14%, max 1.5% of the diagonal;
+    volumetric model: mean 0.20%, max 1.4%; for a mean displacement of 7%)."""
     meshes = {}
     for res in ("coarse", "medium"):
         save_mesh(tmp_path / f"{res}.obj", *critter(res))
         meshes[res] = load_checked(tmp_path / f"{res}.obj")[:2]
     handles = {"head": [0.30, 0.45, 0.10], "tail": [-0.40, 0.45, 0.15], "foot_fl": [0.25, -0.25, -0.1]}
-    X = {res: predict(MODEL, tmp_path / f"{res}.obj", tmp_path / f"{res}-out.obj", handles=handles)
+    X = {res: predict(model, tmp_path / f"{res}.obj", tmp_path / f"{res}-out.obj", handles=handles)
          for res in meshes}
     (Vc, Fc), (Vm, _) = meshes["coarse"], meshes["medium"]
     diag = np.linalg.norm(np.ptp(Vc, axis=0))
     err = np.linalg.norm(transfer_to(Vc, Fc, Vm, "medium").values(X["coarse"]) - X["medium"], axis=1) / diag
     moved = np.linalg.norm(X["medium"] - Vm, axis=1) / diag
+    print(f"{model.parent.name}: mean {err.mean():.2%}, max {err.max():.2%} of the diagonal apart; moved {moved.mean():.2%}")
     assert moved.mean() > 0.03
     assert err.mean() < 0.005 and err.max() < 0.03
