@@ -1390,7 +1390,6 @@ def generate(kind: str, out: str | os.PathLike, count: int, seed: int = 0, shard
             "seconds": time.perf_counter() - start, "notes": notes}
 
 
-
 # --------------------------------------------------------------------------
 # Command line
 # --------------------------------------------------------------------------

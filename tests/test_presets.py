@@ -30,8 +30,8 @@ from njf.model import NJF, GlobalMLP, JacobianMLP, PointNetEncoder
 from njf.shapes import critter
 from test_app_state import _one_torch_thread, write_model  # noqa: F401 - the fixture applies here too
 
-SHIPPED = ("critter-arap", "compare-arap", "critter-pose", "uv-patches", "critter-arap-volumetric",
-           "compare-arap-volumetric")
+#: Every preset folder of the checkout: one added is tested without being listed here.
+SHIPPED = tuple(sorted(p.parent.name for p in PRESETS.glob("*/preset.json")))
 CRITTER_ARAP = PRESETS / "critter-arap" / "model.safetensors"
 
 

@@ -14,8 +14,8 @@ from njf.shapes import critter, save_mesh
 PRESETS = Path(__file__).resolve().parents[1] / "presets"
 MODEL = PRESETS / "critter-arap" / "model.safetensors"
 VOLUMETRIC = PRESETS / "critter-arap-volumetric" / "model.safetensors"
-SHIPPED = ["critter-arap/model.safetensors", "critter-arap/global-mlp.safetensors", "critter-pose/model.safetensors",
-           "uv-patches/model.safetensors", "critter-arap-volumetric/model.safetensors"]
+#: Every model file in the presets (``critter-arap/model.safetensors``, ...): one added is tested without being listed.
+SHIPPED = sorted(p.relative_to(PRESETS).as_posix() for p in PRESETS.glob("*/*.safetensors"))
 
 
 def regenerate(desc: dict, k: int, out: Path) -> Path:
@@ -60,19 +60,25 @@ def test_description_records_what_the_viewer_needs(model, energy):
     assert ground_truth_options(d, model.name).energy == energy
 
 
+@pytest.fixture(scope="module")
+def two_critters(tmp_path_factory) -> dict:
+    """``resolution -> (path, V, F)`` for the coarse and the medium critter, written once for both models."""
+    folder, out = tmp_path_factory.mktemp("critters"), {}
+    for res in ("coarse", "medium"):
+        save_mesh(folder / f"{res}.obj", *critter(res))
+        out[res] = (folder / f"{res}.obj", *load_checked(folder / f"{res}.obj")[:2])
+    return out
+
+
 @pytest.mark.parametrize("model", [MODEL, VOLUMETRIC], ids=["surface", "volumetric"])
-def test_same_model_on_two_resolutions_gives_the_same_map(tmp_path, model):
+def test_same_model_on_two_resolutions_gives_the_same_map(tmp_path, model, two_critters):
     """Trained on the coarse critter (3K triangles), applied to the medium one (20K): the maps agree
     to a small fraction of the deformation (measured, surface model: mean 0.14%, max 1.5% of the diagonal;
     volumetric model: mean 0.20%, max 1.4%; for a mean displacement of 7%)."""
-    meshes = {}
-    for res in ("coarse", "medium"):
-        save_mesh(tmp_path / f"{res}.obj", *critter(res))
-        meshes[res] = load_checked(tmp_path / f"{res}.obj")[:2]
     handles = {"head": [0.30, 0.45, 0.10], "tail": [-0.40, 0.45, 0.15], "foot_fl": [0.25, -0.25, -0.1]}
-    X = {res: predict(model, tmp_path / f"{res}.obj", tmp_path / f"{res}-out.obj", handles=handles)
-         for res in meshes}
-    (Vc, Fc), (Vm, _) = meshes["coarse"], meshes["medium"]
+    X = {res: predict(model, path, tmp_path / f"{res}-out.obj", handles=handles)
+         for res, (path, _, _) in two_critters.items()}
+    (_, Vc, Fc), (_, Vm, _) = two_critters["coarse"], two_critters["medium"]
     diag = np.linalg.norm(np.ptp(Vc, axis=0))
     err = np.linalg.norm(transfer_to(Vc, Fc, Vm, "medium").values(X["coarse"]) - X["medium"], axis=1) / diag
     moved = np.linalg.norm(X["medium"] - Vm, axis=1) / diag
